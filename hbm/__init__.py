@@ -1,0 +1,12 @@
+"""grasp-hbm: the visuo-haptic hierarchical Bayesian model of grasping behaviours.
+
+Submodules: :mod:`hbm.networks` (networks as data, Eq. 1 and variants), :mod:`hbm.tables`
+(conditional tables), :mod:`hbm.priors` (named Dirichlet priors), :mod:`hbm.learn` (counts and
+conjugate posteriors), :mod:`hbm.infer` (jitted exact queries).
+"""
+
+from hbm import infer, learn, networks, priors, tables
+from hbm.networks import Network, Variable, eq1
+
+__all__ = ["infer", "learn", "networks", "priors", "tables", "Network", "Variable", "eq1"]
+__version__ = "0.1.0"

@@ -1,0 +1,541 @@
+"""Exact queries: jitted, batched variable elimination in log space.
+
+All functions take a :class:`~hbm.networks.Network`, tables (``{name: array}``, axes = parents
+then the variable; optionally a leading draw axis) and evidence (``{name: int array}``).
+
+* :func:`posterior` -- ``P(query | evidence)`` for a batch of independent evidence rows.
+* :func:`log_likelihood` -- ``log P(evidence)`` per row.
+* :func:`filter` -- the answer after each sample of a grasp, under the paper's recursive update
+  (``semantics="paper"``) or the exact plate model (``semantics="trial"``).
+* :func:`informative` -- which evidence variables can change which query variable (d-separation).
+
+How it is computed
+------------------
+Each conditional table is indexed at the observed states (a gather), leaving one log-factor per
+table over its unobserved variables. Variables that are neither queried nor ancestors of the
+evidence or query are barren and dropped (their tables sum to one). The remaining unobserved,
+non-query variables are eliminated one at a time (greedy smallest-factor order) by broadcasting
+sums and ``logsumexp``: exact, and never ``0/0`` unless the evidence itself has probability zero,
+which raises :class:`ValueError` naming the row. Filtering is a ``cumsum`` of per-sample log terms
+over the time axis -- no Python loop over samples. When the per-sample evidence takes few
+distinct combinations (as the paper's discrete features do), the per-sample log terms are
+computed once per combination and gathered, so cost per sample is a table lookup.
+
+Every public function validates its input on the host before any work (names, integer dtype,
+ranges, shapes) and is compiled once per (network, query, evidence names, shapes): a second
+call with the same shapes does not retrace (see :func:`trace_count`).
+"""
+
+from __future__ import annotations
+
+import builtins
+import functools
+import itertools
+from typing import Iterable, Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hbm.networks import Network
+from hbm.tables import validate as _validate_tables
+
+SEMANTICS = ("paper", "trial")
+#: Largest (distinct evidence combinations x answer entries) for which per-sample log terms are
+#: tabulated once and gathered instead of computed per sample.
+LOOKUP_MAX_ENTRIES = 1 << 18
+
+_TRACES = {"count": 0}
+
+
+def trace_count() -> int:
+    """How many times an exact-query function has been traced (compiled) in this process."""
+    return _TRACES["count"]
+
+
+# ------------------------------------------------------------------------------------------------
+# Factors: (variables, log-array of shape (*batch, *cards of variables)); batch dims broadcast.
+
+
+def _align(vars_, arr, target, cards, nb):
+    """Reorder/expand a factor's variable axes to ``target`` (missing ones become size 1)."""
+    present = [v for v in target if v in vars_]
+    perm = list(range(nb)) + [nb + vars_.index(v) for v in present]
+    arr = jnp.transpose(arr, perm)
+    shape = arr.shape[:nb] + tuple(cards[v] if v in vars_ else 1 for v in target)
+    return arr.reshape(shape)
+
+
+def _combine(factors, target, cards, nb):
+    """Sum of log-factors, broadcast over ``target`` variables and batch dims."""
+    total = None
+    for vars_, arr in factors:
+        a = _align(vars_, arr, target, cards, nb)
+        total = a if total is None else total + a
+    return total
+
+
+def _eliminate(factors, keep: Sequence[str], cards, nb):
+    """log sum over every variable not in ``keep`` of exp(sum of factors).
+
+    Returns an array of shape (*batch, *[cards[v] for v in keep]); ``keep`` variables that no
+    factor mentions get a full axis of zeros (a constant factor).
+    """
+    factors = list(factors)
+    keep = tuple(keep)
+    to_go = set(itertools.chain.from_iterable(v for v, _ in factors)) - set(keep)
+    while to_go:
+        # greedy: eliminate the variable whose merged factor is smallest
+        def merged_size(x):
+            scope = set(itertools.chain.from_iterable(v for v, _ in factors if x in v))
+            return int(np.prod([cards[u] for u in scope]))
+
+        x = min(sorted(to_go), key=merged_size)
+        involved = [f for f in factors if x in f[0]]
+        rest = [f for f in factors if x not in f[0]]
+        scope = tuple(sorted(set(itertools.chain.from_iterable(v for v, _ in involved))))
+        total = _combine(involved, scope, cards, nb)
+        ax = nb + scope.index(x)
+        new_vars = tuple(v for v in scope if v != x)
+        factors = rest + [(new_vars, jax.nn.logsumexp(total, axis=ax))]
+        to_go.discard(x)
+    if not factors:
+        return jnp.zeros((1,) * nb + tuple(cards[v] for v in keep))
+    out = _combine(factors, keep, cards, nb)
+    return jnp.broadcast_to(out, out.shape[:nb] + tuple(cards[v] for v in keep))
+
+
+def _gather(network: Network, name: str, log_table, observed: Mapping[str, jax.Array], nb: int):
+    """Index a log-table at the observed states; a factor over its unobserved variables."""
+    names = network[name].parents + (name,)
+    obs = [i for i, n in enumerate(names) if n in observed]
+    free = [i for i, n in enumerate(names) if n not in observed]
+    t = jnp.transpose(log_table, obs + free)
+    if obs:
+        t = t[tuple(observed[names[i]] for i in obs)]
+    else:
+        t = t.reshape((1,) * nb + t.shape)
+    return tuple(names[i] for i in free), t
+
+
+def _normalise_log(logp, n_axes):
+    axes = tuple(range(logp.ndim - n_axes, logp.ndim))
+    return logp - jax.nn.logsumexp(logp, axis=axes, keepdims=True)
+
+
+def _safe_max(x, axes):
+    m = jnp.max(x, axis=axes, keepdims=True)
+    return jnp.where(jnp.isfinite(m), m, 0.0)
+
+
+# ------------------------------------------------------------------------------------------------
+# Host-side validation.
+
+
+def _is_tracer(x) -> bool:
+    return isinstance(x, jax.core.Tracer)
+
+
+def _check_names(network: Network, evidence: Mapping, query: Sequence[str]):
+    if isinstance(query, str):
+        query = (query,)
+    query = tuple(query)
+    if not query:
+        raise ValueError("query must name at least one variable")
+    for n in query:
+        if n not in network:
+            raise ValueError(f"query: unknown variable {n!r}; network has {network.names}")
+    if len(set(query)) != len(query):
+        raise ValueError(f"query names a variable twice: {query}")
+    for n in evidence:
+        if n not in network:
+            raise ValueError(f"evidence: unknown variable {n!r}; network has {network.names}")
+    both = [n for n in query if n in evidence]
+    if both:
+        raise ValueError(f"variable {both[0]!r} is both queried and observed")
+    return query
+
+
+def _check_codes(network: Network, name: str, value) -> jax.Array:
+    """Integer codes in range, as int32; tracers are checked for dtype only."""
+    if _is_tracer(value):
+        if not jnp.issubdtype(value.dtype, jnp.integer):
+            raise TypeError(f"evidence {name!r}: state codes must be integers, got dtype {value.dtype}")
+        return value.astype(jnp.int32)
+    a = np.asarray(value)
+    if a.dtype == bool or not np.issubdtype(a.dtype, np.integer):
+        raise TypeError(f"evidence {name!r}: state codes must be integers, got dtype {a.dtype}")
+    card = network[name].card
+    if a.size:
+        lo, hi = a.min(), a.max()
+        if lo < 0 or hi >= card:
+            bad = np.argwhere((a < 0) | (a >= card))[0]
+            raise ValueError(
+                f"evidence {name!r}: code {int(a[tuple(bad)])} at index {tuple(int(i) for i in bad)} "
+                f"is out of range 0..{card - 1} (states {network[name].states})"
+            )
+    return jnp.asarray(a, dtype=jnp.int32)
+
+
+def _check_tables(network: Network, tables):
+    n_draws = _validate_tables(network, tables)
+    dtype = jnp.result_type(*(jnp.asarray(tables[n]).dtype for n in network.names))
+    return {n: jnp.asarray(tables[n], dtype=dtype) for n in network.names}, n_draws
+
+
+def _raise_if_impossible(out, batch_axes_desc: str, lead: int):
+    """Raise if the normalised answer has NaN: the evidence had probability zero."""
+    if _is_tracer(out):
+        return
+    a = np.asarray(out)
+    bad = np.isnan(a)
+    if bad.any():
+        idx = tuple(int(i) for i in np.argwhere(bad)[0][:lead])
+        raise ValueError(
+            f"evidence has probability zero under the tables at {batch_axes_desc} index {idx}; "
+            f"the posterior is undefined there"
+        )
+
+
+# ------------------------------------------------------------------------------------------------
+# posterior / log_likelihood
+
+
+def _relevant(network: Network, names: Iterable[str]) -> tuple[str, ...]:
+    keep = network.ancestors(names)
+    return tuple(n for n in network.order if n in keep)
+
+
+@functools.lru_cache(maxsize=256)
+def _posterior_fn(network: Network, query: tuple, ev_names: tuple, with_draws: bool, normalise: bool):
+    relevant = _relevant(network, query + ev_names)
+    cards = network.cards
+
+    def single(tables, evidence):
+        _TRACES["count"] += 1
+        batch = jnp.broadcast_shapes(*(e.shape for e in evidence.values())) if evidence else ()
+        nb = len(batch)
+        observed = {n: jnp.broadcast_to(e, batch) for n, e in evidence.items()}
+        factors = [_gather(network, n, jnp.log(tables[n]), observed, nb) for n in relevant]
+        logp = _eliminate(factors, query, cards, nb)
+        logp = jnp.broadcast_to(logp, batch + tuple(cards[q] for q in query))
+        if not normalise:
+            return logp
+        return jnp.exp(_normalise_log(logp, len(query)))
+
+    fn = jax.vmap(single, in_axes=(0, None)) if with_draws else single
+    return jax.jit(fn)
+
+
+def _prepare_evidence(network, evidence):
+    ev = {n: _check_codes(network, n, e) for n, e in evidence.items()}
+    try:
+        batch = np.broadcast_shapes(*(e.shape for e in ev.values())) if ev else ()
+    except ValueError:
+        raise ValueError(
+            "evidence shapes do not broadcast: " + ", ".join(f"{n}{tuple(e.shape)}" for n, e in ev.items())
+        ) from None
+    return ev, tuple(batch)
+
+
+def posterior(network: Network, tables, evidence: Mapping[str, object], query) -> jax.Array:
+    """``P(query | evidence)``, exact, for every row of a batch.
+
+    Args:
+        network: the network.
+        tables: ``{name: table}``; a leading draw axis ``(n_draws, ...)`` on every table gives a
+            leading draw axis on the answer.
+        evidence: ``{name: int array}``, all of one broadcastable batch shape; unobserved
+            variables that are not queried are summed out.
+        query: a variable name or a sequence of them.
+
+    Returns:
+        ``([n_draws,] *batch, |q1|, |q2|, ...)``: the normalised joint over the query variables.
+    """
+    query = _check_names(network, evidence, query)
+    tables, n_draws = _check_tables(network, tables)
+    ev, batch = _prepare_evidence(network, evidence)
+    names = tuple(sorted(ev))
+    fn = _posterior_fn(network, query, names, n_draws is not None, True)
+    out = fn(tables, {n: ev[n] for n in names})
+    _raise_if_impossible(out, "(draw, *batch)" if n_draws is not None else "batch",
+                         len(batch) + (n_draws is not None))
+    return out
+
+
+def log_likelihood(network: Network, tables, evidence: Mapping[str, object]) -> jax.Array:
+    """``log P(evidence)`` per row, all other variables summed out: ``([n_draws,] *batch)``."""
+    for n in evidence:
+        if n not in network:
+            raise ValueError(f"evidence: unknown variable {n!r}; network has {network.names}")
+    if not evidence:
+        raise ValueError("log_likelihood needs at least one evidence variable")
+    tables, n_draws = _check_tables(network, tables)
+    ev, _ = _prepare_evidence(network, evidence)
+    names = tuple(sorted(ev))
+    fn = _posterior_fn(network, (), names, n_draws is not None, False)
+    return fn(tables, {n: ev[n] for n in names})
+
+
+# ------------------------------------------------------------------------------------------------
+# filter: answers along a grasp
+
+
+def _lookup_plan(network: Network, factor_names, observed_names, free_size: int, n_samples: int,
+                 always: bool = False):
+    """Evidence variables the per-sample factors read, if tabulating them pays; else None."""
+    read = set()
+    for n in factor_names:
+        read.update(x for x in network[n].parents + (n,) if x in observed_names)
+    read = tuple(sorted(read))
+    if not read:
+        return None
+    n_combos = int(np.prod([network[n].card for n in read]))
+    if n_combos * free_size > LOOKUP_MAX_ENTRIES or (n_combos >= n_samples and not always):
+        return None
+    return read
+
+
+def _per_sample_log_terms(network, lt, factor_names, observed, keep, full, lookup):
+    """log sum over unobserved sample-level variables of the product of ``factor_names``'
+    tables, per sample: shape (*full, *cards of keep)."""
+    cards = network.cards
+    nb = len(full)
+    plan = _lookup_plan(network, factor_names, set(observed), int(np.prod([cards[k] for k in keep])),
+                        int(np.prod(full)), always=lookup is True) if lookup is not False else None
+    if plan is None:
+        factors = [_gather(network, n, lt[n], observed, nb) for n in factor_names]
+        out = _eliminate(factors, keep, cards, nb)
+        return jnp.broadcast_to(out, tuple(full) + out.shape[nb:])
+    plan_cards = [cards[n] for n in plan]
+    grid = np.unravel_index(np.arange(int(np.prod(plan_cards))), plan_cards)
+    combo_obs = {n: jnp.asarray(g, dtype=jnp.int32) for n, g in zip(plan, grid)}
+    factors = [_gather(network, n, lt[n], combo_obs, 1) for n in factor_names]
+    table = _eliminate(factors, keep, cards, 1)
+    table = jnp.broadcast_to(table, (len(grid[0]),) + table.shape[1:])
+    strides = np.cumprod([1] + plan_cards[:0:-1])[::-1]
+    idx = sum(observed[n] * int(s) for n, s in zip(plan, strides))
+    return table[jnp.broadcast_to(idx, full)]
+
+
+@functools.lru_cache(maxsize=256)
+def _filter_fn(network: Network, query: tuple, sample_ev: tuple, trial_ev: tuple, semantics: str,
+               carry: tuple, with_mask: bool, with_draws: bool, lookup):
+    cards = network.cards
+    ev_names = sample_ev + trial_ev
+    relevant = _relevant(network, query + ev_names)
+    nq = len(query)
+
+    def finish(logp, keep, nb):
+        """Sum out ``keep`` variables not queried, order axes as the query, normalise."""
+        drop = tuple(nb + i for i, k in enumerate(keep) if k not in query)
+        if drop:
+            logp = jax.nn.logsumexp(logp, axis=drop)
+        rest = [k for k in keep if k in query]
+        logp = jnp.transpose(logp, tuple(range(nb)) + tuple(nb + rest.index(q) for q in query))
+        return jnp.exp(_normalise_log(logp, nq))
+
+    def trial_semantics(lt, sev, tev, mask, full):
+        nb = len(full)
+        free = tuple(n for n in relevant if network.plate(n) == "trial" and n not in tev)
+        sample_vars = tuple(n for n in relevant if network.plate(n) == "sample")
+        observed = dict(sev)
+        observed.update({n: e[..., None] for n, e in tev.items()})
+        ell = _per_sample_log_terms(network, lt, sample_vars, observed, free, full, lookup)
+        var_axes = tuple(range(nb, nb + len(free)))
+        ell = ell - _safe_max(ell, var_axes)
+        if mask is not None:
+            ell = jnp.where(mask.reshape(full + (1,) * len(free)), ell, 0.0)
+        cum = jnp.cumsum(ell, axis=nb - 1)
+        prior_factors = [_gather(network, n, lt[n], tev, nb - 1)
+                         for n in relevant if network.plate(n) == "trial"]
+        prior = _eliminate(prior_factors, free, cards, nb - 1)
+        return finish(jnp.expand_dims(prior, nb - 1) + cum, free, nb)
+
+    def paper_semantics(lt, sev, tev, mask, full):
+        nb = len(full)
+        observed = dict(sev)
+        observed.update(tev)
+        carried = tuple(c for c in carry if c in relevant and c not in observed)
+        keep = carried + tuple(q for q in query if q not in carried)
+        per_sample = tuple(n for n in relevant if n not in carried)
+        L = _per_sample_log_terms(network, lt, per_sample, observed, keep, full, lookup)
+        c_axes = tuple(range(nb, nb + len(carried)))
+        q_axes = tuple(range(nb + len(carried), nb + len(keep)))
+        m = jax.nn.logsumexp(L, axis=q_axes) if q_axes else L
+        m = m - _safe_max(m, c_axes)
+        if mask is not None:
+            m = jnp.where(mask.reshape(full + (1,) * len(carried)), m, 0.0)
+        prior0 = _eliminate([_gather(network, c, lt[c], {}, 0) for c in carried], carried, cards, 0)
+        log_prior = prior0 + (jnp.cumsum(m, axis=nb - 1) - m)  # prior before each sample
+        log_prior = log_prior.reshape(log_prior.shape + (1,) * len(q_axes))
+        answer = finish(log_prior + L, keep, nb)
+        if mask is None:
+            return answer
+        # a masked sample is skipped: the answer after it is the one after the last valid sample;
+        # before any valid sample it is the answer with the trial-level evidence alone
+        L0 = _per_sample_log_terms(network, lt, per_sample, dict(tev), keep, full, False)
+        before_any = finish(log_prior + L0, keep, nb)
+        t = jnp.arange(full[-1], dtype=jnp.int32)
+        last = jax.lax.cummax(jnp.where(mask, t, -1), axis=nb - 1)
+        idx = jnp.maximum(last, 0).reshape(full + (1,) * nq)
+        held = jnp.take_along_axis(answer, idx, axis=nb - 1)
+        return jnp.where((last >= 0).reshape(full + (1,) * nq), held, before_any)
+
+    body = trial_semantics if semantics == "trial" else paper_semantics
+
+    def single(tables, sev, tev, mask):
+        _TRACES["count"] += 1
+        lt = {n: jnp.log(tables[n]) for n in relevant}
+        shapes = [e.shape for e in sev.values()]
+        shapes += [e.shape + ((1,) if semantics == "trial" else ()) for e in tev.values()]
+        if mask is not None:
+            shapes.append(mask.shape)
+        full = tuple(jnp.broadcast_shapes(*shapes))
+        if mask is not None:
+            mask = jnp.broadcast_to(mask, full)
+        return body(lt, sev, tev, mask, full)
+
+    fn = jax.vmap(single, in_axes=(0, None, None, None)) if with_draws else single
+    return jax.jit(fn)
+
+
+def filter(network: Network, tables, evidence: Mapping[str, object], query=("B", "S"),  # noqa: A001
+           semantics: str = "paper", mask=None, carry: Sequence[str] | None = None,
+           lookup: bool | None = None) -> jax.Array:
+    """The answer to ``query`` after each sample of each trial.
+
+    Args:
+        network: the network; ``query`` must name trial-level variables.
+        tables: ``{name: table}``, optionally with a leading draw axis.
+        evidence: ``{name: int array}``. Sample-level variables: shape ``(*batch, time)``
+            (broadcastable). Trial-level variables: ``(*batch,)`` (one value per trial) or
+            ``(*batch, time)``.
+        query: trial-level variable names (default ``("B", "S")``).
+        semantics:
+            ``"trial"`` -- the exact plate model: trial-level variables take one value per trial,
+            samples are independent given them; the answer after sample ``t`` is
+            ``P(query | trial-level evidence, samples 1..t)``. Trial-level evidence given per
+            sample must be constant along time.
+
+            ``"paper"`` -- section 5 of the paper: every sample is a full instance of the network
+            with all the evidence, and the posterior over the ``carry`` variables (default: the
+            trial-level roots, B for Eq. 1) after sample ``t`` is their prior at sample ``t+1``;
+            other query variables (S) are read off each sample's joint. Trial-level evidence is
+            counted again at every sample, as in the paper.
+        mask: optional boolean ``(*batch, time)``; a False sample is skipped -- it changes no
+            belief, and the answer after it is the answer after the last valid sample (before any,
+            the answer given the trial-level evidence alone).
+        carry: paper semantics only: trial-level root variables whose posterior is carried.
+        lookup: tabulate the per-sample log terms once per distinct combination of evidence
+            states and gather them: ``None`` (default) when there are fewer combinations than
+            samples, ``True`` whenever the table fits, ``False`` never. Same result either way.
+
+    Returns:
+        ``([n_draws,] *batch, time, |q1|, |q2|, ...)``: the normalised joint of the query after
+        each sample.
+    """
+    if semantics not in SEMANTICS:
+        raise ValueError(f"semantics must be one of {SEMANTICS}, got {semantics!r}")
+    query = _check_names(network, evidence, query)
+    for q in query:
+        if network.plate(q) != "trial":
+            raise ValueError(
+                f"filter: query variable {q!r} is sample-level; filter answers trial-level "
+                f"questions (use hbm.infer.posterior for per-sample ones)"
+            )
+    if carry is None:
+        carry = tuple(n for n in network.roots() if network.plate(n) == "trial")
+    else:
+        carry = (carry,) if isinstance(carry, str) else tuple(carry)
+        if semantics != "paper":
+            raise ValueError("carry applies to semantics='paper' only")
+        for c in carry:
+            if c not in network:
+                raise ValueError(f"carry: unknown variable {c!r}")
+            if network.parents(c) or network.plate(c) != "trial":
+                raise ValueError(f"carry: {c!r} must be a trial-level root variable")
+    tables, n_draws = _check_tables(network, tables)
+    ev = {n: _check_codes(network, n, e) for n, e in evidence.items()}
+    sample_names = tuple(sorted(n for n in ev if network.plate(n) == "sample"))
+    trial_names = tuple(sorted(n for n in ev if network.plate(n) == "trial"))
+    if not sample_names:
+        raise ValueError("filter needs sample-level evidence (the time axis); got only "
+                         f"{trial_names or 'none'}")
+    try:
+        full = tuple(np.broadcast_shapes(*(ev[n].shape for n in sample_names)))
+    except ValueError:
+        raise ValueError("sample-level evidence shapes do not broadcast: "
+                         + ", ".join(f"{n}{tuple(ev[n].shape)}" for n in sample_names)) from None
+    if len(full) < 1:
+        raise ValueError("sample-level evidence needs a time axis: shape (*batch, time)")
+    batch = full[:-1]
+    tev = {}
+    for n in trial_names:
+        e = ev[n]
+        if e.ndim == len(full):
+            if semantics == "trial":
+                if not _is_tracer(e):
+                    a = np.asarray(e)
+                    varies = np.any(a != a[..., :1], axis=-1)
+                    if varies.any():
+                        where = tuple(int(i) for i in np.argwhere(varies)[0])
+                        raise ValueError(
+                            f"evidence {n!r}: trial-level value changes along time in trial "
+                            f"{where}; under semantics='trial' it must be constant")
+                e = e[..., 0]
+        elif e.ndim == len(full) - 1:
+            if semantics == "paper":
+                e = e[..., None]
+        else:
+            raise ValueError(f"evidence {n!r}: trial-level shape {tuple(e.shape)} fits neither "
+                             f"(*batch,) = {batch} nor (*batch, time) = {full}")
+        tev[n] = e
+    if mask is not None:
+        if not _is_tracer(mask):
+            m = np.asarray(mask)
+            if m.dtype != bool:
+                raise TypeError(f"mask must be boolean, got dtype {m.dtype}")
+        mask = jnp.asarray(mask)
+    try:
+        shapes = [ev[n].shape for n in sample_names]
+        shapes += [tev[n].shape + ((1,) if semantics == "trial" else ()) for n in trial_names]
+        if mask is not None:
+            shapes.append(mask.shape)
+        out_full = np.broadcast_shapes(*shapes)
+    except ValueError:
+        raise ValueError("evidence and mask shapes do not broadcast to (*batch, time): "
+                         + ", ".join(f"{n}{tuple(ev[n].shape)}" for n in ev)
+                         + (f", mask{tuple(mask.shape)}" if mask is not None else "")) from None
+    fn = _filter_fn(network, query, sample_names, trial_names, semantics, carry,
+                    mask is not None, n_draws is not None, lookup)
+    out = fn(tables, {n: ev[n] for n in sample_names}, tev, mask)
+    _raise_if_impossible(out, "(draw, *batch, time)" if n_draws is not None else "(*batch, time)",
+                         len(out_full) + (n_draws is not None))
+    return out
+
+
+def informative(network: Network, query, evidence_names: Iterable[str]) -> dict[str, tuple[str, ...]]:
+    """Which evidence variables can change each query variable's posterior.
+
+    Evidence ``e`` is informative about ``q`` unless ``q`` and ``e`` are d-separated given the
+    other evidence variables (in the one-sample network; for Eq. 1 with O and T observed, X is
+    d-separated from B and S, so flexure cannot inform behaviour or success).
+
+    Returns:
+        ``{q: (informative evidence names, in the order given)}``.
+    """
+    query = (query,) if isinstance(query, str) else tuple(query)
+    evidence_names = tuple(evidence_names)
+    _check_names(network, {n: None for n in evidence_names}, query)
+    out = {}
+    for q in query:
+        out[q] = tuple(
+            e for e in evidence_names
+            if not network.d_separated(q, e, [x for x in evidence_names if x != e])
+        )
+    return out
+
+
+__all__ = ["posterior", "log_likelihood", "filter", "informative", "trace_count", "SEMANTICS"]
+_ = builtins

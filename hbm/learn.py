@@ -1,0 +1,256 @@
+"""Learning conditional tables from labelled demonstrations.
+
+Data layout
+-----------
+``data`` maps variable names to integer state codes. Trial-level variables (plate ``"trial"``)
+have shape ``trial_shape`` -- typically ``(n_trials,)``; sample-level variables have shape
+``(*trial_shape, *sample_shape)`` -- typically ``(n_trials, n_samples)``. Trial-level values may
+instead be repeated per sample (same shape as the sample-level arrays); pass ``trial_axes`` (the
+number of leading axes that index trials) and they are checked to be constant along the rest.
+An optional boolean ``mask`` of the sample-level shape marks valid samples (padding, dropouts).
+
+Counting follows the plates: a trial-level table counts each trial once; a sample-level table
+counts each valid sample once, its trial-level parents broadcast along the samples. Flat data
+with one row per observation (as pgmpy takes it) is the special case ``sample_shape == ()``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.special import gammaln
+
+from hbm import priors as _priors
+from hbm.networks import Network
+from hbm.tables import Tables
+
+Counts = dict[str, np.ndarray]
+
+
+def _as_codes(network: Network, name: str, value) -> np.ndarray:
+    if isinstance(value, jax.core.Tracer):
+        raise TypeError(f"data {name!r}: learning runs on concrete arrays, not inside jit")
+    a = np.asarray(value)
+    if a.dtype == bool or not np.issubdtype(a.dtype, np.integer):
+        raise TypeError(f"data {name!r}: state codes must be integers, got dtype {a.dtype}")
+    card = network[name].card
+    if a.size and (a.min() < 0 or a.max() >= card):
+        bad = np.argwhere((a < 0) | (a >= card))[0]
+        raise ValueError(
+            f"data {name!r}: code {int(a[tuple(bad)])} at index {tuple(int(i) for i in bad)} is out of "
+            f"range 0..{card - 1} (states {network[name].states})"
+        )
+    return a
+
+
+def prepare(network: Network, data: Mapping[str, object], mask=None, trial_axes: int | None = None,
+            require: tuple[str, ...] | None = None):
+    """Validate ``data`` and bring it to the plate layout.
+
+    Returns ``(codes, mask, trial_shape, sample_shape)`` where trial-level codes have shape
+    ``trial_shape`` and sample-level codes ``trial_shape + sample_shape``.
+
+    Raises:
+        ValueError / TypeError: unknown or missing variable, non-integer or out-of-range codes,
+            shapes that do not fit the plates, trial-level values that vary within a trial.
+    """
+    unknown = [n for n in data if n not in network]
+    if unknown:
+        raise ValueError(f"data has unknown variables {unknown}; network has {network.names}")
+    require = network.names if require is None else require
+    missing = [n for n in require if n not in data]
+    if missing:
+        raise ValueError(
+            f"data lacks variables {missing}; conjugate learning needs every variable labelled "
+            f"(for a latent power level use hbm.learn.em or the NumPyro model)"
+        )
+    codes = {n: _as_codes(network, n, data[n]) for n in data}
+    trial_names = [n for n in codes if network.plate(n) == "trial"]
+    sample_names = [n for n in codes if network.plate(n) == "sample"]
+
+    sample_full = None
+    if sample_names:
+        try:
+            sample_full = np.broadcast_shapes(*(codes[n].shape for n in sample_names))
+        except ValueError:
+            raise ValueError(
+                "sample-level data shapes do not broadcast: "
+                + ", ".join(f"{n}{codes[n].shape}" for n in sample_names)
+            ) from None
+    if trial_axes is None:
+        if trial_names:
+            trial_axes = min(codes[n].ndim for n in trial_names)
+        else:
+            trial_axes = 0 if sample_full is None else len(sample_full) - 1 if len(sample_full) else 0
+    if sample_full is not None and len(sample_full) < trial_axes:
+        raise ValueError(f"sample-level data has {len(sample_full)} axes, fewer than trial_axes={trial_axes}")
+
+    trial_shape = None
+    for n in trial_names:
+        a = codes[n]
+        if a.ndim < trial_axes:
+            raise ValueError(f"data {n!r}: shape {a.shape} has fewer than {trial_axes} trial axes")
+        if a.ndim > trial_axes:
+            rest = tuple(range(trial_axes, a.ndim))
+            first = a[(Ellipsis,) + (slice(0, 1),) * len(rest)]
+            varies = np.any(a != first, axis=rest)
+            if varies.any():
+                where = tuple(int(i) for i in np.argwhere(varies)[0])
+                raise ValueError(f"data {n!r}: trial-level value varies within trial {where}")
+            a = first.reshape(a.shape[:trial_axes])
+        trial_shape = a.shape if trial_shape is None else trial_shape
+        if a.shape != trial_shape:
+            raise ValueError(f"data {n!r}: trial shape {a.shape} differs from {trial_shape} of {trial_names[0]!r}")
+        codes[n] = a
+    if trial_shape is None:
+        trial_shape = () if sample_full is None else tuple(sample_full[:trial_axes])
+    sample_shape = ()
+    if sample_full is not None:
+        if tuple(sample_full[:trial_axes]) != tuple(trial_shape):
+            raise ValueError(
+                f"sample-level data of shape {sample_full} does not start with the trial shape {trial_shape}"
+            )
+        sample_shape = tuple(sample_full[trial_axes:])
+        for n in sample_names:
+            codes[n] = np.broadcast_to(codes[n], sample_full)
+    if mask is not None:
+        m = np.asarray(mask)
+        if m.dtype != bool:
+            raise TypeError(f"mask must be boolean, got dtype {m.dtype}")
+        full = tuple(trial_shape) + sample_shape
+        try:
+            m = np.broadcast_to(m, full)
+        except ValueError:
+            raise ValueError(f"mask of shape {m.shape} does not broadcast to the sample shape {full}") from None
+        mask = m
+    return codes, mask, tuple(trial_shape), sample_shape
+
+
+def counts(network: Network, data: Mapping[str, object], mask=None, trial_axes: int | None = None,
+           weights=None) -> Counts:
+    """Sufficient statistics: ``counts[name][pa..., x]`` = number of (valid) occurrences of
+    parents ``pa`` with ``name = x``, trial-level tables counted per trial, sample-level per sample.
+
+    ``weights`` (optional, sample-level shape) scale each sample's contribution.
+    """
+    codes, mask, trial_shape, sample_shape = prepare(network, data, mask, trial_axes)
+    nt = len(trial_shape)
+    full = trial_shape + sample_shape
+    w_sample = None
+    if mask is not None or weights is not None:
+        w_sample = np.ones(full)
+        if mask is not None:
+            w_sample = w_sample * mask
+        if weights is not None:
+            w_sample = w_sample * np.broadcast_to(np.asarray(weights, dtype=np.float64), full)
+    out: Counts = {}
+    for v in network.variables:
+        names = v.parents + (v.name,)
+        shape = network.table_shape(v.name)
+        if v.plate == "trial":
+            arrays = [codes[n] for n in names]
+            w = None
+        else:
+            arrays = [codes[n] if network.plate(n) == "sample"
+                      else np.broadcast_to(codes[n].reshape(trial_shape + (1,) * len(sample_shape)), full)
+                      for n in names]
+            w = w_sample
+        flat = np.ravel_multi_index(tuple(a.ravel() for a in arrays), shape) if arrays[0].size else np.zeros(0, int)
+        c = np.bincount(flat, weights=None if w is None else w.ravel(), minlength=int(np.prod(shape)))
+        out[v.name] = c.astype(np.float64).reshape(shape)
+    del nt
+    return out
+
+
+@dataclass(frozen=True)
+class DirichletPosterior:
+    """Posterior over every table row: ``Dirichlet(concentration[name][pa])``.
+
+    Attributes:
+        network: the network the tables belong to.
+        concentration: ``{name: array of the table's shape}``, prior pseudo-counts + counts.
+        prior_concentration: the prior's pseudo-counts alone.
+        prior: name of the prior used.
+    """
+
+    network: Network
+    concentration: dict
+    prior_concentration: dict
+    prior: str = "custom"
+
+    @property
+    def counts(self) -> Counts:
+        return {n: self.concentration[n] - self.prior_concentration[n] for n in self.network.names}
+
+    def mean(self, dtype=jnp.float32) -> Tables:
+        """Posterior mean tables: ``alpha / alpha.sum(-1)`` row by row."""
+        return {n: jnp.asarray(a / a.sum(-1, keepdims=True), dtype=dtype)
+                for n, a in self.concentration.items()}
+
+    def mode(self, dtype=jnp.float32) -> Tables:
+        """MAP tables where every pseudo-count is >= 1 (else the row's mean is used)."""
+        out = {}
+        for n, a in self.concentration.items():
+            ok = np.all(a >= 1, axis=-1, keepdims=True)
+            m = np.where(ok, a - 1, a)
+            s = m.sum(-1, keepdims=True)
+            m = np.where(s > 0, m / np.where(s > 0, s, 1), 1.0 / a.shape[-1])
+            out[n] = jnp.asarray(m, dtype=dtype)
+        return out
+
+    def sample(self, key: jax.Array, n: int, dtype=jnp.float32) -> Tables:
+        """``n`` independent draws of every table, leading draw axis: ``(n, *table_shape)``.
+
+        Drawn in log space (log-gamma then softmax), so tiny concentrations cannot give 0/0.
+        """
+        if int(n) < 1:
+            raise ValueError(f"number of draws must be >= 1, got {n}")
+        keys = jax.random.split(key, len(self.network))
+        out = {}
+        for k, name in zip(keys, self.network.names):
+            a = jnp.asarray(self.concentration[name], dtype=dtype)
+            g = jax.random.loggamma(k, a, shape=(int(n),) + a.shape, dtype=dtype)
+            out[name] = jax.nn.softmax(g, axis=-1)
+        return out
+
+    def log_marginal_likelihood(self) -> float:
+        """log p(data | prior), the Dirichlet-multinomial evidence summed over every row.
+
+        With ``BDeu`` this is the BDeu score of the network structure on the data.
+        """
+        total = 0.0
+        for n in self.network.names:
+            a0 = self.prior_concentration[n]
+            a1 = self.concentration[n]
+            total += float(np.sum(gammaln(a0.sum(-1)) - gammaln(a1.sum(-1)))
+                           + np.sum(gammaln(a1) - gammaln(a0)))
+        return total
+
+    def to_xarray(self) -> dict:
+        """Concentrations as labelled ``xarray.DataArray`` s (dims: parents, then the variable)."""
+        from hbm.tables import to_xarray
+
+        return to_xarray(self.network, self.concentration)
+
+
+def conjugate(network: Network, data: Mapping[str, object], prior: _priors.Prior | str = "uniform",
+              mask=None, trial_axes: int | None = None) -> DirichletPosterior:
+    """Exact posterior of every table from fully labelled data: ``Dirichlet(prior + counts)``.
+
+    Args:
+        network: the network.
+        data: name -> integer codes (see the module docstring for shapes).
+        prior: a :class:`hbm.priors.Prior` or its name.
+        mask: optional boolean validity of each sample.
+        trial_axes: number of leading axes that index trials, when trial-level data is repeated
+            per sample.
+    """
+    prior = _priors.get(prior)
+    alpha = prior.concentration(network)
+    c = counts(network, data, mask=mask, trial_axes=trial_axes)
+    conc = {n: alpha[n] + c[n] for n in network.names}
+    return DirichletPosterior(network, conc, alpha, prior.name)

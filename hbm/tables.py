@@ -1,0 +1,167 @@
+"""Conditional probability tables: one array per variable, a plain dict (a JAX pytree).
+
+Axis order is fixed by the network: ``tables[name]`` has shape ``network.table_shape(name)``,
+i.e. the parents in declared order, then the variable itself; each row (last axis) sums to 1.
+A leading *draw* axis -- ``(n_draws, *table_shape)`` for every table -- holds posterior draws;
+every query in :mod:`hbm.infer` accepts it and answers with a leading draw axis.
+"""
+
+from __future__ import annotations
+
+from typing import Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hbm.networks import Network
+
+Tables = dict[str, jax.Array]
+
+ROW_TOLERANCE = 1e-6
+
+
+def uniform(network: Network, dtype=jnp.float32) -> Tables:
+    """Tables whose every row is the uniform distribution."""
+    return {
+        v.name: jnp.full(network.table_shape(v.name), 1.0 / v.card, dtype=dtype)
+        for v in network.variables
+    }
+
+
+def random(network: Network, key: jax.Array, concentration: float = 1.0, n_draws: int | None = None,
+           dtype=jnp.float32) -> Tables:
+    """Tables with rows drawn from a symmetric Dirichlet(``concentration``).
+
+    Args:
+        key: a JAX PRNG key (split internally, one sub-key per variable).
+        n_draws: if given, a leading draw axis of that size.
+
+    Sampled in log space (log-gamma, then softmax) so that small concentrations give valid
+    rows instead of 0/0.
+    """
+    if concentration <= 0:
+        raise ValueError(f"concentration must be > 0, got {concentration}")
+    keys = jax.random.split(key, len(network))
+    lead = () if n_draws is None else (int(n_draws),)
+    out = {}
+    for k, v in zip(keys, network.variables):
+        shape = lead + network.table_shape(v.name)
+        log_gamma = jax.random.loggamma(k, jnp.full(shape, concentration, dtype=dtype), dtype=dtype)
+        out[v.name] = jax.nn.softmax(log_gamma, axis=-1)
+    return out
+
+
+def draw_axis(network: Network, tables: Mapping[str, jax.Array]) -> int | None:
+    """Size of the leading draw axis of ``tables``, or None if they have none.
+
+    Raises:
+        ValueError: a table missing or extra, a table of the wrong shape, or tables that do not
+            agree on the draw axis -- naming the variable.
+    """
+    missing = [n for n in network.names if n not in tables]
+    if missing:
+        raise ValueError(f"tables lack variables {missing}")
+    extra = [n for n in tables if n not in network]
+    if extra:
+        raise ValueError(f"tables have unknown variables {extra}; network has {network.names}")
+    lead: int | None | str = "unset"
+    first = None
+    for v in network.variables:
+        shape = tuple(np.shape(tables[v.name]))
+        expected = network.table_shape(v.name)
+        if shape == expected:
+            this = None
+        elif len(shape) == len(expected) + 1 and shape[1:] == expected:
+            this = shape[0]
+        else:
+            raise ValueError(
+                f"table {v.name!r}: shape {shape}, expected {expected} (parents "
+                f"{v.parents} then {v.name}) or (n_draws, *{expected})"
+            )
+        if lead == "unset":
+            lead, first = this, v.name
+        elif this != lead:
+            raise ValueError(
+                f"table {v.name!r}: draw axis {this} does not match table {first!r} ({lead})"
+            )
+    return None if lead == "unset" else lead
+
+
+def validate(network: Network, tables: Mapping[str, jax.Array], atol: float = ROW_TOLERANCE) -> int | None:
+    """Check shapes, finiteness, non-negativity and row sums; return the draw-axis size.
+
+    Tables under a JAX trace (inside ``jit``) are checked for shape only.
+
+    Raises:
+        ValueError: naming the variable and the first offending row (parent states by label).
+    """
+    n_draws = draw_axis(network, tables)
+    for v in network.variables:
+        t = tables[v.name]
+        if isinstance(t, jax.core.Tracer):
+            continue
+        a = np.asarray(t)
+        if not np.issubdtype(a.dtype, np.floating):
+            raise TypeError(f"table {v.name!r}: dtype {a.dtype}, expected floating point")
+        bad = ~np.isfinite(a)
+        if bad.any():
+            raise ValueError(f"table {v.name!r}: non-finite entry at {_row_label(network, v.name, a, bad, n_draws)}")
+        bad = a < 0
+        if bad.any():
+            raise ValueError(f"table {v.name!r}: negative entry at {_row_label(network, v.name, a, bad, n_draws)}")
+        sums = a.sum(axis=-1, keepdims=True)
+        bad = np.broadcast_to(np.abs(sums - 1.0) > atol, a.shape)
+        if bad.any():
+            idx = np.argwhere(bad)[0]
+            raise ValueError(
+                f"table {v.name!r}: row {_row_label(network, v.name, a, bad, n_draws)} sums to "
+                f"{float(sums[tuple(idx[:-1])][0]):.9g}, not 1 (tolerance {atol})"
+            )
+    return n_draws
+
+
+def _row_label(network: Network, name: str, a: np.ndarray, bad: np.ndarray, n_draws) -> str:
+    idx = [int(i) for i in np.argwhere(bad)[0]]
+    parts = []
+    if n_draws is not None:
+        parts.append(f"draw={idx.pop(0)}")
+    v = network[name]
+    for p, i in zip(v.parents, idx):
+        parts.append(f"{p}={network[p].states[i]}")
+    parts.append(f"{name}={v.states[idx[-1]]}")
+    return "[" + ", ".join(parts) + "]"
+
+
+def to_xarray(network: Network, tables: Mapping[str, jax.Array]) -> dict:
+    """Labelled views: ``{name: xarray.DataArray}`` with dims = parents then the variable
+    (``draw`` first if present) and coords = state labels."""
+    import xarray as xr
+
+    n_draws = draw_axis(network, tables)
+    out = {}
+    for v in network.variables:
+        dims = tuple(v.parents) + (v.name,)
+        coords = {d: list(network[d].states) for d in dims}
+        if n_draws is not None:
+            dims = ("draw",) + dims
+            coords["draw"] = np.arange(n_draws)
+        out[v.name] = xr.DataArray(np.asarray(tables[v.name]), dims=dims, coords=coords,
+                                   name=f"P({v.name}|{','.join(v.parents)})" if v.parents else f"P({v.name})")
+    return out
+
+
+def from_arrays(network: Network, arrays: Mapping[str, object], dtype=jnp.float32) -> Tables:
+    """Tables from plain nested lists / numpy arrays, validated."""
+    tables = {n: jnp.asarray(np.asarray(arrays[n], dtype=np.float64), dtype=dtype) if n in arrays else None
+              for n in network.names}
+    missing = [n for n, t in tables.items() if t is None]
+    if missing:
+        raise ValueError(f"arrays lack variables {missing}")
+    validate(network, tables)
+    return tables
+
+
+def log_tables(tables: Mapping[str, jax.Array]) -> Tables:
+    """Elementwise log; zeros become -inf (impossible states), never NaN."""
+    return {n: jnp.log(t) for n, t in tables.items()}

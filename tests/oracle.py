@@ -1,0 +1,103 @@
+"""Brute-force references: plain Python loops over every joint configuration (float64).
+
+Deliberately naive and independent of hbm.infer: no factor gathering, no elimination order,
+no log space -- just the definition of the joint and of conditioning.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+
+
+def joint_prob(network, tables, assignment, skip=(), replace=None):
+    """Product of every table's entry at ``assignment`` (dict name -> code).
+
+    ``skip``: variables whose tables are left out; ``replace``: ``(names, joint array)`` used
+    instead of those roots' tables.
+    """
+    p = 1.0
+    if replace is not None:
+        names, joint = replace
+        p *= float(joint[tuple(assignment[n] for n in names)])
+        skip = tuple(skip) + tuple(names)
+    for v in network.variables:
+        if v.name in skip:
+            continue
+        idx = tuple(assignment[n] for n in v.parents + (v.name,))
+        p *= float(np.asarray(tables[v.name], dtype=np.float64)[idx])
+    return p
+
+
+def configurations(network, names):
+    for combo in itertools.product(*(range(network[n].card) for n in names)):
+        yield dict(zip(names, combo))
+
+
+def posterior(network, tables, evidence_row, query, replace=None):
+    """P(query | evidence) for one evidence row (dict name -> int), shape (|q1|, ...)."""
+    out = np.zeros([network[q].card for q in query])
+    for a in configurations(network, network.names):
+        if any(a[n] != v for n, v in evidence_row.items()):
+            continue
+        out[tuple(a[q] for q in query)] += joint_prob(network, tables, a, replace=replace)
+    return out / out.sum()
+
+
+def filter_trial(network, tables, trial_ev, sample_ev, query, mask=None):
+    """Plate semantics for one trial: answers after each sample, shape (time, |q|...).
+
+    ``trial_ev``: name -> int; ``sample_ev``: name -> 1-D int array over time.
+    """
+    trial_vars = network.in_plate("trial")
+    sample_vars = network.in_plate("sample")
+    n_t = len(next(iter(sample_ev.values())))
+    mask = np.ones(n_t, bool) if mask is None else np.asarray(mask)
+    configs = [z for z in configurations(network, trial_vars)
+               if all(z[n] == v for n, v in trial_ev.items())]
+    weight = np.array([joint_prob(network, tables, z, skip=sample_vars) for z in configs])
+    answers = []
+    for t in range(n_t):
+        if mask[t]:
+            lik = np.zeros(len(configs))
+            for i, z in enumerate(configs):
+                for s in configurations(network, sample_vars):
+                    if any(s[n] != sample_ev[n][t] for n in sample_ev):
+                        continue
+                    lik[i] += joint_prob(network, tables, {**z, **s}, skip=trial_vars)
+            weight = weight * lik
+        out = np.zeros([network[q].card for q in query])
+        for w, z in zip(weight, configs):
+            out[tuple(z[q] for q in query)] += w
+        answers.append(out / out.sum())
+    return np.stack(answers)
+
+
+def filter_paper(network, tables, trial_ev, sample_ev, query, carry, mask=None):
+    """The paper's recursion for one trial, each sample a full instance of the network."""
+    n_t = len(next(iter(sample_ev.values())))
+    mask = np.ones(n_t, bool) if mask is None else np.asarray(mask)
+    carry = tuple(c for c in carry if c not in trial_ev)
+    prior = None
+    if carry:
+        joint = np.ones([network[c].card for c in carry])
+        for i, c in enumerate(carry):
+            shape = [1] * len(carry)
+            shape[i] = network[c].card
+            joint = joint * np.asarray(tables[c], dtype=np.float64).reshape(shape)
+        prior = (carry, joint)
+    answers, last = [], None
+    for t in range(n_t):
+        if not mask[t]:
+            if last is None:
+                last = posterior(network, tables, dict(trial_ev), query, replace=prior)
+            answers.append(last)
+            continue
+        row = dict(trial_ev)
+        row.update({n: int(v[t]) for n, v in sample_ev.items()})
+        last = posterior(network, tables, row, query, replace=prior)
+        answers.append(last)
+        if carry:
+            prior = (carry, posterior(network, tables, row, carry, replace=prior))
+    return np.stack(answers)
