@@ -28,7 +28,6 @@ call with the same shapes does not retrace (see :func:`trace_count`).
 
 from __future__ import annotations
 
-import builtins
 import functools
 import itertools
 from typing import Iterable, Mapping, Sequence
@@ -183,18 +182,24 @@ def _check_tables(network: Network, tables):
     return {n: jnp.asarray(tables[n], dtype=dtype) for n in network.names}, n_draws
 
 
-def _raise_if_impossible(out, batch_axes_desc: str, lead: int):
-    """Raise if the normalised answer has NaN: the evidence had probability zero."""
+def _raise_if_impossible(out, batch_axes_desc: str, lead: int, time_axis: int | None = None):
+    """Raise if the normalised answer has NaN: the evidence had probability zero.
+
+    Along a filter's time axis NaN persists once it appears (the running state carries it), so
+    only the last step is scanned unless it has one.
+    """
     if _is_tracer(out):
+        return
+    probe = out if time_axis is None else jax.lax.index_in_dim(out, -1, time_axis, keepdims=True)
+    if not bool(jnp.isnan(probe).any()):
         return
     a = np.asarray(out)
     bad = np.isnan(a)
-    if bad.any():
-        idx = tuple(int(i) for i in np.argwhere(bad)[0][:lead])
-        raise ValueError(
-            f"evidence has probability zero under the tables at {batch_axes_desc} index {idx}; "
-            f"the posterior is undefined there"
-        )
+    idx = tuple(int(i) for i in np.argwhere(bad)[0][:lead])
+    raise ValueError(
+        f"evidence has probability zero under the tables at {batch_axes_desc} index {idx}; "
+        f"the posterior is undefined there"
+    )
 
 
 # ------------------------------------------------------------------------------------------------
@@ -296,26 +301,80 @@ def _lookup_plan(network: Network, factor_names, observed_names, free_size: int,
     return read
 
 
-def _per_sample_log_terms(network, lt, factor_names, observed, keep, full, lookup):
-    """log sum over unobserved sample-level variables of the product of ``factor_names``'
-    tables, per sample: shape (*full, *cards of keep)."""
+class _Terms:
+    """Per-sample log terms over some variables, either as an array ``(N, T, *cards)`` or as a
+    lookup table ``(n_combos, *cards)`` plus per-sample combination indices ``(N, T)``."""
+
+    def __init__(self, values=None, table=None, index=None):
+        self.values, self.table, self.index = values, table, index
+
+    def source(self):
+        return self.index if self.table is not None else self.values
+
+    def at(self, x):
+        """The terms of one time step, from that step's slice of :meth:`source`."""
+        return self.table[x] if self.table is not None else x
+
+
+def _sample_terms(network, lt, factor_names, observed, keep, full, lookup, transforms):
+    """log sum over the unobserved variables of ``factor_names``' tables, per sample, over the
+    ``keep`` variables; each of ``transforms`` (acting on the trailing variable axes) gives one
+    :class:`_Terms` with the batch flattened to ``N``. With a lookup table, the transforms run
+    once per evidence combination instead of once per sample."""
     cards = network.cards
     nb = len(full)
+    n, n_t = int(np.prod(full[:-1])), full[-1]
     plan = _lookup_plan(network, factor_names, set(observed), int(np.prod([cards[k] for k in keep])),
                         int(np.prod(full)), always=lookup is True) if lookup is not False else None
     if plan is None:
-        factors = [_gather(network, n, lt[n], observed, nb) for n in factor_names]
+        factors = [_gather(network, n_, lt[n_], observed, nb) for n_ in factor_names]
         out = _eliminate(factors, keep, cards, nb)
-        return jnp.broadcast_to(out, tuple(full) + out.shape[nb:])
-    plan_cards = [cards[n] for n in plan]
+        out = jnp.broadcast_to(out, tuple(full) + out.shape[nb:])
+        values = [f(out) for f in transforms]
+        return [_Terms(values=v.reshape((n, n_t) + v.shape[nb:])) for v in values]
+    plan_cards = [cards[n_] for n_ in plan]
     grid = np.unravel_index(np.arange(int(np.prod(plan_cards))), plan_cards)
-    combo_obs = {n: jnp.asarray(g, dtype=jnp.int32) for n, g in zip(plan, grid)}
-    factors = [_gather(network, n, lt[n], combo_obs, 1) for n in factor_names]
+    combo_obs = {n_: jnp.asarray(g, dtype=jnp.int32) for n_, g in zip(plan, grid)}
+    factors = [_gather(network, n_, lt[n_], combo_obs, 1) for n_ in factor_names]
     table = _eliminate(factors, keep, cards, 1)
     table = jnp.broadcast_to(table, (len(grid[0]),) + table.shape[1:])
     strides = np.cumprod([1] + plan_cards[:0:-1])[::-1]
-    idx = sum(observed[n] * int(s) for n, s in zip(plan, strides))
-    return table[jnp.broadcast_to(idx, full)]
+    idx = sum(observed[n_] * int(st) for n_, st in zip(plan, strides))
+    idx = jnp.broadcast_to(idx, full).reshape(n, n_t)
+    return [_Terms(table=f(table), index=idx) for f in transforms]
+
+
+#: Trials per chunk of the time recursion: small enough that a chunk's running state and
+#: answers stay in cache, large enough to amortise the loop.
+CHUNK = 100
+
+
+def _scan_chunks(step, init, xs, n: int, chunk: int = CHUNK):
+    """Run ``step`` along time for ``n`` independent rows, ``chunk`` rows at a time.
+
+    ``init``: pytree of ``(n, ...)`` initial states; ``xs``: pytree of ``(n, T, ...)`` inputs.
+    ``step(state, x_t) -> (state, answer_t)`` on ``(chunk, ...)`` slices. Returns the answers,
+    ``(n, T, ...)``. Rows are padded to a multiple of ``chunk`` (by repeating row 0) and the
+    padding dropped.
+    """
+    chunk = max(1, min(chunk, n))
+    n_chunks = -(-n // chunk)
+    pad = n_chunks * chunk - n
+
+    def split(a):
+        if pad:
+            a = jnp.concatenate([a, jnp.broadcast_to(a[:1], (pad,) + a.shape[1:])], axis=0)
+        return a.reshape((n_chunks, chunk) + a.shape[1:])
+
+    def one_chunk(args):
+        state, x = args
+        x = jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), x)  # time-major
+        _, out = jax.lax.scan(step, state, x)
+        return jnp.swapaxes(out, 0, 1)
+
+    out = jax.lax.map(one_chunk, (jax.tree_util.tree_map(split, init), jax.tree_util.tree_map(split, xs)))
+    out = out.reshape((n_chunks * chunk,) + out.shape[2:])
+    return out[:n] if pad else out
 
 
 @functools.lru_cache(maxsize=256)
@@ -325,68 +384,113 @@ def _filter_fn(network: Network, query: tuple, sample_ev: tuple, trial_ev: tuple
     ev_names = sample_ev + trial_ev
     relevant = _relevant(network, query + ev_names)
     nq = len(query)
+    q_cards = tuple(cards[q] for q in query)
 
-    def finish(logp, keep, nb):
-        """Sum out ``keep`` variables not queried, order axes as the query, normalise."""
-        drop = tuple(nb + i for i, k in enumerate(keep) if k not in query)
+    def finish(logp, keep, shifted=False):
+        """(rows, *keep cards) unnormalised log-joint -> (rows, *query cards) posterior.
+
+        Exponentiates once after shifting the maximum to 0 (``shifted``: it already is), then
+        sums out non-query variables and normalises in probability space; all -inf gives NaN,
+        which the caller reports as impossible evidence.
+        """
+        axes = tuple(range(1, logp.ndim))
+        if not shifted:
+            logp = logp - jnp.max(logp, axis=axes, keepdims=True)
+        e = jnp.exp(logp)
+        drop = tuple(1 + i for i, k in enumerate(keep) if k not in query)
         if drop:
-            logp = jax.nn.logsumexp(logp, axis=drop)
+            e = jnp.sum(e, axis=drop)
         rest = [k for k in keep if k in query]
-        logp = jnp.transpose(logp, tuple(range(nb)) + tuple(nb + rest.index(q) for q in query))
-        return jnp.exp(_normalise_log(logp, nq))
+        perm = (0,) + tuple(1 + rest.index(q) for q in query)
+        if perm != tuple(range(len(perm))):
+            e = jnp.transpose(e, perm)
+        return e / jnp.sum(e, axis=tuple(range(1, e.ndim)), keepdims=True)
 
     def trial_semantics(lt, sev, tev, mask, full):
         nb = len(full)
-        free = tuple(n for n in relevant if network.plate(n) == "trial" and n not in tev)
-        sample_vars = tuple(n for n in relevant if network.plate(n) == "sample")
+        n = int(np.prod(full[:-1]))
+        free = tuple(n_ for n_ in relevant if network.plate(n_) == "trial" and n_ not in tev)
+        sample_vars = tuple(n_ for n_ in relevant if network.plate(n_) == "sample")
         observed = dict(sev)
-        observed.update({n: e[..., None] for n, e in tev.items()})
-        ell = _per_sample_log_terms(network, lt, sample_vars, observed, free, full, lookup)
-        var_axes = tuple(range(nb, nb + len(free)))
-        ell = ell - _safe_max(ell, var_axes)
-        if mask is not None:
-            ell = jnp.where(mask.reshape(full + (1,) * len(free)), ell, 0.0)
-        cum = jnp.cumsum(ell, axis=nb - 1)
-        prior_factors = [_gather(network, n, lt[n], tev, nb - 1)
-                         for n in relevant if network.plate(n) == "trial"]
+        observed.update({n_: e[..., None] for n_, e in tev.items()})
+        var_axes = tuple(range(-len(free), 0))
+        # shifting a sample's log terms by a constant changes no posterior; it keeps sums small
+        (ell,) = _sample_terms(network, lt, sample_vars, observed, free, full, lookup,
+                               [lambda a: a - _safe_max(a, var_axes)])
+        prior_factors = [_gather(network, n_, lt[n_], tev, nb - 1)
+                         for n_ in relevant if network.plate(n_) == "trial"]
         prior = _eliminate(prior_factors, free, cards, nb - 1)
-        return finish(jnp.expand_dims(prior, nb - 1) + cum, free, nb)
+        prior = jnp.broadcast_to(prior, tuple(full[:-1]) + prior.shape[nb - 1:]).reshape(
+            (n,) + prior.shape[nb - 1:])
+        prior = prior - _safe_max(prior, var_axes)
+
+        def step(acc, x):
+            if mask is None:
+                acc = acc + ell.at(x)
+            else:
+                src, valid = x
+                acc = acc + jnp.where(valid.reshape(valid.shape + (1,) * len(free)), ell.at(src), 0.0)
+            acc = acc - jnp.max(acc, axis=var_axes, keepdims=True)
+            return acc, finish(acc, free, shifted=True)
+
+        xs = ell.source() if mask is None else (ell.source(), mask.reshape(n, full[-1]))
+        return _scan_chunks(step, prior, xs, n)
 
     def paper_semantics(lt, sev, tev, mask, full):
-        nb = len(full)
+        n = int(np.prod(full[:-1]))
         observed = dict(sev)
         observed.update(tev)
         carried = tuple(c for c in carry if c in relevant and c not in observed)
         keep = carried + tuple(q for q in query if q not in carried)
-        per_sample = tuple(n for n in relevant if n not in carried)
-        L = _per_sample_log_terms(network, lt, per_sample, observed, keep, full, lookup)
-        c_axes = tuple(range(nb, nb + len(carried)))
-        q_axes = tuple(range(nb + len(carried), nb + len(keep)))
-        m = jax.nn.logsumexp(L, axis=q_axes) if q_axes else L
-        m = m - _safe_max(m, c_axes)
-        if mask is not None:
-            m = jnp.where(mask.reshape(full + (1,) * len(carried)), m, 0.0)
+        per_sample = tuple(n_ for n_ in relevant if n_ not in carried)
+        n_q = len(keep) - len(carried)
+        q_axes = tuple(range(-n_q, 0))
+        c_axes = tuple(range(-len(carried), 0))
+        expand_q = (1,) * n_q
+
+        def carried_update(a):
+            """log P(this sample's evidence | carried), up to a constant per sample."""
+            u = jax.nn.logsumexp(a, axis=q_axes) if n_q else a
+            return u - _safe_max(u, c_axes) if carried else u
+
+        L, U = _sample_terms(network, lt, per_sample, observed, keep, full, lookup,
+                             [lambda a: a, carried_update])
         prior0 = _eliminate([_gather(network, c, lt[c], {}, 0) for c in carried], carried, cards, 0)
-        log_prior = prior0 + (jnp.cumsum(m, axis=nb - 1) - m)  # prior before each sample
-        log_prior = log_prior.reshape(log_prior.shape + (1,) * len(q_axes))
-        answer = finish(log_prior + L, keep, nb)
+        prior0 = jnp.broadcast_to(prior0, (n,) + prior0.shape)
         if mask is None:
-            return answer
-        # a masked sample is skipped: the answer after it is the one after the last valid sample;
-        # before any valid sample it is the answer with the trial-level evidence alone
-        L0 = _per_sample_log_terms(network, lt, per_sample, dict(tev), keep, full, False)
-        before_any = finish(log_prior + L0, keep, nb)
-        t = jnp.arange(full[-1], dtype=jnp.int32)
-        last = jax.lax.cummax(jnp.where(mask, t, -1), axis=nb - 1)
-        idx = jnp.maximum(last, 0).reshape(full + (1,) * nq)
-        held = jnp.take_along_axis(answer, idx, axis=nb - 1)
-        return jnp.where((last >= 0).reshape(full + (1,) * nq), held, before_any)
+            def step(log_prior, x):
+                src, usrc = x
+                answer = finish(log_prior.reshape(log_prior.shape + expand_q) + L.at(src), keep)
+                log_prior = log_prior + U.at(usrc)
+                return log_prior - jnp.max(log_prior, axis=c_axes, keepdims=True), answer
+
+            return _scan_chunks(step, prior0, (L.source(), U.source()), n)
+
+        # a masked sample is skipped: its answer is the one after the last valid sample; before
+        # any valid sample, the answer given the trial-level evidence alone
+        (L0,) = _sample_terms(network, lt, per_sample, dict(tev), keep, full, False, [lambda a: a])
+        start = (prior0, jnp.zeros((n,) + q_cards, L0.values.dtype), jnp.zeros((n,), bool))
+
+        def step_masked(state, x):
+            log_prior, last, seen = state
+            src, usrc, l0, valid = x
+            lp = log_prior.reshape(log_prior.shape + expand_q)
+            answer = finish(lp + L.at(src), keep)
+            held = jnp.where(seen.reshape((-1,) + (1,) * nq), last, finish(lp + l0, keep))
+            answer = jnp.where(valid.reshape((-1,) + (1,) * nq), answer, held)
+            upd = jnp.where(valid.reshape((-1,) + (1,) * len(carried)), U.at(usrc), 0.0)
+            log_prior = log_prior + upd
+            log_prior = log_prior - jnp.max(log_prior, axis=c_axes, keepdims=True)
+            return (log_prior, answer, seen | valid), answer
+
+        xs = (L.source(), U.source(), L0.values, mask.reshape(n, full[-1]))
+        return _scan_chunks(step_masked, start, xs, n)
 
     body = trial_semantics if semantics == "trial" else paper_semantics
 
     def single(tables, sev, tev, mask):
         _TRACES["count"] += 1
-        lt = {n: jnp.log(tables[n]) for n in relevant}
+        lt = {n_: jnp.log(tables[n_]) for n_ in relevant}
         shapes = [e.shape for e in sev.values()]
         shapes += [e.shape + ((1,) if semantics == "trial" else ()) for e in tev.values()]
         if mask is not None:
@@ -394,7 +498,8 @@ def _filter_fn(network: Network, query: tuple, sample_ev: tuple, trial_ev: tuple
         full = tuple(jnp.broadcast_shapes(*shapes))
         if mask is not None:
             mask = jnp.broadcast_to(mask, full)
-        return body(lt, sev, tev, mask, full)
+        out = body(lt, sev, tev, mask, full)
+        return out.reshape(full + q_cards)
 
     fn = jax.vmap(single, in_axes=(0, None, None, None)) if with_draws else single
     return jax.jit(fn)
@@ -511,7 +616,8 @@ def filter(network: Network, tables, evidence: Mapping[str, object], query=("B",
                     mask is not None, n_draws is not None, lookup)
     out = fn(tables, {n: ev[n] for n in sample_names}, tev, mask)
     _raise_if_impossible(out, "(draw, *batch, time)" if n_draws is not None else "(*batch, time)",
-                         len(out_full) + (n_draws is not None))
+                         len(out_full) + (n_draws is not None),
+                         time_axis=len(out_full) - 1 + (n_draws is not None))
     return out
 
 
@@ -538,4 +644,3 @@ def informative(network: Network, query, evidence_names: Iterable[str]) -> dict[
 
 
 __all__ = ["posterior", "log_likelihood", "filter", "informative", "trace_count", "SEMANTICS"]
-_ = builtins

@@ -138,7 +138,6 @@ def counts(network: Network, data: Mapping[str, object], mask=None, trial_axes: 
     ``weights`` (optional, sample-level shape) scale each sample's contribution.
     """
     codes, mask, trial_shape, sample_shape = prepare(network, data, mask, trial_axes)
-    nt = len(trial_shape)
     full = trial_shape + sample_shape
     w_sample = None
     if mask is not None or weights is not None:
@@ -162,7 +161,6 @@ def counts(network: Network, data: Mapping[str, object], mask=None, trial_axes: 
         flat = np.ravel_multi_index(tuple(a.ravel() for a in arrays), shape) if arrays[0].size else np.zeros(0, int)
         c = np.bincount(flat, weights=None if w is None else w.ravel(), minlength=int(np.prod(shape)))
         out[v.name] = c.astype(np.float64).reshape(shape)
-    del nt
     return out
 
 

@@ -115,13 +115,13 @@ def validate(network: Network, tables: Mapping[str, jax.Array], atol: float = RO
         if bad.any():
             idx = np.argwhere(bad)[0]
             raise ValueError(
-                f"table {v.name!r}: row {_row_label(network, v.name, a, bad, n_draws)} sums to "
+                f"table {v.name!r}: row {_row_label(network, v.name, a, bad, n_draws, entry=False)} sums to "
                 f"{float(sums[tuple(idx[:-1])][0]):.9g}, not 1 (tolerance {atol})"
             )
     return n_draws
 
 
-def _row_label(network: Network, name: str, a: np.ndarray, bad: np.ndarray, n_draws) -> str:
+def _row_label(network: Network, name: str, a: np.ndarray, bad: np.ndarray, n_draws, entry=True) -> str:
     idx = [int(i) for i in np.argwhere(bad)[0]]
     parts = []
     if n_draws is not None:
@@ -129,7 +129,10 @@ def _row_label(network: Network, name: str, a: np.ndarray, bad: np.ndarray, n_dr
     v = network[name]
     for p, i in zip(v.parents, idx):
         parts.append(f"{p}={network[p].states[i]}")
-    parts.append(f"{name}={v.states[idx[-1]]}")
+    if entry:
+        parts.append(f"{name}={v.states[idx[-1]]}")
+    elif not v.parents and n_draws is None:
+        parts.append("root")
     return "[" + ", ".join(parts) + "]"
 
 

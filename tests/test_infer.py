@@ -1,6 +1,5 @@
 """Exact queries against brute-force enumeration of the joint (tests/oracle.py) and pgmpy."""
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -316,8 +315,9 @@ def test_impossible_evidence_raises_instead_of_nan(eq1_tables):
     t["F1"] = f1
     with pytest.raises(ValueError, match="probability zero.*index \\(1,\\)"):
         infer.posterior(EQ1, t, {"F1": np.array([0, 2])}, "B")
-    with pytest.raises(ValueError, match="probability zero.*index \\(0, 1\\)"):
-        infer.filter(EQ1, t, {"F1": np.array([[0, 2, 0]])}, "B", semantics="trial")
+    for sem in ("trial", "paper"):
+        with pytest.raises(ValueError, match="probability zero.*index \\(1, 1\\)"):
+            infer.filter(EQ1, t, {"F1": np.array([[0, 0, 0], [0, 2, 0]])}, "B", semantics=sem)
 
 
 def test_filter_bad_input(eq1_tables):

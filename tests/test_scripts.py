@@ -1,0 +1,34 @@
+"""Every experiment and benchmark script runs with tiny arguments, so none silently rots."""
+
+import json
+
+import pytest
+
+from benchmarks import query_throughput
+from experiments import quickstart
+
+
+def test_quickstart_tiny(tmp_path):
+    out = tmp_path / "qs"
+    r = quickstart.main(["--train-trials", "40", "--test-trials", "20", "--samples", "5",
+                         "--draws", "4", "--out", str(out)])
+    assert (out / "belief.png").stat().st_size > 0
+    saved = json.loads((out / "results.json").read_text())
+    assert saved["trial"]["accuracy_B"] == r["trial"]["accuracy_B"]
+    assert 0 <= r["oracle_trial"]["accuracy_B"] <= 1
+
+
+def test_quickstart_refuses_non_empty_out_and_unknown_prior(tmp_path, capsys):
+    (tmp_path / "keep.txt").write_text("user data")
+    with pytest.raises(SystemExit) as e:
+        quickstart.main(["--out", str(tmp_path)])
+    assert e.value.code == 2 and "not empty" in capsys.readouterr().err
+    assert (tmp_path / "keep.txt").read_text() == "user data"
+    with pytest.raises(SystemExit) as e:
+        quickstart.main(["--prior", "flat", "--train-trials", "4", "--test-trials", "4"])
+    assert e.value.code == 2 and "unknown prior 'flat'" in capsys.readouterr().err
+
+
+def test_query_throughput_tiny():
+    r = query_throughput.main(["--trials", "20", "--samples", "7", "--pgmpy-rows", "3", "--repeats", "1"])
+    assert r["hbm_trial_samples_per_s"] > 0 and r["ratio_paper"] > 0
