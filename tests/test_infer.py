@@ -3,7 +3,7 @@
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, strategies as st
+from hypothesis import given, settings, strategies as st
 
 from hbm import infer, networks, tables as tbl
 import oracle
@@ -160,6 +160,24 @@ def test_filter_float64_to_1e10(rng, semantics):
 
 @given(net=small_networks(), data=st.data())
 def test_filter_random_networks(net, data):
+    _check_filter_on_random_network(net, data, np.float32, 1e-5)
+
+
+@settings(max_examples=10)
+@given(net=small_networks(), data=st.data())
+def test_filter_and_posterior_random_networks_float64(net, data):
+    with x64():
+        _check_filter_on_random_network(net, data, np.float64, 1e-10)
+        rng = np.random.default_rng(data.draw(st.integers(0, 2**32 - 1)))
+        t = random_tables(net, rng, dtype=np.float64)
+        q = net.in_plate("trial")[:1]
+        ev = {n: random_codes(net, n, rng, (2,)) for n in net.in_plate("sample")}
+        got = np.asarray(infer.posterior(net, {n: jnp.asarray(a) for n, a in t.items()}, ev, q))
+        for i in range(2):
+            np.testing.assert_allclose(got[i], oracle.posterior(net, t, row(ev, i), q), atol=1e-10, rtol=0)
+
+
+def _check_filter_on_random_network(net, data, dtype, atol):
     rng = np.random.default_rng(data.draw(st.integers(0, 2**32 - 1)))
     semantics = data.draw(st.sampled_from(["paper", "trial"]))
     trial_vars, sample_vars = list(net.in_plate("trial")), list(net.in_plate("sample"))
@@ -170,11 +188,13 @@ def test_filter_random_networks(net, data):
     use_mask = data.draw(st.booleans())
     lookup = data.draw(st.sampled_from([None, True, False]))
     n_time = 4
-    t = random_tables(net, rng)
+    t = random_tables(net, rng, dtype=dtype)
     ev = {n: random_codes(net, n, rng, (2,)) for n in t_obs}
     ev.update({n: random_codes(net, n, rng, (2, n_time)) for n in s_obs})
     mask = rng.random((2, n_time)) < 0.6 if use_mask else None
-    got = np.asarray(infer.filter(net, t, ev, query, semantics=semantics, mask=mask, lookup=lookup))
+    got = np.asarray(infer.filter(net, {n: jnp.asarray(a) for n, a in t.items()}, ev, query,
+                                  semantics=semantics, mask=mask, lookup=lookup))
+    assert got.dtype == dtype
     carry = tuple(n for n in net.roots() if net.plate(n) == "trial")
     for i in range(2):
         trial_ev = {n: int(ev[n][i]) for n in t_obs}
@@ -182,7 +202,7 @@ def test_filter_random_networks(net, data):
         m = None if mask is None else mask[i]
         ref = (oracle.filter_trial(net, t, trial_ev, sample_ev, query, mask=m) if semantics == "trial"
                else oracle.filter_paper(net, t, trial_ev, sample_ev, query, carry, mask=m))
-        np.testing.assert_allclose(got[i], ref, atol=1e-5)
+        np.testing.assert_allclose(got[i], ref, atol=atol, rtol=0)
 
 
 def test_filter_trial_evidence_per_sample_equals_per_trial(rng):
