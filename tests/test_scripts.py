@@ -32,3 +32,10 @@ def test_quickstart_refuses_non_empty_out_and_unknown_prior(tmp_path, capsys):
 def test_query_throughput_tiny():
     r = query_throughput.main(["--trials", "20", "--samples", "7", "--pgmpy-rows", "3", "--repeats", "1"])
     assert r["hbm_trial_samples_per_s"] > 0 and r["ratio_paper"] > 0
+
+
+def test_feature_extraction_benchmark_tiny():
+    from benchmarks import feature_extraction
+
+    r = feature_extraction.main(["--trials", "8", "--seconds", "1.5"])
+    assert r["trials"] == 8 and r["recovery"]["all"] > 0.9

@@ -1,0 +1,62 @@
+import jax
+import numpy as np
+import pytest
+
+from features import extract, simulate
+from hbm import learn, networks, tables
+
+EQ1 = networks.eq1()
+POP = tables.random(EQ1, jax.random.key(0), concentration=1.0)
+
+
+@pytest.mark.parametrize("persistence", [0.0, 0.9])
+def test_features_of_rendered_demonstrations_give_back_the_levels(persistence):
+    lv = simulate.simulate_levels(EQ1, POP, jax.random.key(1), subjects=("a", "b"), repetitions=1,
+                                  n_samples=60, persistence=persistence)
+    ds = simulate.render(lv, np.random.default_rng(0))
+    fs, _ = extract.extract(ds)
+    r = simulate.recovery(lv, fs)
+    assert r["all"] >= 0.95, r
+    for n in ("F1", "F2", "F3", "X"):
+        assert r[n] >= 0.99, (n, r)
+
+
+def test_persistence_keeps_the_tables_marginals():
+    # 2 subjects x 32 design cells x 25 repetitions x 60 samples; kappa=inf: population tables.
+    # P(F1 | P) estimated from all samples must match the table within 5 standard errors.
+    lv = simulate.simulate_levels(EQ1, POP, jax.random.key(2), subjects=("a", "b"), repetitions=25,
+                                  n_samples=60, kappa=np.inf, persistence=0.8)
+    f1, p = lv["F1"].values, lv["P"].values
+    for k in range(2):
+        sel = f1[p == k]
+        freq = np.bincount(sel, minlength=3) / sel.size
+        true = np.asarray(POP["F1"])[k]
+        n_eff = sel.size * (1 - 0.8) / (1 + 0.8)  # AR(1)-like autocorrelation shrinks the sample
+        assert np.all(np.abs(freq - true) < 5 * np.sqrt(true * (1 - true) / n_eff) + 1e-3)
+    runs = np.mean(f1[:, 1:] == f1[:, :-1])
+    assert runs > 0.8  # and the signal really persists
+
+
+def test_subject_tables_spread_and_reproducible():
+    a = simulate.subject_tables(EQ1, POP, jax.random.key(3), ("s1", "s2"), kappa=20.0)
+    b = simulate.subject_tables(EQ1, POP, jax.random.key(3), ("s1", "s2"), kappa=20.0)
+    assert np.array_equal(a["s1"]["P"], b["s1"]["P"])
+    assert not np.allclose(a["s1"]["P"], a["s2"]["P"])
+    same = simulate.subject_tables(EQ1, POP, jax.random.key(3), ("s1",), kappa=np.inf)
+    assert np.allclose(same["s1"]["P"], POP["P"])
+
+
+def test_simulated_levels_learnable():
+    lv = simulate.simulate_levels(EQ1, POP, jax.random.key(4), repetitions=2, n_samples=30)
+    data = {n: lv[n].values.astype(np.int64) for n in EQ1.names}
+    post = learn.conjugate(EQ1, data, "uniform")
+    assert post.concentration["F1"].sum() == pytest.approx(lv.sizes["trial"] * 30 + 6)
+
+
+def test_simulate_levels_on_any_network():
+    from hbm.networks import Network, Variable
+
+    net = Network((Variable("Z", ("a", "b"), "trial"), Variable("Y", ("u", "v", "w"), "sample", ("Z",))))
+    lv = simulate.simulate_levels(net, tables.random(net, jax.random.key(0)), jax.random.key(1),
+                                  subjects=("s1",), repetitions=5, n_samples=4, persistence=0.5)
+    assert lv["Y"].shape == (5, 4) and lv["Z"].shape == (5,)
