@@ -6,7 +6,7 @@
 2. :func:`render` -- raw sensor streams on top of those levels: tactile pressure whose index
    regions follow F1..F3 (and whose other regions follow the object and P), joint angles whose
    index joints follow X, a smooth hand path whose speed follows V, each stream at its own rate
-   with noise, small clock offsets and camera dropouts; subjects differ in gain and tempo.
+   with noise, small clock offsets and camera dropouts; subjects differ in gain, tempo and noise.
 
 Persistence: real signals are smooth, so with ``persistence=rho`` each sample's whole
 sample-level configuration (P, F1..F3, X, V) is, with probability rho, a copy of the previous
@@ -122,6 +122,7 @@ class RenderConfig:
     dropout_rate: float = 0.02                 # per camera frame, starts a lost-tracking run
     subject_gain: float = 0.05                 # +- relative spread of pressure / flexion gain
     subject_tempo: float = 0.05                # +- relative spread of speed
+    subject_noise: float = 0.3                 # +- relative spread of each subject's sensor noise
 
 
 def _min_jerk(x):
@@ -155,6 +156,7 @@ def render(levels, key_or_rng, config: RenderConfig = RenderConfig(), tactile_la
     subjects = sorted(set(levels["subject"].values.tolist()))
     gain = {s: 1 + rng.uniform(-c.subject_gain, c.subject_gain) for s in subjects}
     tempo = {s: 1 + rng.uniform(-c.subject_tempo, c.subject_tempo) for s in subjects}
+    noise = {s: 1 + rng.uniform(-c.subject_noise, c.subject_noise) for s in subjects}
     cell_pattern = rng.uniform(0.8, 1.2, tl.n_cells)
     trials = []
     n = levels.sizes["time"]
@@ -165,7 +167,7 @@ def render(levels, key_or_rng, config: RenderConfig = RenderConfig(), tactile_la
         tr = levels.isel(trial=i)
         subj = str(tr["subject"].values)
         obj, task = str(tr["object"].values), str(tr["task"].values)
-        g, tp = gain[subj], tempo[subj]
+        g, tp, nz = gain[subj], tempo[subj], noise[subj]
         offs = rng.uniform(0, c.max_clock_offset_s, 3)
         # tactile
         tt = offs[0] + np.arange(0, duration, 1 / c.tactile_hz)
@@ -180,14 +182,14 @@ def render(levels, key_or_rng, config: RenderConfig = RenderConfig(), tactile_la
         tactile = tactile * cell_pattern[None, :]
         for cells in force_regions.values():  # keep each region's mean on the level value
             tactile[:, cells] /= cell_pattern[cells].mean()
-        tactile = np.maximum(tactile + rng.normal(0, c.pressure_noise_kpa, tactile.shape), 0.0)
+        tactile = np.maximum(tactile + rng.normal(0, nz * c.pressure_noise_kpa, tactile.shape), 0.0)
         # glove
         tg = offs[1] + np.arange(0, duration, 1 / c.glove_hz)
         size_flex = 35.0 if obj == "rubik_cube" else 25.0
         glove = np.full((len(tg), gl.n_joints), size_flex) + rng.normal(0, 3.0, gl.n_joints)[None, :]
         flex = g * _smooth_steps(tr["X"].values.astype(int), tg, c.flexion_deg)
         glove[:, index_cols] = flex[:, None] * np.array([0.9, 1.1, 1.0])[None, :]
-        glove += rng.normal(0, c.flexion_noise_deg, glove.shape)
+        glove += rng.normal(0, nz * c.flexion_noise_deg, glove.shape)
         # hand path: arclength integrates the V-prescribed speed; a smooth loop per task
         tc = offs[2] + np.arange(0, duration, 1 / c.camera_hz)
         fine = np.arange(0, duration + 0.05, 1e-3)
@@ -199,7 +201,7 @@ def render(levels, key_or_rng, config: RenderConfig = RenderConfig(), tactile_la
         tilt = 0.6 if task == "pickup_place" else 1.0
         pos = np.stack([0.4 + radius * np.cos(phi), radius * np.sin(phi) * np.cos(tilt),
                         0.1 + radius * np.sin(phi) * np.sin(tilt)], axis=1)
-        pos = pos + rng.normal(0, c.position_noise_m, pos.shape)
+        pos = pos + rng.normal(0, nz * c.position_noise_m, pos.shape)
         lost = np.zeros(len(tc), bool)
         starts = np.flatnonzero(rng.random(len(tc)) < c.dropout_rate)
         for st in starts:
