@@ -130,8 +130,10 @@ def _min_jerk(x):
 
 
 def _smooth_steps(levels: np.ndarray, t: np.ndarray, values) -> np.ndarray:
-    """Piecewise-constant signal ``values[levels[k]]`` on ``[k/30 - 1/60, k/30 + 1/60)`` with a
-    minimum-jerk blend of 1/90 s centred on each boundary, sampled at times ``t``."""
+    """Piecewise-constant signal ``values[levels[k]]`` on ``[k/30 - 1/60, k/30 + 1/60)``, sampled
+    at times ``t``, with a minimum-jerk blend over the first 1/180 s after each boundary (from
+    halfway to the new value). Known limitation: the blend is one-sided, so the signal still
+    steps by half the level change at the boundary itself."""
     n = len(levels)
     v = np.asarray(values, dtype=np.float64)[levels]
     pos = t * RATE + 0.5
