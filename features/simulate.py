@@ -212,7 +212,7 @@ def render(levels, key_or_rng, config: RenderConfig = RenderConfig(), tactile_la
         trials.append(make_trial(
             str(tr["trial"].values), subj, obj, task,
             {"tactile": (tt, tactile), "glove": (tg, glove), "position": (tc, pos),
-             "power": (tt, p_codes[np.clip(np.round((tt - 0) * RATE).astype(int), 0, n - 1)].astype(float))},
+             "power": (tt, p_codes[np.clip(np.round(tt * RATE).astype(int), 0, n - 1)].astype(float))},
             str(tr["behaviour"].values), bool(tr["success"].values), tl, gl))
     return Dataset(tuple(trials), tl, gl)
 

@@ -135,6 +135,12 @@ def _is_tracer(x) -> bool:
     return isinstance(x, jax.core.Tracer)
 
 
+def _check_evidence_names(network: Network, evidence: Mapping):
+    for n in evidence:
+        if n not in network:
+            raise ValueError(f"evidence: unknown variable {n!r}; network has {network.names}")
+
+
 def _check_names(network: Network, evidence: Mapping, query: Sequence[str]):
     if isinstance(query, str):
         query = (query,)
@@ -146,9 +152,7 @@ def _check_names(network: Network, evidence: Mapping, query: Sequence[str]):
             raise ValueError(f"query: unknown variable {n!r}; network has {network.names}")
     if len(set(query)) != len(query):
         raise ValueError(f"query names a variable twice: {query}")
-    for n in evidence:
-        if n not in network:
-            raise ValueError(f"evidence: unknown variable {n!r}; network has {network.names}")
+    _check_evidence_names(network, evidence)
     both = [n for n in query if n in evidence]
     if both:
         raise ValueError(f"variable {both[0]!r} is both queried and observed")
@@ -270,9 +274,7 @@ def posterior(network: Network, tables, evidence: Mapping[str, object], query) -
 
 def log_likelihood(network: Network, tables, evidence: Mapping[str, object]) -> jax.Array:
     """``log P(evidence)`` per row, all other variables summed out: ``([n_draws,] *batch)``."""
-    for n in evidence:
-        if n not in network:
-            raise ValueError(f"evidence: unknown variable {n!r}; network has {network.names}")
+    _check_evidence_names(network, evidence)
     if not evidence:
         raise ValueError("log_likelihood needs at least one evidence variable")
     tables, n_draws = _check_tables(network, tables)

@@ -85,7 +85,8 @@ def prepare(network: Network, data: Mapping[str, object], mask=None, trial_axes:
         if trial_names:
             trial_axes = min(codes[n].ndim for n in trial_names)
         else:
-            trial_axes = 0 if sample_full is None else len(sample_full) - 1 if len(sample_full) else 0
+            # no trial-level data: every axis but the last indexes trials
+            trial_axes = max(len(sample_full) - 1, 0) if sample_full is not None else 0
     if sample_full is not None and len(sample_full) < trial_axes:
         raise ValueError(f"sample-level data has {len(sample_full)} axes, fewer than trial_axes={trial_axes}")
 

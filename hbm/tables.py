@@ -156,15 +156,10 @@ def to_xarray(network: Network, tables: Mapping[str, jax.Array]) -> dict:
 
 def from_arrays(network: Network, arrays: Mapping[str, object], dtype=jnp.float32) -> Tables:
     """Tables from plain nested lists / numpy arrays, validated."""
-    tables = {n: jnp.asarray(np.asarray(arrays[n], dtype=np.float64), dtype=dtype) if n in arrays else None
-              for n in network.names}
-    missing = [n for n, t in tables.items() if t is None]
+    missing = [n for n in network.names if n not in arrays]
     if missing:
         raise ValueError(f"arrays lack variables {missing}")
+    tables = {n: jnp.asarray(np.asarray(arrays[n], dtype=np.float64), dtype=dtype) for n in network.names}
     validate(network, tables)
     return tables
 
-
-def log_tables(tables: Mapping[str, jax.Array]) -> Tables:
-    """Elementwise log; zeros become -inf (impossible states), never NaN."""
-    return {n: jnp.log(t) for n, t in tables.items()}
