@@ -5,8 +5,8 @@ Submodules: :mod:`hbm.networks` (networks as data, Eq. 1 and variants), :mod:`hb
 conjugate posteriors), :mod:`hbm.infer` (jitted exact queries).
 """
 
-from hbm import infer, learn, networks, priors, sample, tables
+from hbm import fit, infer, learn, model, networks, priors, sample, tables
 from hbm.networks import Network, Variable, eq1
 
-__all__ = ["infer", "learn", "networks", "priors", "sample", "tables", "Network", "Variable", "eq1"]
+__all__ = ["fit", "infer", "learn", "model", "networks", "priors", "sample", "tables", "Network", "Variable", "eq1"]
 __version__ = "0.1.0"

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import functools
 import itertools
-from typing import Iterable, Mapping, Sequence
+from typing import Iterable, Mapping, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -645,4 +645,36 @@ def informative(network: Network, query, evidence_names: Iterable[str]) -> dict[
     return out
 
 
-__all__ = ["posterior", "log_likelihood", "filter", "informative", "trace_count", "SEMANTICS"]
+class Summary(NamedTuple):
+    """Posterior mean and highest-density interval of an answer over table draws."""
+
+    mean: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    prob: float
+
+
+def summarize(answers, prob: float = 0.9) -> Summary:
+    """Mean and ``prob`` HDI over the leading draw axis of an answer from :func:`posterior` or
+    :func:`filter` called with table draws -- per entry, e.g. per trial, sample and state.
+
+    The HDI of each entry is the narrowest interval holding ``ceil(prob * n_draws)`` draws.
+    """
+    a = np.asarray(answers)
+    if a.ndim < 1 or a.shape[0] < 2:
+        raise ValueError(f"summarize needs a leading draw axis of at least 2 draws, got shape {a.shape}")
+    if not 0 < prob < 1:
+        raise ValueError(f"prob must be in (0, 1), got {prob}")
+    n = a.shape[0]
+    k = int(np.ceil(prob * n))
+    s = np.sort(a, axis=0)
+    if k >= n:
+        return Summary(a.mean(0), s[0], s[-1], prob)
+    widths = s[k - 1:] - s[:n - k + 1]
+    start = np.argmin(widths, axis=0)[None]
+    lower = np.take_along_axis(s, start, axis=0)[0]
+    upper = np.take_along_axis(s, start + k - 1, axis=0)[0]
+    return Summary(a.mean(0), lower, upper, prob)
+
+
+__all__ = ["posterior", "log_likelihood", "filter", "informative", "trace_count", "summarize", "Summary", "SEMANTICS"]

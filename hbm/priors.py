@@ -130,3 +130,39 @@ def get(name: str | Prior, **kwargs) -> Prior:
     except (KeyError, AttributeError):
         raise ValueError(f"unknown prior {name!r}; known priors: {sorted(_NAMED)}") from None
     return cls(**kwargs)
+
+
+@dataclass(frozen=True)
+class Informative(Prior):
+    """A base prior plus pseudo-counts tying the power level P to the power B names.
+
+    Rows of ``P``'s table whose ``B`` state starts with ``strong`` get ``strength`` extra
+    pseudo-counts on ``P = strong``; rows whose ``B`` starts with ``light`` on ``P = light``.
+    This encodes the behaviour definitions (strong/sudden = "with much energy") and breaks the
+    label symmetry of a latent P: without it, swapping "light" and "strong" in P and in the
+    tables of its children leaves the likelihood unchanged.
+    """
+
+    strength: float = 8.0
+    base: Prior = field(default_factory=lambda: Uniform())
+    name: str = "informative"
+
+    def concentration(self, network: Network) -> dict[str, np.ndarray]:
+        out = self.base.concentration(network)
+        if "P" not in network or "B" not in network.parents("P"):
+            raise ValueError("prior 'informative': needs a variable 'P' with parent 'B'")
+        p_states = network.states("P")
+        ax = network.parents("P").index("B")
+        a = out["P"]
+        for b, label in enumerate(network.states("B")):
+            power = label.split("_")[0]
+            if power not in p_states:
+                continue
+            idx = [slice(None)] * a.ndim
+            idx[ax] = b
+            idx[-1] = p_states.index(power)
+            a[tuple(idx)] += self.strength
+        return out
+
+
+_NAMED["informative"] = Informative

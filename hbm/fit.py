@@ -1,0 +1,291 @@
+"""Posterior inference beyond the conjugate case: NUTS on the NumPyro model, EM point estimates.
+
+* :func:`mcmc` -- NUTS on :mod:`hbm.model` (pooled or hierarchical, latent P summed out on
+  sufficient statistics); returns an :class:`MCMCPosterior` holding ArviZ ``InferenceData``
+  with dims named after the parents and state labels as coords. Diagnostics (R-hat, bulk and
+  tail ESS, divergences) are computed and a run that does not meet them warns with the figures.
+* :func:`em` -- maximum a posteriori tables with latent variables by expectation-maximisation.
+* :func:`fit` -- one interface over the named priors: ``"uniform"``, ``"jeffreys"``,
+  ``"bdeu"``, ``"k2"``, ``"informative"`` (conjugate when everything is labelled, else NUTS) and
+  ``"hierarchical"`` (NUTS on the subject-pooled model).
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import warnings
+from dataclasses import dataclass
+from typing import Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hbm import model as _model
+from hbm import priors as _priors
+from hbm.networks import Network, from_spec, to_spec
+
+RHAT_MAX = 1.01
+ESS_MIN = 400
+
+
+class ConvergenceWarning(UserWarning):
+    """MCMC diagnostics below the thresholds (R-hat > 1.01, ESS < 400, or divergences)."""
+
+
+@dataclass(frozen=True)
+class MCMCPosterior:
+    """Posterior draws of the tables, as ArviZ ``InferenceData``.
+
+    Attributes:
+        network: the network.
+        idata: ``posterior`` group with sites ``theta_X`` (pooled) or ``mu_X``, ``kappa_X``,
+            ``theta_X`` (hierarchical, ``theta`` with a leading ``subject`` dim).
+        hierarchical: which of the two.
+        subjects: subject labels of the hierarchical model's groups.
+    """
+
+    network: Network
+    idata: object
+    hierarchical: bool
+    subjects: tuple = ()
+    prior: str = ""
+
+    def _stack(self, site: str) -> np.ndarray:
+        a = self.idata.posterior[site].values  # (chain, draw, ...)
+        return a.reshape((-1,) + a.shape[2:])
+
+    def tables(self, subject: str | None = None, key: jax.Array | None = None) -> dict:
+        """Table draws ``{name: (n_draws, *table_shape)}``.
+
+        Pooled model: its tables. Hierarchical: a known ``subject``'s own tables; with
+        ``subject=None`` a *new* subject's -- one ``Dirichlet(kappa * mu)`` draw per posterior
+        draw (needs ``key``), the posterior predictive with the subject deviation integrated out.
+
+        Raises:
+            ValueError: unknown subject; a subject asked of the pooled model; no key for a new one.
+        """
+        net = self.network
+        if not self.hierarchical:
+            if subject is not None:
+                raise ValueError("the pooled model has no subject-level tables; fit with prior='hierarchical'")
+            return {n: jnp.asarray(self._stack(f"theta_{n}")) for n in net.names}
+        if subject is not None:
+            if subject not in self.subjects:
+                raise ValueError(f"unknown subject {subject!r}; the model knows {self.subjects}")
+            i = self.subjects.index(subject)
+            return {n: jnp.asarray(self._stack(f"theta_{n}")[:, i]) for n in net.names}
+        if key is None:
+            raise ValueError("a new subject's tables are random draws: pass key=jax.random.key(...)")
+        out = {}
+        for k, n in zip(jax.random.split(key, len(net)), net.names):
+            mu = self._stack(f"mu_{n}")
+            kappa = self._stack(f"kappa_{n}").reshape((-1,) + (1,) * (mu.ndim - 1))
+            g = jax.random.loggamma(k, jnp.asarray(kappa * mu + 1e-6, dtype=jnp.float32))
+            out[n] = jax.nn.softmax(g, axis=-1)
+        return out
+
+    def population(self) -> dict:
+        """Hierarchical model: draws of the population tables ``mu``."""
+        if not self.hierarchical:
+            raise ValueError("population tables exist only in the hierarchical model")
+        return {n: jnp.asarray(self._stack(f"mu_{n}")) for n in self.network.names}
+
+    def diagnostics(self) -> dict:
+        return diagnostics(self.idata)
+
+    def save(self, path) -> None:
+        """Write as NetCDF (ArviZ), the network spec and model kind in the attributes."""
+        self.idata.posterior.attrs.update({
+            "hbm_network": json.dumps(to_spec(self.network)), "hbm_network_name": self.network.name,
+            "hbm_hierarchical": int(self.hierarchical), "hbm_subjects": json.dumps(list(self.subjects)),
+            "hbm_prior": self.prior})
+        self.idata.to_netcdf(str(path))
+
+    @classmethod
+    def load(cls, path) -> "MCMCPosterior":
+        import arviz as az
+
+        idata = az.from_netcdf(str(path))
+        a = idata.posterior.attrs
+        if "hbm_network" not in a:
+            raise ValueError(f"{path}: not an hbm posterior (no network in its attributes)")
+        net = from_spec(json.loads(a["hbm_network"]), name=a.get("hbm_network_name", "network"))
+        return cls(net, idata, bool(a["hbm_hierarchical"]), tuple(json.loads(a["hbm_subjects"])),
+                   a.get("hbm_prior", ""))
+
+
+def diagnostics(idata) -> dict:
+    """Worst R-hat, lowest bulk and tail ESS over all sites and entries, and the divergences."""
+    import arviz as az
+
+    rhat = az.rhat(idata)
+    ess_b = az.ess(idata, method="bulk")
+    ess_t = az.ess(idata, method="tail")
+    worst = lambda ds, f: float(f([float(f(ds[v].values)) for v in ds.data_vars]))  # noqa: E731
+    div = int(idata.sample_stats["diverging"].values.sum()) if "diverging" in idata.sample_stats else 0
+    return {"r_hat_max": worst(rhat, np.nanmax), "ess_bulk_min": worst(ess_b, np.nanmin),
+            "ess_tail_min": worst(ess_t, np.nanmin), "divergences": div}
+
+
+def mcmc(network: Network, data: Mapping[str, object], key: jax.Array, prior: _priors.Prior | str = "uniform",
+         latent: Sequence[str] = (), subjects=None, hierarchical: bool = False, num_warmup: int = 500,
+         num_samples: int = 1000, num_chains: int = 4, mask=None, trial_axes: int | None = None,
+         progress: bool = True, kappa_loc: float = _model.KAPPA_LOC, kappa_scale: float = _model.KAPPA_SCALE,
+         target_accept: float = 0.9) -> MCMCPosterior:
+    """NUTS on the network's NumPyro model, on sufficient statistics of ``data``.
+
+    Args:
+        key: PRNG key of the run (chains are seeded from it).
+        prior: Dirichlet pseudo-counts on every row (pooled) or on the population rows
+            (hierarchical).
+        latent: unlabelled sample-level variables, summed out exactly (e.g. ``("P",)``).
+        subjects: ``(n_trials,)`` subject labels; required when ``hierarchical``.
+        progress: show NumPyro's progress bar.
+
+    Warns:
+        ConvergenceWarning: R-hat above 1.01, bulk or tail ESS below 400, or any divergence --
+            with the figures.
+        UserWarning: a table row without any data (its posterior is its prior), naming it.
+    """
+    import arviz as az
+    from numpyro.infer import MCMC, NUTS
+
+    prior = _priors.get(prior)
+    if hierarchical and subjects is None:
+        raise ValueError("hierarchical model needs subjects: one label per trial")
+    stats = _model.sufficient_stats(network, data, latent, subjects if hierarchical else None, mask, trial_axes)
+    _warn_empty_rows(network, stats)
+    alpha = prior.concentration(network)
+    if hierarchical:
+        fn = _model.hierarchical_model
+        kwargs = {"kappa_loc": kappa_loc, "kappa_scale": kappa_scale}
+    else:
+        fn, kwargs = _model.pooled_model, {}
+    chain_method = "parallel" if jax.local_device_count() >= num_chains else "vectorized"
+    run = MCMC(NUTS(fn, target_accept_prob=target_accept), num_warmup=num_warmup, num_samples=num_samples,
+               num_chains=num_chains, chain_method=chain_method, progress_bar=progress)
+    run.run(key, stats, alpha, **kwargs)
+    dims, coords = _model.dims_and_coords(network, hierarchical, stats.groups)
+    idata = az.from_numpyro(run, dims=dims, coords=coords)
+    post = MCMCPosterior(network, idata, hierarchical, stats.groups if hierarchical else (), prior.name)
+    d = post.diagnostics()
+    if num_chains > 1 and (d["r_hat_max"] > RHAT_MAX or d["ess_bulk_min"] < ESS_MIN
+                           or d["ess_tail_min"] < ESS_MIN or d["divergences"] > 0):
+        warnings.warn(f"MCMC may not have converged: max R-hat {d['r_hat_max']:.3f} (want <= {RHAT_MAX}), "
+                      f"min bulk ESS {d['ess_bulk_min']:.0f}, min tail ESS {d['ess_tail_min']:.0f} "
+                      f"(want >= {ESS_MIN}), {d['divergences']} divergences", ConvergenceWarning, stacklevel=2)
+    return post
+
+
+def _warn_empty_rows(network: Network, stats) -> None:
+    for n, empty in stats.empty_rows().items():
+        if empty.any():
+            idx = tuple(int(i) for i in np.argwhere(empty)[0])
+            row = ", ".join(f"{p}={network[p].states[i]}" for p, i in zip(network.parents(n), idx))
+            warnings.warn(f"table {n!r}: {int(empty.sum())} row(s) without data, e.g. [{row or 'root'}]; "
+                          f"their posterior is the prior", UserWarning, stacklevel=3)
+
+
+@dataclass(frozen=True)
+class EMResult:
+    """Tables at a (local) maximum of the posterior, and the log posterior at each iteration."""
+
+    tables: dict
+    log_posterior: tuple
+    converged: bool
+
+
+def em(network: Network, data: Mapping[str, object], key: jax.Array, prior: _priors.Prior | str = "informative",
+       latent: Sequence[str] = ("P",), n_iter: int = 500, tol: float = 1e-9, mask=None,
+       trial_axes: int | None = None) -> EMResult:
+    """Point estimate with latent variables by EM, on sufficient statistics.
+
+    E-step: the posterior of the latent variables for each distinct observed combination (their
+    Markov blanket is observed), in float64. M-step: the posterior mode
+    ``(alpha - 1 + expected counts)`` per row where every alpha >= 1, else the posterior mean
+    ``alpha + expected counts``. The start is the prior mean perturbed by a draw from ``key``.
+    The log posterior (up to a constant; ``log_posterior`` holds it before each update) never
+    decreases for the mode update.
+    """
+    prior = _priors.get(prior)
+    alpha = prior.concentration(network)
+    stats = _model.sufficient_stats(network, data, latent, None, mask, trial_axes)
+    _warn_empty_rows(network, stats)
+    keys = jax.random.split(key, len(network))
+    tables = {}
+    for k, n in zip(keys, network.names):
+        noise = np.asarray(jax.random.uniform(k, alpha[n].shape, minval=0.9, maxval=1.1))
+        t = alpha[n] / alpha[n].sum(-1, keepdims=True) * noise
+        tables[n] = t / t.sum(-1, keepdims=True)
+    latent = tuple(latent)
+    lat_configs = list(itertools.product(*(range(network[v].card) for v in latent)))
+    combos = {v: stats.combos[:, j] for j, v in enumerate(stats.combo_vars)}
+    weights = stats.combo_counts[0]
+    family_index = []  # per latent configuration: each latent table's entry index per combo
+    for lat in lat_configs:
+        values = dict(combos)
+        values.update({v: np.full(len(weights), s) for v, s in zip(latent, lat)})
+        family_index.append({n: tuple(values[x] for x in network.parents(n) + (n,)) for n in stats.latent_tables})
+    trace = []
+    converged = False
+    for _ in range(n_iter):
+        # E-step in float64: posterior of the latent configuration for each observed combination
+        logs = {n: np.log(np.maximum(tables[n], 1e-300)) for n in network.names}
+        logw = np.stack([sum(logs[n][fi[n]] for n in stats.latent_tables) for fi in family_index], axis=-1) \
+            if len(weights) else np.zeros((0, len(lat_configs)))
+        top = logw.max(-1, keepdims=True) if len(weights) else logw
+        lse = (top + np.log(np.exp(logw - top).sum(-1, keepdims=True)))[..., 0] if len(weights) else np.zeros(0)
+        q = np.exp(logw - lse[:, None]) if len(weights) else logw
+        loglik = float(np.sum(weights * lse)) + sum(float(np.sum(stats.counts[n][0] * logs[n])) for n in stats.counts)
+        logprior = sum(float(np.sum((alpha[n] - 1) * logs[n])) for n in network.names)
+        trace.append(loglik + logprior)
+        if len(trace) > 1 and abs(trace[-1] - trace[-2]) < tol * max(1.0, abs(trace[-1])):
+            converged = True
+            break
+        expected = {n: stats.counts[n][0].copy() for n in stats.counts}
+        for n in stats.latent_tables:
+            expected[n] = np.zeros(network.table_shape(n))
+        for j, fi in enumerate(family_index):
+            for n in stats.latent_tables:
+                np.add.at(expected[n], fi[n], weights * q[:, j])
+        # M-step: posterior mode row by row (mean where some alpha < 1)
+        new = {}
+        for n in network.names:
+            a = alpha[n] + expected[n]
+            mode_ok = np.all(alpha[n] >= 1, axis=-1, keepdims=True)
+            m = np.where(mode_ok, a - 1, a)
+            sm = m.sum(-1, keepdims=True)
+            new[n] = np.where(sm > 0, m / np.where(sm > 0, sm, 1), 1.0 / a.shape[-1])
+        tables = new
+    return EMResult({n: jnp.asarray(t, dtype=jnp.float32) for n, t in tables.items()}, tuple(trace), converged)
+
+
+def fit(network: Network, data: Mapping[str, object], prior: str | _priors.Prior = "uniform",
+        key: jax.Array | None = None, latent: Sequence[str] = (), subjects=None, **mcmc_kwargs):
+    """One interface over the named priors.
+
+    ``"hierarchical"`` runs NUTS on the subject-pooled model (needs ``subjects`` and ``key``);
+    any other prior gives the exact conjugate posterior when nothing is ``latent``, else NUTS
+    on the pooled model with the latent variables summed out.
+
+    Returns:
+        :class:`hbm.learn.DirichletPosterior` or :class:`MCMCPosterior`; both have
+        ``.sample``-style access to table draws (``sample(key, n)`` / ``tables(...)``).
+    """
+    from hbm import learn
+
+    if isinstance(prior, str) and prior.lower() == "hierarchical":
+        if key is None:
+            raise ValueError("prior 'hierarchical' runs MCMC: pass key=jax.random.key(...)")
+        return mcmc(network, data, key, "uniform", latent, subjects, hierarchical=True, **mcmc_kwargs)
+    prior = _priors.get(prior)
+    if not latent:
+        return learn.conjugate(network, data, prior)
+    if key is None:
+        raise ValueError("a latent variable needs MCMC: pass key=jax.random.key(...)")
+    return mcmc(network, data, key, prior, latent, **mcmc_kwargs)
+
+
+PRIORS = ("uniform", "jeffreys", "bdeu", "k2", "informative", "hierarchical")

@@ -1,0 +1,213 @@
+"""The factorised joint of a network as a NumPyro model, generated from the spec.
+
+Every row of every table gets a Dirichlet prior; the data enter through sufficient statistics,
+so the cost of one log-density evaluation does not grow with the number of samples:
+
+* a table whose family (the variable and its parents) is fully observed contributes
+  ``sum(counts * log theta)`` -- exactly the categorical likelihood of the data;
+* tables that involve *latent* sample-level variables (the power level P, usually unlabelled)
+  contribute ``sum_c n_c log sum_latent prod(theta)`` over the distinct combinations ``c`` of the
+  observed variables in those tables, P summed out exactly by the same variable-elimination code
+  as :mod:`hbm.infer`.
+
+Two structures:
+
+* pooled (``subjects=None``): ``theta_X[pa] ~ Dirichlet(alpha_X[pa])``; site ``theta_X`` with
+  dims ``(*parents, X)``.
+* hierarchical: population tables ``mu_X[pa] ~ Dirichlet(alpha_X[pa])``, a concentration per
+  table ``kappa_X ~ LogNormal(log(kappa_loc), kappa_scale)``, and subject tables
+  ``theta_X[s, pa] ~ Dirichlet(kappa_X * mu_X[pa])``; sites ``mu_X``, ``kappa_X``, ``theta_X``
+  (dims ``(subject, *parents, X)``). A new subject's tables are ``Dirichlet(kappa * mu)`` draws.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import numpyro
+import numpyro.distributions as dist
+
+from hbm.infer import _eliminate, _gather
+from hbm.learn import prepare
+from hbm.networks import Network
+
+#: Hyperprior of the per-table concentration kappa: LogNormal(log(KAPPA_LOC), KAPPA_SCALE) -- a
+#: median of 20 pseudo-observations per row, with subjects from near-identical (kappa ~ 150,
+#: +2 sd) to very different (kappa ~ 3, -2 sd).
+KAPPA_LOC = 20.0
+KAPPA_SCALE = 1.0
+
+
+@dataclass(frozen=True)
+class Stats:
+    """Sufficient statistics, per group (subject), of data for a network.
+
+    Attributes:
+        network: the network.
+        groups: group labels (subjects), or ``("all",)`` when pooled.
+        latent: names of latent sample-level variables.
+        counts: ``{name: (n_groups, *table_shape)}`` for tables whose family is fully observed.
+        latent_tables: tables whose factor involves a latent variable.
+        combo_vars: observed variables read by ``latent_tables``.
+        combos: ``(n_combos, len(combo_vars))`` distinct observed combinations.
+        combo_counts: ``(n_groups, n_combos)`` how often each occurs, per group.
+    """
+
+    network: Network
+    groups: tuple
+    latent: tuple
+    counts: dict
+    latent_tables: tuple
+    combo_vars: tuple
+    combos: np.ndarray
+    combo_counts: np.ndarray
+
+    @property
+    def n_groups(self) -> int:
+        return len(self.groups)
+
+    def empty_rows(self) -> dict:
+        """``{name: boolean (*parent cards)}``: rows of fully observed tables with no data at all."""
+        return {n: c.sum(axis=(0, -1)) == 0 for n, c in self.counts.items()}
+
+
+def sufficient_stats(network: Network, data: Mapping[str, object], latent: Sequence[str] = (),
+                     subjects=None, mask=None, trial_axes: int | None = None) -> Stats:
+    """Counts of ``data`` for the NumPyro model.
+
+    Args:
+        data: name -> codes as for :func:`hbm.learn.conjugate`; ``latent`` variables are absent.
+        latent: sample-level variables that are not observed (e.g. ``("P",)``).
+        subjects: optional ``(n_trials,)`` labels; one group of counts per distinct label (sorted).
+    """
+    latent = tuple(latent)
+    for n in latent:
+        if n not in network:
+            raise ValueError(f"latent: unknown variable {n!r}")
+        if network.plate(n) != "sample":
+            raise ValueError(f"latent: {n!r} is trial-level; only sample-level variables can be latent")
+        if n in data:
+            raise ValueError(f"variable {n!r} is declared latent but present in the data")
+    observed = tuple(n for n in network.names if n not in latent)
+    codes, mask, trial_shape, sample_shape = prepare(network, data, mask, trial_axes, require=observed)
+    full = trial_shape + sample_shape
+    if subjects is None:
+        groups, gidx = ("all",), np.zeros(trial_shape, int)
+    else:
+        s = np.asarray(subjects)
+        if s.shape != trial_shape:
+            raise ValueError(f"subjects has shape {s.shape}, expected one label per trial {trial_shape}")
+        groups, gidx = np.unique(s, return_inverse=True)
+        groups, gidx = tuple(str(g) for g in groups), gidx.reshape(trial_shape)
+    n_groups = len(groups)
+
+    def per_sample(n):
+        a = codes[n]
+        if network.plate(n) == "trial" and sample_shape:
+            a = np.broadcast_to(a.reshape(trial_shape + (1,) * len(sample_shape)), full)
+        return a
+
+    g_sample = np.broadcast_to(gidx.reshape(trial_shape + (1,) * len(sample_shape)), full)
+    w = None if mask is None else mask
+    latent_tables = tuple(n for n in network.names
+                          if any(x in latent for x in network.parents(n) + (n,)))
+    counts = {}
+    for v in network.variables:
+        if v.name in latent_tables:
+            continue
+        names = v.parents + (v.name,)
+        shape = network.table_shape(v.name)
+        if v.plate == "trial":
+            arrays, g, wt = [codes[n] for n in names], gidx, None
+        else:
+            arrays, g, wt = [per_sample(n) for n in names], g_sample, w
+        flat = np.ravel_multi_index((g.ravel(),) + tuple(a.ravel() for a in arrays), (n_groups,) + shape)
+        c = np.bincount(flat, weights=None if wt is None else wt.ravel().astype(float),
+                        minlength=n_groups * int(np.prod(shape)))
+        counts[v.name] = c.astype(np.float64).reshape((n_groups,) + shape)
+    combo_vars = tuple(sorted({x for n in latent_tables for x in network.parents(n) + (n,) if x not in latent}))
+    if latent_tables:
+        rows = np.stack([per_sample(n).ravel() for n in combo_vars], axis=1) if combo_vars else \
+            np.zeros((int(np.prod(full)), 0), int)
+        keep = np.ones(len(rows), bool) if w is None else w.ravel()
+        combos, inverse = np.unique(rows[keep], axis=0, return_inverse=True)
+        inverse = inverse.ravel()
+        cc = np.zeros((n_groups, len(combos)))
+        np.add.at(cc, (g_sample.ravel()[keep], inverse), 1.0)
+    else:
+        combos, cc = np.zeros((0, 0), int), np.zeros((n_groups, 0))
+    return Stats(network, groups, latent, counts, latent_tables, combo_vars, combos.astype(np.int32), cc)
+
+
+def log_likelihood(stats: Stats, log_theta: Mapping[str, jax.Array], group: int | None = None) -> jax.Array:
+    """``log p(data | tables)`` from sufficient statistics, for one group's tables (or, with
+    ``group=None`` and a leading group axis on every table, summed over groups)."""
+    if group is None:
+        per_group = jax.vmap(lambda lt, g: _group_loglik(stats, lt, g))(
+            log_theta, jnp.arange(stats.n_groups))
+        return per_group.sum()
+    return _group_loglik(stats, log_theta, group)
+
+
+def _group_loglik(stats: Stats, log_theta, g):
+    ll = 0.0
+    for n, c in stats.counts.items():
+        ll = ll + jnp.sum(jnp.asarray(c)[g] * log_theta[n])
+    if stats.latent_tables and stats.combos.shape[0]:
+        observed = {v: jnp.asarray(stats.combos[:, j]) for j, v in enumerate(stats.combo_vars)}
+        factors = [_gather(stats.network, n, log_theta[n], observed, 1) for n in stats.latent_tables]
+        per_combo = _eliminate(factors, (), stats.network.cards, 1).reshape(-1)
+        ll = ll + jnp.sum(jnp.asarray(stats.combo_counts)[g] * per_combo)
+    return ll
+
+
+def _safe_log(p):
+    return jnp.log(jnp.clip(p, jnp.finfo(p.dtype).tiny, 1.0))
+
+
+def pooled_model(stats: Stats, alpha: Mapping[str, np.ndarray]):
+    """NumPyro model: one set of tables for all data, Dirichlet(alpha) on every row."""
+    net = stats.network
+    log_theta = {}
+    for v in net.variables:
+        theta = numpyro.sample(f"theta_{v.name}", dist.Dirichlet(jnp.asarray(alpha[v.name])))
+        log_theta[v.name] = _safe_log(theta)
+    counts_all = Stats(net, ("all",), stats.latent, {n: c.sum(0, keepdims=True) for n, c in stats.counts.items()},
+                       stats.latent_tables, stats.combo_vars, stats.combos,
+                       stats.combo_counts.sum(0, keepdims=True))
+    numpyro.factor("loglik", _group_loglik(counts_all, log_theta, 0))
+
+
+def hierarchical_model(stats: Stats, alpha: Mapping[str, np.ndarray], kappa_loc: float = KAPPA_LOC,
+                       kappa_scale: float = KAPPA_SCALE):
+    """NumPyro model: subject tables Dirichlet(kappa * mu) around population tables mu."""
+    net = stats.network
+    log_theta = {}
+    for v in net.variables:
+        mu = numpyro.sample(f"mu_{v.name}", dist.Dirichlet(jnp.asarray(alpha[v.name])))
+        kappa = numpyro.sample(f"kappa_{v.name}", dist.LogNormal(jnp.log(kappa_loc), kappa_scale))
+        with numpyro.plate("subject", stats.n_groups, dim=-(mu.ndim)):
+            theta = numpyro.sample(f"theta_{v.name}", dist.Dirichlet(kappa * mu + 1e-6))
+        log_theta[v.name] = _safe_log(theta)
+    numpyro.factor("loglik", log_likelihood(stats, log_theta))
+
+
+def dims_and_coords(network: Network, hierarchical: bool, groups: Sequence[str] = ()):
+    """ArviZ ``dims`` and ``coords`` for the model's sites (state labels as coordinates)."""
+    coords = {v.name: list(v.states) for v in network.variables}
+    dims = {}
+    for v in network.variables:
+        axes = list(v.parents) + [v.name]
+        if hierarchical:
+            dims[f"mu_{v.name}"] = axes
+            dims[f"kappa_{v.name}"] = []
+            dims[f"theta_{v.name}"] = ["subject"] + axes
+        else:
+            dims[f"theta_{v.name}"] = axes
+    if hierarchical:
+        coords["subject"] = list(groups)
+    return dims, coords

@@ -1,0 +1,158 @@
+"""NumPyro model, NUTS, EM and the named-prior interface (issue 4)."""
+
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.special as sp
+from numpyro.infer.util import log_density
+
+from hbm import fit, infer, learn, model, networks, priors, sample, tables
+from hbm.networks import Network, Variable
+
+EQ1 = networks.eq1()
+SMALL = Network((Variable("Z", ("a", "b"), "trial"), Variable("Y", ("u", "v", "w"), "sample", ("Z",))), "small")
+
+
+def dirichlet_logpdf(alpha, theta):
+    return np.sum(sp.gammaln(alpha.sum(-1)) - sp.gammaln(alpha).sum(-1) + ((alpha - 1) * np.log(theta)).sum(-1))
+
+
+def test_pooled_log_density_equals_conjugate_computation(key):
+    data = sample.ancestral(EQ1, tables.random(EQ1, key, 2.0), jax.random.key(1), 50, 10)
+    stats = model.sufficient_stats(EQ1, data)
+    alpha = priors.BDeu(ess=4.0).concentration(EQ1)
+    theta = tables.random(EQ1, jax.random.key(2))
+    got, _ = log_density(model.pooled_model, (stats, alpha), {}, {f"theta_{n}": t for n, t in theta.items()})
+    counts = learn.counts(EQ1, data)
+    th = {n: np.asarray(t, np.float64) for n, t in theta.items()}
+    want = sum(np.sum(counts[n] * np.log(th[n])) + dirichlet_logpdf(alpha[n], th[n]) for n in EQ1.names)
+    assert float(got) == pytest.approx(want, rel=1e-5)
+
+
+def test_latent_likelihood_sums_power_out_exactly(key):
+    truth = tables.random(EQ1, key, 2.0)
+    data = sample.ancestral(EQ1, truth, jax.random.key(1), 12, 6)
+    observed = {n: v for n, v in data.items() if n != "P"}
+    stats = model.sufficient_stats(EQ1, observed, latent=("P",))
+    assert stats.latent_tables == ("P", "F1", "F2", "F3")
+    assert len(stats.combos) <= 12 * 6
+    got = float(model.log_likelihood(stats, {n: jnp.log(t)[None] for n, t in truth.items()}))
+    # independent: per-sample log P(row) from the exact query engine, trial terms counted once
+    rows = {n: (np.repeat(v[:, None], 6, 1) if v.ndim == 1 else v).ravel() for n, v in observed.items()}
+    per_row = np.asarray(infer.log_likelihood(EQ1, truth, rows), np.float64).sum()
+    trial = np.asarray(infer.log_likelihood(EQ1, truth, {n: observed[n] for n in "BSOT"}), np.float64).sum()
+    assert got == pytest.approx(per_row - 5 * trial, rel=1e-5)
+
+
+def test_nuts_recovers_the_conjugate_posterior_mean():
+    truth = {"Z": np.array([0.3, 0.7], np.float32), "Y": np.array([[0.2, 0.5, 0.3], [0.6, 0.3, 0.1]], np.float32)}
+    data = sample.ancestral(SMALL, truth, jax.random.key(1), 40, 5)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", fit.ConvergenceWarning)
+        post = fit.mcmc(SMALL, data, jax.random.key(2), "jeffreys", num_warmup=400, num_samples=1000,
+                        num_chains=2, progress=False)
+    exact = learn.conjugate(SMALL, data, "jeffreys")
+    d = post.diagnostics()
+    assert d["r_hat_max"] < 1.01 and d["divergences"] == 0
+    for n in SMALL.names:
+        a = exact.concentration[n]
+        a0 = a.sum(-1, keepdims=True)
+        sd = np.sqrt((a / a0) * (1 - a / a0) / (a0 + 1))
+        err = np.abs(np.asarray(post.tables()[n]).mean(0) - a / a0)
+        # 5 Monte Carlo standard errors with the worst bulk ESS: false alarm < 1e-5 per entry
+        assert np.all(err < 5 * sd / np.sqrt(d["ess_bulk_min"])), n
+
+
+def powered_truth(key):
+    """Eq. 1 tables where strong_* behaviours mostly use P=strong: the informative prior's premise."""
+    t = {n: np.asarray(a, np.float64) for n, a in tables.random(EQ1, key, 2.0).items()}
+    p = np.zeros(EQ1.table_shape("P"))
+    p[0::2, ..., :] = [0.15, 0.85]  # strong_sudden, strong_sustained
+    p[1::2, ..., :] = [0.85, 0.15]
+    t["P"] = p
+    t["F1"] = np.array([[0.7, 0.25, 0.05], [0.1, 0.3, 0.6]])
+    t["F2"] = np.array([[0.6, 0.3, 0.1], [0.15, 0.25, 0.6]])
+    t["F3"] = np.array([[0.5, 0.4, 0.1], [0.2, 0.3, 0.5]])
+    return t
+
+
+def test_em_with_latent_power_is_monotone_and_recovers_the_tables():
+    truth = powered_truth(jax.random.key(7))
+    data = sample.ancestral(EQ1, truth, jax.random.key(8), 600, 20)
+    observed = {n: v for n, v in data.items() if n != "P"}
+    r = fit.em(EQ1, observed, jax.random.key(9), "informative")
+    assert r.converged
+    assert np.all(np.diff(r.log_posterior) >= -1e-9 * abs(r.log_posterior[-1]))
+    for n in ("F1", "F2", "F3"):
+        np.testing.assert_allclose(r.tables[n], truth[n], atol=0.03, err_msg=n)
+
+
+def test_informative_prior_ties_power_to_behaviour():
+    a = priors.Informative(strength=5.0).concentration(EQ1)["P"]
+    assert np.all(a[0, ..., 1] == 6.0) and np.all(a[0, ..., 0] == 1.0)  # strong_sudden -> strong
+    assert np.all(a[1, ..., 0] == 6.0) and np.all(a[1, ..., 1] == 1.0)  # light_sudden -> light
+    assert priors.get("informative").name == "informative"
+
+
+def test_hierarchical_posterior_tables_and_round_trip(tmp_path):
+    truth = {"Z": np.array([0.5, 0.5], np.float32), "Y": np.array([[0.2, 0.5, 0.3], [0.6, 0.3, 0.1]], np.float32)}
+    data = sample.ancestral(SMALL, truth, jax.random.key(1), 30, 4)
+    subjects = np.array(["s1", "s2", "s3"] * 10)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", fit.ConvergenceWarning)
+        post = fit.fit(SMALL, data, "hierarchical", key=jax.random.key(2), subjects=subjects,
+                       num_warmup=100, num_samples=100, num_chains=2, progress=False)
+    assert post.subjects == ("s1", "s2", "s3")
+    assert post.idata.posterior["theta_Y"].dims == ("chain", "draw", "subject", "Z", "Y")
+    assert list(post.idata.posterior["Y"].values) == ["u", "v", "w"]
+    own = post.tables("s2")
+    assert own["Y"].shape == (200, 2, 3)
+    new = post.tables(key=jax.random.key(3))
+    assert new["Y"].shape == (200, 2, 3) and np.allclose(np.asarray(new["Y"]).sum(-1), 1, atol=1e-5)
+    ans = infer.filter(SMALL, new, {"Y": data["Y"][:2]}, "Z", semantics="trial")
+    summ = infer.summarize(ans)
+    assert summ.mean.shape == (2, 4, 2) and np.all(summ.lower <= summ.mean + 1e-6)
+    with pytest.raises(ValueError, match="unknown subject 's9'"):
+        post.tables("s9")
+    with pytest.raises(ValueError, match="pass key"):
+        post.tables()
+    post.save(tmp_path / "post.nc")
+    again = fit.MCMCPosterior.load(tmp_path / "post.nc")
+    assert again.network == SMALL and again.subjects == post.subjects and again.hierarchical
+    np.testing.assert_array_equal(again.tables("s1")["Y"], post.tables("s1")["Y"])
+
+
+def test_summarize_hdi():
+    draws = np.linspace(0, 1, 101)[:, None]
+    s = infer.summarize(draws, prob=0.9)
+    assert s.mean[0] == pytest.approx(0.5)
+    assert s.upper[0] - s.lower[0] == pytest.approx(0.9, abs=0.011)
+    skewed = np.concatenate([np.zeros(80), np.linspace(0, 1, 20)])[:, None]
+    s = infer.summarize(skewed, prob=0.8)
+    assert s.lower[0] == 0 and s.upper[0] == 0  # the 80% HDI of a spike at 0 is the spike
+    with pytest.raises(ValueError, match="leading draw axis"):
+        infer.summarize(np.zeros((1, 3)))
+
+
+def test_bad_input(key):
+    data = sample.ancestral(EQ1, tables.random(EQ1, key), jax.random.key(1), 5, 3)
+    with pytest.raises(ValueError, match="'P' is declared latent but present"):
+        model.sufficient_stats(EQ1, data, latent=("P",))
+    with pytest.raises(ValueError, match="'B' is trial-level"):
+        model.sufficient_stats(EQ1, {n: v for n, v in data.items() if n != "B"}, latent=("B",))
+    with pytest.raises(ValueError, match="needs subjects"):
+        fit.mcmc(EQ1, data, key, hierarchical=True)
+    with pytest.raises(ValueError, match="subjects has shape"):
+        model.sufficient_stats(EQ1, data, subjects=np.array(["a"] * 4))
+    with pytest.raises(ValueError, match="pass key"):
+        fit.fit(EQ1, data, "hierarchical", subjects=np.array(["a"] * 5))
+    with pytest.raises(ValueError, match="unknown prior 'flat'"):
+        fit.fit(EQ1, data, "flat")
+    with pytest.raises(ValueError, match="'F1'.*out of range"):
+        model.sufficient_stats(EQ1, dict(data, F1=data["F1"] + 3))
+    with pytest.warns(UserWarning, match="table 'X': 2 row\\(s\\) without data"):
+        fit.em(EQ1, {n: v for n, v in data.items() if n != "P"}, key, n_iter=2)
+    assert isinstance(fit.fit(EQ1, data, "bdeu"), learn.DirichletPosterior)
