@@ -30,6 +30,14 @@ RHAT_MAX = 1.01
 ESS_MIN = 400
 
 
+def _double_precision():
+    """A context in which JAX computes in float64 (restored on exit)."""
+    enable = getattr(jax, "enable_x64", None)
+    if enable is None:  # jax < 0.5
+        from jax.experimental import enable_x64 as enable
+    return enable(True)
+
+
 class ConvergenceWarning(UserWarning):
     """MCMC diagnostics below the thresholds (R-hat > 1.01, ESS < 400, or divergences)."""
 
@@ -133,7 +141,7 @@ def mcmc(network: Network, data: Mapping[str, object], key: jax.Array, prior: _p
          latent: Sequence[str] = (), subjects=None, hierarchical: bool = False, num_warmup: int = 500,
          num_samples: int = 1000, num_chains: int = 4, mask=None, trial_axes: int | None = None,
          progress: bool = True, kappa_loc: float = _model.KAPPA_LOC, kappa_scale: float = _model.KAPPA_SCALE,
-         target_accept: float = 0.9) -> MCMCPosterior:
+         target_accept: float = 0.9, chain_method: str | None = None) -> MCMCPosterior:
     """NUTS on the network's NumPyro model, on sufficient statistics of ``data``.
 
     Args:
@@ -141,7 +149,10 @@ def mcmc(network: Network, data: Mapping[str, object], key: jax.Array, prior: _p
         prior: Dirichlet pseudo-counts on every row (pooled) or on the population rows
             (hierarchical).
         latent: unlabelled sample-level variables, summed out exactly (e.g. ``("P",)``).
-        subjects: ``(n_trials,)`` subject labels; required when ``hierarchical``.
+        subjects: ``(n_trials,)`` subject labels; required when ``hierarchical``. With every
+            family observed the subject tables are integrated out for NUTS and drawn exactly
+            afterwards (:func:`hbm.model.collapsed_hierarchical_model`); with latent variables
+            they are sampled explicitly.
         progress: show NumPyro's progress bar.
 
     Warns:
@@ -158,17 +169,36 @@ def mcmc(network: Network, data: Mapping[str, object], key: jax.Array, prior: _p
     stats = _model.sufficient_stats(network, data, latent, subjects if hierarchical else None, mask, trial_axes)
     _warn_empty_rows(network, stats)
     alpha = prior.concentration(network)
+    collapsed = hierarchical and not stats.latent_tables
     if hierarchical:
-        fn = _model.hierarchical_model
+        fn = _model.collapsed_hierarchical_model if collapsed else _model.hierarchical_model
         kwargs = {"kappa_loc": kappa_loc, "kappa_scale": kappa_scale}
     else:
         fn, kwargs = _model.pooled_model, {}
-    chain_method = "parallel" if jax.local_device_count() >= num_chains else "vectorized"
+    key, k_theta = jax.random.split(key)
+    if chain_method is None:
+        chain_method = "parallel" if jax.local_device_count() >= num_chains else "vectorized"
     run = MCMC(NUTS(fn, target_accept_prob=target_accept), num_warmup=num_warmup, num_samples=num_samples,
                num_chains=num_chains, chain_method=chain_method, progress_bar=progress)
-    run.run(key, stats, alpha, **kwargs)
-    dims, coords = _model.dims_and_coords(network, hierarchical, stats.groups)
-    idata = az.from_numpyro(run, dims=dims, coords=coords)
+    # float64: with thousands of counts per row the float32 rounding of the log density is
+    # large enough to make NUTS shrink its step and hit the maximum tree depth (measured: 1023
+    # leapfrog steps per draw in float32 vs 15 in float64 at 300 samples per trial)
+    with _double_precision():
+        run.run(key, stats, alpha, **kwargs)
+        samples = run.get_samples(group_by_chain=True)
+        theta = _model.draw_subject_tables(stats, samples, k_theta) if collapsed else {}
+        theta = {k: np.asarray(v) for k, v in theta.items()}
+        dims, coords = _model.dims_and_coords(network, hierarchical, stats.groups)
+        idata = az.from_numpyro(run, dims={k: v for k, v in dims.items()
+                                           if not (collapsed and k.startswith("theta_"))}, coords=coords,
+                                log_likelihood=False)  # the "loglik" factor is not a pointwise likelihood
+    if collapsed:
+        import xarray as xr
+
+        for site, a in theta.items():
+            d = ["chain", "draw"] + dims[site]
+            idata.posterior[site] = xr.DataArray(a, dims=d,
+                                                 coords={x: coords[x] for x in dims[site]})
     post = MCMCPosterior(network, idata, hierarchical, stats.groups if hierarchical else (), prior.name)
     d = post.diagnostics()
     if num_chains > 1 and (d["r_hat_max"] > RHAT_MAX or d["ess_bulk_min"] < ESS_MIN

@@ -196,6 +196,46 @@ def hierarchical_model(stats: Stats, alpha: Mapping[str, np.ndarray], kappa_loc:
     numpyro.factor("loglik", log_likelihood(stats, log_theta))
 
 
+def collapsed_hierarchical_model(stats: Stats, alpha: Mapping[str, np.ndarray], kappa_loc: float = KAPPA_LOC,
+                                 kappa_scale: float = KAPPA_SCALE):
+    """The hierarchical model with the subject tables integrated out analytically.
+
+    With every family observed, ``p(counts_s | mu, kappa) = prod_rows B(kappa mu + n) / B(kappa mu)``
+    (Dirichlet-multinomial), so NUTS samples only ``mu`` and ``kappa`` -- no funnel between
+    kappa and the subject tables -- and the subject tables are drawn afterwards, exactly, from
+    their conditional ``Dirichlet(kappa mu + counts_s)`` (:func:`draw_subject_tables`).
+    Only for statistics without latent tables.
+    """
+    if stats.latent_tables:
+        raise ValueError("the collapsed model needs every family observed; use hierarchical_model")
+    ll = 0.0
+    for v in stats.network.variables:
+        mu = numpyro.sample(f"mu_{v.name}", dist.Dirichlet(jnp.asarray(alpha[v.name])))
+        kappa = numpyro.sample(f"kappa_{v.name}", dist.LogNormal(jnp.log(kappa_loc), kappa_scale))
+        c = jnp.asarray(stats.counts[v.name])  # (groups, *rows, card)
+        a = kappa * mu + 1e-6
+        ll = ll + jnp.sum(jax.scipy.special.gammaln(a.sum(-1)) - jax.scipy.special.gammaln(a.sum(-1) + c.sum(-1)))
+        ll = ll + jnp.sum(jax.scipy.special.gammaln(a + c) - jax.scipy.special.gammaln(a))
+    numpyro.factor("loglik", ll)
+
+
+def draw_subject_tables(stats: Stats, samples: Mapping[str, jax.Array], key: jax.Array) -> dict:
+    """Subject tables from their exact conditional, one draw per posterior draw of mu, kappa.
+
+    ``samples``: ``{"mu_X": (..., *table_shape), "kappa_X": (...)}``; returns
+    ``{"theta_X": (..., n_groups, *table_shape)}``.
+    """
+    out = {}
+    for k, v in zip(jax.random.split(key, len(stats.network)), stats.network.names):
+        mu = jnp.asarray(samples[f"mu_{v}"])
+        kappa = jnp.asarray(samples[f"kappa_{v}"])
+        lead = kappa.ndim
+        a = kappa.reshape(kappa.shape + (1,) * (mu.ndim - lead)) * mu + 1e-6
+        a = jnp.expand_dims(a, lead) + jnp.asarray(stats.counts[v], a.dtype)
+        out[f"theta_{v}"] = jax.nn.softmax(jax.random.loggamma(k, a), axis=-1)
+    return out
+
+
 def dims_and_coords(network: Network, hierarchical: bool, groups: Sequence[str] = ()):
     """ArviZ ``dims`` and ``coords`` for the model's sites (state labels as coordinates)."""
     coords = {v.name: list(v.states) for v in network.variables}

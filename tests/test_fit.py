@@ -156,3 +156,21 @@ def test_bad_input(key):
     with pytest.warns(UserWarning, match="table 'X': 2 row\\(s\\) without data"):
         fit.em(EQ1, {n: v for n, v in data.items() if n != "P"}, key, n_iter=2)
     assert isinstance(fit.fit(EQ1, data, "bdeu"), learn.DirichletPosterior)
+
+
+def test_collapsed_hierarchical_likelihood_integrates_the_subject_tables_out():
+    from scipy.integrate import quad
+    from scipy.stats import beta as beta_dist
+
+    net = Network((Variable("Z", ("a", "b"), "trial"),), "coin")
+    data = {"Z": np.array([0, 0, 1, 0, 1, 0, 0])}
+    stats = model.sufficient_stats(net, data, subjects=np.array(["s"] * 7))
+    mu, kappa = np.array([0.3, 0.7]), 4.0
+    alpha = {"Z": np.ones(2)}
+    got, _ = log_density(model.collapsed_hierarchical_model, (stats, alpha), {},
+                         {"mu_Z": jnp.asarray(mu), "kappa_Z": jnp.asarray(kappa)})
+    a, b = kappa * mu
+    marginal, _ = quad(lambda t: t**5 * (1 - t) ** 2 * beta_dist.pdf(t, a, b), 0, 1)
+    prior = 0.0  # the Dirichlet(1, 1) density of mu is 1
+    log_kappa_prior = -np.log(kappa * 1.0 * np.sqrt(2 * np.pi)) - (np.log(kappa) - np.log(model.KAPPA_LOC)) ** 2 / 2
+    assert float(got) == pytest.approx(np.log(marginal) + prior + log_kappa_prior, rel=1e-4)
