@@ -10,7 +10,7 @@
    trial semantics) with the hierarchical new-subject predictive and with the pooled conjugate
    fit; log loss of each.
 
-    python experiments/pooling_checks.py               # ~10 min on 2 cores
+    python experiments/pooling_checks.py               # ~8 min on 2 cores
     python experiments/pooling_checks.py --draws 100 --warmup 100 --reps 1 --held-out 1   # quick
 """
 
@@ -52,8 +52,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--samples", type=int, default=30)
     ap.add_argument("--kappa", type=float, default=30.0, help="true subject concentration")
     ap.add_argument("--chains", type=int, default=4)
-    ap.add_argument("--warmup", type=int, default=500)
-    ap.add_argument("--draws", type=int, default=500)
+    ap.add_argument("--warmup", type=int, default=1000)
+    ap.add_argument("--draws", type=int, default=1000)
     ap.add_argument("--held-out", type=int, default=2, help="subjects held out in check 3")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path)

@@ -141,7 +141,7 @@ def mcmc(network: Network, data: Mapping[str, object], key: jax.Array, prior: _p
          latent: Sequence[str] = (), subjects=None, hierarchical: bool = False, num_warmup: int = 500,
          num_samples: int = 1000, num_chains: int = 4, mask=None, trial_axes: int | None = None,
          progress: bool = True, kappa_loc: float = _model.KAPPA_LOC, kappa_scale: float = _model.KAPPA_SCALE,
-         target_accept: float = 0.9, chain_method: str | None = None) -> MCMCPosterior:
+         target_accept: float = 0.9, chain_method: str | None = None, init: str | Mapping | None = "auto") -> MCMCPosterior:
     """NUTS on the network's NumPyro model, on sufficient statistics of ``data``.
 
     Args:
@@ -154,6 +154,10 @@ def mcmc(network: Network, data: Mapping[str, object], key: jax.Array, prior: _p
             afterwards (:func:`hbm.model.collapsed_hierarchical_model`); with latent variables
             they are sampled explicitly.
         progress: show NumPyro's progress bar.
+        init: ``"auto"`` starts every chain at the EM point estimate when there are latent
+            variables (the posterior can have several modes; EM with the informative prior
+            finds the one the prior names) and at NumPyro's default otherwise; ``None`` always
+            the default; or a mapping ``{name: table}`` of starting tables (pooled model).
 
     Warns:
         ConvergenceWarning: R-hat above 1.01, bulk or tail ESS below 400, or any divergence --
@@ -178,7 +182,20 @@ def mcmc(network: Network, data: Mapping[str, object], key: jax.Array, prior: _p
     key, k_theta = jax.random.split(key)
     if chain_method is None:
         chain_method = "parallel" if jax.local_device_count() >= num_chains else "vectorized"
-    run = MCMC(NUTS(fn, target_accept_prob=target_accept), num_warmup=num_warmup, num_samples=num_samples,
+    init_strategy = None
+    if init == "auto" and stats.latent_tables and not hierarchical:
+        init = em(network, data, key, prior, latent, mask=mask, trial_axes=trial_axes).tables
+    if isinstance(init, Mapping):
+        from numpyro.infer import init_to_value
+
+        values = {}
+        for n in network.names:
+            t = np.clip(np.asarray(init[n], np.float64), 1e-4, None)
+            values[f"theta_{n}"] = t / t.sum(-1, keepdims=True)
+        init_strategy = init_to_value(values=values)
+    nuts = NUTS(fn, target_accept_prob=target_accept) if init_strategy is None else \
+        NUTS(fn, target_accept_prob=target_accept, init_strategy=init_strategy)
+    run = MCMC(nuts, num_warmup=num_warmup, num_samples=num_samples,
                num_chains=num_chains, chain_method=chain_method, progress_bar=progress)
     # float64: with thousands of counts per row the float32 rounding of the log density is
     # large enough to make NUTS shrink its step and hit the maximum tree depth (measured: 1023

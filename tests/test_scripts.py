@@ -39,3 +39,30 @@ def test_feature_extraction_benchmark_tiny():
 
     r = feature_extraction.main(["--trials", "8", "--seconds", "1.5"])
     assert r["trials"] == 8 and r["recovery"]["all"] > 0.9
+
+
+def test_pooling_checks_tiny(tmp_path):
+    import warnings
+
+    from experiments import pooling_checks
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = pooling_checks.main(["--subjects", "3", "--reps", "1", "--samples", "5", "--chains", "2",
+                                 "--warmup", "20", "--draws", "20", "--held-out", "1",
+                                 "--json", str(tmp_path / "checks.json")])
+    assert 0 <= r["recovery"]["coverage90_theta"] <= 1
+    assert r["new_subject"]["trials"] == 16
+    assert json.loads((tmp_path / "checks.json").read_text())["latent"]["em_max_abs_error"] >= 0
+
+
+def test_hierarchical_nuts_benchmark_tiny():
+    import warnings
+
+    from benchmarks import hierarchical_nuts
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = hierarchical_nuts.main(["--subjects", "2", "--reps", "1", "--samples", "4", "--chains", "2",
+                                    "--warmup", "10", "--draws", "10"])
+    assert r["ratio"] > 0
