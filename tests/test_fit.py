@@ -174,3 +174,41 @@ def test_collapsed_hierarchical_likelihood_integrates_the_subject_tables_out():
     prior = 0.0  # the Dirichlet(1, 1) density of mu is 1
     log_kappa_prior = -np.log(kappa * 1.0 * np.sqrt(2 * np.pi)) - (np.log(kappa) - np.log(model.KAPPA_LOC)) ** 2 / 2
     assert float(got) == pytest.approx(np.log(marginal) + prior + log_kappa_prior, rel=1e-4)
+
+
+def test_explicit_hierarchical_log_density_with_latent_variable():
+    from scipy.stats import dirichlet, lognorm
+
+    net = Network((Variable("Z", ("a", "b"), "trial"), Variable("L", ("l0", "l1"), "sample", ("Z",)),
+                   Variable("Y", ("u", "v", "w"), "sample", ("L",))), "latent")
+    rng = np.random.default_rng(3)
+    data = {"Z": rng.integers(0, 2, 6), "Y": rng.integers(0, 3, (6, 4))}
+    subjects = np.array(["s1", "s2"] * 3)
+    stats = model.sufficient_stats(net, data, latent=("L",), subjects=subjects)
+    alpha = priors.Uniform().concentration(net)
+    params = {}
+    for n in net.names:
+        shape = net.table_shape(n)
+        params[f"mu_{n}"] = rng.dirichlet(np.ones(shape[-1]), size=shape[:-1])
+        params[f"kappa_{n}"] = np.array(7.0)
+        params[f"theta_{n}"] = rng.dirichlet(np.ones(shape[-1]), size=(2,) + shape[:-1])
+    got, _ = log_density(model.hierarchical_model, (stats, alpha), {},
+                         {k: jnp.asarray(v, jnp.float32) for k, v in params.items()})
+
+    def dir_rows(a, x):
+        a, x = np.broadcast_to(a, x.shape).reshape(-1, x.shape[-1]), x.reshape(-1, x.shape[-1])
+        return sum(dirichlet.logpdf(xi, ai) for ai, xi in zip(a, x))
+
+    want = 0.0
+    for n in net.names:
+        want += dir_rows(alpha[n], params[f"mu_{n}"])
+        want += lognorm.logpdf(7.0, s=model.KAPPA_SCALE, scale=model.KAPPA_LOC)
+        want += dir_rows(7.0 * params[f"mu_{n}"] + 1e-6, params[f"theta_{n}"])
+    for g, s in enumerate(("s1", "s2")):  # likelihood by brute force, L summed per sample
+        th = {n: params[f"theta_{n}"][g] for n in net.names}
+        for i in np.flatnonzero(subjects == s):
+            z = data["Z"][i]
+            want += np.log(th["Z"][z])
+            for y in data["Y"][i]:
+                want += np.log(sum(th["L"][z, l] * th["Y"][l, y] for l in range(2)))
+    assert float(got) == pytest.approx(want, rel=1e-4)
