@@ -104,11 +104,7 @@ class MCMCPosterior:
         return diagnostics(self.idata)
 
     def save(self, path) -> None:
-        """Write as NetCDF (ArviZ), the network spec and model kind in the attributes."""
-        self.idata.posterior.attrs.update({
-            "hbm_network": json.dumps(to_spec(self.network)), "hbm_network_name": self.network.name,
-            "hbm_hierarchical": int(self.hierarchical), "hbm_subjects": json.dumps(list(self.subjects)),
-            "hbm_prior": self.prior})
+        """Write as NetCDF (ArviZ); the network spec and model kind are in the posterior's attrs."""
         self.idata.to_netcdf(str(path))
 
     @classmethod
@@ -216,7 +212,12 @@ def mcmc(network: Network, data: Mapping[str, object], key: jax.Array, prior: _p
             d = ["chain", "draw"] + dims[site]
             idata.posterior[site] = xr.DataArray(a, dims=d,
                                                  coords={x: coords[x] for x in dims[site]})
-    post = MCMCPosterior(network, idata, hierarchical, stats.groups if hierarchical else (), prior.name)
+    subjects_out = stats.groups if hierarchical else ()
+    idata.posterior.attrs.update({
+        "hbm_network": json.dumps(to_spec(network)), "hbm_network_name": network.name,
+        "hbm_hierarchical": int(hierarchical), "hbm_subjects": json.dumps(list(subjects_out)),
+        "hbm_prior": prior.name})
+    post = MCMCPosterior(network, idata, hierarchical, subjects_out, prior.name)
     d = post.diagnostics()
     if num_chains > 1 and (d["r_hat_max"] > RHAT_MAX or d["ess_bulk_min"] < ESS_MIN
                            or d["ess_tail_min"] < ESS_MIN or d["divergences"] > 0):
