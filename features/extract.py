@@ -27,6 +27,7 @@ from features.resample import DEFAULT_RATE, Resampled, resample
 
 LEVELS = ("low", "medium", "high")
 SPEED = ("slow", "fast")
+POWER = ("light", "strong")
 
 
 @dataclass(frozen=True)
@@ -167,6 +168,8 @@ def feature_set(items: Sequence[Continuous], discretiser: Discretiser, extra: di
 
     Variables: one int8 level code per feature (0 where invalid), ``mask`` (valid in every
     feature), ``mask_<var>`` per feature, ``t`` (seconds from the trial's first common sample);
+    where trials carry a ``power`` stream, the labelled power level ``P`` and ``mask_P`` (a
+    label for learning, not part of ``mask``);
     trial coords ``subject``, ``object``, ``task``, ``behaviour``, ``success``. Trials are padded
     to the longest with ``mask = False``.
     """
@@ -201,6 +204,20 @@ def feature_set(items: Sequence[Continuous], discretiser: Discretiser, extra: di
     for v in names:
         ds[v].attrs["states"] = list(SPEED if v == "V" else LEVELS)
         ds[v].attrs["edges"] = list(discretiser.edges[v])
+    if any("power" in c.resampled.values for c in items):
+        # the labelled power level P (a label, not a feature: it is not in ``mask``)
+        p = np.zeros((n, m), np.int8)
+        mp = np.zeros((n, m), bool)
+        for i, c in enumerate(items):
+            if "power" in c.resampled.values:
+                k = len(c.resampled.time)
+                raw = c.resampled.values["power"][:, 0]
+                ok = c.resampled.valid["power"]
+                p[i, :k] = np.where(ok, np.clip(np.round(np.nan_to_num(raw)), 0, len(POWER) - 1), 0)
+                mp[i, :k] = ok
+        ds["P"] = (("trial", "time"), p)
+        ds["mask_P"] = (("trial", "time"), mp)
+        ds["P"].attrs["states"] = list(POWER)
     ds.attrs["rate_hz"] = discretiser.rate
     if extra:
         for k, a in extra.items():

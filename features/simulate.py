@@ -31,6 +31,62 @@ from features.layouts import GloveLayout, TactileLayout, cyberglove_22, tekscan_
 RATE = 30.0
 
 
+def default_population(network=None) -> dict:
+    """The demo's population tables for Eq. 1: plausible, fixed (no randomness), documented.
+
+    * B, O | B and T | B, O uniform (the balanced design fixes them anyway);
+    * S | B: success 0.55 strong/sudden, 0.35 light/sudden, 0.85 strong/sustained,
+      0.70 light/sustained;
+    * P | B, S, O, T: P(strong) 0.70, 0.30, 0.90, 0.10 by behaviour, pulled 30% towards 0.5
+      on failure, +0.05 for the (heavier) mug and for pouring;
+    * F1..F3 | P: light mostly low, strong mostly high (the distal region F1 most clearly);
+    * X | O, T: the larger cube is held with more flexion, pouring flexes a little more;
+    * V | S, O, T: P(fast) 0.35 on success and 0.65 on failure, 0.1 less when pouring.
+    """
+    from hbm.networks import eq1
+
+    net = network or eq1()
+    if set(net.names) != set(eq1().names):
+        raise ValueError(f"default_population is defined for Eq. 1's variables, not {net.names}")
+    b_states = net["B"].states
+    out = {n: np.full(net.table_shape(n), 1.0 / net[n].card) for n in ("B", "O", "T")}
+    succ = {"strong_sudden": 0.55, "light_sudden": 0.35, "strong_sustained": 0.85, "light_sustained": 0.70}
+    strong = {"strong_sudden": 0.70, "light_sudden": 0.30, "strong_sustained": 0.90, "light_sustained": 0.10}
+    s_tab = np.array([[1 - succ[b], succ[b]] for b in b_states])
+    out["S"] = s_tab
+    p = np.zeros(net.table_shape("P"))
+    for i, b in enumerate(b_states):
+        for s in range(2):
+            for o, obj in enumerate(net["O"].states):
+                for t, task in enumerate(net["T"].states):
+                    q = strong[b] if s == 1 else 0.7 * strong[b] + 0.3 * 0.5
+                    q += 0.05 * (obj == "mug") + 0.05 * ("pour" in task)
+                    q = float(np.clip(q, 0.02, 0.98))
+                    p[i, s, o, t] = (1 - q, q)
+    out["P"] = p
+    force = {"F1": ((0.70, 0.25, 0.05), (0.05, 0.25, 0.70)),
+             "F2": ((0.60, 0.30, 0.10), (0.10, 0.35, 0.55)),
+             "F3": ((0.55, 0.35, 0.10), (0.15, 0.35, 0.50))}
+    for f, rows in force.items():
+        out[f] = np.array(rows)
+    x = np.zeros(net.table_shape("X"))
+    for o, obj in enumerate(net["O"].states):
+        for t, task in enumerate(net["T"].states):
+            row = np.array((0.15, 0.45, 0.40)) if obj == "rubik_cube" else np.array((0.50, 0.35, 0.15))
+            if "pour" in task:
+                row = 0.8 * row + 0.2 * np.array((0.1, 0.4, 0.5))
+            x[o, t] = row
+    out["X"] = x
+    v = np.zeros(net.table_shape("V"))
+    for s in range(2):
+        for o in range(net["O"].card):
+            for t, task in enumerate(net["T"].states):
+                fast = (0.35 if s == 1 else 0.65) - 0.1 * ("pour" in task)
+                v[s, o, t] = (1 - fast, fast)
+    out["V"] = v
+    return {n: out[n] for n in net.names}
+
+
 def subject_tables(network, population, key: jax.Array, subjects, kappa: float) -> dict:
     """Subject-level tables around ``population``: every row ~ Dirichlet(kappa * row).
 

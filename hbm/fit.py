@@ -212,19 +212,141 @@ def mcmc(network: Network, data: Mapping[str, object], key: jax.Array, prior: _p
             d = ["chain", "draw"] + dims[site]
             idata.posterior[site] = xr.DataArray(a, dims=d,
                                                  coords={x: coords[x] for x in dims[site]})
-    subjects_out = stats.groups if hierarchical else ()
+    return _posterior(network, idata, hierarchical, stats.groups if hierarchical else (), prior.name, num_chains)
+
+
+def _posterior(network, idata, hierarchical, subjects, prior_name, num_chains, label="", stacklevel=3):
     idata.posterior.attrs.update({
         "hbm_network": json.dumps(to_spec(network)), "hbm_network_name": network.name,
-        "hbm_hierarchical": int(hierarchical), "hbm_subjects": json.dumps(list(subjects_out)),
-        "hbm_prior": prior.name})
-    post = MCMCPosterior(network, idata, hierarchical, subjects_out, prior.name)
+        "hbm_hierarchical": int(hierarchical), "hbm_subjects": json.dumps(list(subjects)),
+        "hbm_prior": prior_name})
+    post = MCMCPosterior(network, idata, hierarchical, tuple(subjects), prior_name)
     d = post.diagnostics()
     if num_chains > 1 and (d["r_hat_max"] > RHAT_MAX or d["ess_bulk_min"] < ESS_MIN
                            or d["ess_tail_min"] < ESS_MIN or d["divergences"] > 0):
-        warnings.warn(f"MCMC may not have converged: max R-hat {d['r_hat_max']:.3f} (want <= {RHAT_MAX}), "
+        warnings.warn(f"MCMC{label} may not have converged: max R-hat {d['r_hat_max']:.3f} (want <= {RHAT_MAX}), "
                       f"min bulk ESS {d['ess_bulk_min']:.0f}, min tail ESS {d['ess_tail_min']:.0f} "
-                      f"(want >= {ESS_MIN}), {d['divergences']} divergences", ConvergenceWarning, stacklevel=2)
+                      f"(want >= {ESS_MIN}), {d['divergences']} divergences", ConvergenceWarning,
+                      stacklevel=stacklevel)
     return post
+
+
+def mcmc_folds(network: Network, parts: Sequence, key: jax.Array, prior: _priors.Prior | str = "uniform",
+               num_warmup: int = 500, num_samples: int = 1000, num_chains: int = 4, progress: bool = True,
+               kappa_loc: float = _model.KAPPA_LOC, kappa_scale: float = _model.KAPPA_SCALE,
+               target_accept: float = 0.9, chain_method: str | None = None) -> list:
+    """Hierarchical NUTS on several data sets at once -- e.g. the training sets of the
+    leave-one-subject-out folds -- in a single run of the sampler.
+
+    Every data set gets its own population tables and concentrations; the joint density is the
+    product of the sets' collapsed hierarchical densities
+    (:func:`hbm.model.collapsed_hierarchical_batch_model`), so each set's draws target exactly
+    what :func:`mcmc` with ``hierarchical=True`` targets on that set alone. One run pays the
+    compilation and the per-step overhead once instead of once per fold (measured on 2 cores:
+    six folds in 85 s, against about 90 s for a single fold with :func:`mcmc`).
+
+    Args:
+        parts: a sequence of ``(data, subjects)`` or ``(data, subjects, mask)``: fully labelled
+            codes as for :func:`mcmc`, one subject label per trial, optional sample validity.
+
+    Returns:
+        One :class:`MCMCPosterior` per part, each with its own diagnostics (a
+        :class:`ConvergenceWarning` names the part that misses them).
+    """
+    import arviz as az
+    from numpyro.infer import MCMC, NUTS
+
+    prior = _priors.get(prior)
+    if not parts:
+        raise ValueError("mcmc_folds needs at least one data set")
+    stats = []
+    for i, part in enumerate(parts):
+        if len(part) not in (2, 3):
+            raise ValueError(f"part {i}: expected (data, subjects) or (data, subjects, mask), got {len(part)} items")
+        data, subjects, mask = (tuple(part) + (None,))[:3]
+        st = _model.sufficient_stats(network, data, (), np.asarray(subjects), mask)
+        _warn_empty_rows(network, st)
+        stats.append(st)
+    n_groups = max(st.n_groups for st in stats)
+
+    def padded(c):
+        return np.concatenate([c, np.zeros((n_groups - c.shape[0],) + c.shape[1:])]) if c.shape[0] < n_groups else c
+
+    packing = _model.Packing.of(network)
+    counts = packing.pack({n: np.stack([padded(st.counts[n]) for st in stats]) for n in network.names}, lead=2)
+    alpha = packing.pack(prior.concentration(network))
+    if chain_method is None:
+        chain_method = "parallel" if jax.local_device_count() >= num_chains else "vectorized"
+    run = MCMC(NUTS(_model.collapsed_hierarchical_batch_model, target_accept_prob=target_accept),
+               num_warmup=num_warmup, num_samples=num_samples, num_chains=num_chains,
+               chain_method=chain_method, progress_bar=progress)
+    key, k_theta = jax.random.split(key)
+    with _double_precision():
+        run.run(key, counts, alpha, packing.table_index, len(network), kappa_loc=kappa_loc, kappa_scale=kappa_scale)
+        raw = {k: np.asarray(v) for k, v in run.get_samples(group_by_chain=True).items()}
+        diverging = np.asarray(run.get_extra_fields(group_by_chain=True)["diverging"])
+        mus = packing.unpack({k: raw[f"mu_card{k}"] for k in packing.cards}, network)
+        samples = {f"mu_{n}": mus[n] for n in network.names}
+        samples.update({f"kappa_{n}": raw["kappa"][..., j] for j, n in enumerate(network.names)})
+        # every part's subject tables from their exact conditional Dirichlet(kappa mu + counts_s),
+        # one log-gamma draw per cardinality for all parts at once (few, large operations)
+        theta_packed = {}
+        for kc, kk in zip(packing.cards, jax.random.split(k_theta, len(packing.cards))):
+            kap = raw["kappa"][..., packing.table_index[kc]][..., None]  # (chain, draw, part, rows, 1)
+            a = kap * raw[f"mu_card{kc}"] + 1e-6
+            a = a[:, :, :, None] + counts[kc][None, None]                 # (chain, draw, part, group, rows, k)
+            g = jax.random.loggamma(kk, jnp.asarray(a, jnp.float32))
+            theta_packed[kc] = np.asarray(jax.nn.softmax(g, axis=-1))
+        thetas = packing.unpack(theta_packed, network)
+        out = []
+        for i, st in enumerate(stats):
+            own = {name: v[:, :, i] for name, v in samples.items()}
+            theta = {f"theta_{name}": t[:, :, i, :st.n_groups] for name, t in thetas.items()}
+            dims, coords = _model.dims_and_coords(network, True, st.groups)
+            idata = az.from_dict(posterior={**own, **theta}, sample_stats={"diverging": diverging},
+                                 dims=dims, coords=coords)
+            out.append(_posterior(network, idata, True, st.groups, prior.name, num_chains,
+                                  label=f" (part {i})", stacklevel=3))
+    return out
+
+
+def load_posterior(path):
+    """Read a posterior written by ``save`` of :class:`hbm.learn.DirichletPosterior` or of
+    :class:`MCMCPosterior`, whichever the file holds."""
+    import xarray as xr
+
+    from hbm import learn
+
+    try:
+        with xr.open_dataset(str(path), engine="h5netcdf") as ds:
+            kind = ds.attrs.get("hbm_kind")
+    except (OSError, ValueError):
+        kind = None
+    if kind == learn.DirichletPosterior.KIND:
+        return learn.DirichletPosterior.load(path)
+    return MCMCPosterior.load(path)
+
+
+def table_draws(posterior, key: jax.Array, n: int, subject: str | None = None) -> dict:
+    """``n`` table draws ``{name: (n, ...)}`` from any posterior: Dirichlet draws of a conjugate
+    posterior; MCMC draws (thinned evenly to ``n`` where there are more); for the hierarchical
+    model a known ``subject``'s tables or, by default, ``n`` of a *new* subject's (several per
+    posterior draw of ``mu, kappa`` when ``n`` exceeds the number of draws)."""
+    from hbm import learn
+
+    if isinstance(posterior, learn.DirichletPosterior):
+        if subject is not None:
+            raise ValueError("a pooled posterior has no subject-level tables")
+        return posterior.sample(key, n)
+    if posterior.hierarchical and subject is None:
+        # one new-subject draw per posterior draw and round, as many rounds as it takes
+        total = posterior.idata.posterior.sizes["chain"] * posterior.idata.posterior.sizes["draw"]
+        rounds = [posterior.tables(key=k) for k in jax.random.split(key, -(-int(n) // total))]
+        return {name: jnp.concatenate([r[name] for r in rounds])[:n] for name in posterior.network.names}
+    tabs = posterior.tables(subject)
+    total = next(iter(tabs.values())).shape[0]
+    idx = np.linspace(0, total - 1, min(n, total)).round().astype(int)
+    return {name: jnp.asarray(t)[idx] for name, t in tabs.items()}
 
 
 def _warn_empty_rows(network: Network, stats) -> None:

@@ -372,16 +372,20 @@ def _scan_chunks(step, init, xs, n: int, chunk: int = CHUNK):
         state, x = args
         x = jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), x)  # time-major
         _, out = jax.lax.scan(step, state, x)
-        return jnp.swapaxes(out, 0, 1)
+        return jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), out)
 
     out = jax.lax.map(one_chunk, (jax.tree_util.tree_map(split, init), jax.tree_util.tree_map(split, xs)))
-    out = out.reshape((n_chunks * chunk,) + out.shape[2:])
-    return out[:n] if pad else out
+
+    def merge(o):
+        o = o.reshape((n_chunks * chunk,) + o.shape[2:])
+        return o[:n] if pad else o
+
+    return jax.tree_util.tree_map(merge, out)
 
 
 @functools.lru_cache(maxsize=256)
 def _filter_fn(network: Network, query: tuple, sample_ev: tuple, trial_ev: tuple, semantics: str,
-               carry: tuple, with_mask: bool, with_draws: bool, lookup):
+               carry: tuple, with_mask: bool, with_draws: bool, lookup, with_evidence: bool = False):
     cards = network.cards
     ev_names = sample_ev + trial_ev
     relevant = _relevant(network, query + ev_names)
@@ -417,14 +421,35 @@ def _filter_fn(network: Network, query: tuple, sample_ev: tuple, trial_ev: tuple
         observed.update({n_: e[..., None] for n_, e in tev.items()})
         var_axes = tuple(range(-len(free), 0))
         # shifting a sample's log terms by a constant changes no posterior; it keeps sums small
+        # shifting a sample's log terms by a constant changes no posterior; it keeps sums small.
+        # With the evidence wanted, the shifts are kept in a running offset instead.
         (ell,) = _sample_terms(network, lt, sample_vars, observed, free, full, lookup,
-                               [lambda a: a - _safe_max(a, var_axes)])
+                               [(lambda a: a) if with_evidence else (lambda a: a - _safe_max(a, var_axes))])
         prior_factors = [_gather(network, n_, lt[n_], tev, nb - 1)
                          for n_ in relevant if network.plate(n_) == "trial"]
         prior = _eliminate(prior_factors, free, cards, nb - 1)
         prior = jnp.broadcast_to(prior, tuple(full[:-1]) + prior.shape[nb - 1:]).reshape(
             (n,) + prior.shape[nb - 1:])
-        prior = prior - _safe_max(prior, var_axes)
+        offset = _safe_max(prior, var_axes)
+        prior = prior - offset
+        if with_evidence:
+            def add(acc, term):
+                acc, off = acc
+                acc = acc + term
+                m = _safe_max(acc, var_axes)
+                acc = acc - m
+                off = off + m.reshape(off.shape)
+                log_ev = off + jnp.log(jnp.sum(jnp.exp(acc), axis=var_axes))
+                return (acc, off), (finish(acc, free, shifted=True), log_ev)
+
+            def step_ev(state, x):
+                if mask is None:
+                    return add(state, ell.at(x))
+                src, valid = x
+                return add(state, jnp.where(valid.reshape(valid.shape + (1,) * len(free)), ell.at(src), 0.0))
+
+            xs = ell.source() if mask is None else (ell.source(), mask.reshape(n, full[-1]))
+            return _scan_chunks(step_ev, (prior, offset.reshape(n)), xs, n)
 
         def step(acc, x):
             if mask is None:
@@ -501,6 +526,8 @@ def _filter_fn(network: Network, query: tuple, sample_ev: tuple, trial_ev: tuple
         if mask is not None:
             mask = jnp.broadcast_to(mask, full)
         out = body(lt, sev, tev, mask, full)
+        if with_evidence:
+            return out[0].reshape(full + q_cards), out[1].reshape(full)
         return out.reshape(full + q_cards)
 
     fn = jax.vmap(single, in_axes=(0, None, None, None)) if with_draws else single
@@ -509,7 +536,7 @@ def _filter_fn(network: Network, query: tuple, sample_ev: tuple, trial_ev: tuple
 
 def filter(network: Network, tables, evidence: Mapping[str, object], query=("B", "S"),  # noqa: A001
            semantics: str = "paper", mask=None, carry: Sequence[str] | None = None,
-           lookup: bool | None = None) -> jax.Array:
+           lookup: bool | None = None, log_evidence: bool = False):
     """The answer to ``query`` after each sample of each trial.
 
     Args:
@@ -538,12 +565,19 @@ def filter(network: Network, tables, evidence: Mapping[str, object], query=("B",
             states and gather them: ``None`` (default) when there are fewer combinations than
             samples, ``True`` whenever the table fits, ``False`` never. Same result either way.
 
+        log_evidence: trial semantics only: also return ``log P(trial-level evidence, samples
+            1..t)`` after each sample, ``([n_draws,] *batch, time)`` -- the marginal likelihood
+            that weighs table draws in :func:`predictive`.
+
     Returns:
         ``([n_draws,] *batch, time, |q1|, |q2|, ...)``: the normalised joint of the query after
-        each sample.
+        each sample (with ``log_evidence``: the pair ``(answers, log evidence)``).
     """
     if semantics not in SEMANTICS:
         raise ValueError(f"semantics must be one of {SEMANTICS}, got {semantics!r}")
+    if log_evidence and semantics != "trial":
+        raise ValueError("log_evidence is defined for semantics='trial' only (the paper's recursion "
+                         "is not a likelihood of the trial)")
     query = _check_names(network, evidence, query)
     for q in query:
         if network.plate(q) != "trial":
@@ -615,12 +649,163 @@ def filter(network: Network, tables, evidence: Mapping[str, object], query=("B",
                          + ", ".join(f"{n}{tuple(ev[n].shape)}" for n in ev)
                          + (f", mask{tuple(mask.shape)}" if mask is not None else "")) from None
     fn = _filter_fn(network, query, sample_names, trial_names, semantics, carry,
-                    mask is not None, n_draws is not None, lookup)
+                    mask is not None, n_draws is not None, lookup, bool(log_evidence))
     out = fn(tables, {n: ev[n] for n in sample_names}, tev, mask)
-    _raise_if_impossible(out, "(draw, *batch, time)" if n_draws is not None else "(*batch, time)",
+    _raise_if_impossible(out[0] if log_evidence else out, "(draw, *batch, time)" if n_draws is not None else "(*batch, time)",
                          len(out_full) + (n_draws is not None),
                          time_axis=len(out_full) - 1 + (n_draws is not None))
     return out
+
+
+class Predictive(NamedTuple):
+    """Answers along a grasp averaged over table draws (see :func:`predictive`).
+
+    Attributes:
+        mean: ``(*batch, time, |q1|, ...)`` the posterior predictive answer.
+        ess: ``(*batch, time)`` effective number of draws, ``(sum w)**2 / sum(w**2)``.
+        draws: ``(n_draws, *batch, time, |q1|, ...)`` each draw's answer (``keep_draws``).
+        weights: ``(n_draws, *batch, time)`` each draw's weight, summing to 1 (``keep_draws``).
+    """
+
+    mean: np.ndarray
+    ess: np.ndarray
+    draws: np.ndarray | None = None
+    weights: np.ndarray | None = None
+
+    def interval(self, prob: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
+        """Central ``prob`` interval of the draws' answers under their weights, per entry."""
+        if self.draws is None:
+            raise ValueError("interval needs the draws: call predictive(..., keep_draws=True)")
+        return weighted_interval(self.draws, self.weights, prob)
+
+
+def _weighting_evidence(network: Network, evidence: Mapping, query) -> dict:
+    """Evidence without the sample-level variables that are uninformative leaves: no children,
+    every parent observed at the trial level, not queried (X in Eq. 1, given O and T).
+
+    Such a variable changes no answer, and its likelihood is a factor of its own table rows
+    only; with table draws independent across tables -- true of every posterior here (Dirichlet
+    rows, and the hierarchical posterior, which factorises over tables) -- that factor cancels
+    from the exact predictive, so leaving it in would only add Monte Carlo noise to the weights.
+    """
+    query = (query,) if isinstance(query, str) else tuple(query)
+    trial_ev = {n for n in evidence if network.plate(n) == "trial"}
+    keep = {}
+    for n, e in evidence.items():
+        v = network[n]
+        leaf = (v.plate == "sample" and not network.children(n) and n not in query
+                and all(p in trial_ev for p in v.parents))
+        if not leaf:
+            keep[n] = e
+    if not any(network.plate(n) == "sample" for n in keep):
+        return dict(evidence)
+    return keep
+
+
+@jax.jit
+def _mix(state, answers, log_ev):
+    """One chunk of draws into the running (max, sum w, sum w^2, sum w * answer)."""
+    top, z, z2, acc = state
+    new_top = jnp.maximum(top, jnp.max(log_ev, axis=0))
+    old = jnp.exp(top - new_top)
+    w = jnp.exp(log_ev - new_top)
+    extra = (1,) * (answers.ndim - log_ev.ndim)
+    acc = acc * old.reshape(old.shape + extra) + jnp.sum(w.reshape(w.shape + extra) * answers, axis=0)
+    return new_top, z * old + w.sum(0), z2 * old**2 + (w**2).sum(0), acc
+
+
+def predictive(network: Network, draws, evidence: Mapping[str, object], query=("B", "S"),
+               semantics: str | Sequence[str] = "trial", mask=None, chunk: int = 512,
+               keep_draws: bool = False):
+    """Answers along a grasp with the uncertainty of the tables integrated out.
+
+    ``draws`` are table draws ``{name: (n_draws, ...)}`` -- from a posterior, or a new subject's
+    tables from the hierarchical model. A grasp's own samples say which draws fit *this* grasp,
+    so after sample ``t`` every draw ``d`` is weighted by its exact marginal likelihood
+    ``w_d(t) = P(trial-level evidence, samples 1..t | tables_d)`` (trial semantics), and
+
+        ``P(query | evidence so far) = sum_d w_d(t) P_d(query | evidence so far) / sum_d w_d(t)``,
+
+    the self-normalised Monte Carlo estimate of the posterior predictive. Plain averaging of
+    the draws' answers would ignore that the grasp informs its own tables. Evidence that can
+    change no answer and whose likelihood involves only its own table (X in Eq. 1) is left out
+    of the weights, where it would cancel exactly but add noise. ``ess`` says how
+    many draws effectively carry each answer -- for a new subject's tables, drawn from their
+    prior, it falls as the grasp goes on. ``semantics`` picks the recursion of each draw's
+    answer (:func:`filter`); the weights are always the exact trial likelihood.
+
+    Draws are processed ``chunk`` at a time (padding the last chunk with zero weight), so
+    memory does not grow with the number of draws unless ``keep_draws``.
+
+    Returns:
+        a :class:`Predictive`; with a sequence of semantics, ``{semantics: Predictive}`` (the
+        weights are computed once for all of them).
+    """
+    _, n_draws = _check_tables(network, draws)
+    if n_draws is None:
+        raise ValueError("predictive needs table draws with a leading draw axis (n_draws, ...)")
+    evidence = _weighting_evidence(network, evidence, query)
+    several = not isinstance(semantics, str)
+    wanted = tuple(semantics) if several else (semantics,)
+    for sem in wanted:
+        if sem not in SEMANTICS:
+            raise ValueError(f"semantics must be one of {SEMANTICS}, got {sem!r}")
+    chunk = max(1, min(int(chunk), n_draws))
+    state = {sem: None for sem in wanted}
+    kept_a = {sem: [] for sem in wanted}
+    kept_w = []
+    for start in range(0, n_draws, chunk):
+        stop = min(start + chunk, n_draws)
+        idx = np.concatenate([np.arange(start, stop), np.full(chunk - (stop - start), start)])
+        sub = {n: jnp.asarray(t)[idx] for n, t in draws.items()}
+        answers = {}
+        # the trial pass gives the weights of every semantics, and the trial answers
+        answers["trial"], log_ev = filter(network, sub, evidence, query, semantics="trial", mask=mask,
+                                          log_evidence=True)
+        if "paper" in wanted:
+            answers["paper"] = filter(network, sub, evidence, query, semantics="paper", mask=mask)
+        if stop - start < chunk:
+            log_ev = log_ev.at[stop - start:].set(-jnp.inf)
+        for sem in wanted:
+            a = answers[sem]
+            if state[sem] is None:
+                z = jnp.zeros(log_ev.shape[1:], log_ev.dtype)
+                state[sem] = (jnp.full(log_ev.shape[1:], -jnp.inf, log_ev.dtype), z, z, jnp.zeros(a.shape[1:], a.dtype))
+            state[sem] = _mix(state[sem], a, log_ev)
+            if keep_draws:
+                kept_a[sem].append(np.asarray(a[:stop - start]))
+        if keep_draws:
+            kept_w.append(np.asarray(log_ev[:stop - start], np.float64))
+    if keep_draws:
+        lw = np.concatenate(kept_w)
+        w = np.exp(lw - lw.max(0, keepdims=True))
+        w /= w.sum(0, keepdims=True)
+    out = {}
+    for sem in wanted:
+        top, z, z2, acc = state[sem]
+        extra = (1,) * (acc.ndim - z.ndim)
+        mean = np.asarray(acc / z.reshape(z.shape + extra))
+        ess = np.asarray(z**2 / z2)
+        out[sem] = Predictive(mean, ess, np.concatenate(kept_a[sem]), w) if keep_draws else Predictive(mean, ess)
+    return out if several else out[wanted[0]]
+
+
+def weighted_interval(values, weights, prob: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
+    """Central ``prob`` interval over a leading draw axis with per-draw ``weights``, which
+    broadcast against ``values`` from the left (``(n, *lead)`` against ``(n, *lead, *rest)``)."""
+    if not 0 < prob < 1:
+        raise ValueError(f"prob must be in (0, 1), got {prob}")
+    v = np.asarray(values, np.float64)
+    w = np.asarray(weights, np.float64)
+    w = np.broadcast_to(w.reshape(w.shape + (1,) * (v.ndim - w.ndim)), v.shape)
+    order = np.argsort(v, axis=0)
+    vs = np.take_along_axis(v, order, axis=0)
+    cw = np.cumsum(np.take_along_axis(w, order, axis=0), axis=0)
+    cw /= cw[-1:]
+    lo_q, hi_q = (1 - prob) / 2, 1 - (1 - prob) / 2
+    lo = np.take_along_axis(vs, np.argmax(cw >= lo_q, axis=0)[None], axis=0)[0]
+    hi = np.take_along_axis(vs, np.argmax(cw >= hi_q, axis=0)[None], axis=0)[0]
+    return lo, hi
 
 
 def informative(network: Network, query, evidence_names: Iterable[str]) -> dict[str, tuple[str, ...]]:
@@ -677,4 +862,4 @@ def summarize(answers, prob: float = 0.9) -> Summary:
     return Summary(a.mean(0), lower, upper, prob)
 
 
-__all__ = ["posterior", "log_likelihood", "filter", "informative", "trace_count", "summarize", "Summary", "SEMANTICS"]
+__all__ = ["posterior", "log_likelihood", "filter", "predictive", "Predictive", "weighted_interval", "informative", "trace_count", "summarize", "Summary", "SEMANTICS"]

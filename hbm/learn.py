@@ -229,6 +229,48 @@ class DirichletPosterior:
                            + np.sum(gammaln(a1) - gammaln(a0)))
         return total
 
+    KIND = "dirichlet-posterior"
+
+    def save(self, path, overwrite: bool = False) -> None:
+        """Write as NetCDF: ``concentration_X`` and ``prior_X`` per table (labelled dims), the
+        network spec and prior name in the attributes."""
+        import json
+        from pathlib import Path
+
+        import xarray as xr
+
+        from hbm.networks import to_spec
+        from hbm.tables import to_xarray
+
+        path = Path(path)
+        if path.exists() and not overwrite:
+            raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
+        conc = to_xarray(self.network, self.concentration)
+        prior = to_xarray(self.network, self.prior_concentration)
+        ds = xr.Dataset({**{f"concentration_{n}": a for n, a in conc.items()},
+                         **{f"prior_{n}": a for n, a in prior.items()}},
+                        attrs={"hbm_kind": self.KIND, "hbm_prior": self.prior, "hbm_network_name": self.network.name,
+                               "hbm_network": json.dumps(to_spec(self.network))})
+        tmp = path.with_name(path.name + ".tmp")
+        ds.to_netcdf(tmp, engine="h5netcdf")
+        tmp.replace(path)
+
+    @classmethod
+    def load(cls, path) -> "DirichletPosterior":
+        import json
+
+        import xarray as xr
+
+        from hbm.networks import from_spec
+
+        with xr.open_dataset(str(path), engine="h5netcdf") as ds:
+            if ds.attrs.get("hbm_kind") != cls.KIND:
+                raise ValueError(f"{path}: not a Dirichlet posterior file")
+            net = from_spec(json.loads(ds.attrs["hbm_network"]), name=ds.attrs.get("hbm_network_name", "network"))
+            conc = {n: np.asarray(ds[f"concentration_{n}"].values, np.float64) for n in net.names}
+            prior = {n: np.asarray(ds[f"prior_{n}"].values, np.float64) for n in net.names}
+            return cls(net, conc, prior, str(ds.attrs.get("hbm_prior", "custom")))
+
     def to_xarray(self) -> dict:
         """Concentrations as labelled ``xarray.DataArray`` s (dims: parents, then the variable)."""
         from hbm.tables import to_xarray

@@ -219,6 +219,84 @@ def collapsed_hierarchical_model(stats: Stats, alpha: Mapping[str, np.ndarray], 
     numpyro.factor("loglik", ll)
 
 
+@dataclass(frozen=True)
+class Packing:
+    """Rows of all tables of one cardinality packed into one array, so that a model has one
+    Dirichlet site per cardinality instead of one per table: fewer, larger operations, which
+    compile and run much faster for the small tables of a grasp network.
+
+    Attributes:
+        names: table names in network order (kappa index).
+        cards: the distinct cardinalities, ascending.
+        members: per cardinality, ``(name, first row, n_rows)`` of each table packed there.
+        table_index: per cardinality, ``(n_rows,)`` the table (index into ``names``) of each row.
+    """
+
+    names: tuple
+    cards: tuple
+    members: dict
+    table_index: dict
+
+    @classmethod
+    def of(cls, network: Network) -> "Packing":
+        members, index = {}, {}
+        for i, n in enumerate(network.names):
+            k = network[n].card
+            rows = int(np.prod(network.table_shape(n)[:-1]))
+            start = sum(m[2] for m in members.get(k, []))
+            members.setdefault(k, []).append((n, start, rows))
+            index.setdefault(k, []).extend([i] * rows)
+        cards = tuple(sorted(members))
+        return cls(tuple(network.names), cards, {k: tuple(members[k]) for k in cards},
+                   {k: np.asarray(index[k], np.int32) for k in cards})
+
+    def pack(self, arrays: Mapping[str, np.ndarray], lead: int = 0) -> dict:
+        """``{card: (*lead, rows, card)}`` from per-table arrays ``(*lead, *table_shape)``."""
+        out = {}
+        for k in self.cards:
+            parts = []
+            for n, _, rows in self.members[k]:
+                a = np.asarray(arrays[n])
+                parts.append(a.reshape(a.shape[:lead] + (rows, k)))
+            out[k] = np.concatenate(parts, axis=lead)
+        return out
+
+    def unpack(self, packed: Mapping[int, np.ndarray], network: Network) -> dict:
+        """Inverse of :meth:`pack` on arrays ``(..., rows, card)``."""
+        out = {}
+        for k in self.cards:
+            a = np.asarray(packed[k])
+            for n, start, rows in self.members[k]:
+                out[n] = a[..., start:start + rows, :].reshape(a.shape[:-2] + network.table_shape(n))
+        return out
+
+
+def collapsed_hierarchical_batch_model(counts: Mapping[int, np.ndarray], alpha: Mapping[int, np.ndarray],
+                                       table_index: Mapping[int, np.ndarray], n_tables: int,
+                                       kappa_loc: float = KAPPA_LOC, kappa_scale: float = KAPPA_SCALE):
+    """Several independent collapsed hierarchical models in one, on :class:`Packing` arrays:
+    ``counts[k]`` is ``(n_batch, n_groups, rows, k)``, ``alpha[k]`` ``(rows, k)``. Each batch
+    member (e.g. a cross-validation fold) has its own population rows ``mu_card<k>``
+    ``(n_batch, rows, k)`` and one concentration per table, ``kappa`` ``(n_batch, n_tables)``.
+
+    The density is the product of the members' :func:`collapsed_hierarchical_model` densities,
+    so NUTS on it samples each member's posterior exactly; one run pays the compilation and
+    per-step overhead once. A group without data contributes exactly nothing, so members with
+    fewer groups are padded with empty ones.
+    """
+    n_batch = next(iter(counts.values())).shape[0]
+    kappa = numpyro.sample("kappa", dist.LogNormal(jnp.log(kappa_loc), kappa_scale).expand((n_batch, n_tables)))
+    ll = 0.0
+    for k, c in counts.items():
+        c = jnp.asarray(c)
+        a0 = jnp.broadcast_to(jnp.asarray(alpha[k]), (n_batch,) + c.shape[2:])
+        mu = numpyro.sample(f"mu_card{k}", dist.Dirichlet(a0))
+        a = (kappa[:, jnp.asarray(table_index[k])][..., None] * mu + 1e-6)[:, None]  # group axis
+        ll = ll + jnp.sum(jax.scipy.special.gammaln(a.sum(-1)) - jax.scipy.special.gammaln(a.sum(-1) + c.sum(-1)))
+        ll = ll + jnp.sum(jax.scipy.special.gammaln(a + c) - jax.scipy.special.gammaln(a))
+    numpyro.factor("loglik", ll)
+
+
 def draw_subject_tables(stats: Stats, samples: Mapping[str, jax.Array], key: jax.Array) -> dict:
     """Subject tables from their exact conditional, one draw per posterior draw of mu, kappa.
 

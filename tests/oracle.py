@@ -45,10 +45,11 @@ def posterior(network, tables, evidence_row, query, replace=None):
     return out / out.sum()
 
 
-def filter_trial(network, tables, trial_ev, sample_ev, query, mask=None):
+def filter_trial(network, tables, trial_ev, sample_ev, query, mask=None, evidence=False):
     """Plate semantics for one trial: answers after each sample, shape (time, |q|...).
 
-    ``trial_ev``: name -> int; ``sample_ev``: name -> 1-D int array over time.
+    ``trial_ev``: name -> int; ``sample_ev``: name -> 1-D int array over time. With
+    ``evidence``, also ``P(trial evidence, samples 1..t)`` after each sample, shape (time,).
     """
     trial_vars = network.in_plate("trial")
     sample_vars = network.in_plate("sample")
@@ -57,7 +58,7 @@ def filter_trial(network, tables, trial_ev, sample_ev, query, mask=None):
     configs = [z for z in configurations(network, trial_vars)
                if all(z[n] == v for n, v in trial_ev.items())]
     weight = np.array([joint_prob(network, tables, z, skip=sample_vars) for z in configs])
-    answers = []
+    answers, marginal = [], []
     for t in range(n_t):
         if mask[t]:
             lik = np.zeros(len(configs))
@@ -71,6 +72,9 @@ def filter_trial(network, tables, trial_ev, sample_ev, query, mask=None):
         for w, z in zip(weight, configs):
             out[tuple(z[q] for q in query)] += w
         answers.append(out / out.sum())
+        marginal.append(weight.sum())
+    if evidence:
+        return np.stack(answers), np.array(marginal)
     return np.stack(answers)
 
 

@@ -11,6 +11,7 @@ from numpyro.infer.util import log_density
 
 from hbm import fit, infer, learn, model, networks, priors, sample, tables
 from hbm.networks import Network, Variable
+from tests.conftest import x64
 
 EQ1 = networks.eq1()
 SMALL = Network((Variable("Z", ("a", "b"), "trial"), Variable("Y", ("u", "v", "w"), "sample", ("Z",))), "small")
@@ -212,3 +213,73 @@ def test_explicit_hierarchical_log_density_with_latent_variable():
             for y in data["Y"][i]:
                 want += np.log(sum(th["L"][z, l] * th["Y"][l, y] for l in range(2)))
     assert float(got) == pytest.approx(want, rel=1e-4)
+
+
+def test_batch_model_density_is_the_sum_of_the_parts_collapsed_densities(rng):
+    """Several folds in one NUTS target: the log density must be exactly the sum of each fold's
+    collapsed hierarchical log density, with empty padding groups contributing nothing."""
+    net = EQ1
+    parts = []
+    for n_sub in (3, 2):  # the second part is padded with an empty group
+        data = sample.ancestral(net, tables.random(net, jax.random.key(n_sub), 1.0), jax.random.key(10 + n_sub),
+                                8 * n_sub, 5)
+        subj = np.repeat([f"s{i}" for i in range(n_sub)], 8)
+        parts.append(model.sufficient_stats(net, data, (), subj))
+    packing = model.Packing.of(net)
+    alpha = priors.get("jeffreys").concentration(net)
+    g = 3
+    counts = packing.pack({n: np.stack([np.concatenate([st.counts[n], np.zeros((g - st.n_groups,) + st.counts[n].shape[1:])])
+                                        for st in parts]) for n in net.names}, lead=2)
+    mus = [{n: rng.dirichlet(np.ones(net[n].card), size=net.table_shape(n)[:-1]) for n in net.names} for _ in parts]
+    kappas = [{n: float(rng.uniform(2, 60)) for n in net.names} for _ in parts]
+    values = {f"mu_card{k}": np.stack([packing.pack(m)[k] for m in mus]) for k in packing.cards}
+    values["kappa"] = np.array([[kp[n] for n in net.names] for kp in kappas])
+    with x64():
+        batch, _ = log_density(model.collapsed_hierarchical_batch_model,
+                               (counts, packing.pack(alpha), packing.table_index, len(net)), {}, values)
+        want = 0.0
+        for st, m, kp in zip(parts, mus, kappas):
+            v = {**{f"mu_{n}": m[n] for n in net.names}, **{f"kappa_{n}": kp[n] for n in net.names}}
+            lp, _ = log_density(model.collapsed_hierarchical_model, (st, alpha), {}, v)
+            want += float(lp)
+    assert float(batch) == pytest.approx(want, rel=1e-10)
+    # packing round trip
+    again = packing.unpack(packing.pack(mus[0]), net)
+    for n in net.names:
+        np.testing.assert_array_equal(again[n], mus[0][n])
+
+
+def test_mcmc_folds_gives_one_posterior_per_part():
+    truth = {"Z": np.array([0.5, 0.5], np.float32), "Y": np.array([[0.2, 0.5, 0.3], [0.6, 0.3, 0.1]], np.float32)}
+    data = sample.ancestral(SMALL, truth, jax.random.key(1), 30, 4)
+    subjects = np.array(["s1", "s2", "s3"] * 10)
+    keep = subjects != "s3"
+    parts = [(data, subjects), ({n: v[keep] for n, v in data.items()}, subjects[keep])]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", fit.ConvergenceWarning)
+        posts = fit.mcmc_folds(SMALL, parts, jax.random.key(2), num_warmup=100, num_samples=100, num_chains=2,
+                               progress=False)
+    assert [p.subjects for p in posts] == [("s1", "s2", "s3"), ("s1", "s2")]
+    assert posts[1].idata.posterior["theta_Y"].dims == ("chain", "draw", "subject", "Z", "Y")
+    assert posts[1].tables("s2")["Y"].shape == (200, 2, 3)
+    # subject tables concentrate on the subject's counts: the mean is near the data frequencies
+    y = data["Y"][subjects == "s1"]
+    z = data["Z"][subjects == "s1"]
+    freq = np.bincount(y[z == 0].ravel(), minlength=3) / max((z == 0).sum() * 4, 1)
+    assert np.abs(np.asarray(posts[0].tables("s1")["Y"]).mean(0)[0] - freq).max() < 0.25
+    new = fit.table_draws(posts[1], jax.random.key(4), 450)
+    assert new["Y"].shape == (450, 2, 3)
+    with pytest.raises(ValueError, match="part 0"):
+        fit.mcmc_folds(SMALL, [(data,)], jax.random.key(0))
+
+
+def test_dirichlet_posterior_save_load(tmp_path):
+    data = sample.ancestral(EQ1, tables.random(EQ1, jax.random.key(0)), jax.random.key(1), 20, 3)
+    post = learn.conjugate(EQ1, data, "bdeu")
+    post.save(tmp_path / "p.nc")
+    with pytest.raises(FileExistsError):
+        post.save(tmp_path / "p.nc")
+    again = fit.load_posterior(tmp_path / "p.nc")
+    assert isinstance(again, learn.DirichletPosterior) and again.prior == post.prior and again.network == EQ1
+    for n in EQ1.names:
+        np.testing.assert_array_equal(again.concentration[n], post.concentration[n])

@@ -1,0 +1,80 @@
+"""Shared arguments and the leave-one-subject-out run of the experiment scripts."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def add_data_args(ap: argparse.ArgumentParser, reps: int = 3) -> None:
+    ap.add_argument("--data", type=Path, help="a dataset directory instead of simulated data (truth.json in it, "
+                                              "if present, gives the oracle)")
+    ap.add_argument("--subjects", type=int, default=6, help="simulated subjects")
+    ap.add_argument("--reps", type=int, default=reps, help="simulated repetitions of every condition")
+    ap.add_argument("--samples", type=int, default=90, help="simulated samples per trial (30 Hz)")
+    ap.add_argument("--kappa", type=float, default=50.0, help="simulated subject concentration")
+    ap.add_argument("--persistence", type=float, default=0.0, help="simulated sample persistence")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--table-draws", type=int, default=400)
+    ap.add_argument("--new-subject-draws", type=int, default=4000)
+    ap.add_argument("--warmup", type=int, default=300)
+    ap.add_argument("--draws", type=int, default=250)
+    ap.add_argument("--chains", type=int, default=4)
+    ap.add_argument("--bootstrap", type=int, default=1000)
+    ap.add_argument("--progress", action="store_true", help="MCMC progress bar")
+
+
+def check_out(out: Path | None, force: bool = False) -> None:
+    if out is not None and out.exists() and any(out.iterdir()) and not force:
+        print(f"error: output directory {out} is not empty (use --force)", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def check_priors(priors) -> tuple:
+    from hbm.fit import PRIORS
+
+    bad = [p for p in priors if p not in PRIORS]
+    if bad:
+        print(f"error: unknown prior(s) {bad}; known: {', '.join(PRIORS)}", file=sys.stderr)
+        raise SystemExit(2)
+    return tuple(priors)
+
+
+def run_loso(args, priors, seed: int | None = None, persistence: float | None = None):
+    """Simulate (or load ``--data``), run leave-one-subject-out, score: ``(result, metrics)``."""
+    import jax
+    import numpy as np
+
+    from hbm import evaluation
+    from hbm.networks import eq1
+
+    seed = args.seed if seed is None else seed
+    k_sim, k_loso = jax.random.split(jax.random.key(seed))
+    population = subject_tables = None
+    if args.data is not None:
+        from features.data import load
+
+        dataset = load(args.data)
+        if (args.data / "truth.json").exists():
+            truth = evaluation.load_truth(args.data / "truth.json")
+            population, subject_tables = truth["population"], truth["subjects"]
+        network, sim_settings = eq1(), {"data": str(args.data)}
+    else:
+        sim = evaluation.simulate(k_sim, args.subjects, args.reps, args.samples, args.kappa,
+                                  args.persistence if persistence is None else persistence)
+        dataset, network, sim_settings = sim.dataset, sim.network, sim.settings
+        population, subject_tables = sim.population, sim.subject_tables
+    items = evaluation.continuous_features(dataset)
+    mc = {"num_warmup": args.warmup, "num_samples": args.draws, "num_chains": args.chains}
+    res = evaluation.loso(network, items, k_loso, priors, population, subject_tables, n_draws=args.table_draws,
+                          new_subject_draws=args.new_subject_draws, mcmc=mc, progress=args.progress)
+    res.settings["simulation"] = sim_settings
+    res.settings["seed"] = seed
+    m = evaluation.metrics(res, np.random.default_rng(seed), n_boot=args.bootstrap)
+    return res, m
+
+
+def write_json(path: Path, obj) -> None:
+    path.write_text(json.dumps(obj, indent=1))

@@ -1,0 +1,56 @@
+"""Leave-one-subject-out evaluation of any set of priors, on simulated data or a dataset.
+
+Every subject is classified while held out; the discretiser and the tables are learnt from the
+other subjects only. Writes ``metrics.json``, ``predictions.nc``, the full-data posteriors, the
+figures and the report into ``--out`` (the same layout as ``grasp-hbm demo``).
+
+    python experiments/loso.py --out out/loso                       # all priors, ~4 min on 2 cores
+    python experiments/loso.py --out out/loso --priors uniform bdeu --data path/to/dataset
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from experiments._common import add_data_args, check_out, check_priors, run_loso, write_json  # noqa: E402
+
+
+def main(argv=None) -> dict:
+    from hbm.fit import PRIORS
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_data_args(ap)
+    ap.add_argument("--priors", nargs="+", default=list(PRIORS))
+    ap.add_argument("--out", type=Path, help="output directory")
+    ap.add_argument("--force", action="store_true")
+    args = ap.parse_args(argv)
+    check_out(args.out, args.force)
+    priors = check_priors(args.priors)
+    res, m = run_loso(args, priors)
+    for p, d in m["priors"].items():
+        for sem in ("trial", "paper"):
+            x = d[sem]
+            print(f"{p:13s} {sem:5s} accuracy_B {x['accuracy_B']:.3f} {x['intervals']['accuracy_B']}  "
+                  f"log_loss_B {x['log_loss_B']:.3f}  ece_B {x['ece_B']:.3f}")
+    for name, x in m.get("references", {}).items():
+        print(f"{name:13s} trial accuracy_B {x['accuracy_B']:.3f}  log_loss_B {x['log_loss_B']:.3f}  ece_B {x['ece_B']:.3f}")
+    print(f"best prior: {m['comparison']['best_prior']}")
+    if args.out is not None:
+        from hbm import evaluation, report
+
+        args.out.mkdir(parents=True, exist_ok=True)
+        evaluation.save_result(res, args.out)
+        figs = report.make_figures(res, m, args.out, None)
+        write_json(args.out / "metrics.json", m)
+        report.write(args.out, m, figs)
+        print(f"wrote {args.out}")
+    return m
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,488 @@
+"""``grasp-hbm``: the command-line tool.
+
+    grasp-hbm demo --out DIR                     # the main job: simulate, learn, classify held out, report
+    grasp-hbm simulate --out DATA                # raw demonstrations (+ DATA/truth.json)
+    grasp-hbm features --data DATA --out FEATURES.nc [--exclude s6]
+    grasp-hbm fit --features FEATURES.nc --prior bdeu --out POSTERIOR.nc [--exclude s6]
+    grasp-hbm classify --posterior POSTERIOR.nc --features FEATURES.nc --out RUN [--subjects s6]
+    grasp-hbm evaluate --run RUN                 # RUN/metrics.json
+    grasp-hbm report --run RUN                   # RUN/report.html, report.md, figures
+
+Formats are in ``docs/data-format.md`` and ``docs/metrics.md``. Every error is one line naming
+what is wrong, with exit status 2; no command overwrites existing output unless ``--force``,
+and outputs appear only once complete. Set ``GRASP_HBM_DEBUG=1`` to get the traceback of an
+error instead of its one line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+
+class UsageError(Exception):
+    """A bad input found before any work: printed as one line, exit status 2."""
+
+
+def _fail(msg: str) -> None:
+    raise UsageError(msg)
+
+
+def _check_out_dir(path: Path, force: bool) -> None:
+    if path.exists() and not path.is_dir():
+        _fail(f"output {path} exists and is not a directory")
+    if path.exists() and any(path.iterdir()) and not force:
+        _fail(f"output directory {path} is not empty (use --force to write into it)")
+
+
+def _check_out_file(path: Path, force: bool) -> None:
+    if path.exists() and not force:
+        _fail(f"output file {path} exists (use --force to replace it)")
+    if not path.parent.exists():
+        _fail(f"directory of the output file {path} does not exist")
+
+
+def _need_file(path: Path, what: str) -> Path:
+    if not path.exists():
+        _fail(f"{what} {path} does not exist")
+    if not path.is_file():
+        _fail(f"{what} {path} is not a file")
+    return path
+
+
+def _check_priors(names) -> tuple:
+    from hbm.fit import PRIORS
+
+    out = []
+    for n in names:
+        if n.lower() not in PRIORS:
+            _fail(f"unknown prior {n!r}; known priors: {', '.join(PRIORS)}")
+        out.append(n.lower())
+    return tuple(out)
+
+
+class _Staging:
+    """Write into a temporary sibling directory; move the files into place only on success,
+    so a failed run leaves the output directory as it was."""
+
+    def __init__(self, out: Path):
+        self.out = Path(out)
+
+    def __enter__(self) -> Path:
+        self.out.parent.mkdir(parents=True, exist_ok=True)
+        self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.partial-", dir=self.out.parent))
+        return self.tmp
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is None:
+            self.out.mkdir(parents=True, exist_ok=True)
+            for p in sorted(self.tmp.iterdir()):
+                target = self.out / p.name
+                if target.is_dir() and not target.is_symlink():
+                    shutil.rmtree(target)
+                os.replace(p, target)
+        shutil.rmtree(self.tmp, ignore_errors=True)
+        return False
+
+
+def _say(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+# ------------------------------------------------------------------------------------------------
+# subcommands
+
+
+def cmd_demo(a) -> int:
+    out = Path(a.out)
+    _check_out_dir(out, a.force)
+    priors = _check_priors(a.priors)
+    import jax
+    import numpy as np
+
+    from hbm import evaluation, report
+
+    t_start = time.perf_counter()
+    k_sim, k_loso = jax.random.split(jax.random.key(a.seed))
+    with _Staging(out) as tmp:
+        _say(f"[1/5] simulating {a.subjects} subjects x 2 objects x 2 tasks x 4 behaviours x {a.reps} repetitions "
+             f"({a.samples} samples at 30 Hz) ...")
+        t0 = time.perf_counter()
+        sim = evaluation.simulate(k_sim, a.subjects, a.reps, a.samples, a.kappa, a.persistence)
+        t_sim = time.perf_counter() - t0
+        _say(f"[2/5] extracting features of {len(sim.dataset)} trials ...")
+        t0 = time.perf_counter()
+        items = evaluation.continuous_features(sim.dataset)
+        t_feat = time.perf_counter() - t0
+        _say(f"[3/5] leave-one-subject-out with priors {', '.join(priors)} ...")
+        mc = {"num_warmup": a.warmup, "num_samples": a.draws, "num_chains": a.chains}
+        res = evaluation.loso(sim.network, items, k_loso, priors, sim.population, sim.subject_tables,
+                              n_draws=a.table_draws, new_subject_draws=a.new_subject_draws, mcmc=mc,
+                              progress=not a.no_progress)
+        res.timings = {"simulate_s": t_sim, "features_s": t_feat, **res.timings}
+        res.settings["simulation"] = sim.settings
+        res.settings["seed"] = a.seed
+        _say("[4/5] scoring ...")
+        m = evaluation.metrics(res, np.random.default_rng(a.seed), n_boot=a.bootstrap)
+        evaluation.save_result(res, tmp)
+        evaluation.save_truth(sim.population, sim.subject_tables, tmp / "truth.json", sim.settings)
+        _say("[5/5] figures and report ...")
+        figs = report.make_figures(res, m, tmp, sim.population)
+        m["timings_s"]["total_s"] = time.perf_counter() - t_start
+        (tmp / "metrics.json").write_text(json.dumps(m, indent=1))
+        report.write(tmp, m, figs)
+    best = m["comparison"]["best_prior"]
+    bt = m["priors"][best]["trial"]
+    o = m["references"]["oracle"]
+    print(f"best prior {best}: held-out accuracy_B {bt['accuracy_B']:.3f} (oracle {o['accuracy_B']:.3f}), "
+          f"log_loss_B {bt['log_loss_B']:.3f}, ece_B {bt['ece_B']:.3f}")
+    print(f"wrote {out}/report.html, report.md, metrics.json and figures in {m['timings_s']['total_s']:.0f} s")
+    return 0
+
+
+def cmd_simulate(a) -> int:
+    out = Path(a.out)
+    _check_out_dir(out, False)
+    import jax
+
+    from features.data import save
+    from hbm import evaluation
+
+    _say(f"simulating {a.subjects} subjects x 16 conditions x {a.reps} repetitions ...")
+    sim = evaluation.simulate(jax.random.key(a.seed), a.subjects, a.reps, a.samples, a.kappa, a.persistence)
+    if out.exists():
+        out.rmdir()  # empty (checked above); save() creates it atomically
+    save(sim.dataset, out)
+    evaluation.save_truth(sim.population, sim.subject_tables, out / "truth.json", sim.settings | {"seed": a.seed})
+    print(f"wrote {len(sim.dataset)} trials to {out} (truth in {out / 'truth.json'})")
+    return 0
+
+
+def cmd_features(a) -> int:
+    out = Path(a.out)
+    _check_out_file(out, a.force)
+    disc_out = Path(str(out) + ".discretiser.json") if a.discretiser is None else None
+    if disc_out is not None:
+        _check_out_file(disc_out, a.force)
+    data_dir = Path(a.data)
+    if not (data_dir / "dataset.json").exists():
+        _fail(f"{data_dir} is not a dataset directory (no dataset.json)")
+    from features.data import load
+    from features.extract import Discretiser, extract
+
+    ds = load(data_dir)
+    if a.exclude:
+        unknown = [s for s in a.exclude if s not in ds.subjects]
+        if unknown:
+            _fail(f"--exclude: subject(s) {unknown} not in {data_dir}; it has {list(ds.subjects)}")
+    disc = Discretiser.load(_need_file(Path(a.discretiser), "discretiser")) if a.discretiser else None
+    _say(f"extracting features of {len(ds)} trials ...")
+    if disc is None:
+        _, disc = extract(ds.select(exclude=a.exclude) if a.exclude else ds, method=a.method)
+    fs, _ = extract(ds, discretiser=disc)
+    tmp = out.with_name(out.name + ".tmp")
+    fs.to_netcdf(tmp, engine="h5netcdf")
+    os.replace(tmp, out)
+    if disc_out is not None:
+        disc.save(disc_out, overwrite=True)
+    print(f"wrote {out} ({fs.sizes['trial']} trials x {fs.sizes['time']} samples)"
+          + (f" and {disc_out}" if disc_out else ""))
+    return 0
+
+
+def _load_features(path: Path):
+    import xarray as xr
+
+    _need_file(path, "features file")
+    try:
+        with xr.open_dataset(path, engine="h5netcdf") as ds:
+            fs = ds.load()
+    except (OSError, ValueError) as e:
+        _fail(f"{path}: not a readable features file ({e})")
+    missing = [v for v in ("F1", "F2", "F3", "X", "V", "mask", "t") if v not in fs]
+    if missing:
+        _fail(f"{path}: not a features file (missing {missing})")
+    return fs
+
+
+def _select(fs, path, subjects=None, exclude=None):
+    import numpy as np
+
+    known = sorted(set(str(s) for s in fs["subject"].values))
+    for s in list(subjects or []) + list(exclude or []):
+        if s not in known:
+            _fail(f"subject {s!r} is not in {path}; it has {known}")
+    sj = fs["subject"].values.astype(str)
+    keep = np.ones(len(sj), bool)
+    if subjects:
+        keep &= np.isin(sj, list(subjects))
+    if exclude:
+        keep &= ~np.isin(sj, list(exclude))
+    if not keep.any():
+        _fail(f"no trials left in {path} after selecting subjects")
+    return fs.isel(trial=np.flatnonzero(keep))
+
+
+def cmd_fit(a) -> int:
+    out = Path(a.out)
+    _check_out_file(out, a.force)
+    (prior,) = _check_priors([a.prior])
+    fs_path = Path(a.features)
+    fs = _select(_load_features(fs_path), fs_path, exclude=a.exclude)
+    import jax
+
+    from hbm import evaluation, fit, learn
+    from hbm.networks import eq1
+
+    net = eq1()
+    try:
+        data, mask = evaluation.labelled_data(net, fs)
+    except ValueError as e:
+        _fail(f"{fs_path}: {e}")
+    tmp = out.with_name(out.name + ".tmp")
+    if prior == "hierarchical":
+        _say(f"hierarchical NUTS on {fs.sizes['trial']} trials ({a.chains} chains x {a.warmup} + {a.draws}) ...")
+        post = fit.mcmc(net, data, jax.random.key(a.seed), "uniform", subjects=fs["subject"].values.astype(str),
+                        hierarchical=True, num_warmup=a.warmup, num_samples=a.draws, num_chains=a.chains,
+                        mask=mask, progress=not a.no_progress)
+        post.save(tmp)
+    else:
+        post = learn.conjugate(net, data, prior, mask=mask)
+        post.save(tmp, overwrite=True)
+    os.replace(tmp, out)
+    print(f"wrote {out} (prior {prior}, {fs.sizes['trial']} trials)")
+    return 0
+
+
+def cmd_classify(a) -> int:
+    out = Path(a.out)
+    _check_out_dir(out, a.force)
+    fs_path = Path(a.features)
+    fs = _load_features(fs_path)
+    if a.subjects:
+        fs = _select(fs, fs_path, subjects=a.subjects)
+    post_path = _need_file(Path(a.posterior), "posterior file")
+    import jax
+
+    from hbm import evaluation
+    from hbm.fit import load_posterior
+
+    try:
+        post = load_posterior(post_path)
+    except (OSError, ValueError, KeyError) as e:
+        _fail(f"{post_path}: not a posterior file ({e})")
+    with _Staging(out) as tmp:
+        _say(f"classifying {fs.sizes['trial']} trials ...")
+        res = evaluation.classify(post.network, post, fs, jax.random.key(a.seed), n_draws=a.draws)
+        evaluation.save_result(res, tmp)
+    print(f"wrote {out}/predictions.nc ({len(res.trial_ids)} trials, both semantics)")
+    return 0
+
+
+def _load_run(run: Path):
+    from hbm import evaluation
+
+    if not run.is_dir():
+        _fail(f"run directory {run} does not exist")
+    try:
+        return evaluation.load_result(run)
+    except FileNotFoundError as e:
+        _fail(str(e))
+    except (OSError, ValueError, KeyError) as e:
+        _fail(f"{run}/predictions.nc: unreadable ({e})")
+
+
+def _metrics_of(res, seed, n_boot):
+    import numpy as np
+
+    from hbm import evaluation
+
+    bad = np.flatnonzero((res.truth_b < 0) | (res.truth_s < 0))
+    if bad.size:
+        _fail(f"trial {res.trial_ids[bad[0]]!r} has no behaviour or success label; scores need them")
+    return evaluation.metrics(res, np.random.default_rng(seed), n_boot=n_boot)
+
+
+def cmd_evaluate(a) -> int:
+    run = Path(a.run)
+    target = run / "metrics.json"
+    if target.exists() and not a.force:
+        _fail(f"{target} exists (use --force to replace it)")
+    res = _load_run(run)
+    m = _metrics_of(res, a.seed, a.bootstrap)
+    tmp = target.with_name("metrics.json.tmp")
+    tmp.write_text(json.dumps(m, indent=1))
+    os.replace(tmp, target)
+    for p, d in m["priors"].items():
+        for sem in ("trial", "paper"):
+            x = d[sem]
+            print(f"{p:13s} {sem:5s} accuracy_B {x['accuracy_B']:.3f} accuracy_S {x['accuracy_S']:.3f} "
+                  f"log_loss_B {x['log_loss_B']:.3f} ece_B {x['ece_B']:.3f}")
+    print(f"wrote {target}")
+    return 0
+
+
+def cmd_report(a) -> int:
+    run = Path(a.run)
+    out = Path(a.out) if a.out else run
+    for name in ("report.html", "report.md"):
+        if (out / name).exists() and not a.force:
+            _fail(f"{out / name} exists (use --force to replace it)")
+    res = _load_run(run)
+    mpath = run / "metrics.json"
+    if mpath.exists():
+        try:
+            m = json.loads(mpath.read_text())
+        except json.JSONDecodeError as e:
+            _fail(f"{mpath}: not valid JSON ({e})")
+    else:
+        m = _metrics_of(res, a.seed, a.bootstrap)
+    truth = None
+    if (run / "truth.json").exists():
+        from hbm.evaluation import load_truth
+
+        try:
+            truth = load_truth(run / "truth.json")["population"]
+        except ValueError as e:
+            _fail(str(e))
+    from hbm import report
+
+    with _Staging(out) as tmp:
+        figs = report.make_figures(res, m, tmp, truth)
+        report.write(tmp, m, figs)
+        if not mpath.exists():
+            (tmp / "metrics.json").write_text(json.dumps(m, indent=1))
+    print(f"wrote {out}/report.html and report.md")
+    return 0
+
+
+# ------------------------------------------------------------------------------------------------
+
+
+def _sim_args(p, reps=3):
+    p.add_argument("--subjects", type=int, default=6, help="number of subjects (default 6)")
+    p.add_argument("--reps", type=int, default=reps, help="repetitions of every condition (default %(default)s)")
+    p.add_argument("--samples", type=int, default=90, help="samples per trial at 30 Hz (default 90: 3 s)")
+    p.add_argument("--kappa", type=float, default=50.0, help="subject concentration around the population tables")
+    p.add_argument("--persistence", type=float, default=0.0, help="probability a sample repeats the last (0..1)")
+    p.add_argument("--seed", type=int, default=0, help="seed of everything random (default 0)")
+
+
+def parser() -> argparse.ArgumentParser:
+    from hbm.fit import PRIORS
+
+    ap = argparse.ArgumentParser(prog="grasp-hbm", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    p = sub.add_parser("demo", help="simulate, learn with every prior, classify held-out subjects, report",
+                       description="The main job on built-in simulated data: raw streams -> features -> every "
+                                   "prior -> leave-one-subject-out classification -> metrics.json, report.html, "
+                                   "report.md and PNG figures in --out.")
+    p.add_argument("--out", required=True, help="output directory (must be empty unless --force)")
+    p.add_argument("--force", action="store_true", help="write into a non-empty --out")
+    _sim_args(p)
+    p.add_argument("--priors", nargs="+", default=list(PRIORS), help=f"priors to compare (default: {' '.join(PRIORS)})")
+    p.add_argument("--warmup", type=int, default=300, help="NUTS warmup per chain (hierarchical prior)")
+    p.add_argument("--draws", type=int, default=250, help="NUTS draws per chain (hierarchical prior)")
+    p.add_argument("--chains", type=int, default=4, help="NUTS chains")
+    p.add_argument("--table-draws", type=int, default=400, help="posterior table draws per answer (pooled priors)")
+    p.add_argument("--new-subject-draws", type=int, default=4000, help="new-subject table draws (hierarchical)")
+    p.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for the intervals")
+    p.add_argument("--no-progress", action="store_true", help="no MCMC progress bar")
+    p.set_defaults(fn=cmd_demo)
+
+    p = sub.add_parser("simulate", help="simulated raw demonstrations and their true tables",
+                       description="Writes a dataset directory (docs/data-format.md) and truth.json in it.")
+    p.add_argument("--out", required=True, help="dataset directory to create (must not exist or be empty)")
+    _sim_args(p)
+    p.set_defaults(fn=cmd_simulate)
+
+    p = sub.add_parser("features", help="raw dataset -> discrete features (NetCDF)",
+                       description="Extracts F1..F3, X, V (and the labelled power level P) on a 30 Hz grid. The "
+                                   "discretiser is fitted on the data (without --exclude subjects) and written next "
+                                   "to the output, or applied unchanged from --discretiser.")
+    p.add_argument("--data", required=True, help="dataset directory (with dataset.json)")
+    p.add_argument("--out", required=True, help="features file to write (.nc)")
+    p.add_argument("--discretiser", help="apply this discretiser JSON instead of fitting one")
+    p.add_argument("--exclude", nargs="+", default=[], help="subjects left out of fitting the discretiser")
+    p.add_argument("--method", choices=("range", "quantile"), default="range", help="level edges (default range)")
+    p.add_argument("--force", action="store_true", help="replace existing output files")
+    p.set_defaults(fn=cmd_features)
+
+    p = sub.add_parser("fit", help="learn the tables of Eq. 1 with a named prior",
+                       description="Conjugate posterior for uniform, jeffreys, bdeu, k2, informative; hierarchical "
+                                   "NUTS for hierarchical. Writes a NetCDF posterior.")
+    p.add_argument("--features", required=True, help="labelled features file (.nc)")
+    p.add_argument("--prior", required=True, help=f"one of {', '.join(PRIORS)}")
+    p.add_argument("--out", required=True, help="posterior file to write (.nc)")
+    p.add_argument("--exclude", nargs="+", default=[], help="subjects to hold out of the fit")
+    p.add_argument("--warmup", type=int, default=500)
+    p.add_argument("--draws", type=int, default=1000)
+    p.add_argument("--chains", type=int, default=4)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--force", action="store_true", help="replace an existing output file")
+    p.set_defaults(fn=cmd_fit)
+
+    p = sub.add_parser("classify", help="P(B, S | evidence) along every grasp, both semantics",
+                       description="Answers after every sample with the table uncertainty integrated out; a "
+                                   "hierarchical posterior answers for a new subject. Writes RUN/predictions.nc.")
+    p.add_argument("--posterior", required=True, help="posterior file from 'fit'")
+    p.add_argument("--features", required=True, help="features file (.nc)")
+    p.add_argument("--out", required=True, help="run directory to write (must be empty unless --force)")
+    p.add_argument("--subjects", nargs="+", help="classify only these subjects' trials")
+    p.add_argument("--draws", type=int, default=400, help="table draws per answer")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--force", action="store_true")
+    p.set_defaults(fn=cmd_classify)
+
+    p = sub.add_parser("evaluate", help="scores of a run -> RUN/metrics.json",
+                       description="accuracy, log loss, Brier, ECE, time to decision, per subject, with bootstrap "
+                                   "intervals (docs/metrics.md).")
+    p.add_argument("--run", required=True, help="run directory (from 'classify' or 'demo')")
+    p.add_argument("--bootstrap", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--force", action="store_true", help="replace an existing metrics.json")
+    p.set_defaults(fn=cmd_evaluate)
+
+    p = sub.add_parser("report", help="figures, report.md and self-contained report.html of a run")
+    p.add_argument("--run", required=True, help="run directory (from 'classify' or 'demo')")
+    p.add_argument("--out", help="where to write (default: the run directory)")
+    p.add_argument("--bootstrap", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--force", action="store_true", help="replace an existing report")
+    p.set_defaults(fn=cmd_report)
+    return ap
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=".*os.fork.*")
+            return args.fn(args)
+    except UsageError as e:
+        print(f"grasp-hbm {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except (ValueError, FileNotFoundError, FileExistsError) as e:  # DataError is a ValueError
+        if os.environ.get("GRASP_HBM_DEBUG"):
+            raise
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        print(f"grasp-hbm {args.command}: error: {msg}", file=sys.stderr)
+        return 2
+
+
+def entry() -> None:
+    sys.exit(main())
+
+
+if __name__ == "__main__":
+    entry()

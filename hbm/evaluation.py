@@ -1,0 +1,555 @@
+"""Leave-one-subject-out evaluation: learn from all subjects but one, classify the one.
+
+The package's main job (``grasp-hbm demo``) is :func:`simulate` followed by :func:`loso` and
+:func:`metrics`:
+
+1. raw sensor streams are simulated from known population and subject tables;
+2. continuous features are computed once per trial; then, for every held-out subject, the
+   discretiser is fitted on the *other* subjects only and applied to everyone;
+3. every named prior learns the tables from the training subjects (conjugate posteriors, and
+   hierarchical NUTS for all folds in one run, :func:`hbm.fit.mcmc_folds`);
+4. every held-out grasp is classified sample by sample under both query semantics, with the
+   table uncertainty integrated out (:func:`hbm.infer.predictive`);
+5. the answers are scored against the truth and read against two references: the exact
+   posterior under the simulator's true *population* tables (``oracle``: the best a learner can
+   know about a subject it has never seen) and under each subject's *own* true tables
+   (``own_tables``: an upper bound no learner can reach from other subjects).
+
+Randomness comes from one ``jax.random`` key; equal keys give equal results.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+import warnings
+from dataclasses import dataclass, field
+from typing import Callable, Mapping, Sequence
+
+import jax
+import numpy as np
+
+from hbm import infer, learn, metrics as _metrics
+from hbm.fit import PRIORS, ConvergenceWarning, mcmc_folds, table_draws
+from hbm.networks import Network, eq1
+
+SEMANTICS = ("paper", "trial")
+#: The two grasps of the paper's Fig. 5: (name, behaviour, object, task, success).
+EXAMPLES = (("strong_sustained_mug_pour_success", "strong_sustained", "mug", "pickup_pour", 1),
+            ("light_sudden_cube_place_failure", "light_sudden", "rubik_cube", "pickup_place", 0))
+FEATURES = ("F1", "F2", "F3", "X", "V")
+
+
+def _say(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+@dataclass
+class Simulation:
+    """Simulated demonstrations and the truth behind them."""
+
+    network: Network
+    levels: object          # xarray.Dataset of level codes (features.simulate.simulate_levels)
+    dataset: object         # features.data.Dataset of raw streams
+    population: dict        # true population tables
+    subject_tables: dict    # subject -> true tables
+    settings: dict
+
+
+def simulate(key: jax.Array, subjects: int = 6, repetitions: int = 3, n_samples: int = 90, kappa: float = 50.0,
+             persistence: float = 0.0, network: Network | None = None, population: Mapping | None = None) -> Simulation:
+    """Raw demonstrations of a balanced design (every subject x object x task x behaviour x
+    ``repetitions``) from :func:`features.simulate.default_population` or given tables."""
+    from features import simulate as sim
+
+    net = network or eq1()
+    pop = {n: np.asarray(t, np.float32) for n, t in (population or sim.default_population(net)).items()}
+    names = tuple(f"s{i + 1}" for i in range(subjects))
+    k_levels, k_render = jax.random.split(key)
+    levels = sim.simulate_levels(net, pop, k_levels, subjects=names, repetitions=repetitions,
+                                 n_samples=n_samples, kappa=kappa, persistence=persistence)
+    k_sub, _ = jax.random.split(k_levels)
+    own = sim.subject_tables(net, pop, k_sub, names, kappa)
+    dataset = sim.render(levels, k_render)
+    settings = {"subjects": subjects, "repetitions": repetitions, "n_samples": n_samples, "kappa": kappa,
+                "persistence": persistence, "trials": int(levels.sizes["trial"])}
+    return Simulation(net, levels, dataset, pop, own, settings)
+
+
+def continuous_features(dataset, rate: float = 30.0) -> list:
+    """:class:`features.extract.Continuous` of every trial (computed once, discretised per fold)."""
+    from features.extract import continuous
+    from features.resample import resample
+
+    return [continuous(resample(tr, rate), dataset.tactile_layout, dataset.glove_layout) for tr in dataset]
+
+
+def labelled_data(network: Network, fs) -> tuple[dict, np.ndarray]:
+    """Training codes and sample mask from a FeatureSet with labels (behaviour, success, P).
+
+    Raises:
+        ValueError: a trial without a behaviour or success label, or a FeatureSet without the
+            power level ``P`` (naming the trial).
+    """
+    from features.extract import evidence
+
+    ids = [str(x) for x in fs["trial"].values]
+    beh = [str(x) for x in fs["behaviour"].values]
+    suc = np.asarray(fs["success"].values).astype(int)
+    for i, (b, s) in enumerate(zip(beh, suc)):
+        if b not in network["B"].states:
+            raise ValueError(f"trial {ids[i]!r}: behaviour {b!r} is not one of {network['B'].states}")
+        if s < 0:
+            raise ValueError(f"trial {ids[i]!r}: success is unknown; training trials need it")
+    if "P" not in fs:
+        raise ValueError("the features have no power level P (no 'power' stream in the raw data); "
+                         "training needs it labelled")
+    data = evidence(fs, FEATURES, network["O"].states, network["T"].states)
+    data["P"] = np.asarray(fs["P"].values, np.int32)
+    data["B"] = np.array([network["B"].states.index(b) for b in beh], np.int32)
+    data["S"] = suc.astype(np.int32)
+    mask = np.asarray(fs["mask"].values) & np.asarray(fs["mask_P"].values)
+    return data, mask
+
+
+def held_out_evidence(network: Network, fs) -> tuple[dict, np.ndarray]:
+    from features.extract import evidence
+
+    return evidence(fs, FEATURES, network["O"].states, network["T"].states), np.asarray(fs["mask"].values)
+
+
+@dataclass
+class LosoResult:
+    """Held-out answers of every prior under both semantics, and the references.
+
+    ``probs[(prior, semantics)]``, ``oracle`` and ``own_tables`` are ``(trials, time, |B|, |S|)``
+    joint answers after each sample; ``times`` is ``(trials, time)`` seconds; ``bands`` holds,
+    for the two example grasps of Fig. 5, the 90% interval of each draw's answer over the
+    weighted table draws: ``bands[example][(prior, semantics)] = {"B": (lo, hi), "S": (lo, hi)}``
+    with ``lo, hi`` of shape ``(time, states)``.
+    """
+
+    network: Network
+    priors: tuple
+    trial_ids: list
+    subjects: np.ndarray
+    truth_b: np.ndarray
+    truth_s: np.ndarray
+    times: np.ndarray
+    probs: dict
+    oracle: np.ndarray | None
+    own_tables: np.ndarray | None
+    ess: dict
+    bands: dict
+    examples: dict
+    diagnostics: dict
+    full_fits: dict
+    timings: dict
+    settings: dict = field(default_factory=dict)
+
+
+def loso(network: Network, items: Sequence, key: jax.Array, priors: Sequence[str] = PRIORS,
+         population: Mapping | None = None, subject_tables: Mapping | None = None, n_draws: int = 400,
+         new_subject_draws: int = 4000,
+         method: str = "range", mcmc: Mapping | None = None, progress: bool = True,
+         say: Callable[[str], None] = _say) -> LosoResult:
+    """Leave-one-subject-out classification of every trial, for each prior.
+
+    Args:
+        items: :class:`features.extract.Continuous` per trial (:func:`continuous_features`).
+        key: PRNG key of everything random here (MCMC, table draws).
+        priors: names from :data:`hbm.fit.PRIORS`.
+        population, subject_tables: the true tables, when known (simulation): they give the
+            ``oracle`` and ``own_tables`` references.
+        n_draws: posterior table draws per answer for the pooled priors
+            (:func:`hbm.infer.predictive`).
+        new_subject_draws: a new subject's table draws per answer for the hierarchical prior:
+            more, because they come from the subject-level prior and a grasp's own samples
+            narrow them down (the importance weights are reported as ``ess``).
+        method: discretiser method (``"range"`` or ``"quantile"``), fitted per fold on the
+            training subjects only.
+        mcmc: NUTS settings of the hierarchical prior (``num_warmup``, ``num_samples``,
+            ``num_chains``).
+    """
+    from features.extract import feature_set, fit_discretiser
+
+    from hbm import priors as _priors
+
+    priors = tuple(priors)
+    for p in priors:
+        if p != "hierarchical":
+            _priors.get(p)  # unknown names fail here, before any work
+    if not items:
+        raise ValueError("loso needs trials")
+    mc = {"num_warmup": 300, "num_samples": 250, "num_chains": 4, **dict(mcmc or {})}
+    timings = {}
+    subj_all = np.array([c.resampled.trial.subject for c in items])
+    subjects = sorted(set(subj_all.tolist()))
+    if len(subjects) < 2:
+        raise ValueError(f"leave-one-subject-out needs at least 2 subjects, got {subjects}")
+    t0 = time.perf_counter()
+    # discretise per fold (fitted on the training subjects only); the last entry is all subjects
+    folds = []
+    for s in subjects + [None]:
+        train_items = [c for c, sj in zip(items, subj_all) if sj != s]
+        disc = fit_discretiser(train_items, method)
+        fs = feature_set(items, disc)
+        folds.append((s, disc, fs))
+    fs_all = folds[-1][2]
+    trial_ids = [str(x) for x in fs_all["trial"].values]
+    data_all, _ = labelled_data(network, fs_all)
+    truth_b, truth_s = data_all["B"], data_all["S"]
+    times = np.asarray(fs_all["t"].values)
+    timings["discretise_s"] = time.perf_counter() - t0
+
+    n, m = len(items), fs_all.sizes["time"]
+    shape = (n, m, network["B"].card, network["S"].card)
+    probs = {(p, sem): np.zeros(shape, np.float32) for p in priors for sem in SEMANTICS}
+    ess = {p: np.zeros(n) for p in priors}
+    oracle = np.zeros(shape, np.float32) if population is not None else None
+    own = np.zeros(shape, np.float32) if subject_tables is not None else None
+    examples = _find_examples(fs_all, truth_s)
+    bands = {name: {} for name in examples}
+
+    k_mcmc, k_draws = jax.random.split(key)
+    posts_h = {}
+    diagnostics = {}
+    if "hierarchical" in priors:
+        parts = []
+        for s, _, fs in folds:
+            keep = subj_all != s
+            d, msk = labelled_data(network, fs.isel(trial=np.flatnonzero(keep)))
+            parts.append((d, subj_all[keep], msk))
+        say(f"hierarchical prior: NUTS on {len(folds) - 1} leave-one-subject-out training sets and the full "
+            f"data in one run ({mc['num_chains']} chains x {mc['num_warmup']} warmup + {mc['num_samples']} draws)")
+        t1 = time.perf_counter()
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", ConvergenceWarning)
+            warnings.simplefilter("ignore", UserWarning)
+            fitted = mcmc_folds(network, parts, k_mcmc, "uniform", progress=progress, **mc)
+        for w in caught:
+            if issubclass(w.category, ConvergenceWarning):
+                say(f"  warning: {w.message}")
+        timings["hierarchical_mcmc_s"] = time.perf_counter() - t1
+        for (s, _, _), post in zip(folds, fitted):
+            posts_h[s] = post
+            diagnostics[s or "all"] = post.diagnostics()
+
+    full_fits = {}
+    t2 = time.perf_counter()
+    fold_keys = jax.random.split(k_draws, len(subjects))
+    for i, ((s, _, fs), kf) in enumerate(zip(folds[:-1], fold_keys)):
+        test = np.flatnonzero(subj_all == s)
+        train = np.flatnonzero(subj_all != s)
+        d_train, m_train = labelled_data(network, fs.isel(trial=train))
+        ev, mask = held_out_evidence(network, fs.isel(trial=test))
+        say(f"[fold {i + 1}/{len(subjects)}] held out {s}: {len(test)} trials; training on {len(train)}")
+        spent = []
+        for p, kp in zip(priors, jax.random.split(kf, len(priors))):
+            t_p = time.perf_counter()
+            if p == "hierarchical":
+                draws = table_draws(posts_h[s], kp, new_subject_draws)
+            else:
+                draws = learn.conjugate(network, d_train, p, mask=m_train).sample(kp, n_draws)
+            preds = infer.predictive(network, draws, ev, ("B", "S"), semantics=SEMANTICS, mask=mask)
+            for sem, pred in preds.items():
+                probs[(p, sem)][test] = pred.mean
+            ess[p][test] = preds["trial"].ess[:, -1]
+            rows = {name: int(np.flatnonzero(test == j)[0]) for name, j in examples.items() if j in test}
+            for name, b in _example_bands(network, draws, ev, mask, rows).items():
+                bands[name].update({(p, sem): v for sem, v in b.items()})
+            spent.append(f"{p} {time.perf_counter() - t_p:.1f} s")
+        say("    classified: " + ", ".join(spent))
+        if population is not None:
+            oracle[test] = np.asarray(infer.filter(network, population, ev, ("B", "S"), semantics="trial", mask=mask))
+        if subject_tables is not None:
+            own[test] = np.asarray(infer.filter(network, subject_tables[s], ev, ("B", "S"), semantics="trial",
+                                                mask=mask))
+    timings["classify_s"] = time.perf_counter() - t2
+    d_all, m_all = labelled_data(network, fs_all)
+    for p in priors:
+        full_fits[p] = posts_h[None] if p == "hierarchical" else learn.conjugate(network, d_all, p, mask=m_all)
+    return LosoResult(network, priors, trial_ids, subj_all, truth_b, truth_s, times, probs, oracle, own, ess,
+                      bands, examples, diagnostics, full_fits, timings,
+                      {"n_draws": n_draws, "new_subject_draws": new_subject_draws, "method": method, "mcmc": mc})
+
+
+def _find_examples(fs, truth_s) -> dict:
+    beh = np.array([str(x) for x in fs["behaviour"].values])
+    obj = np.array([str(x) for x in fs["object"].values])
+    task = np.array([str(x) for x in fs["task"].values])
+    out = {}
+    for name, b, o, t, s in EXAMPLES:
+        hit = np.flatnonzero((beh == b) & (obj == o) & (task == t) & (truth_s == s))
+        if hit.size:
+            out[name] = int(hit[0])
+    return out
+
+
+def _example_bands(network, draws, ev, mask, rows: Mapping[str, int]) -> dict:
+    """``{example: {semantics: {"B": (lo, hi), "S": (lo, hi)}}}`` for the given rows of ``ev``."""
+    out = {}
+    for name, r in rows.items():
+        ones = infer.predictive(network, draws, {k: v[r:r + 1] for k, v in ev.items()}, ("B", "S"),
+                                semantics=SEMANTICS, mask=mask[r:r + 1], keep_draws=True)
+        out[name] = {sem: {"B": infer.weighted_interval(one.draws[:, 0].sum(-1), one.weights[:, 0]),
+                           "S": infer.weighted_interval(one.draws[:, 0].sum(-2), one.weights[:, 0])}
+                     for sem, one in ones.items()}
+    return out
+
+
+def classify(network: Network, posterior, fs, key: jax.Array, n_draws: int = 400, prior: str | None = None,
+             subjects: Sequence[str] | None = None) -> LosoResult:
+    """Answers of one fitted posterior for the trials of a FeatureSet (optionally only some
+    subjects'), as a one-prior :class:`LosoResult`; a hierarchical posterior answers with a
+    new subject's tables. Scores need the labels (behaviour, success) of the trials."""
+    from hbm.learn import DirichletPosterior
+
+    if subjects is not None:
+        known = sorted(set(str(x) for x in fs["subject"].values))
+        missing = [s for s in subjects if s not in known]
+        if missing:
+            raise ValueError(f"subject(s) {missing} not in the features; they have {known}")
+        fs = fs.isel(trial=np.flatnonzero(np.isin(fs["subject"].values.astype(str), list(subjects))))
+    name = prior or (posterior.prior if isinstance(posterior, DirichletPosterior) else
+                     ("hierarchical" if posterior.hierarchical else posterior.prior)) or "posterior"
+    draws = table_draws(posterior, key, n_draws)
+    ev, mask = held_out_evidence(network, fs)
+    preds = infer.predictive(network, draws, ev, ("B", "S"), semantics=SEMANTICS, mask=mask)
+    beh = [str(x) for x in fs["behaviour"].values]
+    truth_b = np.array([network["B"].states.index(b) if b in network["B"].states else -1 for b in beh])
+    truth_s = np.asarray(fs["success"].values).astype(int)
+    examples = _find_examples(fs, truth_s)
+    bands = {e: {(name, sem): v for sem, v in b.items()}
+             for e, b in _example_bands(network, draws, ev, mask, examples).items()}
+    return LosoResult(network, (name,), [str(t) for t in fs["trial"].values],
+                      np.asarray(fs["subject"].values).astype(str), truth_b, truth_s, np.asarray(fs["t"].values),
+                      {(name, sem): p.mean for sem, p in preds.items()}, None, None,
+                      {name: preds["trial"].ess[:, -1]}, bands, examples, {}, {name: posterior}, {},
+                      {"n_draws": n_draws})
+
+
+def save_truth(population: Mapping, subject_tables: Mapping, path, settings: Mapping | None = None) -> None:
+    """The simulator's true tables as JSON (nested lists)."""
+    import json
+    from pathlib import Path
+
+    Path(path).write_text(json.dumps({
+        "population": {n: np.asarray(t).tolist() for n, t in population.items()},
+        "subjects": {s: {n: np.asarray(t).tolist() for n, t in tabs.items()} for s, tabs in subject_tables.items()},
+        "settings": dict(settings or {})}))
+
+
+def load_truth(path) -> dict:
+    """``{"population": {name: array}, "subjects": {subject: {name: array}}, "settings": ...}``."""
+    import json
+    from pathlib import Path
+
+    try:
+        d = json.loads(Path(path).read_text())
+        return {"population": {n: np.asarray(t) for n, t in d["population"].items()},
+                "subjects": {s: {n: np.asarray(t) for n, t in tabs.items()} for s, tabs in d["subjects"].items()},
+                "settings": d.get("settings", {})}
+    except (OSError, json.JSONDecodeError, KeyError, TypeError, AttributeError) as e:
+        raise ValueError(f"{path}: not a truth file ({e})") from None
+
+
+def save_result(result: LosoResult, directory) -> list:
+    """Write ``predictions.nc`` (answers, references, truth, Fig. 5 bands), ``posteriors/<prior>.nc``
+    (the fits on all subjects) and ``truth.json`` (true tables, when known) into ``directory``
+    (which must exist). Returns the paths written."""
+    import json
+    from pathlib import Path
+
+    import xarray as xr
+
+    from hbm.networks import to_spec
+
+    d = Path(directory)
+    r = result
+    net = r.network
+    bs = ("trial", "time", "B", "S")
+    coords = {"prior": list(r.priors), "semantics": list(SEMANTICS), "trial": r.trial_ids,
+              "B": list(net["B"].states), "S": list(net["S"].states), "subject": ("trial", r.subjects.astype(str))}
+    probs = np.stack([np.stack([r.probs[(p, sem)] for sem in SEMANTICS]) for p in r.priors])
+    ds = xr.Dataset({"probs": (("prior", "semantics") + bs, probs),
+                     "times": (("trial", "time"), r.times), "truth_B": ("trial", r.truth_b.astype(np.int8)),
+                     "truth_S": ("trial", r.truth_s.astype(np.int8)),
+                     "ess": (("prior", "trial"), np.stack([r.ess[p] for p in r.priors]))}, coords=coords)
+    for name, arr in (("oracle", r.oracle), ("own_tables", r.own_tables)):
+        if arr is not None:
+            ds[name] = (bs, arr)
+    examples = [e for e in r.examples if r.bands.get(e)]
+    if examples:
+        ds = ds.assign_coords(example=examples)
+        ds["example_trial"] = ("example", np.array([r.examples[e] for e in examples], np.int32))
+        for var, k in (("B", net["B"].card), ("S", net["S"].card)):
+            for side, j in (("lower", 0), ("upper", 1)):
+                a = np.full((len(examples), len(r.priors), len(SEMANTICS), len(r.times[0]), k), np.nan)
+                for ie, e in enumerate(examples):
+                    for ip, p in enumerate(r.priors):
+                        for isem, sem in enumerate(SEMANTICS):
+                            if (p, sem) in r.bands[e]:
+                                a[ie, ip, isem] = r.bands[e][(p, sem)][var][j]
+                ds[f"band_{side}_{var}"] = (("example", "prior", "semantics", "time", var), a)
+    ds.attrs.update({"hbm_network": json.dumps(to_spec(net)), "hbm_network_name": net.name,
+                     "settings": json.dumps(r.settings), "timings": json.dumps(r.timings),
+                     "diagnostics": json.dumps(r.diagnostics)})
+    paths = [d / "predictions.nc"]
+    ds.to_netcdf(paths[0], engine="h5netcdf")
+    (d / "posteriors").mkdir(exist_ok=True)
+    for p, post in r.full_fits.items():
+        path = d / "posteriors" / f"{p}.nc"
+        post.save(path)
+        paths.append(path)
+    return paths
+
+
+def load_result(directory) -> LosoResult:
+    """Read what :func:`save_result` wrote (posteriors included, truth where present)."""
+    import json
+    from pathlib import Path
+
+    import xarray as xr
+
+    from hbm.fit import load_posterior
+    from hbm.networks import from_spec
+
+    d = Path(directory)
+    f = d / "predictions.nc"
+    if not f.exists():
+        raise FileNotFoundError(f"{f}: no predictions file (run 'grasp-hbm demo' or 'classify' first)")
+    with xr.open_dataset(f, engine="h5netcdf") as ds:
+        ds = ds.load()
+    net = from_spec(json.loads(ds.attrs["hbm_network"]), name=ds.attrs.get("hbm_network_name", "network"))
+    priors = tuple(str(p) for p in ds["prior"].values)
+    sems = [str(x) for x in ds["semantics"].values]
+    probs = {(p, sem): ds["probs"].values[i, j] for i, p in enumerate(priors) for j, sem in enumerate(sems)}
+    ess = {p: ds["ess"].values[i] for i, p in enumerate(priors)}
+    examples, bands = {}, {}
+    if "example" in ds.coords:
+        for ie, e in enumerate(str(x) for x in ds["example"].values):
+            examples[e] = int(ds["example_trial"].values[ie])
+            bands[e] = {(p, sem): {var: (ds[f"band_lower_{var}"].values[ie, ip, isem],
+                                         ds[f"band_upper_{var}"].values[ie, ip, isem]) for var in ("B", "S")}
+                        for ip, p in enumerate(priors) for isem, sem in enumerate(sems)}
+    fits = {}
+    for p in priors:
+        path = d / "posteriors" / f"{p}.nc"
+        if path.exists():
+            fits[p] = load_posterior(path)
+    return LosoResult(net, priors, [str(t) for t in ds["trial"].values], np.asarray(ds["subject"].values).astype(str),
+                      ds["truth_B"].values.astype(int), ds["truth_S"].values.astype(int), ds["times"].values, probs,
+                      ds["oracle"].values if "oracle" in ds else None,
+                      ds["own_tables"].values if "own_tables" in ds else None, ess, bands, examples,
+                      json.loads(ds.attrs.get("diagnostics", "{}")), fits, json.loads(ds.attrs.get("timings", "{}")),
+                      json.loads(ds.attrs.get("settings", "{}")))
+
+
+def metrics(result: LosoResult, rng: np.random.Generator, n_boot: int = 1000, bins: int = 10,
+            threshold: float = 0.9) -> dict:
+    """The scores of ``docs/metrics.md`` for every prior and semantics, with 90% cluster
+    bootstrap intervals, per-subject breakdowns, reliability bins, the references and a
+    comparison of the priors."""
+    r = result
+    sub = r.subjects
+    out = {"trials": len(r.trial_ids), "subjects": sorted(set(sub.tolist())), "bins": bins,
+           "decision_threshold": threshold, "priors": {}}
+
+    def pb(a):
+        return np.asarray(a, np.float64).sum(-1)
+
+    boot_idx = list(_metrics.cluster_bootstrap(sub, rng, n_boot))
+
+    truth_b = r.truth_b
+    refs = {}
+    for name, arr in (("oracle", r.oracle), ("own_tables", r.own_tables)):
+        if arr is not None:
+            sc = _metrics.scores(arr, truth_b, r.truth_s, r.times, bins, threshold)
+            sc["per_subject"] = _metrics.per_subject(arr, truth_b, r.truth_s, r.times, sub, bins, threshold)
+            sc["reliability"] = _metrics.reliability(pb(arr), truth_b, bins)
+            refs[name] = sc
+    out["references"] = refs
+    ref = refs.get("oracle")
+    up = refs.get("own_tables")
+    for p in r.priors:
+        out["priors"][p] = {}
+        for sem in SEMANTICS:
+            a = r.probs[(p, sem)]
+            fb = pb(a)[:, -1]
+            sc = _metrics.scores(a, truth_b, r.truth_s, r.times, bins, threshold)
+            sc["intervals"] = {
+                "accuracy_B": [float(x) for x in _interval_of(lambda i: np.mean(fb[i].argmax(-1) == truth_b[i]), boot_idx)],
+                "log_loss_B": _interval_of(lambda i: _metrics.log_loss(fb[i], truth_b[i]), boot_idx),
+                "ece_B": _interval_of(lambda i: _metrics.ece(fb[i], truth_b[i], bins), boot_idx),
+            }
+            sc["per_subject"] = _metrics.per_subject(a, truth_b, r.truth_s, r.times, sub, bins, threshold)
+            sc["reliability"] = _metrics.reliability(fb, truth_b, bins)
+            sc["confusion_B"] = _confusion(fb, truth_b, r.network["B"].card)
+            if ref is not None:
+                sc["oracle_accuracy_B"] = ref["accuracy_B"]
+                sc["oracle_log_loss_B"] = ref["log_loss_B"]
+                sc["gap_to_oracle_accuracy_B"] = ref["accuracy_B"] - sc["accuracy_B"]
+            if up is not None:
+                sc["own_tables_accuracy_B"] = up["accuracy_B"]
+                sc["own_tables_log_loss_B"] = up["log_loss_B"]
+            if sem == "trial":
+                sc["effective_draws_median"] = float(np.median(r.ess[p]))
+            out["priors"][p][sem] = sc
+        if p == "hierarchical":
+            out["priors"][p]["mcmc_diagnostics"] = {k: v for k, v in r.diagnostics.items()}
+    out["comparison"] = _compare(r, boot_idx, truth_b)
+    out["semantics_effect"] = {
+        p: {k: out["priors"][p]["trial"][k] - out["priors"][p]["paper"][k]
+            for k in ("accuracy_B", "log_loss_B", "ece_B", "brier_B")} for p in r.priors}
+    if ref is not None:
+        best = out["comparison"]["best_prior"]
+        gap = ref["accuracy_B"] - out["priors"][best]["trial"]["accuracy_B"]
+        out["goals"] = {"best_prior_accuracy_B_within_2pp_of_oracle": {
+            "best_prior": best, "accuracy_B": out["priors"][best]["trial"]["accuracy_B"],
+            "oracle_accuracy_B": ref["accuracy_B"], "gap": gap, "met": bool(gap <= 0.02)}}
+        if "hierarchical" in r.priors:
+            e = out["priors"]["hierarchical"]["trial"]["ece_B"]
+            out["goals"]["hierarchical_ece_B_at_most_0.05"] = {"ece_B": e, "met": bool(e <= 0.05)}
+    out["timings_s"] = dict(r.timings)
+    out["settings"] = dict(r.settings)
+    return out
+
+
+def _interval_of(stat, boot_idx):
+    vals = [stat(i) for i in boot_idx]
+    lo, hi = np.quantile(vals, [0.05, 0.95])
+    return [float(lo), float(hi)]
+
+
+def _confusion(final_b, truth_b, k):
+    c = np.zeros((k, k), int)
+    np.add.at(c, (truth_b, final_b.argmax(-1)), 1)
+    return c.tolist()
+
+
+def _compare(r: LosoResult, boot_idx, truth_b) -> dict:
+    """Rank the priors by held-out log loss of B (trial semantics, a proper score), and give the
+    paired bootstrap interval of every prior's difference to the best."""
+    finals = {p: np.asarray(r.probs[(p, "trial")], np.float64).sum(-1)[:, -1] for p in r.priors}
+    ll = {p: _metrics.log_loss(f, truth_b) for p, f in finals.items()}
+    ranking = sorted(r.priors, key=lambda p: ll[p])
+    best = ranking[0]
+    diff = {}
+    for p in ranking[1:]:
+        def d_ll(i, p=p):
+            return _metrics.log_loss(finals[p][i], truth_b[i]) - _metrics.log_loss(finals[best][i], truth_b[i])
+
+        def d_acc(i, p=p):
+            return float(np.mean(finals[best][i].argmax(-1) == truth_b[i]) - np.mean(finals[p][i].argmax(-1) == truth_b[i]))
+
+        diff[p] = {"log_loss_B_excess": ll[p] - ll[best], "log_loss_B_excess_interval": _interval_of(d_ll, boot_idx),
+                   "accuracy_B_deficit": d_acc(np.arange(len(truth_b))),
+                   "accuracy_B_deficit_interval": _interval_of(d_acc, boot_idx)}
+    return {"criterion": "log_loss_B, trial semantics, held-out subjects", "best_prior": best,
+            "ranking": ranking, "log_loss_B": ll, "versus_best": diff}
+
+
+__all__ = ["simulate", "Simulation", "continuous_features", "labelled_data", "loso", "LosoResult", "metrics",
+           "classify", "save_result", "load_result", "save_truth", "load_truth",
+           "SEMANTICS", "EXAMPLES"]

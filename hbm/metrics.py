@@ -1,0 +1,159 @@
+"""Scores of answers along grasps: accuracy, log loss, Brier score, calibration, time to decide.
+
+Every function takes the answers after each sample, ``probs`` of shape ``(trials, time, |B|)``
+(or ``(trials, |B|)`` for a single answer), and the true codes ``(trials,)``. The trial-level
+answer is the one after the last sample (``probs[:, -1]``; :func:`hbm.infer.filter` holds the
+last valid answer through masked or padded samples). Definitions, as in ``docs/metrics.md``:
+
+* ``accuracy``: fraction of trials whose most probable state is the true one;
+* ``log_loss``: mean ``-log p(true state)``, with ``p`` floored at ``EPS`` (so a confidently
+  wrong answer costs ``-log EPS`` = 34.5 nats, not infinity);
+* ``brier``: mean over trials of ``sum_k (p_k - [k = true])**2`` (0 best, 2 worst);
+* ``ece``: expected calibration error of the top-state confidence over ``bins`` equal-width
+  bins, ``sum_b n_b / N * |accuracy_b - confidence_b|``;
+* ``time_to_decision``: the first time the top probability passes ``threshold`` and stays
+  above it to the end of the trial (a trial that never settles has no decision time).
+
+Intervals come from :func:`cluster_bootstrap`: subjects are resampled, then trials within each
+drawn subject, because trials of one subject are not independent.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+import numpy as np
+
+EPS = 1e-15
+
+
+def final(probs: np.ndarray) -> np.ndarray:
+    """The answer after the last sample: ``(trials, time, k) -> (trials, k)``."""
+    p = np.asarray(probs)
+    return p[:, -1] if p.ndim == 3 else p
+
+
+def _check(p: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    p = np.asarray(p, np.float64)
+    t = np.asarray(truth)
+    if p.ndim != 2 or t.shape != (p.shape[0],):
+        raise ValueError(f"expected answers (trials, states) and truth (trials,), got {p.shape} and {t.shape}")
+    if not np.all(np.isfinite(p)):
+        bad = int(np.argwhere(~np.isfinite(p))[0][0])
+        raise ValueError(f"answers of trial {bad} are not finite")
+    if t.size and (t.min() < 0 or t.max() >= p.shape[1]):
+        raise ValueError(f"true codes must be in [0, {p.shape[1]}), got {t.min()}..{t.max()}")
+    return p, t.astype(int)
+
+
+def accuracy(probs, truth) -> float:
+    p, t = _check(final(probs), truth)
+    return float(np.mean(p.argmax(-1) == t))
+
+
+def log_loss(probs, truth) -> float:
+    p, t = _check(final(probs), truth)
+    return float(-np.mean(np.log(np.maximum(p[np.arange(len(t)), t], EPS))))
+
+
+def brier(probs, truth) -> float:
+    p, t = _check(final(probs), truth)
+    onehot = np.eye(p.shape[1])[t]
+    return float(np.mean(np.sum((p - onehot) ** 2, axis=-1)))
+
+
+def reliability(probs, truth, bins: int = 10) -> dict:
+    """Per confidence bin (equal width on [0, 1]): ``count``, mean ``confidence``, ``accuracy``
+    (NaN-free: empty bins have count 0 and confidence/accuracy of the bin centre / 0)."""
+    p, t = _check(final(probs), truth)
+    conf = p.max(-1)
+    hit = (p.argmax(-1) == t).astype(float)
+    edges = np.linspace(0.0, 1.0, bins + 1)
+    idx = np.clip(np.digitize(conf, edges[1:-1], right=True), 0, bins - 1)
+    count = np.bincount(idx, minlength=bins)
+    sum_c = np.bincount(idx, weights=conf, minlength=bins)
+    sum_h = np.bincount(idx, weights=hit, minlength=bins)
+    centre = (edges[:-1] + edges[1:]) / 2
+    nz = count > 0
+    return {"edges": edges.tolist(), "count": count.tolist(),
+            "confidence": np.where(nz, sum_c / np.maximum(count, 1), centre).tolist(),
+            "accuracy": np.where(nz, sum_h / np.maximum(count, 1), 0.0).tolist()}
+
+
+def ece(probs, truth, bins: int = 10) -> float:
+    r = reliability(probs, truth, bins)
+    count = np.asarray(r["count"], float)
+    if count.sum() == 0:
+        raise ValueError("ece of zero trials")
+    gap = np.abs(np.asarray(r["accuracy"]) - np.asarray(r["confidence"]))
+    return float(np.sum(count / count.sum() * gap))
+
+
+def decision_times(probs, times, threshold: float = 0.9) -> np.ndarray:
+    """Per trial, the time at which the top probability passes ``threshold`` and stays above it
+    until the end; NaN where it never settles. ``probs (trials, time, k)``, ``times (trials,
+    time)`` in seconds (NaN in padding, whose answers are held and so never change the result)."""
+    p = np.asarray(probs)
+    tm = np.asarray(times, np.float64)
+    if p.ndim != 3 or tm.shape != p.shape[:2]:
+        raise ValueError(f"expected probs (trials, time, k) and times (trials, time), got {p.shape}, {tm.shape}")
+    above = p.max(-1) >= threshold
+    # stays above from index j on: suffix-all along time
+    stays = np.flip(np.logical_and.accumulate(np.flip(above, axis=1), axis=1), axis=1)
+    first = np.argmax(stays, axis=1)
+    decided = stays[np.arange(len(p)), first]
+    t = tm[np.arange(len(p)), first]
+    return np.where(decided & np.isfinite(t), t, np.nan)
+
+
+def time_to_decision(probs, times, threshold: float = 0.9) -> dict:
+    """``median_s`` and ``mean_s`` over the trials that settle, and the ``decided`` fraction.
+    With no trial settling the times are ``None`` (JSON null), never NaN."""
+    d = decision_times(probs, times, threshold)
+    ok = np.isfinite(d)
+    return {"median_s": float(np.median(d[ok])) if ok.any() else None,
+            "mean_s": float(np.mean(d[ok])) if ok.any() else None,
+            "decided": float(ok.mean()) if len(d) else 0.0, "threshold": threshold}
+
+
+def scores(probs_bs, truth_b, truth_s, times, bins: int = 10, threshold: float = 0.9) -> dict:
+    """All trial-level scores of joint answers ``(trials, time, |B|, |S|)``."""
+    p = np.asarray(probs_bs, np.float64)
+    if p.ndim != 4:
+        raise ValueError(f"expected joint answers (trials, time, |B|, |S|), got shape {p.shape}")
+    pb, ps = p.sum(-1), p.sum(-2)
+    ttd = time_to_decision(pb, times, threshold)
+    return {"accuracy_B": accuracy(pb, truth_b), "accuracy_S": accuracy(ps, truth_s),
+            "log_loss_B": log_loss(pb, truth_b), "brier_B": brier(pb, truth_b), "ece_B": ece(pb, truth_b, bins),
+            "time_to_decision_s": ttd["median_s"], "time_to_decision_mean_s": ttd["mean_s"],
+            "decided_fraction": ttd["decided"], "n_trials": int(len(p))}
+
+
+def per_subject(probs_bs, truth_b, truth_s, times, subjects, bins: int = 10, threshold: float = 0.9) -> dict:
+    """:func:`scores` of each subject's trials."""
+    subjects = np.asarray(subjects)
+    return {str(s): scores(np.asarray(probs_bs)[subjects == s], np.asarray(truth_b)[subjects == s],
+                           np.asarray(truth_s)[subjects == s], np.asarray(times)[subjects == s], bins, threshold)
+            for s in sorted(set(subjects.tolist()))}
+
+
+def cluster_bootstrap(subjects: Sequence, rng: np.random.Generator, n_boot: int = 1000):
+    """Index arrays of ``n_boot`` two-stage bootstrap resamples: subjects with replacement, then
+    each drawn subject's trials with replacement."""
+    subjects = np.asarray(subjects)
+    groups = [np.flatnonzero(subjects == s) for s in sorted(set(subjects.tolist()))]
+    for _ in range(n_boot):
+        pick = rng.integers(0, len(groups), len(groups))
+        yield np.concatenate([rng.choice(groups[g], len(groups[g])) for g in pick])
+
+
+def interval(stat: Callable[[np.ndarray], float], subjects, rng: np.random.Generator, n_boot: int = 1000,
+             prob: float = 0.9) -> list:
+    """Central ``prob`` bootstrap interval of ``stat(indices)`` (see :func:`cluster_bootstrap`)."""
+    vals = np.array([stat(idx) for idx in cluster_bootstrap(subjects, rng, n_boot)])
+    lo, hi = np.quantile(vals, [(1 - prob) / 2, 1 - (1 - prob) / 2])
+    return [float(lo), float(hi)]
+
+
+__all__ = ["accuracy", "log_loss", "brier", "ece", "reliability", "decision_times", "time_to_decision", "scores",
+           "per_subject", "cluster_bootstrap", "interval", "final", "EPS"]

@@ -1,0 +1,123 @@
+"""The command-line tool and the experiment scripts, end to end on tiny settings."""
+
+import json
+import re
+
+import numpy as np
+import pytest
+
+from experiments import compare_priors, loso, paper_figures, semantics
+from hbm import cli
+
+TINY_SIM = ["--subjects", "3", "--reps", "1", "--samples", "20"]
+TINY_MCMC = ["--warmup", "40", "--draws", "30", "--chains", "2"]
+
+
+@pytest.fixture(scope="module")
+def demo_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo") / "run"
+    rc = cli.main(["demo", "--out", str(out), *TINY_SIM, *TINY_MCMC, "--priors", "uniform", "hierarchical",
+                   "--table-draws", "40", "--new-subject-draws", "80", "--bootstrap", "30", "--no-progress"])
+    assert rc == 0
+    return out
+
+
+def test_demo_writes_every_output(demo_dir):
+    for name in ("metrics.json", "report.html", "report.md", "predictions.nc", "truth.json", "priors.png",
+                 "belief.png", "tables.png", "confusion.png", "reliability.png", "per_subject.png"):
+        assert (demo_dir / name).stat().st_size > 0, name
+    m = json.loads((demo_dir / "metrics.json").read_text())
+    for prior in ("uniform", "hierarchical"):
+        for sem in ("paper", "trial"):
+            x = m["priors"][prior][sem]
+            for k in ("accuracy_B", "accuracy_S", "log_loss_B", "brier_B", "ece_B", "time_to_decision_s",
+                      "per_subject", "oracle_accuracy_B", "oracle_log_loss_B", "own_tables_accuracy_B"):
+                assert k in x, (prior, sem, k)
+            assert 0 <= x["accuracy_B"] <= 1 and np.isfinite(x["log_loss_B"])
+            assert sorted(x["per_subject"]) == ["s1", "s2", "s3"]
+    assert m["comparison"]["best_prior"] in ("uniform", "hierarchical")
+    html = (demo_dir / "report.html").read_text()
+    assert html.count("data:image/png;base64,") >= 5
+    assert not re.search(r'src="(?!data:)', html)  # self-contained: no external images
+    md = (demo_dir / "report.md").read_text()
+    assert "Which prior won" in md and "oracle" in md
+
+
+def test_demo_refuses_non_empty_output_and_bad_priors(tmp_path, capsys):
+    keep = tmp_path / "keep.txt"
+    keep.write_text("user data")
+    assert cli.main(["demo", "--out", str(tmp_path)]) == 2
+    assert "not empty" in capsys.readouterr().err
+    assert keep.read_text() == "user data"
+    assert cli.main(["demo", "--out", str(tmp_path / "new"), "--priors", "flat"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown prior 'flat'" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "new").exists()
+
+
+def test_every_subcommand_has_help(capsys):
+    for sub in ("simulate", "features", "fit", "classify", "evaluate", "report", "demo"):
+        with pytest.raises(SystemExit) as e:
+            cli.main([sub, "--help"])
+        assert e.value.code == 0
+        assert "usage: grasp-hbm " + sub in capsys.readouterr().out
+
+
+def test_pipeline_of_subcommands_and_bad_input(tmp_path, capsys):
+    data, feat, post, run = tmp_path / "data", tmp_path / "f.nc", tmp_path / "bdeu.nc", tmp_path / "run"
+    assert cli.main(["simulate", "--out", str(data), *TINY_SIM]) == 0
+    assert (data / "dataset.json").exists() and (data / "truth.json").exists()
+    assert cli.main(["features", "--data", str(data), "--out", str(feat), "--exclude", "s3"]) == 0
+    assert (tmp_path / "f.nc.discretiser.json").exists()
+    assert cli.main(["fit", "--features", str(feat), "--prior", "bdeu", "--exclude", "s3", "--out", str(post)]) == 0
+    assert cli.main(["classify", "--posterior", str(post), "--features", str(feat), "--subjects", "s3",
+                     "--out", str(run), "--draws", "20"]) == 0
+    assert cli.main(["evaluate", "--run", str(run), "--bootstrap", "20"]) == 0
+    m = json.loads((run / "metrics.json").read_text())
+    assert m["subjects"] == ["s3"] and "bdeu" in m["priors"]
+    assert cli.main(["report", "--run", str(run), "--bootstrap", "20"]) == 0
+    assert (run / "report.html").exists()
+    capsys.readouterr()
+
+    before = post.read_bytes()
+    cases = [
+        (["fit", "--features", str(feat), "--prior", "bogus", "--out", str(tmp_path / "x.nc")], "unknown prior 'bogus'"),
+        (["fit", "--features", str(feat), "--prior", "bdeu", "--out", str(post)], "exists"),
+        (["classify", "--posterior", str(post), "--features", str(feat), "--subjects", "s9",
+          "--out", str(tmp_path / "r2")], "'s9'"),
+        (["features", "--data", str(tmp_path / "nowhere"), "--out", str(tmp_path / "g.nc")], "nowhere"),
+        (["classify", "--posterior", str(tmp_path / "missing.nc"), "--features", str(feat),
+          "--out", str(tmp_path / "r3")], "missing.nc"),
+        (["evaluate", "--run", str(run)], "exists"),
+        (["report", "--run", str(tmp_path / "norun")], "norun"),
+    ]
+    (tmp_path / "garbage.nc").write_text("not netcdf")
+    cases.append((["classify", "--posterior", str(tmp_path / "garbage.nc"), "--features", str(feat),
+                   "--out", str(tmp_path / "r4")], "garbage.nc"))
+    cases.append((["classify", "--posterior", str(post), "--features", str(tmp_path / "garbage.nc"),
+                   "--out", str(tmp_path / "r5")], "garbage.nc"))
+    for argv, needle in cases:
+        assert cli.main(argv) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert needle in err and len(err.splitlines()) == 1, (argv, err)
+    assert post.read_bytes() == before
+    for r in ("r2", "r3", "r4", "r5"):
+        assert not (tmp_path / r).exists()
+
+
+def test_experiment_scripts_tiny(tmp_path, demo_dir, capsys):
+    common = [*TINY_SIM, "--table-draws", "20", "--bootstrap", "20"]
+    m = loso.main([*common, "--priors", "uniform", "k2", "--out", str(tmp_path / "loso")])
+    assert set(m["priors"]) == {"uniform", "k2"} and (tmp_path / "loso" / "report.html").exists()
+    c = compare_priors.main([*common, "--seeds", "0", "1", "--priors", "uniform", "bdeu", "--out", str(tmp_path / "cp")])
+    assert sum(c["wins"].values()) == 2 and (tmp_path / "cp" / "compare_priors.png").exists()
+    s = semantics.main([*common, "--persistence-values", "0", "0.9", "--out", str(tmp_path / "sem")])
+    assert set(s["settings"]) == {"persistence=0", "persistence=0.9"}
+    assert (tmp_path / "sem" / "semantics.png").exists()
+    f = paper_figures.main(["--run", str(demo_dir), "--out", str(tmp_path / "figs")])
+    from hbm.evaluation import load_result
+
+    assert "fig3" in f and (("fig5" in f) == bool(load_result(demo_dir).examples))
+    with pytest.raises(SystemExit) as e:
+        loso.main([*common, "--priors", "flat"])
+    assert e.value.code == 2

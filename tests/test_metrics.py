@@ -1,0 +1,72 @@
+"""Scores of answers along grasps, against hand computation."""
+
+import numpy as np
+import pytest
+
+from hbm import metrics
+
+
+def test_scores_by_hand():
+    p = np.array([[0.7, 0.2, 0.1], [0.1, 0.3, 0.6], [0.5, 0.4, 0.1], [0.2, 0.2, 0.6]])
+    y = np.array([0, 1, 0, 2])
+    assert metrics.accuracy(p, y) == pytest.approx(0.75)
+    assert metrics.log_loss(p, y) == pytest.approx(-np.mean(np.log([0.7, 0.3, 0.5, 0.6])))
+    brier = np.mean([(0.3**2 + 0.2**2 + 0.1**2), (0.1**2 + 0.7**2 + 0.6**2), (0.5**2 + 0.4**2 + 0.1**2),
+                     (0.2**2 + 0.2**2 + 0.4**2)])
+    assert metrics.brier(p, y) == pytest.approx(brier)
+    # confidences 0.7, 0.6, 0.5, 0.6 -> bins (0.6,0.7], (0.5,0.6], (0.4,0.5], (0.5,0.6]
+    r = metrics.reliability(p, y, bins=10)
+    assert sum(r["count"]) == 4 and r["count"][6] == 1 and r["count"][5] == 2 and r["count"][4] == 1
+    # bin 6: conf 0.7, hit 1; bin 5: conf 0.6 (x2), hits 0 and 1; bin 4: conf 0.5, hit 1
+    want = (1 * abs(1 - 0.7) + 2 * abs(0.5 - 0.6) + 1 * abs(1 - 0.5)) / 4
+    assert metrics.ece(p, y) == pytest.approx(want)
+
+
+def test_answer_after_last_sample_is_used():
+    p = np.zeros((2, 3, 2))
+    p[:, :, 0] = [[0.9, 0.2, 0.1], [0.4, 0.6, 0.8]]
+    p[:, :, 1] = 1 - p[:, :, 0]
+    assert metrics.accuracy(p, np.array([1, 0])) == 1.0
+
+
+def test_time_to_decision_passes_and_stays():
+    top = np.array([[0.5, 0.95, 0.5, 0.92, 0.97],   # settles at index 3
+                    [0.95, 0.96, 0.97, 0.98, 0.99],  # from the start
+                    [0.5, 0.6, 0.95, 0.95, 0.8]])    # never stays
+    p = np.stack([top, 1 - top], axis=-1)
+    t = np.tile(np.arange(5) / 30.0, (3, 1))
+    d = metrics.decision_times(p, t, 0.9)
+    assert d[0] == pytest.approx(3 / 30) and d[1] == 0.0 and np.isnan(d[2])
+    s = metrics.time_to_decision(p, t, 0.9)
+    assert s["decided"] == pytest.approx(2 / 3) and s["median_s"] == pytest.approx(1.5 / 30)
+    none = metrics.time_to_decision(np.full((2, 5, 2), 0.5), t[:2], 0.9)
+    assert none["median_s"] is None and none["decided"] == 0.0
+
+
+def test_scores_of_joint_answers_and_per_subject(rng):
+    p = rng.dirichlet(np.ones(8), size=(6, 4)).reshape(6, 4, 4, 2)
+    tb, ts = rng.integers(0, 4, 6), rng.integers(0, 2, 6)
+    t = np.tile(np.arange(4) / 30.0, (6, 1))
+    s = metrics.scores(p, tb, ts, t)
+    assert s["accuracy_B"] == metrics.accuracy(p.sum(-1), tb)
+    assert s["accuracy_S"] == metrics.accuracy(p.sum(-2), ts)
+    per = metrics.per_subject(p, tb, ts, t, np.array(list("aabbbc")))
+    assert sorted(per) == ["a", "b", "c"] and per["b"]["n_trials"] == 3
+
+
+def test_bad_answers_are_named():
+    with pytest.raises(ValueError, match="trial 1"):
+        metrics.accuracy(np.array([[0.5, 0.5], [np.nan, 0.5]]), np.array([0, 1]))
+    with pytest.raises(ValueError, match="true codes"):
+        metrics.log_loss(np.array([[0.5, 0.5]]), np.array([2]))
+
+
+def test_cluster_bootstrap_is_reproducible_and_resamples_subjects():
+    subjects = np.array(["a"] * 3 + ["b"] * 2 + ["c"] * 4)
+    one = list(metrics.cluster_bootstrap(subjects, np.random.default_rng(1), 20))
+    two = list(metrics.cluster_bootstrap(subjects, np.random.default_rng(1), 20))
+    assert all(np.array_equal(x, y) for x, y in zip(one, two))
+    sizes = {len(ix) for ix in one}
+    assert len(sizes) > 1  # subjects of different sizes were drawn
+    lo, hi = metrics.interval(lambda ix: float(np.mean(ix)), subjects, np.random.default_rng(2), 200)
+    assert 0 <= lo <= hi <= 8

@@ -1,0 +1,125 @@
+"""The marginal likelihood along a grasp and the predictive over table draws, against brute force."""
+
+import jax
+import numpy as np
+import pytest
+
+from hbm import infer, networks, tables
+from tests import oracle
+from tests.conftest import x64
+
+
+def _evidence(net, rng, n, t):
+    ev = {v: rng.integers(0, net[v].card, (n, t)) for v in ("F1", "F2", "F3", "X", "V")}
+    ev["O"] = rng.integers(0, net["O"].card, n)
+    ev["T"] = rng.integers(0, net["T"].card, n)
+    return ev
+
+
+def _f64(t):
+    """Float64 tables whose rows sum to 1 in float64 (pruned barren variables assume it)."""
+    out = {}
+    for k, v in t.items():
+        a = np.asarray(v, np.float64)
+        out[k] = a / a.sum(-1, keepdims=True)
+    return out
+
+
+def _row(ev, i):
+    trial = {"O": int(ev["O"][i]), "T": int(ev["T"][i])}
+    sample = {v: ev[v][i] for v in ("F1", "F2", "F3", "X", "V")}
+    return trial, sample
+
+
+def test_log_evidence_matches_brute_force(rng, key):
+    net = networks.eq1()
+    with x64():
+        t = _f64(tables.random(net, key, 1.0))
+        ev = _evidence(net, rng, 3, 4)
+        mask = rng.random((3, 4)) > 0.3
+        ans, log_ev = infer.filter(net, t, ev, ("B", "S"), semantics="trial", mask=mask, log_evidence=True)
+        for i in range(3):
+            trial, sample = _row(ev, i)
+            want_a, want_e = oracle.filter_trial(net, t, trial, sample, ("B", "S"), mask=mask[i], evidence=True)
+            np.testing.assert_allclose(np.asarray(ans[i]), want_a, atol=1e-10)
+            np.testing.assert_allclose(np.asarray(log_ev[i]), np.log(want_e), rtol=1e-10)
+
+
+def test_log_evidence_only_for_trial_semantics(rng, key):
+    net = networks.eq1()
+    ev = _evidence(net, rng, 2, 3)
+    with pytest.raises(ValueError, match="trial"):
+        infer.filter(net, tables.random(net, key), ev, ("B",), semantics="paper", log_evidence=True)
+
+
+def test_predictive_is_the_evidence_weighted_mixture(rng, key):
+    """P(B, S | e) = sum_d p(e, B, S | tables_d) / sum_d p(e | tables_d), brute force per draw."""
+    net = networks.eq1()
+    n_draws = 5
+    with x64():
+        draws = _f64(tables.random(net, key, 1.0, n_draws=n_draws))
+        ev = _evidence(net, rng, 2, 3)
+        for chunk in (2, 512):  # a padded last chunk must not change anything
+            pred = infer.predictive(net, draws, ev, ("B", "S"), semantics="trial", chunk=chunk)
+            for i in range(2):
+                trial, sample = _row(ev, i)
+                # X is an uninformative leaf whose factor would cancel for table draws independent
+                # across tables; the package leaves it out of the weights, so does the reference
+                sample = {k: v for k, v in sample.items() if k != "X"}
+                num, den = 0.0, 0.0
+                for d in range(n_draws):
+                    a, e = oracle.filter_trial(net, {k: v[d] for k, v in draws.items()}, trial, sample,
+                                               ("B", "S"), evidence=True)
+                    num = num + a * e[:, None, None]
+                    den = den + e
+                np.testing.assert_allclose(pred.mean[i], num / den[:, None, None], rtol=1e-9, atol=1e-12)
+
+
+def test_dropping_the_uninformative_leaf_is_exact_when_its_table_is_shared(rng, key):
+    """Draws differing only in the X table: every draw gives the same answer, so the predictive
+    must equal it; weighting by X's likelihood would not change that, and dropping X is exact."""
+    net = networks.eq1()
+    with x64():
+        base = _f64(tables.random(net, key, 1.0))
+        xs = _f64(tables.random(net, jax.random.key(3), 1.0, n_draws=4))["X"]
+        draws = {k: np.broadcast_to(v, (4,) + v.shape).copy() for k, v in base.items()}
+        draws["X"] = xs
+        ev = _evidence(net, rng, 2, 5)
+        pred = infer.predictive(net, draws, ev, ("B", "S"))
+        want = np.asarray(infer.filter(net, base, ev, ("B", "S"), semantics="trial"))
+        np.testing.assert_allclose(pred.mean, want, atol=1e-10)
+        # the X factor is what would make the weights unequal; without it they are equal
+        np.testing.assert_allclose(pred.ess, 4.0, rtol=1e-9)
+
+
+def test_predictive_paper_semantics_and_kept_draws(rng, key):
+    net = networks.eq1()
+    draws = tables.random(net, key, 1.0, n_draws=6)
+    ev = _evidence(net, rng, 3, 4)
+    mask = np.ones((3, 4), bool)
+    mask[0, 1] = False
+    both = infer.predictive(net, draws, ev, ("B",), semantics=("paper", "trial"), mask=mask, keep_draws=True)
+    for sem, p in both.items():
+        per_draw = np.asarray(infer.filter(net, draws, ev, ("B",), semantics=sem, mask=mask))
+        np.testing.assert_allclose(p.draws, per_draw, atol=1e-6)
+        np.testing.assert_allclose(p.weights.sum(0), 1.0, atol=1e-6)
+        mix = np.sum(p.weights[..., None] * p.draws, axis=0)
+        np.testing.assert_allclose(p.mean, mix, atol=1e-5)
+        lo, hi = p.interval(0.9)
+        assert np.all(lo <= hi + 1e-12) and np.all(lo >= 0) and np.all(hi <= 1 + 1e-6)
+    np.testing.assert_allclose(both["paper"].weights, both["trial"].weights)
+    with pytest.raises(ValueError, match="leading draw axis"):
+        infer.predictive(net, tables.random(net, key), ev)
+    with pytest.raises(ValueError, match="keep_draws"):
+        infer.predictive(net, draws, ev, ("B",)).interval()
+
+
+def test_weighted_interval_against_sorting():
+    v = np.arange(10.0)[:, None]
+    w = np.full((10,), 0.1)
+    lo, hi = infer.weighted_interval(v, w, 0.7)  # inverse CDF at 0.15 and 0.85
+    assert lo[0] == 1.0 and hi[0] == 8.0
+    w = np.zeros(10)
+    w[7] = 1.0
+    lo, hi = infer.weighted_interval(v, w, 0.9)
+    assert lo[0] == hi[0] == 7.0
