@@ -166,6 +166,11 @@ def mcmc(network: Network, data: Mapping[str, object], key: jax.Array, prior: _p
     prior = _priors.get(prior)
     if hierarchical and subjects is None:
         raise ValueError("hierarchical model needs subjects: one label per trial")
+    if hierarchical and not latent and trial_axes is None:
+        # every family observed: the collapsed model, packed (one site per cardinality), which
+        # compiles and runs faster than one site per table -- the same target
+        return mcmc_folds(network, [(data, subjects, mask)], key, prior, num_warmup, num_samples, num_chains,
+                          progress, kappa_loc, kappa_scale, target_accept, chain_method, stacklevel=3)[0]
     stats = _model.sufficient_stats(network, data, latent, subjects if hierarchical else None, mask, trial_axes)
     _warn_empty_rows(network, stats)
     alpha = prior.concentration(network)
@@ -234,7 +239,7 @@ def _posterior(network, idata, hierarchical, subjects, prior_name, num_chains, l
 def mcmc_folds(network: Network, parts: Sequence, key: jax.Array, prior: _priors.Prior | str = "uniform",
                num_warmup: int = 500, num_samples: int = 1000, num_chains: int = 4, progress: bool = True,
                kappa_loc: float = _model.KAPPA_LOC, kappa_scale: float = _model.KAPPA_SCALE,
-               target_accept: float = 0.9, chain_method: str | None = None) -> list:
+               target_accept: float = 0.9, chain_method: str | None = None, stacklevel: int = 2) -> list:
     """Hierarchical NUTS on several data sets at once -- e.g. the training sets of the
     leave-one-subject-out folds -- in a single run of the sampler.
 
@@ -306,7 +311,7 @@ def mcmc_folds(network: Network, parts: Sequence, key: jax.Array, prior: _priors
             idata = az.from_dict(posterior={**own, **theta}, sample_stats={"diverging": diverging},
                                  dims=dims, coords=coords)
             out.append(_posterior(network, idata, True, st.groups, prior.name, num_chains,
-                                  label=f" (part {i})", stacklevel=3))
+                                  label=f" (part {i})" if len(stats) > 1 else "", stacklevel=stacklevel + 1))
     return out
 
 

@@ -1,4 +1,5 @@
 import contextlib
+import gc
 import os
 
 import jax
@@ -13,6 +14,17 @@ settings.register_profile(
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
 )
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Drop JAX's compiled programs after each test module. Every XLA executable keeps its own
+    memory mappings: after test_infer and test_predictive alone the process held 15,605 (1,874
+    with this fixture), and the whole suite in one process passed the kernel's limit
+    (vm.max_map_count = 65,530) -- XLA then segfaulted while compiling."""
+    yield
+    jax.clear_caches()
+    gc.collect()
 
 
 @pytest.fixture

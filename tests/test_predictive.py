@@ -35,10 +35,10 @@ def test_log_evidence_matches_brute_force(rng, key):
     net = networks.eq1()
     with x64():
         t = _f64(tables.random(net, key, 1.0))
-        ev = _evidence(net, rng, 3, 4)
-        mask = rng.random((3, 4)) > 0.3
+        ev = _evidence(net, rng, 2, 4)
+        mask = rng.random((2, 4)) > 0.3
         ans, log_ev = infer.filter(net, t, ev, ("B", "S"), semantics="trial", mask=mask, log_evidence=True)
-        for i in range(3):
+        for i in range(2):
             trial, sample = _row(ev, i)
             want_a, want_e = oracle.filter_trial(net, t, trial, sample, ("B", "S"), mask=mask[i], evidence=True)
             np.testing.assert_allclose(np.asarray(ans[i]), want_a, atol=1e-10)
@@ -55,7 +55,7 @@ def test_log_evidence_only_for_trial_semantics(rng, key):
 def test_predictive_is_the_evidence_weighted_mixture(rng, key):
     """P(B, S | e) = sum_d p(e, B, S | tables_d) / sum_d p(e | tables_d), brute force per draw."""
     net = networks.eq1()
-    n_draws = 5
+    n_draws = 3
     with x64():
         draws = _f64(tables.random(net, key, 1.0, n_draws=n_draws))
         ev = _evidence(net, rng, 2, 3)

@@ -1,0 +1,259 @@
+"""Writes the example notebooks (stored without outputs; the test suite executes them).
+
+    python notebooks/make_notebooks.py      # regenerate after editing the cells below
+"""
+
+from pathlib import Path
+
+import nbformat as nbf
+
+HERE = Path(__file__).resolve().parent
+
+
+def md(s):
+    return nbf.v4.new_markdown_cell(s.strip())
+
+
+def code(s):
+    return nbf.v4.new_code_cell(s.strip())
+
+
+SETUP = code("""
+import sys, pathlib
+# run from a checkout without installing: make the package importable
+root = pathlib.Path.cwd() if (pathlib.Path.cwd() / "hbm").exists() else pathlib.Path.cwd().parent
+sys.path.insert(0, str(root))
+import jax, numpy as np
+import matplotlib
+import matplotlib.pyplot as plt
+""")
+
+NOTEBOOKS = {
+    "01-quickstart": [
+        md("""
+# 01 - Quick start: the network of Eq. 1, learning, and belief along a grasp
+
+The paper's hierarchical Bayesian network ties the index finger's force levels F1..F3, its flexure X
+and the hand velocity V to the object O, task T, power level P, success S and behaviour B. Here we
+draw "true" tables, simulate labelled demonstrations, learn the tables (exact conjugate posterior)
+and ask P(B, S | evidence) after every sample of a new grasp. Small settings: runs in seconds.
+"""),
+        SETUP,
+        code("""
+from hbm import networks, tables, sample, learn, infer
+from features.simulate import default_population
+
+net = networks.eq1()
+print(net)
+print("P's table has shape", net.table_shape("P"), "= (|B|, |S|, |O|, |T|, |P|)")
+truth = {n: np.asarray(t, np.float32) for n, t in default_population(net).items()}
+"""),
+        md("Simulate 200 labelled training grasps (every behaviour equally often) and 50 test grasps of 30 samples (1 s at 30 Hz)."),
+        code("""
+k_train, k_test, k_draws = jax.random.split(jax.random.key(0), 3)
+train = sample.ancestral(net, truth, k_train, 200, 30, fixed={"B": np.arange(200) % 4})
+test = sample.ancestral(net, truth, k_test, 50, 30)
+post = learn.conjugate(net, train, "bdeu")        # exact: Dirichlet(prior + counts) on every row
+print({n: np.round(np.asarray(post.mean()[n]), 2).tolist() for n in ("F1",)})
+"""),
+        md("""
+Belief after each sample under both query semantics: **trial** is the exact plate model (one B and S
+per grasp); **paper** is section 5's recursion, where each posterior becomes the next prior.
+"""),
+        code("""
+evidence = {n: test[n] for n in ("F1", "F2", "F3", "X", "V", "O", "T")}
+for semantics in ("paper", "trial"):
+    p = np.asarray(infer.filter(net, post.mean(), evidence, ("B", "S"), semantics=semantics))
+    acc = np.mean(p[:, -1].sum(-1).argmax(-1) == test["B"])
+    print(f"{semantics:5s} semantics: accuracy of B after the last sample {acc:.2f}")
+print("X cannot inform B or S given O and T:", infer.informative(net, ("B", "S"), ("F1", "X", "V", "O", "T")))
+"""),
+        md("Honest uncertainty: posterior table draws, each weighted by how well it explains this grasp (`infer.predictive`), give a band around the belief."),
+        code("""
+draws = post.sample(k_draws, 200)
+one = {n: v[:1] for n, v in evidence.items()}
+pred = infer.predictive(net, draws, one, ("B",), keep_draws=True)
+lo, hi = pred.interval(0.9)
+t = np.arange(30) / 30
+fig, ax = plt.subplots(figsize=(6, 3))
+for b, label in enumerate(net["B"].states):
+    ax.plot(t, pred.mean[0, :, b], label=label)
+    ax.fill_between(t, lo[0, :, b], hi[0, :, b], alpha=0.2)
+ax.set(xlabel="time (s)", ylabel="P(B | samples so far)", title=f"true: {net['B'].states[test['B'][0]]}")
+ax.legend(fontsize=7);
+"""),
+        md("Next: `02-features` (raw sensor streams to these discrete features), `03-priors-and-pooling`, `04-uncertainty-on-held-out-subjects`. From a shell, `grasp-hbm demo --out DIR` runs the whole study."),
+    ],
+    "02-features": [
+        md("""
+# 02 - Features: from raw Tekscan, CyberGlove and camera streams to F1..F3, X, V
+
+Simulated raw demonstrations (tactile pressure of 360 cells at 100 Hz, 22 glove joints at 90 Hz,
+3-D hand position at 30 Hz with dropouts), resampled onto a 30 Hz grid, turned into the paper's
+features and discretised with edges fitted on training trials only.
+"""),
+        SETUP,
+        code("""
+import tempfile
+from hbm import networks
+from features import simulate, data, extract, resample
+
+net = networks.eq1()
+pop = simulate.default_population(net)
+levels = simulate.simulate_levels(net, pop, jax.random.key(1), subjects=("s1", "s2"), repetitions=1,
+                                  n_samples=60, kappa=50.0)
+raw = simulate.render(levels, jax.random.key(2))
+trial = raw[0]
+print(len(raw), "trials;", trial.trial_id, trial.subject, trial.object, trial.task, trial.behaviour, trial.success)
+print({name: (s.values.shape, round(s.rate, 1)) for name, s in trial.streams.items()})
+"""),
+        code("""
+fig, axes = plt.subplots(1, 3, figsize=(12, 3))
+tl = raw.tactile_layout
+axes[0].plot(trial.streams["tactile"].time, trial.streams["tactile"].values[:, tl.cells("index_distal")].mean(1))
+axes[0].set(title="index distal region (F1): mean pressure", xlabel="s", ylabel="kPa")
+axes[1].plot(trial.streams["glove"].time, trial.streams["glove"].values[:, raw.glove_layout.columns("index")])
+axes[1].set(title="index finger joints (X)", xlabel="s", ylabel="degrees")
+axes[2].plot(trial.streams["position"].time, trial.streams["position"].values)
+axes[2].set(title="hand position (gaps: lost tracking)", xlabel="s", ylabel="m");
+"""),
+        md("Resample, extract and discretise. The discretiser is fitted on subject s1 only and applied unchanged to s2, as for a held-out subject."),
+        code("""
+fs_train, disc = extract.extract(raw.select(subjects=["s1"]))
+fs, _ = extract.extract(raw, discretiser=disc)
+print("edges:", {k: np.round(v, 3).tolist() for k, v in disc.edges.items()})
+print(fs)
+print("recovery of the simulated levels:", {k: round(v, 4) for k, v in simulate.recovery(levels, fs).items()})
+"""),
+        md("Datasets and discretisers round-trip through documented files (NetCDF + JSON, never pickle); saving never overwrites."),
+        code("""
+with tempfile.TemporaryDirectory() as d:
+    data.save(raw, f"{d}/dataset")
+    again = data.load(f"{d}/dataset")
+    disc.save(f"{d}/discretiser.json")
+    same = extract.Discretiser.load(f"{d}/discretiser.json")
+    print(len(again), "trials reloaded; discretiser equal:", same.edges == disc.edges)
+    try:
+        data.save(raw, f"{d}/dataset")
+    except Exception as e:
+        print("refused:", e)
+"""),
+    ],
+    "03-priors-and-pooling": [
+        md("""
+# 03 - Priors and pooling
+
+Every conditional table has a Dirichlet prior. The pooled priors (uniform, Jeffreys, BDeu, K2,
+informative) give exact conjugate posteriors; the hierarchical prior lets each subject have its own
+tables around population tables, `theta_s ~ Dirichlet(kappa * mu)`, fitted with NUTS in NumPyro. A
+new subject's tables are then drawn from `Dirichlet(kappa * mu)`. Tiny settings (a few MCMC draws):
+expect a convergence warning, which names its figures.
+"""),
+        SETUP,
+        code("""
+import warnings
+from hbm import networks, learn, fit, priors, evaluation
+from features import simulate
+
+net = networks.eq1()
+pop = simulate.default_population(net)
+subjects = ("s1", "s2", "s3")
+lv = simulate.simulate_levels(net, pop, jax.random.key(0), subjects=subjects, repetitions=2, n_samples=30, kappa=20.0)
+data = {v: lv[v].values.astype(np.int32) for v in net.names}
+print(lv.sizes, "; pseudo-counts of P's first row under each prior:")
+for name in ("uniform", "jeffreys", "bdeu", "k2", "informative"):
+    print(f"  {name:12s}", priors.get(name).concentration(net)["P"][0, 0, 0, 0])
+"""),
+        code("""
+pooled = {name: learn.conjugate(net, data, name) for name in ("uniform", "jeffreys", "bdeu", "k2")}
+for name, post in pooled.items():
+    print(f"{name:9s} log marginal likelihood {post.log_marginal_likelihood():10.1f}")
+"""),
+        code("""
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    hier = fit.fit(net, data, "hierarchical", key=jax.random.key(1), subjects=lv["subject"].values,
+                   num_warmup=100, num_samples=100, num_chains=2, progress=False)
+print([str(w.message)[:120] for w in caught if issubclass(w.category, fit.ConvergenceWarning)])
+print(hier.diagnostics())
+"""),
+        md("Pooling in one picture: F1 given strong power -- each subject's posterior, the population, and a new subject's predictive, against the truth."),
+        code("""
+k = net["P"].states.index("strong")
+fig, ax = plt.subplots(figsize=(7, 3))
+rows = {s: np.asarray(hier.tables(s)["F1"])[:, k] for s in subjects}
+rows["population mu"] = np.asarray(hier.population()["F1"])[:, k]
+rows["new subject"] = np.asarray(hier.tables(key=jax.random.key(2))["F1"])[:, k]
+for i, (label, d) in enumerate(rows.items()):
+    ax.errorbar(np.arange(3) + i * 0.12, d.mean(0), yerr=d.std(0), fmt="o", capsize=2, label=label)
+ax.plot(np.arange(3) + 0.3, pop["F1"][k], "k_", ms=20, mew=2, label="true population")
+ax.set_xticks(np.arange(3) + 0.3); ax.set_xticklabels(net["F1"].states)
+ax.set(ylabel="P(F1 | P=strong)"); ax.legend(fontsize=7, ncol=2);
+"""),
+        md("Posteriors save to NetCDF (ArviZ InferenceData, labelled dims) and load back; any of them gives table draws through `fit.table_draws`."),
+        code("""
+import tempfile, pathlib
+with tempfile.TemporaryDirectory() as d:
+    hier.save(pathlib.Path(d) / "hier.nc"); pooled["bdeu"].save(pathlib.Path(d) / "bdeu.nc")
+    for f in ("hier.nc", "bdeu.nc"):
+        p = fit.load_posterior(pathlib.Path(d) / f)
+        print(f, type(p).__name__, {n: a.shape for n, a in fit.table_draws(p, jax.random.key(3), 50).items() if n == "F1"})
+"""),
+    ],
+    "04-uncertainty-on-held-out-subjects": [
+        md("""
+# 04 - Uncertainty on held-out subjects
+
+Leave-one-subject-out: every subject is classified while held out, with the discretiser and the
+tables learnt from the others. The answers integrate the table uncertainty; the oracle (true
+population tables) and the own-tables bound put the scores in context. This is what
+`grasp-hbm demo` does at full size; here with tiny settings.
+"""),
+        SETUP,
+        code("""
+from hbm import evaluation, report
+sim = evaluation.simulate(jax.random.key(0), subjects=3, repetitions=1, n_samples=30, kappa=50.0)
+items = evaluation.continuous_features(sim.dataset)
+res = evaluation.loso(sim.network, items, jax.random.key(1), priors=("uniform", "hierarchical"),
+                      population=sim.population, subject_tables=sim.subject_tables, n_draws=100,
+                      new_subject_draws=400, mcmc={"num_warmup": 60, "num_samples": 60, "num_chains": 2},
+                      progress=False)
+m = evaluation.metrics(res, np.random.default_rng(0), n_boot=100)
+for prior in res.priors:
+    for sem in ("trial", "paper"):
+        x = m["priors"][prior][sem]
+        print(f"{prior:12s} {sem:5s} accuracy_B {x['accuracy_B']:.3f} {np.round(x['intervals']['accuracy_B'], 3)} "
+              f"log_loss_B {x['log_loss_B']:.3f} ece_B {x['ece_B']:.3f}")
+print("oracle accuracy_B", round(m["references"]["oracle"]["accuracy_B"], 3),
+      "| own tables", round(m["references"]["own_tables"]["accuracy_B"], 3))
+"""),
+        md("Reliability and per-subject accuracy, and the belief along held-out grasps with bands over the weighted table draws (Fig. 5 of the paper, where such grasps exist in this small sample)."),
+        code("""
+import tempfile, pathlib
+from IPython.display import Image, display
+d = pathlib.Path(tempfile.mkdtemp())
+figs = report.make_figures(res, m, d, sim.population)
+for name in ("reliability", "per_subject", "belief"):
+    if name in figs:
+        display(Image(filename=str(figs[name])))
+"""),
+        md("The same report that `grasp-hbm demo` writes: Markdown and a self-contained HTML file."),
+        code("""
+md_path, html_path = report.write(d, m, figs)
+print(md_path.read_text()[:1200])
+"""),
+    ],
+}
+
+
+def main():
+    for name, cells in NOTEBOOKS.items():
+        nb = nbf.v4.new_notebook()
+        nb["cells"] = cells
+        nb["metadata"]["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
+        nbf.write(nb, HERE / f"{name}.ipynb")
+        print("wrote", HERE / f"{name}.ipynb")
+
+
+if __name__ == "__main__":
+    main()
