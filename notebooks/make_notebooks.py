@@ -24,9 +24,8 @@ import sys, pathlib
 root = pathlib.Path.cwd() if (pathlib.Path.cwd() / "hbm").exists() else pathlib.Path.cwd().parent
 sys.path.insert(0, str(root))
 import jax, numpy as np
-import matplotlib
-import matplotlib.pyplot as plt
 """)
+PLOTS = "import matplotlib.pyplot as plt\n"
 
 NOTEBOOKS = {
     "01-quickstart": [
@@ -39,8 +38,8 @@ draw "true" tables, simulate labelled demonstrations, learn the tables (exact co
 and ask P(B, S | evidence) after every sample of a new grasp. Small settings: runs in seconds.
 """),
         SETUP,
-        code("""
-from hbm import networks, tables, sample, learn, infer
+        code(PLOTS + """
+from hbm import networks, sample, learn, infer
 from features.simulate import default_population
 
 net = networks.eq1()
@@ -93,10 +92,10 @@ Simulated raw demonstrations (tactile pressure of 360 cells at 100 Hz, 22 glove 
 features and discretised with edges fitted on training trials only.
 """),
         SETUP,
-        code("""
+        code(PLOTS + """
 import tempfile
 from hbm import networks
-from features import simulate, data, extract, resample
+from features import simulate, data, extract
 
 net = networks.eq1()
 pop = simulate.default_population(net)
@@ -150,9 +149,9 @@ new subject's tables are then drawn from `Dirichlet(kappa * mu)`. Tiny settings 
 expect a convergence warning, which names its figures.
 """),
         SETUP,
-        code("""
+        code(PLOTS + """
 import warnings
-from hbm import networks, learn, fit, priors, evaluation
+from hbm import networks, learn, fit, priors
 from features import simulate
 
 net = networks.eq1()
