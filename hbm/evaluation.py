@@ -188,16 +188,15 @@ def loso(network: Network, items: Sequence, key: jax.Array, priors: Sequence[str
     if len(subjects) < 2:
         raise ValueError(f"leave-one-subject-out needs at least 2 subjects, got {subjects}")
     t0 = time.perf_counter()
-    # discretise per fold (fitted on the training subjects only); the last entry is all subjects
+    # per fold: features discretised with edges fitted on the training subjects only, and the
+    # training data (codes, mask) read from them once; the last entry is all subjects
     folds = []
     for s in subjects + [None]:
-        train_items = [c for c, sj in zip(items, subj_all) if sj != s]
-        disc = fit_discretiser(train_items, method)
-        fs = feature_set(items, disc)
-        folds.append((s, disc, fs))
-    fs_all = folds[-1][2]
+        train = np.flatnonzero(subj_all != s)
+        fs = feature_set(items, fit_discretiser([items[j] for j in train], method))
+        folds.append((s, fs, *labelled_data(network, fs.isel(trial=train))))
+    fs_all, data_all, mask_all = folds[-1][1:]
     trial_ids = [str(x) for x in fs_all["trial"].values]
-    data_all, _ = labelled_data(network, fs_all)
     truth_b, truth_s = data_all["B"], data_all["S"]
     times = np.asarray(fs_all["t"].values)
     timings["discretise_s"] = time.perf_counter() - t0
@@ -215,11 +214,7 @@ def loso(network: Network, items: Sequence, key: jax.Array, priors: Sequence[str
     posts_h = {}
     diagnostics = {}
     if "hierarchical" in priors:
-        parts = []
-        for s, _, fs in folds:
-            keep = subj_all != s
-            d, msk = labelled_data(network, fs.isel(trial=np.flatnonzero(keep)))
-            parts.append((d, subj_all[keep], msk))
+        parts = [(d, subj_all[subj_all != s], msk) for s, _, d, msk in folds]
         say(f"hierarchical prior: NUTS on {len(folds) - 1} leave-one-subject-out training sets and the full "
             f"data in one run ({mc['num_chains']} chains x {mc['num_warmup']} warmup + {mc['num_samples']} draws)")
         t1 = time.perf_counter()
@@ -231,19 +226,17 @@ def loso(network: Network, items: Sequence, key: jax.Array, priors: Sequence[str
             if issubclass(w.category, ConvergenceWarning):
                 say(f"  warning: {w.message}")
         timings["hierarchical_mcmc_s"] = time.perf_counter() - t1
-        for (s, _, _), post in zip(folds, fitted):
+        for (s, *_), post in zip(folds, fitted):
             posts_h[s] = post
             diagnostics[s or "all"] = post.diagnostics()
 
     full_fits = {}
     t2 = time.perf_counter()
     fold_keys = jax.random.split(k_draws, len(subjects))
-    for i, ((s, _, fs), kf) in enumerate(zip(folds[:-1], fold_keys)):
+    for i, ((s, fs, d_train, m_train), kf) in enumerate(zip(folds[:-1], fold_keys)):
         test = np.flatnonzero(subj_all == s)
-        train = np.flatnonzero(subj_all != s)
-        d_train, m_train = labelled_data(network, fs.isel(trial=train))
         ev, mask = held_out_evidence(network, fs.isel(trial=test))
-        say(f"[fold {i + 1}/{len(subjects)}] held out {s}: {len(test)} trials; training on {len(train)}")
+        say(f"[fold {i + 1}/{len(subjects)}] held out {s}: {len(test)} trials; training on {n - len(test)}")
         spent = []
         for p, kp in zip(priors, jax.random.split(kf, len(priors))):
             t_p = time.perf_counter()
@@ -266,9 +259,8 @@ def loso(network: Network, items: Sequence, key: jax.Array, priors: Sequence[str
             own[test] = np.asarray(infer.filter(network, subject_tables[s], ev, ("B", "S"), semantics="trial",
                                                 mask=mask))
     timings["classify_s"] = time.perf_counter() - t2
-    d_all, m_all = labelled_data(network, fs_all)
     for p in priors:
-        full_fits[p] = posts_h[None] if p == "hierarchical" else learn.conjugate(network, d_all, p, mask=m_all)
+        full_fits[p] = posts_h[None] if p == "hierarchical" else learn.conjugate(network, data_all, p, mask=mask_all)
     return LosoResult(network, priors, trial_ids, subj_all, truth_b, truth_s, times, probs, oracle, own, ess,
                       bands, examples, diagnostics, full_fits, timings,
                       {"n_draws": n_draws, "new_subject_draws": new_subject_draws, "method": method, "mcmc": mc})
