@@ -21,12 +21,14 @@ prescribes with minimum-jerk speed transitions -- the geometry is plausible, not
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Mapping, NamedTuple, Sequence
 
 import jax
 import numpy as np
 
 from features.data import Dataset, make_trial
 from features.layouts import GloveLayout, TactileLayout, cyberglove_22, tekscan_grip
+from features.rig import rig_from_layouts
 
 RATE = 30.0
 
@@ -108,15 +110,25 @@ def subject_tables(network, population, key: jax.Array, subjects, kappa: float) 
     return out
 
 
-def simulate_levels(network, population, key: jax.Array, subjects=("s1", "s2", "s3", "s4", "s5", "s6"),
-                    repetitions: int = 3, n_samples: int = 90, kappa: float = 50.0,
-                    persistence: float = 0.0):
-    """Level codes of a balanced design: every subject x object x task x behaviour, repeated.
+class SimulatedLevels(NamedTuple):
+    """Level codes of simulated trials and the subject tables they were drawn from."""
 
-    Returns an ``xarray.Dataset`` (dims trial, time) with the sample-level codes (P included),
-    ``mask`` (all True), per-trial codes ``B, S, O, T`` and coords ``subject, object, task,
-    behaviour, success`` -- plus ``attrs`` naming kappa and persistence. The subject tables are
-    in ``.attrs`` only by reference; get them with :func:`subject_tables` and the same key.
+    levels: object            # xarray.Dataset (see draw_levels)
+    subject_tables: dict      # subject -> {name: table}
+
+
+def draw_levels(network, population, key: jax.Array, subjects=("s1", "s2", "s3"), repetitions: int = 3,
+                n_samples: int = 90, kappa: float = 50.0, persistence: float = 0.0,
+                design: Sequence[str] = (), labels: Mapping[str, str] | None = None,
+                rate: float = RATE) -> SimulatedLevels:
+    """Level codes of any network: per subject, every combination of the ``design`` variables
+    (trial-level, clamped in a balanced grid) ``repetitions`` times, the rest drawn ancestrally
+    from the subject's tables (each row ~ Dirichlet(kappa * population row)).
+
+    Returns the codes as an ``xarray.Dataset`` (dims trial, time): every variable (trial-level
+    ones along ``trial``), ``mask`` (all True), coords ``subject``, ``repetition`` and, for each
+    ``labels`` entry ``variable -> column``, a string coord ``column`` with the state labels --
+    and the subject tables drawn.
     """
     import xarray as xr
 
@@ -124,11 +136,15 @@ def simulate_levels(network, population, key: jax.Array, subjects=("s1", "s2", "
 
     if not 0.0 <= persistence < 1.0:
         raise ValueError(f"persistence must be in [0, 1), got {persistence}")
+    if not kappa > 0:
+        raise ValueError(f"kappa must be > 0 (or inf), got {kappa}")
+    if repetitions < 1 or n_samples < 1 or len(subjects) < 1:
+        raise ValueError(f"need >= 1 subject, repetition and sample, got {len(subjects)}, {repetitions}, {n_samples}")
+    for v in design:
+        if v not in network or network.plate(v) != "trial":
+            raise ValueError(f"design: {v!r} is not a trial-level variable of network {network.name!r}")
     k_sub, k_draw = jax.random.split(key)
     tables = subject_tables(network, population, k_sub, subjects, kappa)
-    # balanced design over the trial-level variables of the grasp networks that exist here;
-    # any other network gets ``repetitions`` plain ancestral trials per subject
-    design = [v for v in ("B", "O", "T") if v in network and network.plate(v) == "trial"]
     cards = [network[v].card for v in design] + [repetitions]
     grid = np.array(np.meshgrid(*[np.arange(k) for k in cards], indexing="ij")).reshape(len(cards), -1)
     parts = []
@@ -143,21 +159,36 @@ def simulate_levels(network, population, key: jax.Array, subjects=("s1", "s2", "
             for n in network.in_plate("sample"):
                 d[n] = np.take_along_axis(d[n], src, axis=1)
         d["subject"] = np.array([s] * grid.shape[1])
+        d["repetition"] = grid[-1] + 1
         parts.append(d)
     cat = {n: np.concatenate([p[n] for p in parts]) for n in parts[0]}
     n_trials = len(cat["subject"])
-    label = lambda v, codes: np.array([network[v].states[c] for c in codes])  # noqa: E731
+    coords = {"trial": [f"{s}-{i:04d}" for i, s in enumerate(cat["subject"])], "subject": ("trial", cat["subject"]),
+              "label_repetition": ("trial", cat["repetition"].astype(str))}
+    for v, col in (labels or {}).items():
+        coords[f"label_{col}"] = ("trial", np.array([network[v].states[c] for c in cat[v]]))
     ds = xr.Dataset(
         {**{n: (("trial", "time"), cat[n].astype(np.int8)) for n in network.in_plate("sample")},
          **{n: ("trial", cat[n].astype(np.int8)) for n in network.in_plate("trial")},
          "mask": (("trial", "time"), np.ones((n_trials, n_samples), bool))},
-        coords={"trial": [f"{s}-{i:04d}" for i, s in enumerate(cat["subject"])],
-                "subject": ("trial", cat["subject"]),
-                **{coord: ("trial", label(v, cat[v])) for coord, v in
-                   (("object", "O"), ("task", "T"), ("behaviour", "B")) if v in cat},
-                **({"success": ("trial", cat["S"].astype(int))} if "S" in cat else {})},
-        attrs={"kappa": float(kappa), "persistence": float(persistence), "rate_hz": RATE},
-    )
+        coords=coords, attrs={"kappa": float(kappa), "persistence": float(persistence), "rate_hz": float(rate)})
+    return SimulatedLevels(ds, tables)
+
+
+def simulate_levels(network, population, key: jax.Array, subjects=("s1", "s2", "s3", "s4", "s5", "s6"),
+                    repetitions: int = 3, n_samples: int = 90, kappa: float = 50.0,
+                    persistence: float = 0.0):
+    """The paper's design with :func:`draw_levels`: every subject x object x task x behaviour,
+    repeated, with coords ``object, task, behaviour, success`` (success as int codes, as
+    :func:`render` reads them). Returns only the levels; :func:`draw_levels` also returns the
+    subject tables."""
+    paper_labels = {"B": "behaviour", "O": "object", "T": "task"}
+    design = [v for v in paper_labels if v in network and network.plate(v) == "trial"]
+    ds = draw_levels(network, population, key, subjects, repetitions, n_samples, kappa, persistence, design,
+                     {v: c for v, c in paper_labels.items() if v in design}).levels
+    ds = ds.drop_vars("label_repetition").rename({f"label_{c}": c for v, c in paper_labels.items() if v in design})
+    if "S" in ds:
+        ds = ds.assign_coords(success=("trial", ds["S"].values.astype(int)))
     return ds
 
 
@@ -270,7 +301,7 @@ def render(levels, key_or_rng, config: RenderConfig = RenderConfig(), tactile_la
             {"tactile": (tt, tactile), "glove": (tg, glove), "position": (tc, pos),
              "power": (tt, p_codes[np.clip(np.round(tt * RATE).astype(int), 0, n - 1)].astype(float))},
             str(tr["behaviour"].values), bool(tr["success"].values), tl, gl))
-    return Dataset(tuple(trials), tl, gl)
+    return Dataset(tuple(trials), rig_from_layouts(tl, gl))
 
 
 def recovery(levels, features, names=("F1", "F2", "F3", "X", "V")) -> dict:
@@ -297,3 +328,132 @@ def recovery(levels, features, names=("F1", "F2", "F3", "X", "V")) -> dict:
         out[n] = agree[n] / max(total[n], 1)
     out["all"] = sum(agree.values()) / max(sum(total.values()), 1)
     return out
+
+
+# ------------------------------------------------------------------------------------------------
+# Any study: raw streams of its rig that its own feature spec turns back into the levels
+
+
+@dataclass(frozen=True)
+class StudyRender:
+    """Settings of :func:`render_study`.
+
+    Attributes:
+        noise: sensor noise, as a fraction of one level's width.
+        subject_gain: +- relative spread of each subject's gain.
+        offset_s: largest clock offset of a stream (s); 0 keeps the streams on the grid.
+        rates: stream -> native rate (Hz); default the study's grid rate.
+    """
+
+    noise: float = 0.04
+    subject_gain: float = 0.03
+    offset_s: float = 0.0
+    rates: Mapping[str, float] = None
+
+
+def _level_values(sensor, levels: int) -> np.ndarray:
+    lo = sensor.min_value if sensor.min_value is not None else 0.0
+    hi = sensor.max_value if sensor.max_value is not None else lo + 1.0
+    return lo + (np.arange(levels) + 0.5) * (hi - lo) / levels, (hi - lo) / levels
+
+
+def render_study(levels, study, rng: np.random.Generator, settings: StudyRender = StudyRender()):
+    """Raw streams of ``study.rig`` for every trial of ``levels`` (:func:`draw_levels`) such
+    that the study's features read the simulated levels back: every channel a feature reduces
+    (mean, max, min, channel, norm) sits at its level's centre of the sensor's range (or of
+    [0, 1]) plus noise; a ``speed`` feature gets a straight 3-D path at its level's speed; a
+    label feature's channel carries the codes; channels no feature reads are noise around the
+    middle of the range. Trial labels are the ``levels`` coords ``label_<column>``.
+
+    Raises:
+        ValueError: two features write the same channel.
+    """
+    from features.data import build_trial
+
+    rig, spec = study.rig, study.features
+    rate = spec.rate
+    n = levels.sizes["time"]
+    subjects = sorted(set(levels["subject"].values.tolist()))
+    gain = {s: 1 + rng.uniform(-settings.subject_gain, settings.subject_gain) for s in subjects}
+    owner = {}
+    for f in spec.features:
+        for c in rig[f.source].select(f.channels):
+            if (f.source, c) in owner:
+                raise ValueError(f"render_study: channel {rig[f.source].channels[c]!r} of {f.source!r} is read by "
+                                 f"features {owner[(f.source, c)]!r} and {f.name!r}; the renderer cannot serve both")
+            owner[(f.source, c)] = f.name
+    label_cols = [c for c in levels.coords if c.startswith("label_")]
+    rates = dict(settings.rates or {})
+    trials = []
+    for i in range(levels.sizes["trial"]):
+        subj = str(levels["subject"].values[i])
+        streams = {}
+        for sensor in rig.sensors:
+            feats = [f for f in spec.features if f.source == sensor.name]
+            if not feats and not sensor.required:
+                continue
+            r = float(rates.get(sensor.name, rate))
+            t = rng.uniform(0, settings.offset_s) + np.arange(int(np.floor((n - 1) * r / rate)) + 1) / r
+            k = np.clip(np.floor(t * rate + 1e-9).astype(int), 0, n - 1)
+            centre, width = _level_values(sensor, 2)
+            v = np.full((len(t), sensor.n_channels), (centre[0] + centre[1]) / 2)
+            v += rng.normal(0, settings.noise * width, v.shape)
+            for f in feats:
+                cols = sensor.select(f.channels)
+                codes = levels[f.name].values[i][k].astype(int)
+                if f.label:
+                    v[:, cols] = codes[:, None]
+                    continue
+                centre, width = _level_values(sensor, f.discretise.levels)
+                if f.reduction == "speed":
+                    speed = gain[subj] * centre[codes]
+                    x = np.concatenate([[0.0], np.cumsum(speed[:-1] / r)])
+                    v[:, cols] = np.stack([x, 0 * x, 0 * x], 1) + rng.normal(0, 1e-4 * width, (len(t), 3))
+                    continue
+                level = gain[subj] * centre[codes]
+                if f.reduction == "norm":
+                    level = level / np.sqrt(len(cols))
+                v[:, cols] = level[:, None] + rng.normal(0, settings.noise * width, (len(t), len(cols)))
+            if sensor.min_value is not None:
+                v = np.maximum(v, sensor.min_value)
+            if sensor.max_value is not None:
+                v = np.minimum(v, sensor.max_value)
+            streams[sensor.name] = (t, v)
+        labels = {c[len("label_"):]: str(levels[c].values[i]) for c in label_cols}
+        trials.append(build_trial(str(levels["trial"].values[i]), subj, streams, labels, rig))
+    from features.data import Dataset
+
+    return Dataset(tuple(trials), rig)
+
+
+class StudySimulation(NamedTuple):
+    levels: object
+    dataset: object
+    population: dict
+    subject_tables: dict
+
+
+def simulate_study(study, key: jax.Array, subjects: int = 3, repetitions: int = 3, n_samples: int = 120,
+                   kappa: float = 50.0, concentration: float = 2.0, population: Mapping | None = None,
+                   persistence: float = 0.0, render: StudyRender = StudyRender()) -> StudySimulation:
+    """Simulated recordings of any study: population tables (given, or drawn with
+    :func:`hbm.tables.random` at ``concentration``), subject tables around them, level codes of
+    a balanced design over the study's labelled trial-level root variables (whose tables are
+    then uniform, as the design makes them), and raw streams of its rig (:func:`render_study`). The truth (population and subject tables) comes back with
+    them."""
+    from hbm import tables as _tables
+
+    net = study.network
+    k_pop, k_lev, k_render = jax.random.split(key, 3)
+    pop = population or {n: np.asarray(t, np.float64) for n, t in
+                         _tables.random(net, k_pop, concentration=concentration).items()}
+    labelled = {lab.variable: lab.column for lab in study.labels}
+    design = [v for v in net.in_plate("trial") if v in labelled and not net.parents(v)]
+    # the balanced design fixes these: their tables are uniform (as the data are)
+    pop = {n: (np.full(net.table_shape(n), 1.0 / net[n].card) if n in design else np.asarray(pop[n], np.float64))
+           for n in net.names}
+    names = tuple(f"s{i + 1}" for i in range(subjects))
+    sim = draw_levels(net, pop, k_lev, names, repetitions, n_samples, kappa, persistence, design, labelled,
+                      study.features.rate)
+    rng = np.random.default_rng(np.asarray(jax.random.key_data(k_render)).ravel().tolist())
+    return StudySimulation(sim.levels, render_study(sim.levels, study, rng, render), pop, sim.subject_tables)

@@ -149,14 +149,14 @@ def test_csv_import(tmp_path):
         rows = np.column_stack([s.time, s.values])
         np.savetxt(tmp_path / "t7" / f"{name}.csv", rows, delimiter=",", header=",".join(cols[name]), comments="")
     (tmp_path / "metadata.csv").write_text("trial,subject,object,task,behaviour,success\n"
-                                           "t7,s1,mug,pickup_place,strong_sudden,true\n")
+                                           "t7,s1,mug,pickup_place,strong_sudden,success\n")
     ds = fd.from_csv(tmp_path)
     assert ds[0].metadata() == tr.metadata()
     np.testing.assert_allclose(ds[0].streams["tactile"].values, tr.streams["tactile"].values)
     bad = (tmp_path / "t7" / "glove.csv").read_text().splitlines()
     bad[5] = bad[5] + ",1.0"
     (tmp_path / "t7" / "glove.csv").write_text("\n".join(bad))
-    with pytest.raises(fd.DataError, match="glove.csv: line 6: 24 fields, expected 23"):
+    with pytest.raises(fd.DataError, match="glove.csv: line 6: 24 fields, expected 23 .header: time, "):
         fd.from_csv(tmp_path)
 
 
@@ -175,7 +175,7 @@ def _set(v, i, c, x):
 @pytest.mark.parametrize("s, match", [
     (_with("tactile", lambda t, v: (t, _set(v, 3, 7, np.nan))), "stream 'tactile', field 'values': non-finite value nan at sample 3, channel 7"),
     (_with("tactile", lambda t, v: (t, _set(v, 3, 7, np.inf))), "stream 'tactile'.*non-finite value inf"),
-    (_with("tactile", lambda t, v: (t, _set(v, 2, 1, -0.5))), "stream 'tactile'.*negative pressure -0.5 kPa at sample 2, cell 1"),
+    (_with("tactile", lambda t, v: (t, _set(v, 2, 1, -0.5))), "stream 'tactile'.*value -0.5 kPa at sample 2, channel 1 .*below the minimum 0.0"),
     (_with("tactile", lambda t, v: (t, v[:, :359])), "stream 'tactile'.*359 channels, the layout expects 360"),
     (_with("glove", lambda t, v: (t, v[:, :20])), "stream 'glove'.*20 channels, the layout expects 22"),
     (_with("glove", lambda t, v: (t[:0], v[:0])), "stream 'glove', field 'time': stream is empty"),
@@ -203,17 +203,38 @@ def test_bad_metadata_and_short_trials():
 
 
 def test_corrupt_and_truncated_files(tmp_path):
-    p = fd.save(fd.Dataset((trial("a"),)), tmp_path / "ds")
-    f = next((p / "trials").iterdir())
+    p = fd.save(fd.Dataset((trial("a"),)), tmp_path / "ds.nc")
+    p.write_bytes(p.read_bytes()[:200])
+    with pytest.raises(fd.DataError, match="ds.nc: not a readable dataset file"):
+        fd.load(p)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(fd.DataError, match="not a dataset .no dataset.nc or dataset.json"):
+        fd.load(tmp_path / "empty")
+
+
+def test_first_version_directories_still_load(tmp_path):
+    ds = fd.Dataset((trial("a"), trial("b")))
+    d = fd.save_directory(ds, tmp_path / "old")
+    again = fd.load(d)
+    assert [t.metadata() for t in again] == [t.metadata() for t in ds]
+    assert again[1].streams["tactile"] == ds[1].streams["tactile"]
+    meta = json.loads((d / "dataset.json").read_text())
+    meta["trials"][0]["file"] = "../../outside.nc"
+    (d / "dataset.json").write_text(json.dumps(meta))
+    with pytest.raises(fd.DataError, match="trial entry 0 .'a'. names the file '../../outside.nc' outside"):
+        fd.load(d)
+    meta["trials"][0]["file"] = "trials/00000.nc"
+    (d / "dataset.json").write_text(json.dumps(meta))
+    f = d / "trials" / "00000.nc"
     f.write_bytes(f.read_bytes()[:200])
     with pytest.raises(fd.DataError, match="corrupt or truncated trial file \\(trial 'a'\\)"):
-        fd.load(p)
-    (p / "dataset.json").write_text("{not json")
+        fd.load(d)
+    (d / "dataset.json").write_text("{not json")
     with pytest.raises(fd.DataError, match="dataset.json: corrupt JSON"):
-        fd.load(p)
-    (p / "dataset.json").write_text(json.dumps({"format": "other"}))
+        fd.load(d)
+    (d / "dataset.json").write_text(json.dumps({"format": "other"}))
     with pytest.raises(fd.DataError, match="not a grasp-hbm-dataset index"):
-        fd.load(p)
+        fd.load(d)
 
 
 def test_repair_timestamps_is_opt_in():
