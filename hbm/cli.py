@@ -2,6 +2,7 @@
 
     grasp-hbm demo --out DIR                     # the main job: simulate, learn, classify held out, report
     grasp-hbm simulate --out DATA                # raw demonstrations (+ DATA/truth.json)
+    grasp-hbm run STUDY --data DATA --out RUN    # any study file: features, folds, priors, report
     grasp-hbm features --data DATA --out FEATURES.nc [--exclude s6]
     grasp-hbm fit --features FEATURES.nc --prior bdeu --out POSTERIOR.nc [--exclude s6]
     grasp-hbm classify --posterior POSTERIOR.nc --features FEATURES.nc --out RUN [--subjects s6]
@@ -66,6 +67,43 @@ def _check_priors(names) -> tuple:
             _fail(f"unknown prior {n!r}; known priors: {', '.join(PRIORS)}")
         out.append(n.lower())
     return tuple(out)
+
+
+def _check_counts(a, names) -> None:
+    for n in names:
+        v = getattr(a, n, None)
+        if v is not None and v < 1:
+            _fail(f"--{n.replace('_', '-')} must be >= 1, got {v}")
+
+
+def _load_study(name):
+    from hbm.study import StudyError, load
+
+    try:
+        return load(name)
+    except StudyError as e:
+        _fail(str(e))
+
+
+def _staged(out: Path, force: bool):
+    from hbm.outputs import OutputExists, StagedDir
+
+    try:
+        return StagedDir(out, force, say=_say)
+    except (OutputExists, NotADirectoryError) as e:
+        _fail(str(e))
+
+
+def _load_data(path: Path, study):
+    """A dataset file or directory, or a folder of CSV files (metadata.csv) read with the
+    study's rig."""
+    from features.data import from_csv, load
+
+    if not path.exists():
+        _fail(f"data {path} does not exist")
+    if path.is_dir() and (path / "metadata.csv").is_file():
+        return from_csv(path, study.rig if study is not None else None)
+    return load(path)
 
 
 class _Staging:
@@ -149,19 +187,41 @@ def cmd_demo(a) -> int:
 
 def cmd_simulate(a) -> int:
     out = Path(a.out)
-    _check_out_dir(out, False)
+    _check_counts(a, ("subjects", "reps", "samples"))
+    if not a.kappa > 0:
+        _fail(f"--kappa must be > 0, got {a.kappa}")
+    study = _load_study(a.study) if a.study else None
+    staging = _staged(out, False)
     import jax
 
-    from features.data import save
+    from features.data import save, to_csv
     from hbm import evaluation
 
-    _say(f"simulating {a.subjects} subjects x 16 conditions x {a.reps} repetitions ...")
-    sim = evaluation.simulate(jax.random.key(a.seed), a.subjects, a.reps, a.samples, a.kappa, a.persistence)
-    if out.exists():
-        out.rmdir()  # empty (checked above); save() creates it atomically
-    save(sim.dataset, out)
-    evaluation.save_truth(sim.population, sim.subject_tables, out / "truth.json", sim.settings | {"seed": a.seed})
-    print(f"wrote {len(sim.dataset)} trials to {out} (truth in {out / 'truth.json'})")
+    with staging as tmp:
+        if study is None:
+            _say(f"simulating {a.subjects} subjects x 16 conditions x {a.reps} repetitions ...")
+            sim = evaluation.simulate(jax.random.key(a.seed), a.subjects, a.reps, a.samples, a.kappa, a.persistence)
+            dataset, pop, own, settings = sim.dataset, sim.population, sim.subject_tables, sim.settings
+        else:
+            from features.simulate import simulate_study
+
+            _say(f"simulating study {study.name!r}: {a.subjects} subjects x {a.reps} repetitions of every "
+                 f"combination of {', '.join(lab.variable for lab in study.labels)} ...")
+            sim = simulate_study(study, jax.random.key(a.seed), a.subjects, a.reps, a.samples, a.kappa,
+                                 persistence=a.persistence)
+            dataset, pop, own = sim.dataset, sim.population, sim.subject_tables
+            settings = {"study": study.name, "subjects": a.subjects, "repetitions": a.reps, "n_samples": a.samples,
+                        "kappa": a.kappa, "persistence": a.persistence, "trials": len(dataset)}
+        if a.csv:
+            to_csv(dataset, tmp / "csv")
+            for p in (tmp / "csv").iterdir():
+                os.replace(p, tmp / p.name)
+            (tmp / "csv").rmdir()
+        else:
+            save(dataset, tmp / "dataset.nc")
+        evaluation.save_truth(pop, own, tmp / "truth.json", settings | {"seed": a.seed})
+    print(f"wrote {len(dataset)} trials to {out} ({'CSV files' if a.csv else 'dataset.nc'}; truth in "
+          f"{out / 'truth.json'})")
     return 0
 
 
@@ -172,12 +232,9 @@ def cmd_features(a) -> int:
     if disc_out is not None:
         _check_out_file(disc_out, a.force)
     data_dir = Path(a.data)
-    if not (data_dir / "dataset.json").exists():
-        _fail(f"{data_dir} is not a dataset directory (no dataset.json)")
-    from features.data import load
     from features.extract import Discretiser, extract
 
-    ds = load(data_dir)
+    ds = _load_data(data_dir, None)
     if a.exclude:
         unknown = [s for s in a.exclude if s not in ds.subjects]
         if unknown:
@@ -286,6 +343,82 @@ def cmd_classify(a) -> int:
     return 0
 
 
+def cmd_run(a) -> int:
+    out = Path(a.out)
+    study = _load_study(a.study)
+    priors = _check_priors(a.priors) if a.priors else study.priors
+    over = {k: getattr(a, k) for k in ("num_warmup", "num_samples", "num_chains", "n_draws", "new_subject_draws",
+                                       "bootstrap") if getattr(a, k) is not None}
+    if over:
+        import dataclasses
+
+        from hbm.study import StudyError
+
+        try:
+            study = dataclasses.replace(study, inference={**dict(study.inference), **over},
+                                        source=f"{study.source} (with options {sorted(over)})")
+        except StudyError as e:
+            _fail(str(e).replace("[inference] ", "option: "))
+    data = Path(a.data)
+    staging = _staged(out, a.force)
+    truth_path = Path(a.truth) if a.truth else (data / "truth.json" if (data / "truth.json").is_file() else None)
+    import jax
+    import numpy as np
+
+    from hbm import pipeline, report
+    from hbm.evaluation import load_truth
+
+    dataset = _load_data(data, study)
+    from hbm.pipeline import check_dataset
+
+    check_dataset(study, dataset)
+    truth = None
+    if truth_path is not None:
+        _need_file(truth_path, "truth file")
+        truth = load_truth(truth_path)
+        missing = [n for n in study.network.names if n not in truth["population"]]
+        if missing:
+            _fail(f"{truth_path}: the true tables lack {missing}; is it the truth of another study?")
+        _say(f"true tables from {truth_path}: the references population_plugin and own_tables are computed")
+    if truth is not None:
+        unknown = sorted(set(dataset.subjects) - set(truth["subjects"]))
+        if unknown:
+            _fail(f"{truth_path}: no true tables for subject(s) {unknown}")
+    t0 = time.perf_counter()
+    with staging as tmp:
+        res = pipeline.run(study, dataset, jax.random.key(a.seed), priors=priors, truth=truth,
+                           progress=not a.no_progress)
+        _say("[3/3] scores, figures and report ...")
+        m = pipeline.scores(res, np.random.default_rng(a.seed))
+        m["timings_s"]["total_s"] = time.perf_counter() - t0
+        pipeline.save(res, tmp)
+        (tmp / "metrics.json").write_text(json.dumps(m, indent=1))
+        report.write_study(tmp, m, report.study_figures(m, tmp))
+    best = m["comparison"]["best_prior"]
+    x = m["priors"][best][m["comparison"]["semantics"]][m["comparison"]["target"]]
+    print(f"best prior {best}: held-out accuracy of {m['comparison']['target']} {x['accuracy']:.3f}, "
+          f"log loss {x['log_loss']:.3f}, ECE {x['ece']:.3f}")
+    print(f"wrote {out}/report.html, report.md, metrics.json, predictions.nc in {m['timings_s']['total_s']:.0f} s")
+    return 0
+
+
+def _is_study_run(run: Path) -> bool:
+    """A run folder of ``grasp-hbm run`` (its predictions say so), not of ``demo``/``classify``."""
+    f = run / "predictions.nc"
+    if not f.is_file():
+        return False
+    try:
+        import h5py
+
+        with h5py.File(f, "r") as h:
+            kind = h.attrs.get("kind")
+    except OSError:
+        return False
+    from hbm.pipeline import KIND
+
+    return (kind.decode() if isinstance(kind, bytes) else kind) == KIND
+
+
 def _load_run(run: Path):
     from hbm import evaluation
 
@@ -315,6 +448,22 @@ def cmd_evaluate(a) -> int:
     target = run / "metrics.json"
     if target.exists() and not a.force:
         _fail(f"{target} exists (use --force to replace it)")
+    if _is_study_run(run):
+        from hbm import pipeline
+
+        res = pipeline.load_run(run)
+        m = pipeline.scores(res, __import__("numpy").random.default_rng(a.seed), n_boot=a.bootstrap)
+        tmp = target.with_name("metrics.json.tmp")
+        tmp.write_text(json.dumps(m, indent=1))
+        os.replace(tmp, target)
+        for p, d in m["priors"].items():
+            for sem, x in d.items():
+                if isinstance(x, dict):
+                    print(f"{p:13s} {sem:5s} " + "  ".join(f"{t}: accuracy {x[t]['accuracy']:.3f} log_loss "
+                                                        f"{x[t]['log_loss']:.3f} ece {x[t]['ece']:.3f}"
+                                                        for t in m["targets"]))
+        print(f"wrote {target}")
+        return 0
     res = _load_run(run)
     m = _metrics_of(res, a.seed, a.bootstrap)
     tmp = target.with_name("metrics.json.tmp")
@@ -335,6 +484,25 @@ def cmd_report(a) -> int:
     for name in ("report.html", "report.md"):
         if (out / name).exists() and not a.force:
             _fail(f"{out / name} exists (use --force to replace it)")
+    if _is_study_run(run):
+        from hbm import pipeline, report
+
+        res = pipeline.load_run(run)
+        mpath = run / "metrics.json"
+        try:
+            m = json.loads(mpath.read_text()) if mpath.exists() else None
+        except json.JSONDecodeError as e:
+            _fail(f"{mpath}: not valid JSON ({e})")
+        if m is not None and m.get("kind") != "grasp-hbm-metrics":
+            _fail(f"{mpath}: not the metrics of a study run (kind {m.get('kind')!r})")
+        if m is None:
+            m = pipeline.scores(res, __import__("numpy").random.default_rng(a.seed), n_boot=a.bootstrap)
+        with _Staging(out) as tmp:
+            report.write_study(tmp, m, report.study_figures(m, tmp))
+            if not mpath.exists():
+                (tmp / "metrics.json").write_text(json.dumps(m, indent=1))
+        print(f"wrote {out}/report.html and report.md")
+        return 0
     res = _load_run(run)
     mpath = run / "metrics.json"
     if mpath.exists():
@@ -375,6 +543,10 @@ def _sim_args(p, reps=3):
     p.add_argument("--seed", type=int, default=0, help="seed of everything random (default 0)")
 
 
+def _shipped() -> list:
+    return sorted(p.stem for p in (Path(__file__).parent / "studies").glob("*.toml"))
+
+
 def parser() -> argparse.ArgumentParser:
     from hbm.fit import PRIORS
 
@@ -402,8 +574,31 @@ def parser() -> argparse.ArgumentParser:
     p = sub.add_parser("simulate", help="simulated raw demonstrations and their true tables",
                        description="Writes a dataset directory (docs/data-format.md) and truth.json in it.")
     p.add_argument("--out", required=True, help="dataset directory to create (must not exist or be empty)")
+    p.add_argument("--study", help="simulate this study (a study file or a shipped name) instead of the paper's")
+    p.add_argument("--csv", action="store_true", help="write CSV files (metadata.csv + one file per trial and "
+                                                      "stream) instead of dataset.nc")
     _sim_args(p)
     p.set_defaults(fn=cmd_simulate)
+
+    p = sub.add_parser("run", help="run a study: raw data -> held-out answers for its targets -> report",
+                       description="Runs any study file (docs/studies.md): features, folds, every prior, the "
+                                   "targets' answers after every sample, scores and report.html in --out. Shipped "
+                                   "studies: " + ", ".join(_shipped()) + ".")
+    p.add_argument("study", help="study file (.toml or .json) or the name of a shipped study")
+    p.add_argument("--data", required=True, help="dataset file or directory, or a folder of CSV files "
+                                                 "(metadata.csv) recorded with the study's rig")
+    p.add_argument("--out", required=True, help="run directory to write (must be empty unless --force)")
+    p.add_argument("--priors", nargs="+", help="override the study's priors")
+    p.add_argument("--truth", help="true tables (truth.json of a simulation) for the reference answers; "
+                                   "default DATA/truth.json where it exists")
+    p.add_argument("--bootstrap", type=int, default=None, help="bootstrap resamples (default: the study's)")
+    for flag, key in (("--warmup", "num_warmup"), ("--draws", "num_samples"), ("--chains", "num_chains"),
+                      ("--table-draws", "n_draws"), ("--new-subject-draws", "new_subject_draws")):
+        p.add_argument(flag, type=int, dest=key, help=f"override the study's inference.{key}")
+    p.add_argument("--seed", type=int, default=0, help="seed of everything random (default 0)")
+    p.add_argument("--force", action="store_true", help="replace a non-empty --out as a whole")
+    p.add_argument("--no-progress", action="store_true", help="no MCMC progress bar")
+    p.set_defaults(fn=cmd_run)
 
     p = sub.add_parser("features", help="raw dataset -> discrete features (NetCDF)",
                        description="Extracts F1..F3, X, V (and the labelled power level P) on a 30 Hz grid. The "
@@ -472,7 +667,7 @@ def main(argv=None) -> int:
     except UsageError as e:
         print(f"grasp-hbm {args.command}: error: {e}", file=sys.stderr)
         return 2
-    except (ValueError, FileNotFoundError, FileExistsError) as e:  # DataError is a ValueError
+    except (ValueError, OSError) as e:  # DataError, StudyError are ValueErrors; OSError: files
         if os.environ.get("GRASP_HBM_DEBUG"):
             raise
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__

@@ -78,10 +78,23 @@ def simulate(key: jax.Array, subjects: int = 6, repetitions: int = 3, n_samples:
 
 def continuous_features(dataset, rate: float = 30.0) -> list:
     """:class:`features.extract.Continuous` of every trial (computed once, discretised per fold)."""
-    from features.extract import continuous
-    from features.resample import resample
+    from features import spec
 
-    return [continuous(resample(tr, rate), dataset.tactile_layout, dataset.glove_layout) for tr in dataset]
+    return spec.continuous(dataset, spec.paper_features(rate))
+
+
+def success_codes(fs, states=("failure", "success")) -> np.ndarray:
+    """Codes of the ``success`` label of a FeatureSet (-1 where unknown): labels are the state
+    names of S (or true/false/1/0); files of the first version stored integers."""
+    vals = np.asarray(fs["success"].values)
+    if vals.dtype.kind in "iub":
+        return vals.astype(int)
+    alias = {"true": "success", "1": "success", "false": "failure", "0": "failure"}
+    out = []
+    for v in vals:
+        v = alias.get(str(v).lower(), str(v))
+        out.append(states.index(v) if v in states else -1)
+    return np.array(out, int)
 
 
 def labelled_data(network: Network, fs) -> tuple[dict, np.ndarray]:
@@ -95,13 +108,13 @@ def labelled_data(network: Network, fs) -> tuple[dict, np.ndarray]:
 
     ids = [str(x) for x in fs["trial"].values]
     beh = [str(x) for x in fs["behaviour"].values]
-    suc = np.asarray(fs["success"].values).astype(int)
+    suc = success_codes(fs, network["S"].states)
     for i, (b, s) in enumerate(zip(beh, suc)):
         if b not in network["B"].states:
             raise ValueError(f"trial {ids[i]!r}: behaviour {b!r} is not one of {network['B'].states}")
         if s < 0:
             raise ValueError(f"trial {ids[i]!r}: success is unknown; training trials need it")
-    if "P" not in fs:
+    if "P" not in fs or not np.asarray(fs["mask_P"].values).any():
         raise ValueError("the features have no power level P (no 'power' stream in the raw data); "
                          "training needs it labelled")
     data = evidence(fs, FEATURES, network["O"].states, network["T"].states)
@@ -148,12 +161,32 @@ class LosoResult:
     settings: dict = field(default_factory=dict)
 
 
+def paper_study(network: Network | None = None, priors: Sequence[str] = PRIORS, n_draws: int = 400,
+                new_subject_draws: int = 4000, method: str = "range", mcmc: Mapping | None = None):
+    """The paper's study file (``hbm/studies/paper.toml``) with these settings: its network
+    replaced by ``network`` (Eq. 1 or a variant over the same variables), the force and flexure
+    discretiser ``method``, and the inference settings."""
+    import dataclasses
+
+    from features.spec import with_method
+    from hbm import study as hs
+
+    mc = {"num_warmup": 300, "num_samples": 250, "num_chains": 4, **dict(mcmc or {})}
+    base = hs.paper()
+    return dataclasses.replace(base, network=network or base.network, priors=tuple(priors),
+                               features=with_method(base.features, method),
+                               inference={**dict(base.inference), "n_draws": n_draws,
+                                          "new_subject_draws": new_subject_draws, **mc})
+
+
 def loso(network: Network, items: Sequence, key: jax.Array, priors: Sequence[str] = PRIORS,
          population: Mapping | None = None, subject_tables: Mapping | None = None, n_draws: int = 400,
          new_subject_draws: int = 4000,
          method: str = "range", mcmc: Mapping | None = None, progress: bool = True,
          say: Callable[[str], None] = _say) -> LosoResult:
-    """Leave-one-subject-out classification of every trial, for each prior.
+    """Leave-one-subject-out classification of every trial, for each prior: the paper's study
+    (:func:`paper_study`) through :func:`hbm.pipeline.run`, with the fits on all subjects, the
+    Fig. 5 bands of the example grasps and the references, as a :class:`LosoResult`.
 
     Args:
         items: :class:`features.extract.Continuous` per trial (:func:`continuous_features`).
@@ -171,8 +204,9 @@ def loso(network: Network, items: Sequence, key: jax.Array, priors: Sequence[str
         mcmc: NUTS settings of the hierarchical prior (``num_warmup``, ``num_samples``,
             ``num_chains``).
     """
-    from features.extract import feature_set, fit_discretiser
-
+    from features.data import Dataset
+    from features.rig import paper_rig
+    from hbm import pipeline
     from hbm import priors as _priors
 
     priors = tuple(priors)
@@ -181,89 +215,40 @@ def loso(network: Network, items: Sequence, key: jax.Array, priors: Sequence[str
             _priors.get(p)  # unknown names fail here, before any work
     if not items:
         raise ValueError("loso needs trials")
-    mc = {"num_warmup": 300, "num_samples": 250, "num_chains": 4, **dict(mcmc or {})}
-    timings = {}
-    subj_all = np.array([c.resampled.trial.subject for c in items])
-    subjects = sorted(set(subj_all.tolist()))
+    subjects = sorted({c.resampled.trial.subject for c in items})
     if len(subjects) < 2:
         raise ValueError(f"leave-one-subject-out needs at least 2 subjects, got {subjects}")
-    t0 = time.perf_counter()
-    # per fold: features discretised with edges fitted on the training subjects only, and the
-    # training data (codes, mask) read from them once; the last entry is all subjects
-    folds = []
-    for s in subjects + [None]:
-        train = np.flatnonzero(subj_all != s)
-        fs = feature_set(items, fit_discretiser([items[j] for j in train], method))
-        folds.append((s, fs, *labelled_data(network, fs.isel(trial=train))))
-    fs_all, data_all, mask_all = folds[-1][1:]
-    trial_ids = [str(x) for x in fs_all["trial"].values]
-    truth_b, truth_s = data_all["B"], data_all["S"]
-    times = np.asarray(fs_all["t"].values)
-    timings["discretise_s"] = time.perf_counter() - t0
-
-    n, m = len(items), fs_all.sizes["time"]
-    shape = (n, m, network["B"].card, network["S"].card)
-    probs = {(p, sem): np.zeros(shape, np.float32) for p in priors for sem in SEMANTICS}
-    ess = {p: np.zeros(n) for p in priors}
-    oracle = np.zeros(shape, np.float32) if population is not None else None
-    own = np.zeros(shape, np.float32) if subject_tables is not None else None
-    examples = _find_examples(fs_all, truth_s)
+    study = paper_study(network, priors, n_draws, new_subject_draws, method, mcmc)
+    dataset = Dataset(tuple(c.resampled.trial for c in items), paper_rig())
+    # Fig. 5: the bands of the example grasps, from the same draws as the answers
+    fs_trials = [c.resampled.trial for c in items]
+    examples = _examples_of(fs_trials)
     bands = {name: {} for name in examples}
 
-    k_mcmc, k_draws = jax.random.split(key)
-    posts_h = {}
-    diagnostics = {}
-    if "hierarchical" in priors:
-        parts = [(d, subj_all[subj_all != s], msk) for s, _, d, msk in folds]
-        say(f"hierarchical prior: NUTS on {len(folds) - 1} leave-one-subject-out training sets and the full "
-            f"data in one run ({mc['num_chains']} chains x {mc['num_warmup']} warmup + {mc['num_samples']} draws)")
-        t1 = time.perf_counter()
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always", ConvergenceWarning)
-            warnings.simplefilter("ignore", UserWarning)
-            fitted = mcmc_folds(network, parts, k_mcmc, "uniform", progress=progress, **mc)
-        for w in caught:
-            if issubclass(w.category, ConvergenceWarning):
-                say(f"  warning: {w.message}")
-        timings["hierarchical_mcmc_s"] = time.perf_counter() - t1
-        for (s, *_), post in zip(folds, fitted):
-            posts_h[s] = post
-            diagnostics[s or "all"] = post.diagnostics()
+    def on_fold(fold, prior, draws, ev, mask, test):
+        rows = {name: int(np.flatnonzero(test == j)[0]) for name, j in examples.items() if j in test}
+        for name, b in _example_bands(network, draws, ev, mask, rows).items():
+            bands[name].update({(prior, sem): v for sem, v in b.items()})
 
-    full_fits = {}
-    t2 = time.perf_counter()
-    fold_keys = jax.random.split(k_draws, len(subjects))
-    for i, ((s, fs, d_train, m_train), kf) in enumerate(zip(folds[:-1], fold_keys)):
-        test = np.flatnonzero(subj_all == s)
-        ev, mask = held_out_evidence(network, fs.isel(trial=test))
-        say(f"[fold {i + 1}/{len(subjects)}] held out {s}: {len(test)} trials; training on {n - len(test)}")
-        spent = []
-        for p, kp in zip(priors, jax.random.split(kf, len(priors))):
-            t_p = time.perf_counter()
-            if p == "hierarchical":
-                draws = table_draws(posts_h[s], kp, new_subject_draws)
-            else:
-                draws = learn.conjugate(network, d_train, p, mask=m_train).sample(kp, n_draws)
-            preds = infer.predictive(network, draws, ev, ("B", "S"), semantics=SEMANTICS, mask=mask)
-            for sem, pred in preds.items():
-                probs[(p, sem)][test] = pred.mean
-            ess[p][test] = preds["trial"].ess[:, -1]
-            rows = {name: int(np.flatnonzero(test == j)[0]) for name, j in examples.items() if j in test}
-            for name, b in _example_bands(network, draws, ev, mask, rows).items():
-                bands[name].update({(p, sem): v for sem, v in b.items()})
-            spent.append(f"{p} {time.perf_counter() - t_p:.1f} s")
-        say("    classified: " + ", ".join(spent))
-        if population is not None:
-            oracle[test] = np.asarray(infer.filter(network, population, ev, ("B", "S"), semantics="trial", mask=mask))
-        if subject_tables is not None:
-            own[test] = np.asarray(infer.filter(network, subject_tables[s], ev, ("B", "S"), semantics="trial",
-                                                mask=mask))
-    timings["classify_s"] = time.perf_counter() - t2
-    for p in priors:
-        full_fits[p] = posts_h[None] if p == "hierarchical" else learn.conjugate(network, data_all, p, mask=mask_all)
-    return LosoResult(network, priors, trial_ids, subj_all, truth_b, truth_s, times, probs, oracle, own, ess,
-                      bands, examples, diagnostics, full_fits, timings,
-                      {"n_draws": n_draws, "new_subject_draws": new_subject_draws, "method": method, "mcmc": mc})
+    truth = None if population is None else {"population": population, "subjects": subject_tables}
+    r = pipeline.run(study, dataset, key, priors=priors, truth=truth, items=items, full_fit=True, on_fold=on_fold,
+                     progress=progress, say=say)
+    settings = {"n_draws": n_draws, "new_subject_draws": new_subject_draws, "method": method,
+                "mcmc": {k: study.setting(k) for k in ("num_warmup", "num_samples", "num_chains")}}
+    return LosoResult(network, priors, r.trial_ids, r.subjects, r.truth["B"], r.truth["S"], r.times, r.probs,
+                      r.references.get("population_plugin"), r.references.get("own_tables"), r.ess, bands, examples, r.diagnostics, r.fits,
+                      r.timings, settings)
+
+
+def _examples_of(trials) -> dict:
+    """Indices of the first trial matching each of :data:`EXAMPLES`."""
+    out = {}
+    for name, b, o, t, s in EXAMPLES:
+        for j, tr in enumerate(trials):
+            if (tr.behaviour, tr.object, tr.task, tr.success) == (b, o, t, bool(s)):
+                out[name] = j
+                break
+    return out
 
 
 def _find_examples(fs, truth_s) -> dict:
@@ -310,7 +295,7 @@ def classify(network: Network, posterior, fs, key: jax.Array, n_draws: int = 400
     preds = infer.predictive(network, draws, ev, ("B", "S"), semantics=SEMANTICS, mask=mask)
     beh = [str(x) for x in fs["behaviour"].values]
     truth_b = np.array([network["B"].states.index(b) if b in network["B"].states else -1 for b in beh])
-    truth_s = np.asarray(fs["success"].values).astype(int)
+    truth_s = success_codes(fs, network["S"].states)
     examples = _find_examples(fs, truth_s)
     bands = {e: {(name, sem): v for sem, v in b.items()}
              for e, b in _example_bands(network, draws, ev, mask, examples).items()}

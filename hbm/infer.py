@@ -536,7 +536,7 @@ def _filter_fn(network: Network, query: tuple, sample_ev: tuple, trial_ev: tuple
 
 def filter(network: Network, tables, evidence: Mapping[str, object], query=("B", "S"),  # noqa: A001
            semantics: str = "paper", mask=None, carry: Sequence[str] | None = None,
-           lookup: bool | None = None, log_evidence: bool = False):
+           lookup: bool | None = None, log_evidence: bool = False, on_impossible: str = "raise"):
     """The answer to ``query`` after each sample of each trial.
 
     Args:
@@ -568,6 +568,9 @@ def filter(network: Network, tables, evidence: Mapping[str, object], query=("B",
         log_evidence: trial semantics only: also return ``log P(trial-level evidence, samples
             1..t)`` after each sample, ``([n_draws,] *batch, time)`` -- the marginal likelihood
             that weighs table draws in :func:`predictive`.
+        on_impossible: ``"raise"`` (default): evidence of probability zero is a ``ValueError``
+            naming the index; ``"nan"``: its answers are NaN (for callers that weigh table
+            draws, where such a draw simply gets weight zero).
 
     Returns:
         ``([n_draws,] *batch, time, |q1|, |q2|, ...)``: the normalised joint of the query after
@@ -650,7 +653,11 @@ def filter(network: Network, tables, evidence: Mapping[str, object], query=("B",
                          + (f", mask{tuple(mask.shape)}" if mask is not None else "")) from None
     fn = _filter_fn(network, query, sample_names, trial_names, semantics, carry,
                     mask is not None, n_draws is not None, lookup, bool(log_evidence))
+    if on_impossible not in ("raise", "nan"):
+        raise ValueError(f"on_impossible must be 'raise' or 'nan', got {on_impossible!r}")
     out = fn(tables, {n: ev[n] for n in sample_names}, tev, mask)
+    if on_impossible == "nan":
+        return out
     _raise_if_impossible(out[0] if log_evidence else out, "(draw, *batch, time)" if n_draws is not None else "(*batch, time)",
                          len(out_full) + (n_draws is not None),
                          time_axis=len(out_full) - 1 + (n_draws is not None))
@@ -707,6 +714,7 @@ def _mix(state, answers, log_ev):
     """One chunk of draws into the running (max, sum w, sum w^2, sum w * answer)."""
     top, z, z2, acc = state
     new_top = jnp.maximum(top, jnp.max(log_ev, axis=0))
+    new_top = jnp.where(jnp.isneginf(new_top), 0.0, new_top)  # no possible draw yet: keep zeros
     old = jnp.exp(top - new_top)
     w = jnp.exp(log_ev - new_top)
     extra = (1,) * (answers.ndim - log_ev.ndim)
@@ -760,10 +768,14 @@ def predictive(network: Network, draws, evidence: Mapping[str, object], query=("
         sub = {n: jnp.asarray(t)[idx] for n, t in draws.items()}
         answers = {}
         # the trial pass gives the weights of every semantics, and the trial answers
+        # a draw under which the evidence is impossible gets weight zero (its answers are NaN)
         answers["trial"], log_ev = filter(network, sub, evidence, query, semantics="trial", mask=mask,
-                                          log_evidence=True)
+                                          log_evidence=True, on_impossible="nan")
+        log_ev = jnp.where(jnp.isnan(log_ev), -jnp.inf, log_ev)
         if "paper" in wanted:
-            answers["paper"] = filter(network, sub, evidence, query, semantics="paper", mask=mask)
+            answers["paper"] = filter(network, sub, evidence, query, semantics="paper", mask=mask,
+                                      on_impossible="nan")
+        answers = {k: jnp.where(jnp.isnan(a), 0.0, a) for k, a in answers.items()}
         if stop - start < chunk:
             log_ev = log_ev.at[stop - start:].set(-jnp.inf)
         for sem in wanted:
@@ -776,6 +788,11 @@ def predictive(network: Network, draws, evidence: Mapping[str, object], query=("
                 kept_a[sem].append(np.asarray(a[:stop - start]))
         if keep_draws:
             kept_w.append(np.asarray(log_ev[:stop - start], np.float64))
+    z_any = np.asarray(state[wanted[0]][1])
+    if np.any(z_any == 0):
+        idx = tuple(int(i) for i in np.argwhere(z_any == 0)[0])
+        raise ValueError(f"evidence has probability zero under every table draw at (*batch, time) index {idx}; "
+                         f"the posterior is undefined there")
     if keep_draws:
         lw = np.concatenate(kept_w)
         w = np.exp(lw - lw.max(0, keepdims=True))

@@ -53,7 +53,7 @@ def accuracy(probs, truth) -> float:
 
 def log_loss(probs, truth) -> float:
     p, t = _check(final(probs), truth)
-    return float(-np.mean(np.log(np.maximum(p[np.arange(len(t)), t], EPS))))
+    return float(-np.mean(np.log(np.clip(p[np.arange(len(t)), t], EPS, 1.0))))
 
 
 def brier(probs, truth) -> float:

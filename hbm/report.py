@@ -262,7 +262,9 @@ def make_figures(result, metrics: dict, out: Path, truth: dict | None = None) ->
 
 
 def _f(x, nd=3):
-    return "n/a" if x is None else f"{x:.{nd}f}"
+    if x is None:
+        return "n/a"
+    return f"{(0.0 if abs(x) < 0.5 * 10.0 ** -nd else x):.{nd}f}"  # no "-0.000"
 
 
 def _ci(c, nd=3):
@@ -439,13 +441,138 @@ def to_html(bl: list) -> str:
 
 def write(out: Path, metrics: dict, figures: dict) -> tuple[Path, Path]:
     """``report.md`` and ``report.html`` in ``out``."""
-    out = Path(out)
-    bl = blocks(metrics, figures)
+    return _write_blocks(Path(out), blocks(metrics, figures))
+
+
+def _write_blocks(out: Path, bl: list) -> tuple[Path, Path]:
     md, ht = out / "report.md", out / "report.html"
     md.write_text(to_markdown(bl))
     ht.write_text(to_html(bl))
     return md, ht
 
 
+# ------------------------------------------------------------------------------------------------
+# The report of any study (hbm.pipeline): every target of the study, every prior and semantics.
+
+
+def study_figures(metrics: dict, out: Path) -> dict:
+    """Figures of a study run: for each target, accuracy and log loss along the grasp
+    (``along_<target>.png``), the best prior's confusion matrix (``confusion_<target>.png``) and
+    reliability diagram (``reliability_<target>.png``)."""
+    plt = _plt()
+    out = Path(out)
+    figs = {}
+    best = metrics["comparison"]["best_prior"]
+    sem0 = metrics["comparison"]["semantics"]
+    for t in metrics["targets"]:
+        fig, axes = plt.subplots(1, 2, figsize=(10, 3.4))
+        for p, d in metrics["priors"].items():
+            for sem, x in d.items():
+                if not isinstance(x, dict) or t not in x:
+                    continue
+                c = x[t]["curve"]
+                for ax, key in zip(axes, ("accuracy", "log_loss")):
+                    ax.plot(c["fraction"], c[key], SEM_STYLE.get(sem, "-"), label=f"{p} ({sem})")
+        for name, d in metrics.get("references", {}).items():
+            c = d[t]["curve"]
+            for ax, key in zip(axes, ("accuracy", "log_loss")):
+                ax.plot(c["fraction"], c[key], "k:" if name == "own_tables" else "k--", lw=1, label=name)
+        for ax, key in zip(axes, ("accuracy", "log loss (nats)")):
+            ax.set_xlabel("fraction of the grasp seen")
+            ax.set_ylabel(f"{key} of {t}")
+        axes[1].legend(fontsize=7)
+        fig.suptitle(f"{metrics['study']}: held-out answers about {t} along the grasp")
+        fig.tight_layout()
+        figs[f"along_{t}"] = _save(fig, out / f"along_{t}.png")
+        states = metrics["states"][t]
+        x = metrics["priors"][best][sem0][t]
+        conf = np.asarray(x["confusion"], float)
+        fig, ax = plt.subplots(figsize=(1.2 + 0.6 * len(states), 1.0 + 0.55 * len(states)))
+        rows = conf / np.maximum(conf.sum(1, keepdims=True), 1)
+        ax.imshow(rows, vmin=0, vmax=1, cmap="Blues")
+        for i in range(len(states)):
+            for j in range(len(states)):
+                ax.text(j, i, int(conf[i, j]), ha="center", va="center", fontsize=8,
+                        color="white" if rows[i, j] > 0.6 else "black")
+        ax.set_xticks(range(len(states)))
+        ax.set_xticklabels(states, rotation=40, ha="right", fontsize=8)
+        ax.set_yticks(range(len(states)))
+        ax.set_yticklabels(states, fontsize=8)
+        ax.set_xlabel("answer after the last sample")
+        ax.set_ylabel("truth")
+        ax.set_title(f"{t}: {best} ({sem0})", fontsize=9)
+        figs[f"confusion_{t}"] = _save(fig, out / f"confusion_{t}.png")
+        rel = x["reliability"]
+        fig, ax = plt.subplots(figsize=(3.8, 3.4))
+        cnt = np.asarray(rel["count"])
+        nz = cnt > 0
+        ax.plot([0, 1], [0, 1], "k:", lw=1)
+        ax.plot(np.asarray(rel["confidence"])[nz], np.asarray(rel["accuracy"])[nz], "o-")
+        ax.set_xlabel("confidence of the top state")
+        ax.set_ylabel("accuracy")
+        ax.set_title(f"reliability of {t}: {best} ({sem0})", fontsize=9)
+        figs[f"reliability_{t}"] = _save(fig, out / f"reliability_{t}.png")
+    return figs
+
+
+def study_blocks(metrics: dict, figures: dict) -> list:
+    """The report of a study run as blocks (see :func:`blocks`); numbers from ``metrics``."""
+    m = metrics
+    cmp_ = m["comparison"]
+    best, sem0, first = cmp_["best_prior"], cmp_["semantics"], cmp_["target"]
+    folds = m["folds"]
+    fold_text = {"loso": "every subject was held out in turn (leave-one-subject-out)",
+                 "leave_label_out": f"every value of the label {folds.get('label')!r} was held out in turn",
+                 "kfold": f"{folds.get('k')}-fold cross-validation over trials",
+                 "given": f"subjects {folds.get('test_subjects')} were held out"}[folds["kind"]]
+    out = [("h", 1, f"grasp-hbm: study {m['study']}")]
+    out.append(("p", f"{m['trials']} trials from {len(m['subjects'])} subjects; {fold_text}. The discretiser and "
+                     f"every prior's tables were learnt from the training trials of each fold only; answers "
+                     f"integrate the table uncertainty. Targets: {', '.join(m['targets'])}. Intervals are 90% "
+                     f"bootstrap intervals that resample subjects, then trials within them."))
+    x = m["priors"][best][sem0][first]
+    out.append(("p", f"By held-out log loss of {first} ({sem0} semantics), the best prior is **{best}**: log loss "
+                     f"{_f(x['log_loss'])} {_ci(x['intervals']['log_loss'])}, accuracy {_f(x['accuracy'])} "
+                     f"{_ci(x['intervals']['accuracy'])}, ECE {_f(x['ece'])} {_ci(x['intervals']['ece'])}."))
+    for t in m["targets"]:
+        out.append(("h", 2, f"Target {t}"))
+        head = ["prior", "semantics", "accuracy", "log loss", "ECE", "Brier", "acc. 25%", "acc. 50%", "acc. 75%",
+                "time to decision (s)"]
+        rows = []
+        for p, d in m["priors"].items():
+            for sem, y in d.items():
+                if not isinstance(y, dict) or t not in y:
+                    continue
+                z = y[t]
+                ag = z["along_grasp"]
+                rows.append([p, sem, f"{_f(z['accuracy'])} {_ci(z['intervals']['accuracy'])}",
+                             f"{_f(z['log_loss'])} {_ci(z['intervals']['log_loss'])}",
+                             f"{_f(z['ece'])} {_ci(z['intervals']['ece'])}", _f(z["brier"]),
+                             _f(ag["25%"]["accuracy"]), _f(ag["50%"]["accuracy"]), _f(ag["75%"]["accuracy"]),
+                             _f(z["time_to_decision_s"], 2)])
+        for name, d in m.get("references", {}).items():
+            z = d[t]
+            ag = z["along_grasp"]
+            rows.append([f"*{name}* (reference)", "trial", _f(z["accuracy"]), _f(z["log_loss"]), _f(z["ece"]),
+                         _f(z["brier"]), _f(ag["25%"]["accuracy"]), _f(ag["50%"]["accuracy"]),
+                         _f(ag["75%"]["accuracy"]), _f(z["time_to_decision_s"], 2)])
+        out.append(("table", head, rows))
+        for kind, cap in (("along", f"accuracy and log loss of {t} after each fraction of the grasp, every prior"),
+                          ("confusion", f"confusion matrix of {t}, best prior"),
+                          ("reliability", f"reliability of {t}, best prior")):
+            if f"{kind}_{t}" in figures:
+                out.append(("fig", f"{kind}_{t}", figures[f"{kind}_{t}"], cap))
+    if m.get("warnings"):
+        out.append(("h", 2, "Warnings"))
+        out += [("p", w) for w in m["warnings"]]
+    return out
+
+
+def write_study(out: Path, metrics: dict, figures: dict) -> tuple[Path, Path]:
+    """``report.md`` and ``report.html`` of a study run in ``out``."""
+    return _write_blocks(Path(out), study_blocks(metrics, figures))
+
+
 __all__ = ["make_figures", "write", "blocks", "to_markdown", "to_html", "fig_priors", "fig_confusion",
-           "fig_reliability", "fig_per_subject", "fig_belief", "fig_tables"]
+           "fig_reliability", "fig_per_subject", "fig_belief", "fig_tables", "study_figures", "study_blocks",
+           "write_study"]

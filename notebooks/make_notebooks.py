@@ -242,6 +242,69 @@ md_path, html_path = report.write(d, m, figs)
 print(md_path.read_text()[:1200])
 """),
     ],
+    "05-your-own-recordings": [
+        md("""
+# 05 -- Your own recordings: from CSV files to a held-out report
+
+A study is declared, not coded: the rig (sensors and channels), the features (source, channels,
+reduction, discretiser), the network, where each variable comes from, the targets, the folds and
+the priors -- one TOML file (`docs/studies.md`). Here: a glove of 8 flex sensors at 40 Hz, no
+pressure, no position, no task; the class is the grasp type (5 classes); the network is our own.
+We write the study file, make CSV files as a recording system would export them (simulated from
+the study's own declaration, since we ship no recordings), and run it end to end.
+"""),
+        SETUP,
+        md("The study file. Everything below reads only this declaration."),
+        code('''
+import tempfile, pathlib
+from hbm import study as hs
+work = pathlib.Path(tempfile.mkdtemp())
+text = (hs.STUDY_DIR / "flex_glove.toml").read_text()
+(work / "my_study.toml").write_text(text)
+st = hs.load(work / "my_study.toml")
+print(text[:1500])
+print(st.network.describe())
+print("evidence at query time:", st.evidence, "| targets:", st.targets)
+'''),
+        md("Recordings as CSV: `metadata.csv` (trial, subject and any label columns) and one file per trial and stream (`time` and the channel columns). Here they are simulated from the study (3 subjects, every grasp type twice, short grasps of 0.4 s so that the answers are not all certain) and written with `features.data.to_csv`."),
+        code('''
+from features import simulate, data as fd
+sim = simulate.simulate_study(st, jax.random.key(0), subjects=3, repetitions=2, n_samples=16)
+csv_dir = fd.to_csv(sim.dataset, work / "csv")
+print((csv_dir / "metadata.csv").read_text()[:200])
+first = sorted(p for p in csv_dir.iterdir() if p.is_dir())[0]
+print((first / "flex.csv").read_text()[:300])
+'''),
+        md("Import them with the study's rig: columns are matched by name, labels kept as they are, and every error names the file, line and column."),
+        code('''
+recordings = fd.from_csv(csv_dir, st.rig)
+print(len(recordings), "trials; subjects", recordings.subjects, "; labels", recordings.labels)
+'''),
+        md("The whole held-out evaluation: features per trial, for each left-out subject a discretiser fitted on the others, every prior learnt from them, the grasp type answered after every sample with the table uncertainty integrated out. The true tables of the simulation give two references."),
+        code('''
+from hbm import pipeline
+res = pipeline.run(st, recordings, jax.random.key(1), priors=("uniform", "bdeu"),
+                   truth={"population": sim.population, "subjects": sim.subject_tables})
+m = pipeline.scores(res, np.random.default_rng(0), n_boot=200)
+for prior, d in m["priors"].items():
+    g = d["trial"]["grasp"]
+    print(f"{prior:8s} accuracy {g['accuracy']:.3f} {np.round(g['intervals']['accuracy'], 3)}  "
+          f"log loss {g['log_loss']:.3f}  at 25% of the grasp {g['along_grasp']['25%']['accuracy']:.3f}")
+for name, d in m["references"].items():
+    print(f"{name:18s} accuracy {d['grasp']['accuracy']:.3f}")
+'''),
+        md("The report: accuracy and log loss along the grasp, the confusion matrix and reliability of the best prior, and `report.md` / a self-contained `report.html` -- what `grasp-hbm run` writes."),
+        code('''
+from IPython.display import Image, display
+from hbm import report
+figs = report.study_figures(m, work)
+for f in figs.values():
+    display(Image(filename=str(f)))
+md_path, html_path = report.write_study(work, m, figs)
+print(md_path.read_text()[:800])
+'''),
+        md("From the command line the same is two commands: `grasp-hbm simulate --study flex_glove --csv --out DATA` (or your own CSV folder) and `grasp-hbm run my_study.toml --data DATA --out RUN`."),
+    ],
 }
 
 

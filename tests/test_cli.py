@@ -66,7 +66,7 @@ def test_every_subcommand_has_help(capsys):
 def test_pipeline_of_subcommands_and_bad_input(tmp_path, capsys):
     data, feat, post, run = tmp_path / "data", tmp_path / "f.nc", tmp_path / "bdeu.nc", tmp_path / "run"
     assert cli.main(["simulate", "--out", str(data), *TINY_SIM]) == 0
-    assert (data / "dataset.json").exists() and (data / "truth.json").exists()
+    assert (data / "dataset.nc").exists() and (data / "truth.json").exists()
     assert cli.main(["features", "--data", str(data), "--out", str(feat), "--exclude", "s3"]) == 0
     assert (tmp_path / "f.nc.discretiser.json").exists()
     assert cli.main(["fit", "--features", str(feat), "--prior", "bdeu", "--exclude", "s3", "--out", str(post)]) == 0

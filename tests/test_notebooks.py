@@ -9,9 +9,9 @@ from nbclient import NotebookClient
 NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.ipynb"))
 
 
-def test_the_four_notebooks_exist():
+def test_the_notebooks_exist():
     assert [p.stem for p in NOTEBOOKS] == ["01-quickstart", "02-features", "03-priors-and-pooling",
-                                          "04-uncertainty-on-held-out-subjects"]
+                                          "04-uncertainty-on-held-out-subjects", "05-your-own-recordings"]
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])

@@ -66,3 +66,20 @@ def test_hierarchical_nuts_benchmark_tiny():
         r = hierarchical_nuts.main(["--subjects", "2", "--reps", "1", "--samples", "4", "--chains", "2",
                                     "--warmup", "10", "--draws", "10"])
     assert r["ratio"] > 0
+
+
+def test_latent_power_experiment_tiny():
+    from experiments import latent_power
+
+    r = latent_power.main(["--seeds", "0", "--subjects", "2", "--reps", "1", "--samples", "15", "--priors",
+                           "uniform", "--bootstrap", "20"])
+    assert set(r["results"]) == {"P labelled / uniform", "P latent / uniform"}
+
+
+def test_study_benchmarks_tiny():
+    from benchmarks import dataset_store, study_end_to_end
+
+    r = dataset_store.main(["--trials", "12", "--seconds", "0.5", "--channels", "3"])
+    assert r["speedup"] > 0
+    r = study_end_to_end.main(["--trials", "15", "--min-seconds", "0.5", "--max-seconds", "1", "--priors", "uniform"])
+    assert r["trials"] == 15 and r["total_s"] > 0

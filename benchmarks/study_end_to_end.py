@@ -1,0 +1,99 @@
+"""A study from CSV files to its report: the flex-glove study (``hbm/studies/flex_glove.toml``)
+at real size -- 3 subjects, 600 trials of 3-10 s at 40 Hz -- timing every stage.
+
+The recordings are simulated from the study's own declaration, cut to random lengths between
+3 and 10 s and written as CSV (not timed); then CSV import, features, folds, every prior,
+scores, figures and the report are timed as ``grasp-hbm run`` does them.
+
+    python benchmarks/study_end_to_end.py                      # the study's own priors
+    python benchmarks/study_end_to_end.py --priors uniform bdeu --trials 60
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--study", default="flex_glove")
+    ap.add_argument("--trials", type=int, default=600, help="trials in all (3 subjects)")
+    ap.add_argument("--min-seconds", type=float, default=3.0)
+    ap.add_argument("--max-seconds", type=float, default=10.0)
+    ap.add_argument("--priors", nargs="+", help="override the study's priors")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+
+    from features import data as fd
+    from features import simulate
+    from hbm import pipeline, report
+    from hbm import study as hs
+
+    st = hs.load(args.study)
+    rate = st.features.rate
+    classes = int(np.prod([st.network[lab.variable].card for lab in st.labels]))
+    reps = max(1, -(-args.trials // (3 * classes)))
+    n_max = int(args.max_seconds * rate)
+    t0 = time.perf_counter()
+    sim = simulate.simulate_study(st, jax.random.key(args.seed), subjects=3, repetitions=reps, n_samples=n_max)
+    rng = np.random.default_rng(args.seed)
+    cut = []
+    for tr in list(sim.dataset)[:args.trials]:
+        keep = int(rng.uniform(args.min_seconds, args.max_seconds) * rate)
+        cut.append(fd.build_trial(tr.trial_id, tr.subject, {k: (s.time[:keep], s.values[:keep]) for k, s in tr.streams.items()},
+                                  tr.labels, st.rig))
+    root = Path(tempfile.mkdtemp(prefix="study-bench-"))
+    fd.to_csv(fd.Dataset(tuple(cut), st.rig), root / "csv")
+    prep_s = time.perf_counter() - t0
+    samples = sum(len(t.streams[st.rig.sensors[0].name].time) for t in cut)
+    stages = {}
+    try:
+        t_all = time.perf_counter()
+        t0 = time.perf_counter()
+        ds = fd.from_csv(root / "csv", st.rig)
+        stages["csv import"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        res = pipeline.run(st, ds, jax.random.key(args.seed + 1), priors=args.priors, progress=False, say=lambda m: None)
+        stages.update({"features + discretisers": res.timings["features_s"],
+                       **({"hierarchical NUTS (all folds)": res.timings["hierarchical_mcmc_s"]}
+                          if "hierarchical_mcmc_s" in res.timings else {}),
+                       "learn + classify (all folds, priors)": res.timings["classify_s"]})
+        other = time.perf_counter() - t0 - sum(v for k, v in stages.items() if k != "csv import")
+        stages["pipeline, other"] = other
+        t0 = time.perf_counter()
+        m = pipeline.scores(res, np.random.default_rng(0))
+        stages["scores (bootstrap)"] = time.perf_counter() - t0
+        out = root / "run"
+        out.mkdir()
+        t0 = time.perf_counter()
+        pipeline.save(res, out)
+        (out / "metrics.json").write_text(json.dumps(m))
+        report.write_study(out, m, report.study_figures(m, out))
+        stages["save + figures + report"] = time.perf_counter() - t0
+        total = time.perf_counter() - t_all
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+    machine = f"{platform.machine()}, {os.cpu_count()} CPUs"
+    print(f"study {st.name}: {len(cut)} trials, {samples} samples at {rate:g} Hz ({samples / rate / 60:.1f} min of "
+          f"recording), priors {', '.join(args.priors or st.priors)}; machine {machine}; data prepared in {prep_s:.1f} s")
+    for k, v in stages.items():
+        print(f"  {k:40s} {v:7.2f} s")
+    print(f"  {'total, CSV -> report':40s} {total:7.2f} s")
+    best = m["comparison"]["best_prior"]
+    g = m["priors"][best][m["comparison"]["semantics"]][m["comparison"]["target"]]
+    print(f"best prior {best}: accuracy {g['accuracy']:.3f} {g['intervals']['accuracy']}, log loss {g['log_loss']:.3f}")
+    return {"machine": machine, "trials": len(cut), "samples": samples, "stages_s": stages, "total_s": total}
+
+
+if __name__ == "__main__":
+    main()

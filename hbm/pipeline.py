@@ -1,0 +1,559 @@
+"""One pipeline for any study: raw trials -> held-out answers for the study's targets -> scores.
+
+:func:`run` takes a :class:`hbm.study.Study` and a :class:`features.data.Dataset` and
+
+1. computes every declared feature once per trial (continuous values on the study's grid);
+2. for each fold of the study (leave one subject out, one label value out, k-fold or a given
+   split): fits the discretiser on the fold's training trials only, reads the training data
+   (features, per-sample labels, metadata labels; latent variables left out), learns every
+   prior's tables and answers the held-out trials' targets after every sample, with the table
+   uncertainty integrated out (:func:`hbm.infer.predictive`);
+3. with known true tables (a simulation), also answers with the population tables plugged in
+   and with each subject's own tables (references).
+
+:func:`scores` turns the answers into the scores of ``docs/metrics.md`` for each target;
+:func:`save` / :func:`load_run` write and read the run folder. Nothing here names a variable of
+any particular network: names come from the study.
+
+Learning per prior (:data:`hbm.fit.PRIORS`): with every variable observed, the conjugate
+posterior (``hierarchical``: NUTS on the collapsed model, all folds in one run); with latent
+variables, EM with the prior's pseudo-counts (a point estimate, answered plugged in) or -- with
+``inference.latent_method = "nuts"`` -- NUTS with the latent variables summed out
+(``hierarchical`` always uses NUTS). A latent variable's state labels are arbitrary (swapping
+them leaves the likelihood unchanged); answers about the targets do not depend on them.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+import warnings
+from dataclasses import dataclass, field
+from typing import Callable, Mapping, Sequence
+
+import jax
+import numpy as np
+
+from features.data import DataError
+from hbm.study import Study
+
+KIND = "grasp-hbm-predictions"
+FRACTIONS = (0.25, 0.5, 0.75, 1.0)
+
+
+def _say(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+# ------------------------------------------------------------------------------------------------
+# data of a study
+
+
+def check_dataset(study: Study, dataset) -> None:
+    """The dataset can feed the study: streams and channels of every feature, every label column
+    on every trial with a known value. Raises :class:`features.data.DataError` naming the trial,
+    column and value -- before any work."""
+    try:
+        study.features.check(dataset.rig)
+    except ValueError as e:
+        raise DataError(f"the dataset's rig {dataset.rig.name!r} does not fit the study {study.name!r}: {e}") from None
+    if len(dataset) == 0:
+        raise DataError("the dataset has no trials")
+    net = study.network
+    for t in dataset:
+        for lab in study.labels:
+            v = t.labels.get(lab.column)
+            if v is None:
+                raise DataError(f"trial {t.trial_id!r}: no label {lab.column!r} (for variable {lab.variable!r}); "
+                                f"the trial has {sorted(t.labels)}")
+            if lab.state_of(v) not in net[lab.variable].states:
+                raise DataError(f"trial {t.trial_id!r}: label {lab.column!r} = {v!r} is not a state of "
+                                f"{lab.variable!r} {net[lab.variable].states}"
+                                + ("" if lab.map else "; map values to states under [labels]"))
+        for f in study.features.features:
+            if not f.label and f.source not in t.streams:
+                raise DataError(f"trial {t.trial_id!r}: stream {f.source!r} is missing; feature {f.name!r} reads it")
+
+
+def trial_codes(study: Study, trials) -> dict:
+    """``{variable: (n_trials,) int32}`` codes of every labelled trial-level variable."""
+    net = study.network
+    return {lab.variable: np.array([net[lab.variable].states.index(lab.state_of(t.labels[lab.column]))
+                                    for t in trials], np.int32) for lab in study.labels}
+
+
+def folds(study: Study, trials) -> list[tuple[str, np.ndarray]]:
+    """``[(name, test indices)]``: every trial is tested in exactly one fold (``given``: only the
+    named subjects' trials are tested)."""
+    f = study.folds
+    subj = np.array([t.subject for t in trials])
+    if f.kind in ("loso", "given"):
+        names = sorted(set(subj.tolist()))
+        if f.kind == "given":
+            unknown = [s for s in f.test_subjects if s not in names]
+            if unknown:
+                raise DataError(f"folds: test subject(s) {unknown} are not in the data; it has {names}")
+            if set(f.test_subjects) == set(names):
+                raise DataError("folds: every subject is a test subject; nothing is left to train on")
+            return [("+".join(f.test_subjects), np.flatnonzero(np.isin(subj, list(f.test_subjects))))]
+        if len(names) < 2:
+            raise DataError(f"leave-one-subject-out needs at least 2 subjects, the data have {names}")
+        return [(s, np.flatnonzero(subj == s)) for s in names]
+    if f.kind == "leave_label_out":
+        vals = []
+        for t in trials:
+            if f.label not in t.labels:
+                raise DataError(f"trial {t.trial_id!r}: no label {f.label!r}, which the folds leave out in turn")
+            vals.append(t.labels[f.label])
+        vals = np.array(vals)
+        names = sorted(set(vals.tolist()))
+        if len(names) < 2:
+            raise DataError(f"folds: label {f.label!r} has only the value(s) {names}; nothing to leave out")
+        return [(f"{f.label}={v}", np.flatnonzero(vals == v)) for v in names]
+    n = len(trials)
+    if n < f.k:
+        raise DataError(f"folds: {f.k}-fold needs at least {f.k} trials, the data have {n}")
+    perm = np.random.default_rng(f.seed).permutation(n)
+    return [(f"fold{i + 1}", np.sort(part)) for i, part in enumerate(np.array_split(perm, f.k))]
+
+
+def training_data(study: Study, fs, idx, codes: Mapping) -> tuple[dict, np.ndarray]:
+    """Codes of every observed variable of trials ``idx`` and the sample mask (valid evidence
+    and valid per-sample labels)."""
+    data = {n: np.asarray(fs[n].values[idx], np.int32) for n in study.features.names}
+    data.update({n: np.asarray(c)[idx] for n, c in codes.items()})
+    mask = np.asarray(fs["mask"].values[idx])
+    for n in study.sample_labels:
+        m = np.asarray(fs[f"mask_{n}"].values[idx])
+        if not m.any():
+            raise DataError(f"per-sample label {n!r} has no valid sample in the training trials (no "
+                            f"{study.features[n].source!r} stream?); declare it latent = [{n!r}] to learn without it")
+        mask = mask & m
+    return data, mask
+
+
+def query_evidence(study: Study, fs, idx, codes: Mapping) -> tuple[dict, np.ndarray]:
+    """Evidence of trials ``idx`` at query time: evidence features and non-target labels."""
+    ev = {}
+    for n in study.evidence:
+        ev[n] = np.asarray(fs[n].values[idx], np.int32) if n in fs else np.asarray(codes[n])[idx]
+    return ev, np.asarray(fs["mask"].values[idx])
+
+
+# ------------------------------------------------------------------------------------------------
+# the run
+
+
+@dataclass
+class StudyResult:
+    """Held-out answers of every prior and semantics, and the references.
+
+    ``probs[(prior, semantics)]`` and ``references[name]`` are ``(trials, time, |t1|, ...)``
+    joint answers over the targets after each sample; ``truth[target]`` are ``(trials,)`` codes;
+    ``times`` ``(trials, time)`` seconds (NaN in padding); ``mask`` the valid samples;
+    ``fold`` the fold name of each trial; ``ess[prior]`` the effective draws at the last sample;
+    ``fits[prior]`` the posterior learnt from all trials (``run(..., full_fit=True)``).
+    """
+
+    study: Study
+    trial_ids: list
+    subjects: np.ndarray
+    fold: np.ndarray
+    truth: dict
+    times: np.ndarray
+    mask: np.ndarray
+    probs: dict
+    references: dict
+    ess: dict
+    discretisers: dict = field(default_factory=dict)
+    diagnostics: dict = field(default_factory=dict)
+    warnings: list = field(default_factory=list)
+    timings: dict = field(default_factory=dict)
+    settings: dict = field(default_factory=dict)
+    fits: dict = field(default_factory=dict)
+
+
+def _learn(study: Study, prior: str, data, mask, subjects, key, say) -> dict:
+    """Table draws ``{name: (n, ...)}`` of one prior on one training set (not hierarchical
+    without latent variables, which :func:`run` fits for all folds at once)."""
+    from hbm import fit, learn
+
+    net, latent = study.network, study.latent
+    n_draws = study.setting("n_draws")
+    if prior == "hierarchical":
+        post = fit.mcmc(net, data, key, "uniform", latent, subjects, hierarchical=True,
+                        num_warmup=study.setting("num_warmup"), num_samples=study.setting("num_samples"),
+                        num_chains=study.setting("num_chains"), mask=mask, progress=False)
+        return fit.table_draws(post, key, study.setting("new_subject_draws"))
+    if not latent:
+        return learn.conjugate(net, data, prior, mask=mask).sample(key, n_draws)
+    if study.setting("latent_method") == "nuts":
+        post = fit.mcmc(net, data, key, prior, latent, num_warmup=study.setting("num_warmup"),
+                        num_samples=study.setting("num_samples"), num_chains=study.setting("num_chains"),
+                        mask=mask, progress=False)
+        return fit.table_draws(post, key, n_draws)
+    res = fit.em(net, data, key, prior, latent, n_iter=study.setting("em_iterations"), mask=mask)
+    if not res.converged:
+        say(f"    warning: EM ({prior}) did not converge in {study.setting('em_iterations')} iterations")
+    return {n: np.asarray(t)[None] for n, t in res.tables.items()}
+
+
+def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None = None,
+        truth: Mapping | None = None, items: Sequence | None = None, full_fit: bool = False,
+        on_fold: Callable | None = None, progress: bool = True,
+        say: Callable[[str], None] = _say) -> StudyResult:
+    """Held-out answers of ``study`` on ``dataset`` (see the module docstring).
+
+    Args:
+        key: PRNG key of everything random (MCMC, EM starts, table draws); equal keys give equal
+            results.
+        priors: override the study's priors.
+        truth: ``{"population": tables, "subjects": {subject: tables}}`` when known: adds the
+            ``population_plugin`` and (with ``subjects``) ``own_tables`` references.
+        items: the trials' continuous features (:func:`features.spec.continuous`), when already
+            computed.
+        full_fit: also learn every prior from all trials (``result.fits``; the hierarchical one
+            in the same NUTS run as the folds).
+        on_fold: called as ``on_fold(fold, prior, draws, evidence, mask, test)`` after each
+            prior's answers in each fold (for extra answers from the same draws).
+    """
+    from features import spec as fspec
+    from hbm import fit, infer
+
+    priors = tuple(priors or study.priors)
+    for p in priors:
+        if p not in fit.PRIORS:
+            raise ValueError(f"unknown prior {p!r}; known: {fit.PRIORS}")
+    check_dataset(study, dataset)
+    net, targets = study.network, study.targets
+    trials = list(dataset)
+    fold_list = folds(study, trials)
+    codes = trial_codes(study, trials)
+    subj = np.array([t.subject for t in trials])
+    if "hierarchical" in priors:
+        for name, test in fold_list:
+            left = sorted(set(np.delete(subj, test).tolist()))
+            if len(left) < 2:
+                raise DataError(f"fold {name!r}: the hierarchical prior needs at least 2 training subjects to learn "
+                                f"how subjects differ; its training data have {left}")
+    timings, caught = {}, []
+    t0 = time.perf_counter()
+    say(f"[1/3] {study.name}: features {', '.join(study.features.names)} of {len(trials)} trials "
+        f"at {study.features.rate:g} Hz ...")
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always", fspec.FeatureWarning)
+        if items is None:
+            items = fspec.continuous(dataset, study.features)
+        elif len(items) != len(trials):
+            raise ValueError(f"items: {len(items)} continuous feature sets for {len(trials)} trials")
+        # the discretiser of each fold is fitted on its training trials only
+        per_fold = []
+        for name, test in fold_list:
+            train = np.setdiff1d(np.arange(len(trials)), test)
+            disc = fspec.fit([items[j] for j in train], study.features, dataset.rig)
+            per_fold.append((name, test, train, disc, fspec.feature_set(items, disc, study.features)))
+        if full_fit:
+            disc = fspec.fit(items, study.features, dataset.rig)
+            full = (None, np.arange(0), np.arange(len(trials)), disc, fspec.feature_set(items, disc, study.features))
+    for x in w:
+        msg = str(x.message)
+        if issubclass(x.category, fspec.FeatureWarning) and msg not in caught:
+            caught.append(msg)
+            say(f"  warning: {msg}")
+    timings["features_s"] = time.perf_counter() - t0
+    fs0 = per_fold[0][4]
+    n, m = len(trials), fs0.sizes["time"]
+    times = np.asarray(fs0["t"].values)
+    mask_all = np.asarray(fs0["mask"].values)
+    shape = (n, m) + tuple(net[t].card for t in targets)
+    probs = {(p, s): np.full(shape, np.nan, np.float32) for p in priors for s in study.semantics}
+    ess = {p: np.full(n, np.nan) for p in priors}
+    refs = {}
+    if truth is not None:
+        refs["population_plugin"] = np.full(shape, np.nan, np.float32)
+        if truth.get("subjects") is not None:
+            refs["own_tables"] = np.full(shape, np.nan, np.float32)
+    fold_of = np.empty(n, dtype=object)
+    say(f"[2/3] {len(fold_list)} folds ({study.folds.kind}) x priors {', '.join(priors)}; targets "
+        f"{', '.join(targets)}; {'latent ' + ', '.join(study.latent) if study.latent else 'nothing latent'}")
+    k_h, k_rest = jax.random.split(key)
+    train_sets = []
+    for name, test, train, disc, fs in per_fold + ([full] if full_fit else []):
+        data, mask = training_data(study, fs, train, codes)
+        train_sets.append((data, subj[train], mask))
+    diagnostics = {}
+    hier = {}
+    if "hierarchical" in priors and not study.latent:
+        say(f"  hierarchical: NUTS on all {len(per_fold)} training sets in one run "
+            f"({study.setting('num_chains')} chains x {study.setting('num_warmup')} + {study.setting('num_samples')})")
+        t1 = time.perf_counter()
+        with warnings.catch_warnings(record=True) as w:
+            warnings.simplefilter("always", fit.ConvergenceWarning)
+            warnings.simplefilter("ignore", UserWarning)
+            posts = fit.mcmc_folds(net, train_sets, k_h, "uniform", num_warmup=study.setting("num_warmup"),
+                                   num_samples=study.setting("num_samples"), num_chains=study.setting("num_chains"),
+                                   progress=progress)
+        for x in w:
+            if issubclass(x.category, fit.ConvergenceWarning):
+                caught.append(str(x.message))
+                say(f"  warning: {x.message}")
+        for (name, *_), post in zip(per_fold + ([full] if full_fit else []), posts):
+            hier[name] = post
+            diagnostics["all" if name is None else name] = post.diagnostics()
+        timings["hierarchical_mcmc_s"] = time.perf_counter() - t1
+    t2 = time.perf_counter()
+    for i, ((name, test, train, disc, fs), (data, s_train, mask), kf) in enumerate(
+            zip(per_fold, train_sets, jax.random.split(k_rest, len(per_fold)))):
+        fold_of[test] = name
+        ev, qmask = query_evidence(study, fs, test, codes)
+        spent = []
+        for p, kp in zip(priors, jax.random.split(kf, len(priors))):
+            tp = time.perf_counter()
+            if p == "hierarchical" and name in hier:
+                draws = fit.table_draws(hier[name], kp, study.setting("new_subject_draws"))
+            else:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", UserWarning)
+                    draws = _learn(study, p, data, mask, s_train, kp, say)
+            preds = infer.predictive(net, draws, ev, targets, semantics=study.semantics, mask=qmask)
+            for sem, pr in preds.items():
+                probs[(p, sem)][test] = pr.mean
+            if on_fold is not None:
+                on_fold(name, p, draws, ev, qmask, test)
+            ess[p][test] = preds["trial"].ess[:, -1] if "trial" in preds else next(iter(preds.values())).ess[:, -1]
+            spent.append(f"{p} {time.perf_counter() - tp:.1f} s")
+        if truth is not None:
+            refs["population_plugin"][test] = np.asarray(
+                infer.filter(net, truth["population"], ev, targets, semantics="trial", mask=qmask))
+            for s in sorted(set(subj[test].tolist())) if "own_tables" in refs else ():
+                rows = np.flatnonzero(subj[test] == s)
+                ev_s = {k: v[rows] for k, v in ev.items()}
+                refs["own_tables"][test[rows]] = np.asarray(
+                    infer.filter(net, truth["subjects"][s], ev_s, targets, semantics="trial", mask=qmask[rows]))
+        say(f"  [fold {i + 1}/{len(per_fold)}] {name}: {len(test)} held out, {len(train)} training; "
+            + ", ".join(spent))
+    timings["classify_s"] = time.perf_counter() - t2
+    fits = {}
+    if full_fit:
+        data, s_all, mask = train_sets[-1]
+        for p in priors:
+            fits[p] = hier[None] if p == "hierarchical" and None in hier else _fit_all(study, p, data, mask, s_all, k_h)
+    for k, a in list(probs.items()) + list(refs.items()):
+        if not np.all(np.isfinite(a[mask_all.any(axis=1)])):
+            raise FloatingPointError(f"answers of {k} are not finite; this is a bug, please report it")
+    settings = {"priors": list(priors), "folds": study.folds.to_dict(),
+                **{k: study.setting(k) for k in ("n_draws", "new_subject_draws", "num_warmup", "num_samples",
+                                                 "num_chains")}}
+    return StudyResult(study, [t.trial_id for t in trials], subj, fold_of, codes_for(codes, targets), times,
+                       mask_all, probs, refs, ess, {name: disc for name, _, _, disc, _ in per_fold}, diagnostics,
+                       caught, timings, settings, fits)
+
+
+def _fit_all(study: Study, prior: str, data, mask, subjects, key):
+    """A prior's posterior on all trials (conjugate; with latent variables the EM tables, or
+    NUTS for ``hierarchical`` / ``latent_method = "nuts"``)."""
+    from hbm import fit, learn
+
+    net, latent = study.network, study.latent
+    mc = {k: study.setting(k) for k in ("num_warmup", "num_samples", "num_chains")}
+    if prior == "hierarchical":
+        return fit.mcmc(net, data, key, "uniform", latent, subjects, hierarchical=True, mask=mask, progress=False, **mc)
+    if not latent:
+        return learn.conjugate(net, data, prior, mask=mask)
+    if study.setting("latent_method") == "nuts":
+        return fit.mcmc(net, data, key, prior, latent, mask=mask, progress=False, **mc)
+    return fit.em(net, data, key, prior, latent, n_iter=study.setting("em_iterations"), mask=mask)
+
+
+def codes_for(codes: Mapping, targets: Sequence[str]) -> dict:
+    return {t: np.asarray(codes[t]) for t in targets}
+
+
+# ------------------------------------------------------------------------------------------------
+# scores
+
+
+def marginal(joint: np.ndarray, targets: Sequence[str], target: str) -> np.ndarray:
+    """``(trials, time, |target|)`` from joint answers ``(trials, time, |t1|, |t2|, ...)``."""
+    j = targets.index(target)
+    axes = tuple(2 + k for k in range(len(targets)) if k != j)
+    return np.asarray(joint, np.float64).sum(axis=axes) if axes else np.asarray(joint, np.float64)
+
+
+def at_fraction(probs: np.ndarray, mask: np.ndarray, fraction: float) -> np.ndarray:
+    """The answer of each trial after ``fraction`` of its valid samples: ``(trials, k)``."""
+    out = np.empty((probs.shape[0], probs.shape[-1]))
+    for i in range(probs.shape[0]):
+        valid = np.flatnonzero(mask[i])
+        if valid.size == 0:
+            out[i] = probs[i, -1]
+            continue
+        j = valid[max(int(np.ceil(fraction * valid.size)) - 1, 0)]
+        out[i] = probs[i, j]
+    return out
+
+
+def _target_scores(p: np.ndarray, truth: np.ndarray, times, mask, bins, threshold) -> dict:
+    from hbm import metrics as M
+
+    final = at_fraction(p, mask, 1.0)
+    ttd = M.time_to_decision(p, times, threshold)
+    out = {"accuracy": M.accuracy(final, truth), "log_loss": M.log_loss(final, truth), "brier": M.brier(final, truth),
+           "ece": M.ece(final, truth, bins), "time_to_decision_s": ttd["median_s"], "decided_fraction": ttd["decided"],
+           "n_trials": int(len(truth))}
+    out["along_grasp"] = {f"{int(f * 100)}%": {"accuracy": M.accuracy(at_fraction(p, mask, f), truth),
+                                               "log_loss": M.log_loss(at_fraction(p, mask, f), truth)}
+                          for f in FRACTIONS}
+    grid = np.linspace(0.05, 1.0, 20)
+    curve = [(float(f), at_fraction(p, mask, f)) for f in grid]
+    out["curve"] = {"fraction": [f for f, _ in curve], "accuracy": [M.accuracy(a, truth) for _, a in curve],
+                    "log_loss": [M.log_loss(a, truth) for _, a in curve]}
+    return out
+
+
+def scores(result: StudyResult, rng: np.random.Generator, n_boot: int | None = None) -> dict:
+    """Scores of every prior, semantics and target (and of the references), with 90% cluster
+    bootstrap intervals over subjects, per-subject scores, reliability bins, confusion matrices,
+    the answers at 25/50/75/100% of each grasp and the curve along it, and the priors ranked by
+    held-out log loss of the first target. See ``docs/metrics.md``."""
+    from hbm import metrics as M
+
+    r, st = result, result.study
+    targets = list(st.targets)
+    bins, threshold = st.setting("bins"), st.setting("threshold")
+    n_boot = n_boot or st.setting("bootstrap")
+    boot = list(M.cluster_bootstrap(r.subjects, rng, n_boot))
+    subjects = sorted(set(r.subjects.tolist()))
+
+    def one(joint, with_intervals=True) -> dict:
+        out = {}
+        for t in targets:
+            p = marginal(joint, targets, t)
+            truth = r.truth[t]
+            sc = _target_scores(p, truth, r.times, r.mask, bins, threshold)
+            final = at_fraction(p, r.mask, 1.0)
+            if with_intervals:
+                sc["intervals"] = {
+                    "accuracy": _interval(lambda i: M.accuracy(final[i], truth[i]), boot),
+                    "log_loss": _interval(lambda i: M.log_loss(final[i], truth[i]), boot),
+                    "ece": _interval(lambda i: M.ece(final[i], truth[i], bins), boot)}
+            sc["per_subject"] = {s: {k: v for k, v in _target_scores(p[r.subjects == s], truth[r.subjects == s],
+                                                                      r.times[r.subjects == s], r.mask[r.subjects == s],
+                                                                      bins, threshold).items()
+                                     if k in ("accuracy", "log_loss", "brier", "ece", "n_trials")}
+                                 for s in subjects}
+            sc["reliability"] = M.reliability(final, truth, bins)
+            k = st.network[t].card
+            conf = np.zeros((k, k), int)
+            np.add.at(conf, (truth, final.argmax(-1)), 1)
+            sc["confusion"] = conf.tolist()
+            out[t] = sc
+        return out
+
+    out = {"kind": "grasp-hbm-metrics", "study": st.name, "targets": targets,
+           "states": {t: list(st.network[t].states) for t in targets}, "trials": len(r.trial_ids),
+           "subjects": subjects, "folds": st.folds.to_dict(), "bins": bins, "decision_threshold": threshold,
+           "priors": {}, "references": {}}
+    for (p, sem), a in r.probs.items():
+        out["priors"].setdefault(p, {})[sem] = one(a)
+        out["priors"][p][sem]["effective_draws_median"] = float(np.nanmedian(r.ess[p]))
+    for name, a in r.references.items():
+        out["references"][name] = one(a, with_intervals=False)
+    sem = "trial" if "trial" in st.semantics else st.semantics[0]
+    first = targets[0]
+    ll = {p: out["priors"][p][sem][first]["log_loss"] for p in out["priors"]}
+    ranking = sorted(ll, key=ll.get)
+    out["comparison"] = {"criterion": f"log_loss of {first}, {sem} semantics, held-out folds", "semantics": sem,
+                         "target": first, "ranking": ranking, "best_prior": ranking[0], "log_loss": ll}
+    out["warnings"] = list(r.warnings)
+    out["timings_s"] = dict(r.timings)
+    out["settings"] = dict(r.settings)
+    return out
+
+
+def _interval(stat, boot):
+    vals = [stat(i) for i in boot]
+    lo, hi = np.quantile(vals, [0.05, 0.95])
+    return [float(lo), float(hi)]
+
+
+# ------------------------------------------------------------------------------------------------
+# the run folder
+
+
+def save(result: StudyResult, directory) -> list:
+    """``predictions.nc`` (every answer after every sample, truth, references, ess),
+    ``study.json`` and ``discretisers/<fold>.json`` into ``directory`` (which must exist)."""
+    import json
+    import re
+    from pathlib import Path
+
+    import xarray as xr
+
+    r, st = result, result.study
+    d = Path(directory)
+    targets = list(st.targets)
+    priors = list(dict.fromkeys(p for p, _ in r.probs))
+    sems = list(st.semantics)
+    tdims = tuple(f"state_{t}" for t in targets)
+    coords = {"prior": priors, "semantics": sems, "trial": r.trial_ids,
+              "subject": ("trial", r.subjects.astype(str)), "fold": ("trial", r.fold.astype(str)),
+              **{f"state_{t}": list(st.network[t].states) for t in targets}}
+    probs = np.stack([np.stack([r.probs[(p, s)] for s in sems]) for p in priors])
+    data = {"probs": (("prior", "semantics", "trial", "time") + tdims, probs),
+            "times": (("trial", "time"), r.times), "mask": (("trial", "time"), r.mask),
+            "ess": (("prior", "trial"), np.stack([r.ess[p] for p in priors]))}
+    for t in targets:
+        data[f"truth_{t}"] = ("trial", r.truth[t].astype(np.int16))
+    for name, a in r.references.items():
+        data[f"reference_{name}"] = (("trial", "time") + tdims, a)
+    ds = xr.Dataset(data, coords=coords)
+    ds.attrs.update({"kind": KIND, "study": json.dumps(st.to_dict()), "timings": json.dumps(r.timings),
+                     "settings": json.dumps(r.settings), "diagnostics": json.dumps(r.diagnostics, default=float),
+                     "warnings": json.dumps(r.warnings)})
+    paths = [d / "predictions.nc"]
+    ds.to_netcdf(paths[0], engine="h5netcdf")
+    paths.append(st.save(d / "study.json"))
+    (d / "discretisers").mkdir(exist_ok=True)
+    for i, (name, disc) in enumerate(r.discretisers.items()):
+        safe = re.sub(r"[^A-Za-z0-9_.=+-]", "_", str(name))[:60] or "fold"
+        paths.append(disc.save(d / "discretisers" / f"{i:02d}-{safe}.json"))
+    return paths
+
+
+def load_run(directory) -> StudyResult:
+    """Read a run folder written by :func:`save`."""
+    import json
+    from pathlib import Path
+
+    import xarray as xr
+
+    from hbm.study import Study
+
+    d = Path(directory)
+    f = d / "predictions.nc"
+    if not f.is_file():
+        raise FileNotFoundError(f"{f}: no predictions file (run 'grasp-hbm run' first)")
+    try:
+        with xr.open_dataset(f, engine="h5netcdf") as ds:
+            ds = ds.load()
+    except Exception as e:
+        raise DataError(f"{f}: not a readable predictions file ({type(e).__name__})") from None
+    if ds.attrs.get("kind") != KIND:
+        raise DataError(f"{f}: not a study run's predictions (kind {ds.attrs.get('kind')!r}; the demo's "
+                        f"run folders are read by 'grasp-hbm evaluate' / 'report')")
+    st = Study.from_dict(json.loads(ds.attrs["study"]), str(f))
+    priors = [str(p) for p in ds["prior"].values]
+    sems = [str(s) for s in ds["semantics"].values]
+    probs = {(p, s): ds["probs"].values[i, j] for i, p in enumerate(priors) for j, s in enumerate(sems)}
+    refs = {v[len("reference_"):]: ds[v].values for v in ds.data_vars if v.startswith("reference_")}
+    return StudyResult(st, [str(t) for t in ds["trial"].values], ds["subject"].values.astype(str),
+                       ds["fold"].values.astype(str), {t: ds[f"truth_{t}"].values.astype(int) for t in st.targets},
+                       ds["times"].values, ds["mask"].values.astype(bool), probs, refs,
+                       {p: ds["ess"].values[i] for i, p in enumerate(priors)}, {},
+                       json.loads(ds.attrs.get("diagnostics", "{}")), json.loads(ds.attrs.get("warnings", "[]")),
+                       json.loads(ds.attrs.get("timings", "{}")), json.loads(ds.attrs.get("settings", "{}")))
+
+
+__all__ = ["run", "scores", "save", "load_run", "StudyResult", "check_dataset", "folds", "trial_codes",
+           "training_data", "query_evidence", "marginal", "at_fraction", "FRACTIONS"]

@@ -1,0 +1,311 @@
+"""Studies as data: rigs, generic trials, the one-file store, CSV import, feature specs and
+discretisers, study files, and the pipeline on a study unlike the paper's (tests/test_study_e2e.py
+runs it through the CLI)."""
+
+import dataclasses
+import json
+import warnings
+
+import jax
+import numpy as np
+import pytest
+
+from features import data as fd
+from features import simulate, spec
+from features.rig import Rig, Sensor, paper_rig
+from hbm import pipeline, study as hs
+
+FLEX = Rig((Sensor("flex", ("a", "b", "c", "d"), "deg", {"ab": ("a", "b")}, min_value=0.0, max_value=100.0),
+            Sensor("force", ("f",), "N", required=False)), "flex4")
+
+
+def flex_trial(tid="t1", n=40, rate=40.0, values=None, **labels):
+    t = np.arange(n) / rate
+    v = np.tile(np.linspace(10, 90, 4), (n, 1)) if values is None else values
+    return fd.build_trial(tid, "s1", {"flex": (t, v)}, {"grasp": "tip", **labels}, FLEX)
+
+
+# ------------------------------------------------------------------------------------------------
+# rigs and trials
+
+
+def test_rig_declarations_validate_and_round_trip():
+    s = FLEX["flex"]
+    assert s.select("ab").tolist() == [0, 1] and s.select(["d", "a"]).tolist() == [3, 0]
+    assert s.select(None).tolist() == [0, 1, 2, 3]
+    with pytest.raises(ValueError, match="sensor 'flex': no channel or group 'x'; groups: \\['ab'\\]"):
+        s.select("x")
+    assert Rig.from_dict(FLEX.to_dict()) == FLEX
+    assert Rig.from_dict(paper_rig().to_dict()) == paper_rig()
+    assert paper_rig()["tactile"].n_channels == 360 and len(paper_rig()["tactile"].groups) == 15
+    with pytest.raises(ValueError, match="sensor 's': duplicate channel names \\['a'\\]"):
+        Sensor("s", ("a", "a"))
+    with pytest.raises(ValueError, match="group 'g' names unknown channel"):
+        Sensor("s", ("a",), groups={"g": ("z",)})
+    with pytest.raises(ValueError, match="sensor 'flex': unknown setting\\(s\\) \\['chanels'\\]"):
+        Sensor.from_dict("flex", {"chanels": 3})
+    assert Sensor.from_dict("x", {"channels": 3}).channels == ("c0", "c1", "c2")
+
+
+def test_generic_trials_keep_every_label_and_name_what_is_wrong():
+    tr = flex_trial(repetition="2", object="cup")
+    assert tr.metadata() == {"trial": "t1", "subject": "s1", "grasp": "tip", "repetition": "2", "object": "cup"}
+    assert "force" not in tr.streams  # optional stream
+    t = np.arange(5) / 40
+    with pytest.raises(fd.DataError, match="stream 'glove'.*unknown stream; the rig 'flex4' declares \\('flex', 'force'\\)"):
+        fd.build_trial("x", "s", {"flex": (t, np.ones((5, 4))), "glove": (t, np.ones((5, 1)))}, {}, FLEX)
+    with pytest.raises(fd.DataError, match="trial 'x', stream 'flex': stream is missing"):
+        fd.build_trial("x", "s", {}, {}, FLEX)
+    with pytest.raises(fd.DataError, match="has 3 channels, the layout expects 4 .sensor 'flex'"):
+        fd.build_trial("x", "s", {"flex": (t, np.ones((5, 3)))}, {}, FLEX)
+    with pytest.raises(fd.DataError, match="value 101.0 deg at sample 2, channel 1 \\('b'\\) is above the maximum"):
+        v = np.ones((5, 4))
+        v[2, 1] = 101
+        fd.build_trial("x", "s", {"flex": (t, v)}, {}, FLEX)
+    with pytest.raises(fd.DataError, match="a trial without an id"):
+        fd.build_trial("", "s", {"flex": (t, np.ones((5, 4)))}, {}, FLEX)
+
+
+def test_one_file_store_round_trips_exactly_and_claims_its_name(tmp_path):
+    rng = np.random.default_rng(1)
+    trials = [flex_trial(f"t{i}", n=20 + i, values=rng.uniform(0, 100, (20 + i, 4)), repetition=str(i)) for i in range(3)]
+    t = np.arange(7) / 10
+    trials.append(fd.build_trial("t9", "s2", {"flex": (t, rng.uniform(0, 100, (7, 4))), "force": (t, rng.normal(size=(7, 1)))},
+                                 {"grasp": "hook"}, FLEX))
+    ds = fd.Dataset(tuple(trials), FLEX)
+    p = fd.save(ds, tmp_path / "d.nc")
+    again = fd.load(p)
+    assert again.rig == FLEX and len(again) == 4
+    for x, y in zip(ds, again):
+        assert x.metadata() == y.metadata() and set(x.streams) == set(y.streams)
+        for name in x.streams:
+            assert x.streams[name] == y.streams[name]
+    import xarray as xr
+
+    with xr.open_dataset(p, engine="h5netcdf") as lazy:  # readable lazily, CF ragged layout
+        assert lazy["flex_count"].attrs["sample_dimension"] == "flex_obs"
+        assert int(lazy["flex_count"].sum()) == lazy.sizes["flex_obs"]
+    with pytest.raises(FileExistsError):
+        fd.save(ds, p)
+    # a name that appears while the work runs is not replaced
+    from hbm.outputs import OutputExists, claim_file, temp_sibling
+
+    target = tmp_path / "late.nc"
+    tmp = temp_sibling(target)
+    tmp.write_text("mine")
+    target.write_text("someone else's")
+    with pytest.raises(OutputExists):
+        claim_file(tmp, target)
+    assert target.read_text() == "someone else's" and not tmp.exists()
+
+
+@pytest.mark.parametrize("layout", ["per_trial", "long"])
+def test_csv_export_and_import_in_both_layouts(tmp_path, layout):
+    rng = np.random.default_rng(2)
+    ds = fd.Dataset(tuple(flex_trial(f"t{i}", values=rng.uniform(0, 100, (40, 4)), repetition=str(i))
+                          for i in range(3)), FLEX)
+    fd.to_csv(ds, tmp_path / "csv", layout)
+    again = fd.from_csv(tmp_path / "csv", FLEX)
+    for x, y in zip(ds, again):
+        assert x.metadata() == y.metadata()
+        np.testing.assert_allclose(y.streams["flex"].values, x.streams["flex"].values, rtol=1e-9)
+
+
+def test_csv_errors_name_file_line_and_column(tmp_path):
+    d = tmp_path / "csv"
+    fd.to_csv(fd.Dataset((flex_trial("t1"), flex_trial("t2")), FLEX), d, "long")
+    meta = (d / "metadata.csv").read_text()
+    (d / "metadata.csv").write_text("\ufeff" + meta)  # Excel's byte-order mark is fine
+    assert len(fd.from_csv(d, FLEX)) == 2
+    lines = (d / "flex.csv").read_text().splitlines()
+    lines[3] = lines[3].replace(lines[3].split(",")[2], "abc", 1)
+    (d / "flex.csv").write_text("\n".join(lines))
+    with pytest.raises(fd.DataError, match="flex.csv: line 4, column 'a': 'abc' is not a number"):
+        fd.from_csv(d, FLEX)
+    lines[0] = lines[0].replace(",b,", ",B,")
+    (d / "flex.csv").write_text("\n".join(lines))
+    with pytest.raises(fd.DataError, match="flex.csv: line 1: the columns do not match sensor 'flex' of the rig; "
+                                           "missing \\['b'\\]; not declared \\['B'\\]"):
+        fd.from_csv(d, FLEX)
+    (d / "flex.csv").unlink()
+    with pytest.raises(fd.DataError, match="t1/flex.csv: not found .stream 'flex' of trial 't1'"):
+        fd.from_csv(d, FLEX)
+    (d / "metadata.csv").write_text("trial,subject\n../x,s1\n")
+    with pytest.raises(fd.DataError, match="line 2, column 'trial': trial id '../x' cannot name a folder"):
+        fd.from_csv(d, FLEX)
+
+
+# ------------------------------------------------------------------------------------------------
+# discretisers and feature warnings
+
+
+def test_discretisers():
+    x = np.r_[np.linspace(0, 9, 100), 1000.0]  # one outlier
+    assert spec.fit_edges(x, spec.Discretise("range", 3), "f") == pytest.approx((1000 / 3, 2000 / 3))
+    robust = spec.fit_edges(x, spec.Discretise("robust", 3, percentiles=(0, 99)), "f")
+    assert robust[1] < 10  # the outlier does not stretch the levels
+    tied = np.r_[np.zeros(70), np.linspace(1, 2, 30)]
+    with pytest.warns(spec.FeatureWarning, match="feature 'f': quantile edges tie"):
+        e = spec.fit_edges(tied, spec.Discretise("quantile", 3), "f")
+    assert 0 < e[0] < 1  # zeros stay together in the lowest level
+    assert len(set(np.searchsorted(e, tied, side="right"))) == len(e) + 1
+    c1, c2, c3 = (np.random.default_rng(i).normal(m, 0.1, n) for i, (m, n) in enumerate(((1, 200), (5, 100), (9, 100))))
+    (t,) = spec.fit_edges(np.r_[c1, c2], spec.Discretise("otsu", 2), "f")
+    assert c1.max() <= t < c2.min()  # the threshold falls in the gap
+    a, b = spec.fit_edges(np.r_[c1, c2, c3], spec.Discretise("otsu", 3), "f")
+    assert c1.max() <= a < c2.min() and c2.max() <= b < c3.min()
+    assert spec.fit_edges(x, spec.Discretise("given", 2, edges=(3.0,)), "f") == (3.0,)
+    assert spec.default_states(2) == ("low", "high") and spec.default_states(7)[-1] == "level6"
+    with pytest.raises(ValueError, match="feature 'f': method 'given' needs 2 edges"):
+        spec.Discretise("given", 3, edges=(1.0,)).check("feature 'f'")
+    with pytest.raises(ValueError, match="2 state labels .* for 3 levels"):
+        spec.Discretise("range", 3, ("a", "b")).check("feature 'f'")
+
+
+def test_feature_warnings_name_the_feature_and_the_reason():
+    n = 60
+    rng = np.random.default_rng(3)
+    base = rng.uniform(10, 90, n)
+    v = np.column_stack([base, 100 - base + rng.normal(0, 1, n), np.full(n, 5.0), base])
+    v[:20, 3] = 100.0  # pinned at the sensor's maximum
+    tr = fd.build_trial("t", "s", {"flex": (np.arange(n) / 40, v)}, {}, FLEX)
+    fsp = spec.FeatureSpec((spec.Feature("all", "flex", None, "mean"),), 40.0)
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        spec.extract(fd.Dataset((tr,), FLEX), fsp)
+    msgs = " | ".join(str(x.message) for x in w)
+    assert "feature 'all': channel(s) ['c'] of stream 'flex' are constant" in msgs
+    assert "channel(s) ['d'] of stream 'flex' sit at their maximum" in msgs
+    assert "channel(s) ['b'] of stream 'flex' move against the other channels" in msgs
+
+
+def test_only_declared_features_are_computed_and_labels_follow_levels():
+    tr = flex_trial(values=np.tile([10.0, 50.0, 50.0, 30.0], (40, 1)) + np.arange(40)[:, None])
+    fsp = spec.FeatureSpec((spec.Feature("d", "flex", ("d",), "channel", discretise=spec.Discretise("range", 4)),), 40.0)
+    fs, disc = spec.extract(fd.Dataset((tr,), FLEX), fsp)
+    assert [v for v in fs.data_vars if not v.startswith("mask") and v != "t"] == ["d"]
+    assert fs["d"].attrs["states"] == ["low", "medium_low", "medium_high", "high"]
+    assert sorted(set(fs["d"].values[0].tolist())) == [0, 1, 2, 3]
+    assert fs["grasp"].values.tolist() == ["tip"]
+    assert spec.Discretiser.from_dict(json.loads(json.dumps(disc.to_dict()))) == disc
+
+
+# ------------------------------------------------------------------------------------------------
+# study files
+
+
+def test_shipped_studies_load_and_the_paper_study_is_eq1():
+    assert set(hs.shipped()) >= {"paper", "flex_glove"}
+    p = hs.paper()
+    from hbm.networks import eq1
+
+    assert p.network == eq1() and p.targets == ("B", "S") and p.evidence == ("O", "T", "F1", "F2", "F3", "X", "V")
+    assert p.sample_labels == ("P",)
+    f = hs.load("flex_glove")
+    assert f.evidence == ("thumb", "index", "middle", "ring", "little") and f.latent == ()
+    assert hs.Study.from_dict(json.loads(json.dumps(f.to_dict()))).to_dict() == f.to_dict()
+
+
+def _flex_dict():
+    return json.loads(json.dumps(hs.load("flex_glove").to_dict()))
+
+
+@pytest.mark.parametrize("change, match", [
+    (lambda d: d["network"]["variables"].pop("little") and d["features"].pop("little") and
+     d["network"]["variables"].update(extra={"states": ["a", "b"], "plate": "sample", "parents": ["grasp"]}),
+     "\\[network\\] variable 'extra' is neither a feature, a label nor latent"),
+    (lambda d: d["features"]["thumb"].update(levels=2, states=["lo", "hi"]),
+     "\\[features\\] feature 'thumb' has states \\('lo', 'hi'\\), the network's variable \\('low', 'medium', 'high'\\)"),
+    (lambda d: d.update(targets=["thumb"]), "\\[targets\\] 'thumb' is per sample"),
+    (lambda d: d.update(priors=["flat"]), "\\[priors\\] unknown prior 'flat'"),
+    (lambda d: d.update(priors=["informative"]), "\\[priors\\] 'informative' does not apply to network 'flex_chain'"),
+    (lambda d: d["features"]["thumb"].update(source="glove"), "\\[features\\] feature 'thumb': source stream 'glove' is not in the rig"),
+    (lambda d: d.update(folds={"kind": "leave_label_out"}), "\\[folds\\] kind 'leave_label_out' needs label"),
+    (lambda d: d.update(inference={"n_draws": 0}), "\\[inference\\] n_draws must be an integer >= 1"),
+])
+def test_study_errors_name_the_part_and_the_variable(change, match):
+    d = _flex_dict()
+    change(d)
+    with pytest.raises(hs.StudyError, match="my.toml: " + match):
+        hs.Study.from_dict(d, "my.toml")
+
+
+def test_study_file_syntax_errors_name_the_file(tmp_path):
+    f = tmp_path / "s.toml"
+    f.write_text("name = 'x'\n[rig\n")
+    with pytest.raises(hs.StudyError, match="s.toml: not valid TOML"):
+        hs.load(f)
+    with pytest.raises(hs.StudyError, match="nope: no such study file .shipped studies: "):
+        hs.load("nope")
+
+
+# ------------------------------------------------------------------------------------------------
+# the pipeline
+
+
+def test_paper_study_equals_the_held_out_loop_written_out_by_hand(key):
+    """The paper's study through hbm.pipeline equals the leave-one-subject-out loop written out
+    with the paper's own functions: discretiser fitted without the held-out subject, conjugate
+    posterior of the others, draws from the fold's and prior's key, predictive on the held-out
+    grasps. (Before ``hbm.evaluation.loso`` became a wrapper of the pipeline, its answers were
+    checked to be bit-identical to the first implementation's, hierarchical and bands included.)"""
+    from features import extract
+    from hbm import evaluation, infer, learn
+
+    sim = evaluation.simulate(jax.random.key(3), subjects=3, repetitions=1, n_samples=20)
+    priors = ("uniform", "bdeu")
+    st = dataclasses.replace(hs.paper(), inference={"n_draws": 30})
+    res = pipeline.run(st, sim.dataset, key, priors=priors, say=lambda m: None)
+    net = st.network
+    subj = np.array([t.subject for t in sim.dataset])
+    _, k_rest = jax.random.split(key)
+    for s, kf in zip(sorted(set(subj.tolist())), jax.random.split(k_rest, 3)):
+        _, disc = extract.extract(sim.dataset.select(exclude=[s]))
+        fs, _ = extract.extract(sim.dataset, discretiser=disc)
+        test = np.flatnonzero(subj == s)
+        data, mask = evaluation.labelled_data(net, fs.isel(trial=np.flatnonzero(subj != s)))
+        ev, qmask = evaluation.held_out_evidence(net, fs.isel(trial=test))
+        for p, kp in zip(priors, jax.random.split(kf, len(priors))):
+            draws = learn.conjugate(net, data, p, mask=mask).sample(kp, 30)
+            want = infer.predictive(net, draws, ev, ("B", "S"), semantics=("paper", "trial"), mask=qmask)
+            for sem in ("paper", "trial"):
+                np.testing.assert_array_equal(res.probs[(p, sem)][test], want[sem].mean)
+    assert res.truth["B"].tolist() == [net["B"].states.index(t.behaviour) for t in sim.dataset]
+
+
+def test_a_latent_sample_variable_is_learnt_with_it_summed_out(key):
+    """A network of the user's own with a per-sample variable no sensor gives ('effort'): the
+    pipeline learns it latent (EM per prior) and still classifies held-out subjects."""
+    d = _flex_dict()
+    v = d["network"]["variables"]
+    v["effort"] = {"states": ["low", "high"], "plate": "sample", "parents": ["grasp"]}
+    for f in ("thumb", "index", "middle", "ring", "little"):
+        v[f]["parents"] = ["effort"] if f == "thumb" else ["grasp", "effort"]
+    d["latent"] = ["effort"]
+    st = hs.Study.from_dict(d, "latent.toml")
+    sim = simulate.simulate_study(st, jax.random.key(5), subjects=3, repetitions=2, n_samples=30, concentration=1.0)
+    assert "effort" in sim.levels and all("effort" not in n for n in st.evidence)
+    res = pipeline.run(st, sim.dataset, key, priors=("uniform",), say=lambda m: None,
+                       truth={"population": sim.population, "subjects": sim.subject_tables})
+    m = pipeline.scores(res, np.random.default_rng(0), n_boot=50)
+    acc = m["priors"]["uniform"]["trial"]["grasp"]["accuracy"]
+    ref = m["references"]["population_plugin"]["grasp"]["accuracy"]
+    # 30 held-out trials of 5 classes: chance is 0.2; the plug-in of the true tables bounds it
+    assert acc >= 0.6 and ref >= acc - 0.15, (acc, ref)
+
+
+def test_folds_of_every_kind():
+    trials = [flex_trial(f"t{i}", repetition=str(i % 3)) for i in range(9)]
+    trials = [dataclasses.replace(t, subject=f"s{i % 2}") for i, t in enumerate(trials)]
+    st = hs.load("flex_glove")
+    kinds = {"loso": {"kind": "loso"}, "leave_label_out": {"kind": "leave_label_out", "label": "repetition"},
+             "kfold": {"kind": "kfold", "k": 4, "seed": 1}, "given": {"kind": "given", "test_subjects": ["s1"]}}
+    for kind, f in kinds.items():
+        d = _flex_dict()
+        d["folds"] = f
+        fl = pipeline.folds(hs.Study.from_dict(d), trials)
+        test = np.concatenate([t for _, t in fl])
+        assert len(set(test.tolist())) == len(test), kind  # each trial tested at most once
+        if kind != "given":
+            assert sorted(test.tolist()) == list(range(9)), kind
+    assert [n for n, _ in pipeline.folds(st, trials)] == ["s0", "s1"]

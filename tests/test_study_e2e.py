@@ -1,0 +1,116 @@
+"""The second study end to end through the command line, from CSV files: a glove of 8 flex
+sensors at 40 Hz, no pressure, position or task, a 5-class grasp label, 3 subjects, a network of
+the user's own (fingers chained), simulated from its own declaration and written to CSV."""
+
+import json
+import re
+import shutil
+
+import numpy as np
+import pytest
+
+from hbm import cli
+
+TINY_MCMC = ["--warmup", "40", "--draws", "30", "--chains", "2", "--new-subject-draws", "200", "--bootstrap", "30"]
+
+
+@pytest.fixture(scope="module")
+def flex_csv(tmp_path_factory):
+    data = tmp_path_factory.mktemp("flex") / "data"
+    assert cli.main(["simulate", "--study", "flex_glove", "--csv", "--subjects", "3", "--reps", "2",
+                     "--samples", "40", "--out", str(data)]) == 0
+    return data
+
+
+@pytest.fixture(scope="module")
+def flex_run(flex_csv, tmp_path_factory):
+    out = tmp_path_factory.mktemp("flexrun") / "run"
+    assert cli.main(["run", "flex_glove", "--data", str(flex_csv), "--out", str(out), "--priors", "uniform",
+                     "hierarchical", "--no-progress", *TINY_MCMC]) == 0
+    return out
+
+
+def test_simulated_csv_files_are_the_declared_rig(flex_csv):
+    header = (flex_csv / "metadata.csv").read_text().splitlines()[0]
+    assert header == "trial,subject,grasp,repetition"
+    trial = sorted(p for p in flex_csv.iterdir() if p.is_dir())[0]
+    assert [p.name for p in trial.iterdir()] == ["flex.csv"]
+    first = (trial / "flex.csv").read_text().splitlines()[0]
+    assert first == "time,thumb_mcp,thumb_ip,index_mcp,index_pip,middle_mcp,middle_pip,ring_mcp,little_mcp"
+    assert json.loads((flex_csv / "truth.json").read_text())["population"].keys() >= {"grasp", "little"}
+
+
+def test_run_writes_a_report_for_the_studys_own_target(flex_run):
+    for name in ("metrics.json", "report.html", "report.md", "predictions.nc", "study.json", "along_grasp.png",
+                 "confusion_grasp.png", "reliability_grasp.png"):
+        assert (flex_run / name).stat().st_size > 0, name
+    m = json.loads((flex_run / "metrics.json").read_text())
+    assert m["targets"] == ["grasp"] and m["subjects"] == ["s1", "s2", "s3"] and m["trials"] == 30
+    for prior in ("uniform", "hierarchical"):
+        g = m["priors"][prior]["trial"]["grasp"]
+        assert set(g["along_grasp"]) == {"25%", "50%", "75%", "100%"} and len(g["curve"]["accuracy"]) == 20
+        assert 0.2 < g["accuracy"] <= 1 and np.isfinite(g["log_loss"])
+        assert g["intervals"]["accuracy"][0] <= g["intervals"]["accuracy"][1]
+    assert set(m["references"]) == {"population_plugin", "own_tables"}
+    assert sorted(m["priors"]["uniform"]["trial"]["grasp"]["per_subject"]) == ["s1", "s2", "s3"]
+    assert "B" not in json.dumps(m["targets"])
+    html = (flex_run / "report.html").read_text()
+    assert html.count("data:image/png;base64,") == 3 and not re.search(r'src="(?!data:)', html)
+    assert "Target grasp" in (flex_run / "report.md").read_text()
+    assert len(list((flex_run / "discretisers").iterdir())) == 3  # one per fold, fitted on its training trials
+
+
+def test_run_refuses_to_overwrite_and_force_replaces_whole(flex_csv, flex_run, tmp_path, capsys):
+    out = tmp_path / "run"
+    shutil.copytree(flex_run, out)
+    (out / "mine.txt").write_text("keep")
+    assert cli.main(["run", "flex_glove", "--data", str(flex_csv), "--out", str(out), "--priors", "uniform"]) == 2
+    err = capsys.readouterr().err
+    assert "is not empty" in err and len(err.strip().splitlines()) == 1
+    assert (out / "mine.txt").read_text() == "keep"
+    assert cli.main(["run", "flex_glove", "--data", str(flex_csv), "--out", str(out), "--priors", "uniform",
+                     "--bootstrap", "20", "--force"]) == 0
+    assert not (out / "mine.txt").exists()  # replaced as a whole: no mix of old and new files
+    assert json.loads((out / "metrics.json").read_text())["settings"]["priors"] == ["uniform"]
+    assert not list(tmp_path.glob(".run.partial-*"))
+
+
+def test_a_users_own_study_file_and_its_errors(flex_csv, tmp_path, capsys):
+    from hbm.study import STUDY_DIR
+
+    text = (STUDY_DIR / "flex_glove.toml").read_text()
+    mine = tmp_path / "mine.toml"
+    mine.write_text(text.replace('[folds]\nkind = "loso"', '[folds]\nkind = "leave_label_out"\nlabel = "repetition"'))
+    out = tmp_path / "run"
+    assert cli.main(["run", str(mine), "--data", str(flex_csv), "--out", str(out), "--priors", "bdeu",
+                     "--bootstrap", "20"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["folds"] == {"kind": "leave_label_out", "label": "repetition"}
+    capsys.readouterr()
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.replace('grasp = "grasp"', 'grasp = "grip_type"'))
+    assert cli.main(["run", str(bad), "--data", str(flex_csv), "--out", str(tmp_path / "r2")]) == 2
+    err = capsys.readouterr().err
+    assert "no label 'grip_type' (for variable 'grasp')" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "r2").exists()
+    bad.write_text(text.replace('targets = ["grasp"]', 'targets = ["thumb"]'))
+    assert cli.main(["run", str(bad), "--data", str(flex_csv), "--out", str(tmp_path / "r2")]) == 2
+    assert "[targets] 'thumb' is per sample" in capsys.readouterr().err
+    assert cli.main(["run", "flex_glove", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "r2")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+
+
+def test_evaluate_and_report_read_a_study_run(flex_run, tmp_path, capsys):
+    run = tmp_path / "run"
+    shutil.copytree(flex_run, run)
+    before = json.loads((run / "metrics.json").read_text())
+    assert cli.main(["evaluate", "--run", str(run), "--bootstrap", "20"]) == 2  # metrics.json exists
+    assert "exists" in capsys.readouterr().err
+    assert cli.main(["evaluate", "--run", str(run), "--bootstrap", "20", "--force"]) == 0
+    out = capsys.readouterr().out
+    assert "grasp: accuracy" in out
+    again = json.loads((run / "metrics.json").read_text())
+    for p in ("uniform", "hierarchical"):  # the point scores do not depend on the bootstrap
+        assert again["priors"][p]["trial"]["grasp"]["accuracy"] == before["priors"][p]["trial"]["grasp"]["accuracy"]
+    assert cli.main(["report", "--run", str(run), "--out", str(tmp_path / "rep")]) == 0
+    assert "Target grasp" in (tmp_path / "rep" / "report.md").read_text()
