@@ -1,5 +1,6 @@
 """Dataset store: save + load of many trials, the one-file store against the first version's
-directory of one NetCDF file per trial, in one run.
+directory of one NetCDF file per trial, in one run (after one untimed warm-up save and load, so
+the shared imports count for neither).
 
     python benchmarks/dataset_store.py                    # 1,000 trials x 10 s x 30 channels at 40 Hz
     python benchmarks/dataset_store.py --trials 20 --seconds 1
@@ -39,6 +40,8 @@ def main(argv=None) -> dict:
     ds = fd.Dataset(trials, rig)
     root = Path(tempfile.mkdtemp(prefix="store-bench-"))
     try:
+        # imports and first-call set-up of xarray / h5netcdf, which both layouts share, untimed
+        fd.load(fd.save(fd.Dataset(trials[:2], rig), root / "warm.nc"))
         t0 = time.perf_counter()
         fd.save(ds, root / "one.nc")
         one_save = time.perf_counter() - t0

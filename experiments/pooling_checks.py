@@ -71,10 +71,8 @@ def main(argv=None) -> dict:
 
     # 1. recovery of population and subject tables
     pop = _powered(net, k[0])
-    lv = simulate.simulate_levels(net, pop, k[1], subjects=subjects, repetitions=args.reps,
-                                  n_samples=args.samples, kappa=args.kappa)
-    k_sub, _ = jax.random.split(k[1])
-    true_subject = simulate.subject_tables(net, pop, k_sub, subjects, args.kappa)
+    lv, true_subject = simulate.paper_levels(net, pop, k[1], subjects=subjects, repetitions=args.reps,
+                                             n_samples=args.samples, kappa=args.kappa)
     data = {v: lv[v].values.astype(np.int64) for v in net.names}
     print(f"[1/3] hierarchical NUTS on {lv.sizes['trial']} trials x {args.samples} samples ...", flush=True)
     with warnings.catch_warnings(record=True):

@@ -1,12 +1,17 @@
 """Simulated demonstrations whose truth is known at every level.
 
-1. :func:`simulate_levels` -- ancestral sampling from an ``hbm`` network with population tables
-   and subject tables drawn around them (``theta_subject ~ Dirichlet(kappa * theta_population)``),
-   straight to a level-code FeatureSet that also records the latent power level P.
+1. :func:`draw_levels` (any network, any balanced design; :func:`paper_levels` for the paper's)
+   -- ancestral sampling from an ``hbm`` network with population tables and subject tables drawn
+   around them (``theta_subject ~ Dirichlet(kappa * theta_population)``), straight to level
+   codes that also record latent variables such as the power level P; the subject tables drawn
+   come back with them.
 2. :func:`render` -- raw sensor streams on top of those levels: tactile pressure whose index
    regions follow F1..F3 (and whose other regions follow the object and P), joint angles whose
    index joints follow X, a smooth hand path whose speed follows V, each stream at its own rate
    with noise, small clock offsets and camera dropouts; subjects differ in gain, tempo and noise.
+
+For any study, :func:`simulate_study` draws levels from the study's own network and
+:func:`render_study` renders raw streams of its rig that its feature spec reads back.
 
 Persistence: real signals are smooth, so with ``persistence=rho`` each sample's whole
 sample-level configuration (P, F1..F3, X, V) is, with probability rho, a copy of the previous
@@ -175,21 +180,28 @@ def draw_levels(network, population, key: jax.Array, subjects=("s1", "s2", "s3")
     return SimulatedLevels(ds, tables)
 
 
+def paper_levels(network, population, key: jax.Array, subjects=("s1", "s2", "s3", "s4", "s5", "s6"),
+                 repetitions: int = 3, n_samples: int = 90, kappa: float = 50.0,
+                 persistence: float = 0.0) -> SimulatedLevels:
+    """The paper's design with :func:`draw_levels`: every subject x object x task x behaviour,
+    repeated, with coords ``object, task, behaviour, success`` (success as int codes, as
+    :func:`render` reads them) -- and the subject tables drawn."""
+    paper_labels = {"B": "behaviour", "O": "object", "T": "task"}
+    design = [v for v in paper_labels if v in network and network.plate(v) == "trial"]
+    sim = draw_levels(network, population, key, subjects, repetitions, n_samples, kappa, persistence, design,
+                      {v: c for v, c in paper_labels.items() if v in design})
+    ds = sim.levels.drop_vars("label_repetition").rename({f"label_{c}": c for v, c in paper_labels.items()
+                                                          if v in design})
+    if "S" in ds:
+        ds = ds.assign_coords(success=("trial", ds["S"].values.astype(int)))
+    return SimulatedLevels(ds, sim.subject_tables)
+
+
 def simulate_levels(network, population, key: jax.Array, subjects=("s1", "s2", "s3", "s4", "s5", "s6"),
                     repetitions: int = 3, n_samples: int = 90, kappa: float = 50.0,
                     persistence: float = 0.0):
-    """The paper's design with :func:`draw_levels`: every subject x object x task x behaviour,
-    repeated, with coords ``object, task, behaviour, success`` (success as int codes, as
-    :func:`render` reads them). Returns only the levels; :func:`draw_levels` also returns the
-    subject tables."""
-    paper_labels = {"B": "behaviour", "O": "object", "T": "task"}
-    design = [v for v in paper_labels if v in network and network.plate(v) == "trial"]
-    ds = draw_levels(network, population, key, subjects, repetitions, n_samples, kappa, persistence, design,
-                     {v: c for v, c in paper_labels.items() if v in design}).levels
-    ds = ds.drop_vars("label_repetition").rename({f"label_{c}": c for v, c in paper_labels.items() if v in design})
-    if "S" in ds:
-        ds = ds.assign_coords(success=("trial", ds["S"].values.astype(int)))
-    return ds
+    """The level codes of :func:`paper_levels` (which also returns the subject tables)."""
+    return paper_levels(network, population, key, subjects, repetitions, n_samples, kappa, persistence).levels
 
 
 @dataclass(frozen=True)

@@ -66,10 +66,8 @@ def simulate(key: jax.Array, subjects: int = 6, repetitions: int = 3, n_samples:
     pop = {n: np.asarray(t, np.float32) for n, t in (population or sim.default_population(net)).items()}
     names = tuple(f"s{i + 1}" for i in range(subjects))
     k_levels, k_render = jax.random.split(key)
-    levels = sim.simulate_levels(net, pop, k_levels, subjects=names, repetitions=repetitions,
-                                 n_samples=n_samples, kappa=kappa, persistence=persistence)
-    k_sub, _ = jax.random.split(k_levels)
-    own = sim.subject_tables(net, pop, k_sub, names, kappa)
+    levels, own = sim.paper_levels(net, pop, k_levels, subjects=names, repetitions=repetitions,
+                                   n_samples=n_samples, kappa=kappa, persistence=persistence)
     dataset = sim.render(levels, k_render)
     settings = {"subjects": subjects, "repetitions": repetitions, "n_samples": n_samples, "kappa": kappa,
                 "persistence": persistence, "trials": int(levels.sizes["trial"])}

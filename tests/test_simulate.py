@@ -60,3 +60,14 @@ def test_simulate_levels_on_any_network():
     lv = simulate.simulate_levels(net, tables.random(net, jax.random.key(0)), jax.random.key(1),
                                   subjects=("s1",), repetitions=5, n_samples=4, persistence=0.5)
     assert lv["Y"].shape == (5, 4) and lv["Z"].shape == (5,)
+
+
+def test_the_levels_come_with_the_subject_tables_they_were_drawn_from():
+    sim = simulate.paper_levels(EQ1, POP, jax.random.key(6), subjects=("a", "b"), repetitions=1, n_samples=5)
+    k_sub, _ = jax.random.split(jax.random.key(6))
+    replay = simulate.subject_tables(EQ1, POP, k_sub, ("a", "b"), 50.0)
+    for s in ("a", "b"):
+        for n in EQ1.names:
+            np.testing.assert_array_equal(sim.subject_tables[s][n], replay[s][n])
+    assert sim.levels.equals(simulate.simulate_levels(EQ1, POP, jax.random.key(6), subjects=("a", "b"),
+                                                      repetitions=1, n_samples=5))

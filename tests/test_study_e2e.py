@@ -25,8 +25,9 @@ def flex_csv(tmp_path_factory):
 @pytest.fixture(scope="module")
 def flex_run(flex_csv, tmp_path_factory):
     out = tmp_path_factory.mktemp("flexrun") / "run"
+    # (the hierarchical prior runs through the same pipeline in the demo's test, tests/test_cli.py)
     assert cli.main(["run", "flex_glove", "--data", str(flex_csv), "--out", str(out), "--priors", "uniform",
-                     "hierarchical", "--no-progress", *TINY_MCMC]) == 0
+                     "bdeu", "--no-progress", *TINY_MCMC]) == 0
     return out
 
 
@@ -46,7 +47,7 @@ def test_run_writes_a_report_for_the_studys_own_target(flex_run):
         assert (flex_run / name).stat().st_size > 0, name
     m = json.loads((flex_run / "metrics.json").read_text())
     assert m["targets"] == ["grasp"] and m["subjects"] == ["s1", "s2", "s3"] and m["trials"] == 30
-    for prior in ("uniform", "hierarchical"):
+    for prior in ("uniform", "bdeu"):
         g = m["priors"][prior]["trial"]["grasp"]
         assert set(g["along_grasp"]) == {"25%", "50%", "75%", "100%"} and len(g["curve"]["accuracy"]) == 20
         assert 0.2 < g["accuracy"] <= 1 and np.isfinite(g["log_loss"])
@@ -110,7 +111,7 @@ def test_evaluate_and_report_read_a_study_run(flex_run, tmp_path, capsys):
     out = capsys.readouterr().out
     assert "grasp: accuracy" in out
     again = json.loads((run / "metrics.json").read_text())
-    for p in ("uniform", "hierarchical"):  # the point scores do not depend on the bootstrap
+    for p in ("uniform", "bdeu"):  # the point scores do not depend on the bootstrap
         assert again["priors"][p]["trial"]["grasp"]["accuracy"] == before["priors"][p]["trial"]["grasp"]["accuracy"]
     assert cli.main(["report", "--run", str(run), "--out", str(tmp_path / "rep")]) == 0
     assert "Target grasp" in (tmp_path / "rep" / "report.md").read_text()
