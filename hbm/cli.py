@@ -232,18 +232,28 @@ def cmd_features(a) -> int:
     if disc_out is not None:
         _check_out_file(disc_out, a.force)
     data_dir = Path(a.data)
+    study = _load_study(a.study) if a.study else None
     from features.extract import Discretiser, extract
 
-    ds = _load_data(data_dir, None)
+    ds = _load_data(data_dir, study)
     if a.exclude:
         unknown = [s for s in a.exclude if s not in ds.subjects]
         if unknown:
             _fail(f"--exclude: subject(s) {unknown} not in {data_dir}; it has {list(ds.subjects)}")
     disc = Discretiser.load(_need_file(Path(a.discretiser), "discretiser")) if a.discretiser else None
     _say(f"extracting features of {len(ds)} trials ...")
-    if disc is None:
-        _, disc = extract(ds.select(exclude=a.exclude) if a.exclude else ds, method=a.method)
-    fs, _ = extract(ds, discretiser=disc)
+    if study is not None:
+        from features import spec as fspec
+        from hbm.pipeline import check_dataset
+
+        check_dataset(study, ds)
+        if disc is None:
+            _, disc = fspec.extract(ds.select(exclude=a.exclude) if a.exclude else ds, study.features)
+        fs, _ = fspec.extract(ds, discretiser=disc)
+    else:
+        if disc is None:
+            _, disc = extract(ds.select(exclude=a.exclude) if a.exclude else ds, method=a.method)
+        fs, _ = extract(ds, discretiser=disc)
     tmp = out.with_name(out.name + ".tmp")
     fs.to_netcdf(tmp, engine="h5netcdf")
     os.replace(tmp, out)
@@ -254,7 +264,7 @@ def cmd_features(a) -> int:
     return 0
 
 
-def _load_features(path: Path):
+def _load_features(path: Path, study=None):
     import xarray as xr
 
     _need_file(path, "features file")
@@ -263,9 +273,11 @@ def _load_features(path: Path):
             fs = ds.load()
     except (OSError, ValueError) as e:
         _fail(f"{path}: not a readable features file ({e})")
-    missing = [v for v in ("F1", "F2", "F3", "X", "V", "mask", "t") if v not in fs]
+    needed = ("mask", "t") + (study.features.names if study is not None else ("F1", "F2", "F3", "X", "V"))
+    missing = [v for v in needed if v not in fs]
     if missing:
-        _fail(f"{path}: not a features file (missing {missing})")
+        _fail(f"{path}: not a features file" + (f" of study {study.name!r}" if study is not None else "")
+              + f" (missing {missing})")
     return fs
 
 
@@ -292,8 +304,30 @@ def cmd_fit(a) -> int:
     _check_out_file(out, a.force)
     (prior,) = _check_priors([a.prior])
     fs_path = Path(a.features)
-    fs = _select(_load_features(fs_path), fs_path, exclude=a.exclude)
+    study = _load_study(a.study) if a.study else None
+    fs = _select(_load_features(fs_path, study), fs_path, exclude=a.exclude)
     import jax
+
+    if study is not None:
+        import dataclasses
+
+        from hbm import pipeline
+        from hbm.outputs import claim_file, temp_sibling
+
+        study = dataclasses.replace(study, inference={**dict(study.inference), "num_warmup": a.warmup,
+                                                      "num_samples": a.draws, "num_chains": a.chains})
+        _say(f"study {study.name}: prior {prior} on {fs.sizes['trial']} trials"
+             + (f" ({', '.join(study.latent)} latent: NUTS)" if study.latent or prior == "hierarchical" else ""))
+        post = pipeline.fit_features(study, fs, prior, jax.random.key(a.seed), progress=not a.no_progress)
+        tmp = temp_sibling(out, ".nc")
+        try:
+            tmp.unlink()
+            post.save(tmp)
+            claim_file(tmp, out, a.force)
+        finally:
+            tmp.unlink(missing_ok=True)
+        print(f"wrote {out} (study {study.name}, prior {prior}, {fs.sizes['trial']} trials)")
+        return 0
 
     from hbm import evaluation, fit, learn
     from hbm.networks import eq1
@@ -322,7 +356,8 @@ def cmd_classify(a) -> int:
     out = Path(a.out)
     _check_out_dir(out, a.force)
     fs_path = Path(a.features)
-    fs = _load_features(fs_path)
+    study = _load_study(a.study) if a.study else None
+    fs = _load_features(fs_path, study)
     if a.subjects:
         fs = _select(fs, fs_path, subjects=a.subjects)
     post_path = _need_file(Path(a.posterior), "posterior file")
@@ -335,6 +370,18 @@ def cmd_classify(a) -> int:
         post = load_posterior(post_path)
     except (OSError, ValueError, KeyError) as e:
         _fail(f"{post_path}: not a posterior file ({e})")
+    if study is not None:
+        from hbm import pipeline
+
+        if post.network != study.network:
+            _fail(f"{post_path}: the posterior is of network {post.network.name!r}, not the study's "
+                  f"{study.network.name!r}; fit it with 'grasp-hbm fit --study'")
+        with _staged(out, a.force) as tmp:
+            _say(f"study {study.name}: classifying {fs.sizes['trial']} trials ({', '.join(study.targets)}) ...")
+            res = pipeline.classify(study, post, fs, jax.random.key(a.seed), n_draws=a.draws)
+            pipeline.save(res, tmp)
+        print(f"wrote {out}/predictions.nc ({len(res.trial_ids)} trials; targets {', '.join(study.targets)})")
+        return 0
     with _Staging(out) as tmp:
         _say(f"classifying {fs.sizes['trial']} trials ...")
         res = evaluation.classify(post.network, post, fs, jax.random.key(a.seed), n_draws=a.draws)
@@ -452,6 +499,10 @@ def cmd_evaluate(a) -> int:
         from hbm import pipeline
 
         res = pipeline.load_run(run)
+        for t, codes in res.truth.items():
+            if (codes < 0).any():
+                _fail(f"trial {res.trial_ids[int((codes < 0).argmax())]!r} has no label for the target {t!r}; "
+                      f"scores need it")
         m = pipeline.scores(res, __import__("numpy").random.default_rng(a.seed), n_boot=a.bootstrap)
         tmp = target.with_name("metrics.json.tmp")
         tmp.write_text(json.dumps(m, indent=1))
@@ -604,8 +655,9 @@ def parser() -> argparse.ArgumentParser:
                        description="Extracts F1..F3, X, V (and the labelled power level P) on a 30 Hz grid. The "
                                    "discretiser is fitted on the data (without --exclude subjects) and written next "
                                    "to the output, or applied unchanged from --discretiser.")
-    p.add_argument("--data", required=True, help="dataset directory (with dataset.json)")
+    p.add_argument("--data", required=True, help="dataset file or directory, or a CSV folder (with --study)")
     p.add_argument("--out", required=True, help="features file to write (.nc)")
+    p.add_argument("--study", help="extract this study's features (a study file or shipped name); default the paper's")
     p.add_argument("--discretiser", help="apply this discretiser JSON instead of fitting one")
     p.add_argument("--exclude", nargs="+", default=[], help="subjects left out of fitting the discretiser")
     p.add_argument("--method", choices=("range", "quantile"), default="range", help="level edges (default range)")
@@ -617,6 +669,8 @@ def parser() -> argparse.ArgumentParser:
                                    "NUTS for hierarchical. Writes a NetCDF posterior.")
     p.add_argument("--features", required=True, help="labelled features file (.nc)")
     p.add_argument("--prior", required=True, help=f"one of {', '.join(PRIORS)}")
+    p.add_argument("--study", help="learn this study's network from its labels (latent variables summed out by "
+                                   "NUTS); default Eq. 1 with the paper's labels")
     p.add_argument("--out", required=True, help="posterior file to write (.nc)")
     p.add_argument("--exclude", nargs="+", default=[], help="subjects to hold out of the fit")
     p.add_argument("--warmup", type=int, default=500)
@@ -632,6 +686,7 @@ def parser() -> argparse.ArgumentParser:
                                    "hierarchical posterior answers for a new subject. Writes RUN/predictions.nc.")
     p.add_argument("--posterior", required=True, help="posterior file from 'fit'")
     p.add_argument("--features", required=True, help="features file (.nc)")
+    p.add_argument("--study", help="answer this study's targets (its posterior from 'fit --study'); default B and S")
     p.add_argument("--out", required=True, help="run directory to write (must be empty unless --force)")
     p.add_argument("--subjects", nargs="+", help="classify only these subjects' trials")
     p.add_argument("--draws", type=int, default=400, help="table draws per answer")

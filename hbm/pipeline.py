@@ -555,5 +555,102 @@ def load_run(directory) -> StudyResult:
                        json.loads(ds.attrs.get("timings", "{}")), json.loads(ds.attrs.get("settings", "{}")))
 
 
-__all__ = ["run", "scores", "save", "load_run", "StudyResult", "check_dataset", "folds", "trial_codes",
+# ------------------------------------------------------------------------------------------------
+# one posterior, one FeatureSet (grasp-hbm fit / classify --study)
+
+
+def feature_codes(study: Study, fs, required: Sequence[str] | None = None) -> dict:
+    """``{variable: (trials,) codes}`` of the study's labels from a FeatureSet's label coords;
+    -1 where a trial lacks a label that is not ``required`` (default: every label is).
+
+    Raises:
+        DataError: a missing label column, or a value that is no state, naming trial and column.
+    """
+    net = study.network
+    required = set(study.label_of) if required is None else set(required)
+    ids = [str(t) for t in fs["trial"].values]
+    out = {}
+    for lab in study.labels:
+        if lab.column not in fs.coords:
+            if lab.variable in required:
+                raise DataError(f"the features have no label {lab.column!r} (for variable {lab.variable!r}); "
+                                f"were they extracted from data with that metadata column?")
+            out[lab.variable] = np.full(len(ids), -1, np.int32)
+            continue
+        codes = []
+        for tid, v in zip(ids, (str(x) for x in fs[lab.column].values)):
+            state = lab.state_of(v)
+            if state not in net[lab.variable].states:
+                if v == "" and lab.variable not in required:
+                    codes.append(-1)
+                    continue
+                raise DataError(f"trial {tid!r}: label {lab.column!r} = {v!r} is not a state of {lab.variable!r} "
+                                f"{net[lab.variable].states}")
+            codes.append(net[lab.variable].states.index(state))
+        out[lab.variable] = np.array(codes, np.int32)
+    return out
+
+
+def check_features(study: Study, fs, source: str = "features") -> None:
+    """The FeatureSet has every feature of the study, with the study's states."""
+    for f in study.features.features:
+        if f.name not in fs:
+            raise DataError(f"{source}: no feature {f.name!r} of study {study.name!r} (it has "
+                            f"{[v for v in fs.data_vars if not v.startswith('mask') and v != 't']}); extract it with "
+                            f"'grasp-hbm features --study'")
+        states = tuple(fs[f.name].attrs.get("states", ()))
+        if states and states != tuple(f.states):
+            raise DataError(f"{source}: feature {f.name!r} has states {states}, the study's {tuple(f.states)}")
+
+
+def fit_features(study: Study, fs, prior: str, key: jax.Array, progress: bool = True):
+    """A posterior of ``prior`` from every trial of a FeatureSet (conjugate; NUTS for
+    ``hierarchical`` or with latent variables, which are summed out)."""
+    from hbm import fit, learn
+
+    check_features(study, fs)
+    codes = feature_codes(study, fs)
+    data, mask = training_data(study, fs, np.arange(fs.sizes["trial"]), codes)
+    subjects = np.asarray(fs["subject"].values).astype(str)
+    mc = {k: study.setting(k) for k in ("num_warmup", "num_samples", "num_chains")}
+    if prior == "hierarchical":
+        if len(set(subjects.tolist())) < 2:
+            raise DataError(f"the hierarchical prior needs at least 2 subjects to learn how subjects differ; the "
+                            f"features have {sorted(set(subjects.tolist()))}")
+        return fit.mcmc(study.network, data, key, "uniform", study.latent, subjects, hierarchical=True, mask=mask,
+                        progress=progress, **mc)
+    if study.latent:
+        return fit.mcmc(study.network, data, key, prior, study.latent, mask=mask, progress=progress, **mc)
+    return learn.conjugate(study.network, data, prior, mask=mask)
+
+
+def classify(study: Study, posterior, fs, key: jax.Array, n_draws: int | None = None) -> StudyResult:
+    """Answers of one posterior for every trial of a FeatureSet (a hierarchical posterior answers
+    with a new subject's tables), as a one-prior :class:`StudyResult` (truth -1 where a trial has
+    no label for a target)."""
+    from hbm import fit, infer, learn
+
+    check_features(study, fs)
+    if posterior.network != study.network:
+        raise DataError(f"the posterior is of network {posterior.network.name!r}, not the study's "
+                        f"{study.network.name!r}")
+    codes = feature_codes(study, fs, required=[v for v in study.evidence if v in study.label_of])
+    idx = np.arange(fs.sizes["trial"])
+    ev, mask = query_evidence(study, fs, idx, codes)
+    if isinstance(posterior, learn.DirichletPosterior):
+        name = posterior.prior
+    else:
+        name = "hierarchical" if posterior.hierarchical else posterior.prior
+    n = n_draws or study.setting("new_subject_draws" if name == "hierarchical" else "n_draws")
+    draws = fit.table_draws(posterior, key, n)
+    preds = infer.predictive(study.network, draws, ev, study.targets, semantics=study.semantics, mask=mask)
+    probs = {(name, sem): np.asarray(p.mean) for sem, p in preds.items()}
+    first = next(iter(preds.values()))
+    return StudyResult(study, [str(t) for t in fs["trial"].values], np.asarray(fs["subject"].values).astype(str),
+                       np.array(["classified"] * len(idx), dtype=object), codes_for(codes, study.targets),
+                       np.asarray(fs["t"].values), mask, probs, {}, {name: first.ess[:, -1]}, {}, {}, [], {},
+                       {"priors": [name], "n_draws": n, "folds": {"kind": "given"}})
+
+
+__all__ = ["feature_codes", "check_features", "fit_features", "classify", "run", "scores", "save", "load_run", "StudyResult", "check_dataset", "folds", "trial_codes",
            "training_data", "query_evidence", "marginal", "at_fraction", "FRACTIONS"]

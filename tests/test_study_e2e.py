@@ -115,3 +115,32 @@ def test_evaluate_and_report_read_a_study_run(flex_run, tmp_path, capsys):
         assert again["priors"][p]["trial"]["grasp"]["accuracy"] == before["priors"][p]["trial"]["grasp"]["accuracy"]
     assert cli.main(["report", "--run", str(run), "--out", str(tmp_path / "rep")]) == 0
     assert "Target grasp" in (tmp_path / "rep" / "report.md").read_text()
+
+
+def test_features_fit_classify_evaluate_step_by_step_with_a_study(flex_csv, tmp_path, capsys):
+    feat, post, run = tmp_path / "f.nc", tmp_path / "bdeu.nc", tmp_path / "run"
+    assert cli.main(["features", "--study", "flex_glove", "--data", str(flex_csv), "--out", str(feat),
+                     "--exclude", "s3"]) == 0
+    assert cli.main(["fit", "--study", "flex_glove", "--features", str(feat), "--prior", "bdeu", "--exclude", "s3",
+                     "--out", str(post)]) == 0
+    assert cli.main(["classify", "--study", "flex_glove", "--posterior", str(post), "--features", str(feat),
+                     "--subjects", "s3", "--out", str(run), "--draws", "50"]) == 0
+    assert cli.main(["evaluate", "--run", str(run), "--bootstrap", "20"]) == 0
+    m = json.loads((run / "metrics.json").read_text())
+    assert m["subjects"] == ["s3"] and m["targets"] == ["grasp"] and 0 <= m["priors"]["bdeu"]["trial"]["grasp"]["accuracy"] <= 1
+    capsys.readouterr()
+    # the paper's commands refuse the flex features with one line naming what is missing
+    assert cli.main(["fit", "--features", str(feat), "--prior", "bdeu", "--out", str(tmp_path / "x.nc")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "not a features file (missing ['F1'" in err and len(err.splitlines()) == 1
+    paper_post = tmp_path / "paper.nc"
+    from hbm import learn, networks
+
+    net = networks.eq1()
+    data = {n: np.zeros((2, 3) if net.plate(n) == "sample" else 2, np.int32) for n in net.names}
+    learn.conjugate(net, data, "uniform").save(paper_post)
+    assert cli.main(["classify", "--study", "flex_glove", "--posterior", str(paper_post), "--features", str(feat),
+                     "--out", str(tmp_path / "r2")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "the posterior is of network 'eq1', not the study's 'flex_chain'" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "r2").exists()
