@@ -607,7 +607,11 @@ def from_csv(directory: str | os.PathLike, rig: Rig | None = None, *, time_colum
         for sensor in rig.sensors:
             if sensor.name in long_tables:
                 if tid in long_tables[sensor.name]:
-                    streams[sensor.name] = long_tables[sensor.name][tid]
+                    first, arr = long_tables[sensor.name][tid]
+                    streams[sensor.name] = _checked(directory / f"{sensor.name}.csv", tid, sensor, arr, first)
+                elif sensor.required:
+                    raise DataError(f"{directory / (sensor.name + '.csv')}: no rows for trial {tid!r} ({meta_file} "
+                                    f"line {ln}); every trial needs its {sensor.name!r} stream")
                 continue
             f = directory / tid / f"{sensor.name}.csv"
             if not f.is_file():
@@ -618,7 +622,7 @@ def from_csv(directory: str | os.PathLike, rig: Rig | None = None, *, time_colum
             h, body = _read_table(f)
             cols = _columns(f, h, sensor, time_column)
             arr = _parse_number_rows(f, h, body, 2, sensor.missing == "rows")[:, cols]
-            streams[sensor.name] = Stream(arr[:, 0], arr[:, 1:])
+            streams[sensor.name] = _checked(f, tid, sensor, arr, 2)
         labels = {k: v for k, v in row.items() if k not in (trial_column, subject_column)}
         try:
             trials.append(build_trial(tid, row[subject_column], streams, labels, rig, allowed))
@@ -653,8 +657,25 @@ def _read_long(file: Path, sensor: Sensor, trial_column: str, time_column: str, 
             raise DataError(f"{file}: line {a + 2}: rows of trial {tid!r} are not together (they also appear "
                             f"earlier); sort the table by trial, then time")
         seen.add(tid)
-        out[tid] = Stream(arr[a:b, 0], arr[a:b, 1:])
+        out[tid] = (int(a) + 2, arr[a:b])
     return out
+
+
+def _checked(file: Path, tid: str, sensor: Sensor, arr: np.ndarray, first_line: int) -> Stream:
+    """The stream of one trial read from ``file`` (rows from ``first_line``), validated, with
+    errors naming the file and the line of the offending sample."""
+    import re
+
+    try:
+        return check_stream(tid, sensor, Stream(arr[:, 0], arr[:, 1:]))
+    except DataError as e:
+        msg = str(e)
+        m = re.search(r"at sample (\d+)|sample (\d+) channel", msg)
+        where = f"line {first_line + int(m.group(1) or m.group(2))}: " if m else ""
+        hint = ""
+        if "above the maximum" in msg or "below the minimum" in msg:
+            hint = " (fix the data, or declare the sensor's min_value / max_value in the rig)"
+        raise DataError(f"{file}: {where}{msg}{hint}") from None
 
 
 __all__ = ["Stream", "Trial", "Dataset", "DataError", "build_trial", "make_trial", "check_stream", "save", "load",

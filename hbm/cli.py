@@ -276,8 +276,11 @@ def _load_features(path: Path, study=None):
     needed = ("mask", "t") + (study.features.names if study is not None else ("F1", "F2", "F3", "X", "V"))
     missing = [v for v in needed if v not in fs]
     if missing:
+        hint = ""
+        if study is None and "features" in fs.attrs:
+            hint = "; it holds another study's features: pass that study with --study"
         _fail(f"{path}: not a features file" + (f" of study {study.name!r}" if study is not None else "")
-              + f" (missing {missing})")
+              + f" (missing {missing}){hint}")
     return fs
 
 

@@ -26,9 +26,18 @@ class OutputExists(FileExistsError):
     """The output exists (or appeared while the work ran)."""
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def claim_file(tmp: str | os.PathLike, path: str | os.PathLike, force: bool = False) -> Path:
-    """Move the finished file ``tmp`` to ``path`` (same directory); see the module docstring."""
+    """Move the finished file ``tmp`` to ``path`` (same directory); see the module docstring.
+    The file gets the user's normal permissions (``0o666`` less the umask), not the private
+    ones of a temporary file."""
     tmp, path = Path(tmp), Path(path)
+    os.chmod(tmp, 0o666 & ~_umask())
     if force:
         os.replace(tmp, path)
         return path
@@ -107,6 +116,7 @@ class StagedDir:
                 raise OutputExists(f"output {out} was created by another process meanwhile") from None
             self.claimed = True
         self.tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+        os.chmod(self.tmp, 0o777 & ~_umask())  # the run folder gets the user's normal permissions
         return self.tmp
 
     def __exit__(self, exc_type, exc, tb):

@@ -112,7 +112,7 @@ def folds(study: Study, trials) -> list[tuple[str, np.ndarray]]:
         return [(f"{f.label}={v}", np.flatnonzero(vals == v)) for v in names]
     n = len(trials)
     if n < f.k:
-        raise DataError(f"folds: {f.k}-fold needs at least {f.k} trials, the data have {n}")
+        raise DataError(f"{study.source}: [folds] {f.k}-fold needs at least {f.k} trials, the data have {n}")
     perm = np.random.default_rng(f.seed).permutation(n)
     return [(f"fold{i + 1}", np.sort(part)) for i, part in enumerate(np.array_split(perm, f.k))]
 
@@ -467,7 +467,7 @@ def scores(result: StudyResult, rng: np.random.Generator, n_boot: int | None = N
                          "target": first, "ranking": ranking, "best_prior": ranking[0], "log_loss": ll}
     out["warnings"] = list(r.warnings)
     out["timings_s"] = dict(r.timings)
-    out["settings"] = dict(r.settings)
+    out["settings"] = {**dict(r.settings), "bootstrap": n_boot}
     return out
 
 
@@ -646,10 +646,16 @@ def classify(study: Study, posterior, fs, key: jax.Array, n_draws: int | None = 
     preds = infer.predictive(study.network, draws, ev, study.targets, semantics=study.semantics, mask=mask)
     probs = {(name, sem): np.asarray(p.mean) for sem, p in preds.items()}
     first = next(iter(preds.values()))
+    import dataclasses
+
+    from hbm.study import Folds
+
+    subjects = tuple(sorted(set(np.asarray(fs["subject"].values).astype(str).tolist())))
+    study = dataclasses.replace(study, folds=Folds("given", test_subjects=subjects))
     return StudyResult(study, [str(t) for t in fs["trial"].values], np.asarray(fs["subject"].values).astype(str),
                        np.array(["classified"] * len(idx), dtype=object), codes_for(codes, study.targets),
                        np.asarray(fs["t"].values), mask, probs, {}, {name: first.ess[:, -1]}, {}, {}, [], {},
-                       {"priors": [name], "n_draws": n, "folds": {"kind": "given"}})
+                       {"priors": [name], "n_draws": n, "folds": study.folds.to_dict()})
 
 
 __all__ = ["feature_codes", "check_features", "fit_features", "classify", "run", "scores", "save", "load_run", "StudyResult", "check_dataset", "folds", "trial_codes",

@@ -524,7 +524,8 @@ def study_blocks(metrics: dict, figures: dict) -> list:
     fold_text = {"loso": "every subject was held out in turn (leave-one-subject-out)",
                  "leave_label_out": f"every value of the label {folds.get('label')!r} was held out in turn",
                  "kfold": f"{folds.get('k')}-fold cross-validation over trials",
-                 "given": f"subjects {folds.get('test_subjects')} were held out"}[folds["kind"]]
+                 "given": f"the answers are for subject(s) {', '.join(folds.get('test_subjects') or [])}, "
+                          f"held out of the fit"}[folds["kind"]]
     out = [("h", 1, f"grasp-hbm: study {m['study']}")]
     out.append(("p", f"{m['trials']} trials from {len(m['subjects'])} subjects; {fold_text}. The discretiser and "
                      f"every prior's tables were learnt from the training trials of each fold only; answers "

@@ -127,6 +127,17 @@ def test_csv_errors_name_file_line_and_column(tmp_path):
     with pytest.raises(fd.DataError, match="flex.csv: line 1: the columns do not match sensor 'flex' of the rig; "
                                            "missing \\['b'\\]; not declared \\['B'\\]"):
         fd.from_csv(d, FLEX)
+    lines[0] = lines[0].replace(",B,", ",b,")
+    lines[3] = lines[3].replace("abc", "101")
+    (d / "flex.csv").write_text("\n".join(lines))
+    with pytest.raises(fd.DataError, match="flex.csv: line 4: trial 't1', stream 'flex', field 'values': value 101.0 deg "
+                                           "at sample 2, channel 0 .'a'. is above the maximum 100.0 of the sensor "
+                                           "\\(fix the data, or declare"):
+        fd.from_csv(d, FLEX)
+    lines[3] = lines[3].replace("101", "50")
+    (d / "flex.csv").write_text("\n".join(ln for ln in lines if not ln.startswith("t2,")))
+    with pytest.raises(fd.DataError, match="flex.csv: no rows for trial 't2' .*every trial needs its 'flex' stream"):
+        fd.from_csv(d, FLEX)
     (d / "flex.csv").unlink()
     with pytest.raises(fd.DataError, match="t1/flex.csv: not found .stream 'flex' of trial 't1'"):
         fd.from_csv(d, FLEX)

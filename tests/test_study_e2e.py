@@ -72,6 +72,11 @@ def test_run_refuses_to_overwrite_and_force_replaces_whole(flex_csv, flex_run, t
     assert cli.main(["run", "flex_glove", "--data", str(flex_csv), "--out", str(out), "--priors", "uniform",
                      "--bootstrap", "20", "--force"]) == 0
     assert not (out / "mine.txt").exists()  # replaced as a whole: no mix of old and new files
+    import os
+
+    umask = os.umask(0)
+    os.umask(umask)
+    assert out.stat().st_mode & 0o777 == 0o777 & ~umask  # the user's normal permissions, not mkdtemp's 0700
     assert json.loads((out / "metrics.json").read_text())["settings"]["priors"] == ["uniform"]
     assert not list(tmp_path.glob(".run.partial-*"))
 
@@ -127,12 +132,14 @@ def test_features_fit_classify_evaluate_step_by_step_with_a_study(flex_csv, tmp_
                      "--subjects", "s3", "--out", str(run), "--draws", "50"]) == 0
     assert cli.main(["evaluate", "--run", str(run), "--bootstrap", "20"]) == 0
     m = json.loads((run / "metrics.json").read_text())
+    assert m["folds"] == {"kind": "given", "test_subjects": ["s3"]} and m["settings"]["bootstrap"] == 20
     assert m["subjects"] == ["s3"] and m["targets"] == ["grasp"] and 0 <= m["priors"]["bdeu"]["trial"]["grasp"]["accuracy"] <= 1
     capsys.readouterr()
     # the paper's commands refuse the flex features with one line naming what is missing
     assert cli.main(["fit", "--features", str(feat), "--prior", "bdeu", "--out", str(tmp_path / "x.nc")]) == 2
     err = capsys.readouterr().err.strip()
-    assert "not a features file (missing ['F1'" in err and len(err.splitlines()) == 1
+    assert "not a features file (missing ['F1'" in err and "pass that study with --study" in err
+    assert len(err.splitlines()) == 1
     paper_post = tmp_path / "paper.nc"
     from hbm import learn, networks
 
