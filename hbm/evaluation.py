@@ -21,16 +21,14 @@ Randomness comes from one ``jax.random`` key; equal keys give equal results.
 from __future__ import annotations
 
 import sys
-import time
-import warnings
 from dataclasses import dataclass, field
 from typing import Callable, Mapping, Sequence
 
 import jax
 import numpy as np
 
-from hbm import infer, learn, metrics as _metrics
-from hbm.fit import PRIORS, ConvergenceWarning, mcmc_folds, table_draws
+from hbm import infer, metrics as _metrics
+from hbm.fit import PRIORS, table_draws
 from hbm.networks import Network, eq1
 
 SEMANTICS = ("paper", "trial")
