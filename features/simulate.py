@@ -29,6 +29,7 @@ from dataclasses import dataclass
 from typing import Mapping, NamedTuple, Sequence
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from features.data import Dataset, make_trial
@@ -109,7 +110,7 @@ def subject_tables(network, population, key: jax.Array, subjects, kappa: float) 
         tab = {}
         for kk, n in zip(ks, network.names):
             a = np.maximum(kappa * np.asarray(population[n], dtype=np.float64), 1e-3)
-            g = jax.random.loggamma(kk, a)
+            g = jax.random.loggamma(kk, jnp.asarray(a, jnp.float32), dtype=jnp.float32)
             tab[n] = np.asarray(jax.nn.softmax(g, axis=-1), dtype=np.float32)
         out[s] = tab
     return out
@@ -158,7 +159,7 @@ def draw_levels(network, population, key: jax.Array, subjects=("s1", "s2", "s3")
         d = ancestral(network, tables[s], k1, grid.shape[1], n_samples,
                       fixed={v: grid[j] for j, v in enumerate(design)})
         if persistence > 0:
-            fresh = np.asarray(jax.random.uniform(k2, (grid.shape[1], n_samples))) >= persistence
+            fresh = np.asarray(jax.random.uniform(k2, (grid.shape[1], n_samples), jnp.float32)) >= persistence
             fresh[:, 0] = True
             src = np.maximum.accumulate(np.where(fresh, np.arange(n_samples), 0), axis=1)
             for n in network.in_plate("sample"):

@@ -90,7 +90,7 @@ class MCMCPosterior:
         for k, n in zip(jax.random.split(key, len(net)), net.names):
             mu = self._stack(f"mu_{n}")
             kappa = self._stack(f"kappa_{n}").reshape((-1,) + (1,) * (mu.ndim - 1))
-            g = jax.random.loggamma(k, jnp.asarray(kappa * mu + 1e-6, dtype=jnp.float32))
+            g = jax.random.loggamma(k, jnp.asarray(kappa * mu + 1e-6, dtype=jnp.float32), dtype=jnp.float32)
             out[n] = jax.nn.softmax(g, axis=-1)
         return out
 
@@ -300,7 +300,7 @@ def mcmc_folds(network: Network, parts: Sequence, key: jax.Array, prior: _priors
             kap = raw["kappa"][..., packing.table_index[kc]][..., None]  # (chain, draw, part, rows, 1)
             a = kap * raw[f"mu_card{kc}"] + 1e-6
             a = a[:, :, :, None] + counts[kc][None, None]                 # (chain, draw, part, group, rows, k)
-            g = jax.random.loggamma(kk, jnp.asarray(a, jnp.float32))
+            g = jax.random.loggamma(kk, jnp.asarray(a, jnp.float32), dtype=jnp.float32)
             theta_packed[kc] = np.asarray(jax.nn.softmax(g, axis=-1))
         thetas = packing.unpack(theta_packed, network)
         out = []
@@ -391,7 +391,7 @@ def em(network: Network, data: Mapping[str, object], key: jax.Array, prior: _pri
     keys = jax.random.split(key, len(network))
     tables = {}
     for k, n in zip(keys, network.names):
-        noise = np.asarray(jax.random.uniform(k, alpha[n].shape, minval=0.9, maxval=1.1))
+        noise = np.asarray(jax.random.uniform(k, alpha[n].shape, jnp.float32, minval=0.9, maxval=1.1))
         t = alpha[n] / alpha[n].sum(-1, keepdims=True) * noise
         tables[n] = t / t.sum(-1, keepdims=True)
     latent = tuple(latent)

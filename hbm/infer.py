@@ -433,14 +433,22 @@ def _filter_fn(network: Network, query: tuple, sample_ev: tuple, trial_ev: tuple
         offset = _safe_max(prior, var_axes)
         prior = prior - offset
         if with_evidence:
-            def add(acc, term):
-                acc, off = acc
+            def add(state, term):
+                # The running offset grows like the grasp's log evidence (~1e6 nats at 10^6
+                # samples), far past float32's resolution for the few-nat steps added to it.
+                # It is kept as an unevaluated sum hi + lo of two floats (error-free TwoSum),
+                # which carries ~48 bits; the caller adds the parts in float64.
+                acc, hi, lo = state
                 acc = acc + term
-                m = _safe_max(acc, var_axes)
-                acc = acc - m
-                off = off + m.reshape(off.shape)
-                log_ev = off + jnp.log(jnp.sum(jnp.exp(acc), axis=var_axes))
-                return (acc, off), (finish(acc, free, shifted=True), log_ev)
+                m = _safe_max(acc, var_axes).reshape(hi.shape)
+                acc = acc - m.reshape(m.shape + (1,) * len(free))
+                s = hi + m
+                b = s - hi
+                lo = lo + ((hi - (s - b)) + (m - b))
+                hi = s + lo                      # renormalise (Fast2Sum, |s| >= |lo|)
+                lo = lo - (hi - s)
+                tail = lo + jnp.log(jnp.sum(jnp.exp(acc), axis=var_axes))
+                return (acc, hi, lo), (finish(acc, free, shifted=True), hi, tail)
 
             def step_ev(state, x):
                 if mask is None:
@@ -449,7 +457,8 @@ def _filter_fn(network: Network, query: tuple, sample_ev: tuple, trial_ev: tuple
                 return add(state, jnp.where(valid.reshape(valid.shape + (1,) * len(free)), ell.at(src), 0.0))
 
             xs = ell.source() if mask is None else (ell.source(), mask.reshape(n, full[-1]))
-            return _scan_chunks(step_ev, (prior, offset.reshape(n)), xs, n)
+            off = offset.reshape(n)
+            return _scan_chunks(step_ev, (prior, off, jnp.zeros_like(off)), xs, n)
 
         def step(acc, x):
             if mask is None:
@@ -527,7 +536,7 @@ def _filter_fn(network: Network, query: tuple, sample_ev: tuple, trial_ev: tuple
             mask = jnp.broadcast_to(mask, full)
         out = body(lt, sev, tev, mask, full)
         if with_evidence:
-            return out[0].reshape(full + q_cards), out[1].reshape(full)
+            return out[0].reshape(full + q_cards), out[1].reshape(full), out[2].reshape(full)
         return out.reshape(full + q_cards)
 
     fn = jax.vmap(single, in_axes=(0, None, None, None)) if with_draws else single
@@ -656,6 +665,8 @@ def filter(network: Network, tables, evidence: Mapping[str, object], query=("B",
     if on_impossible not in ("raise", "nan"):
         raise ValueError(f"on_impossible must be 'raise' or 'nan', got {on_impossible!r}")
     out = fn(tables, {n: ev[n] for n in sample_names}, tev, mask)
+    if log_evidence:  # the two parts of the compensated sum, added in float64
+        out = (out[0], np.asarray(out[1], np.float64) + np.asarray(out[2], np.float64))
     if on_impossible == "nan":
         return out
     _raise_if_impossible(out[0] if log_evidence else out, "(draw, *batch, time)" if n_draws is not None else "(*batch, time)",
@@ -710,16 +721,26 @@ def _weighting_evidence(network: Network, evidence: Mapping, query) -> dict:
 
 
 @jax.jit
-def _mix(state, answers, log_ev):
-    """One chunk of draws into the running (max, sum w, sum w^2, sum w * answer)."""
-    top, z, z2, acc = state
-    new_top = jnp.maximum(top, jnp.max(log_ev, axis=0))
-    new_top = jnp.where(jnp.isneginf(new_top), 0.0, new_top)  # no possible draw yet: keep zeros
-    old = jnp.exp(top - new_top)
-    w = jnp.exp(log_ev - new_top)
-    extra = (1,) * (answers.ndim - log_ev.ndim)
-    acc = acc * old.reshape(old.shape + extra) + jnp.sum(w.reshape(w.shape + extra) * answers, axis=0)
-    return new_top, z * old + w.sum(0), z2 * old**2 + (w**2).sum(0), acc
+def _mix(state, scale, w, answers):
+    """One chunk of draws into the running (sum w, sum w^2, sum w * answer); ``scale`` rescales
+    the old sums to the new reference, ``w`` are the chunk's weights against it (both in [0, 1],
+    computed in float64 on the host)."""
+    z, z2, acc = state
+    extra = (1,) * (answers.ndim - w.ndim)
+    acc = acc * scale.reshape(scale.shape + extra) + jnp.sum(w.reshape(w.shape + extra) * answers, axis=0)
+    return z * scale + w.sum(0), z2 * scale**2 + (w**2).sum(0), acc
+
+
+def _reference(top: np.ndarray, log_ev: np.ndarray):
+    """float64 running maximum of the log weights; the old sums' rescale factor and the chunk's
+    weights relative to the new maximum. A (*batch, time) entry with no possible draw yet keeps
+    the reference 0 and weights 0."""
+    new_top = np.maximum(top, log_ev.max(axis=0))
+    new_top = np.where(np.isneginf(new_top), 0.0, new_top)
+    with np.errstate(invalid="ignore", over="ignore"):
+        scale = np.where(np.isneginf(top), 0.0, np.exp(top - new_top))
+        w = np.exp(log_ev - new_top)
+    return np.where(np.isneginf(new_top), -np.inf, new_top), scale, w
 
 
 def predictive(network: Network, draws, evidence: Mapping[str, object], query=("B", "S"),
@@ -762,6 +783,7 @@ def predictive(network: Network, draws, evidence: Mapping[str, object], query=("
     state = {sem: None for sem in wanted}
     kept_a = {sem: [] for sem in wanted}
     kept_w = []
+    top = None
     for start in range(0, n_draws, chunk):
         stop = min(start + chunk, n_draws)
         idx = np.concatenate([np.arange(start, stop), np.full(chunk - (stop - start), start)])
@@ -771,24 +793,28 @@ def predictive(network: Network, draws, evidence: Mapping[str, object], query=("
         # a draw under which the evidence is impossible gets weight zero (its answers are NaN)
         answers["trial"], log_ev = filter(network, sub, evidence, query, semantics="trial", mask=mask,
                                           log_evidence=True, on_impossible="nan")
-        log_ev = jnp.where(jnp.isnan(log_ev), -jnp.inf, log_ev)
+        log_ev = np.where(np.isnan(log_ev), -np.inf, log_ev)  # float64: see filter's log_evidence
         if "paper" in wanted:
             answers["paper"] = filter(network, sub, evidence, query, semantics="paper", mask=mask,
                                       on_impossible="nan")
         answers = {k: jnp.where(jnp.isnan(a), 0.0, a) for k, a in answers.items()}
-        if stop - start < chunk:
-            log_ev = log_ev.at[stop - start:].set(-jnp.inf)
+        log_ev[stop - start:] = -np.inf
+        if top is None:
+            top = np.full(log_ev.shape[1:], -np.inf)
+        top, scale, w = _reference(top, log_ev)
+        dtype = answers["trial"].dtype
+        scale, w = jnp.asarray(scale, dtype), jnp.asarray(w, dtype)
         for sem in wanted:
             a = answers[sem]
             if state[sem] is None:
-                z = jnp.zeros(log_ev.shape[1:], log_ev.dtype)
-                state[sem] = (jnp.full(log_ev.shape[1:], -jnp.inf, log_ev.dtype), z, z, jnp.zeros(a.shape[1:], a.dtype))
-            state[sem] = _mix(state[sem], a, log_ev)
+                z = jnp.zeros(log_ev.shape[1:], a.dtype)
+                state[sem] = (z, z, jnp.zeros(a.shape[1:], a.dtype))
+            state[sem] = _mix(state[sem], scale, w, a)
             if keep_draws:
                 kept_a[sem].append(np.asarray(a[:stop - start]))
         if keep_draws:
-            kept_w.append(np.asarray(log_ev[:stop - start], np.float64))
-    z_any = np.asarray(state[wanted[0]][1])
+            kept_w.append(log_ev[:stop - start])
+    z_any = np.asarray(state[wanted[0]][0])
     if np.any(z_any == 0):
         idx = tuple(int(i) for i in np.argwhere(z_any == 0)[0])
         raise ValueError(f"evidence has probability zero under every table draw at (*batch, time) index {idx}; "
@@ -799,7 +825,7 @@ def predictive(network: Network, draws, evidence: Mapping[str, object], query=("
         w /= w.sum(0, keepdims=True)
     out = {}
     for sem in wanted:
-        top, z, z2, acc = state[sem]
+        z, z2, acc = state[sem]
         extra = (1,) * (acc.ndim - z.ndim)
         mean = np.asarray(acc / z.reshape(z.shape + extra))
         ess = np.asarray(z**2 / z2)

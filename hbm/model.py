@@ -310,7 +310,7 @@ def draw_subject_tables(stats: Stats, samples: Mapping[str, jax.Array], key: jax
         lead = kappa.ndim
         a = kappa.reshape(kappa.shape + (1,) * (mu.ndim - lead)) * mu + 1e-6
         a = jnp.expand_dims(a, lead) + jnp.asarray(stats.counts[v], a.dtype)
-        out[f"theta_{v}"] = jax.nn.softmax(jax.random.loggamma(k, a), axis=-1)
+        out[f"theta_{v}"] = jax.nn.softmax(jax.random.loggamma(k, a.astype(jnp.float32), dtype=jnp.float32), axis=-1)
     return out
 
 

@@ -51,7 +51,8 @@ def ancestral(network: Network, tables, key: jax.Array, n_trials: int, n_samples
             out[p] if network.plate(p) == v.plate or v.plate == "trial" else out[p][:, None]
             for p in v.parents
         )
-        logits = jnp.log(jnp.asarray(tables[name]))[idx] if idx else jnp.log(jnp.asarray(tables[name]))
+        logits = jnp.log(jnp.asarray(tables[name], jnp.float32))  # explicit: same draws with x64 on or off
+        logits = logits[idx] if idx else logits
         logits = jnp.broadcast_to(logits, shape + (v.card,))
         out[name] = jax.random.categorical(keys[name], logits, axis=-1).astype(jnp.int32)
     return {n: np.asarray(out[n]) for n in network.names}

@@ -105,3 +105,28 @@ def filter_paper(network, tables, trial_ev, sample_ev, query, carry, mask=None):
         if carry:
             prior = (carry, posterior(network, tables, row, carry, replace=prior))
     return np.stack(answers)
+
+
+def log_evidence_trial(network, tables, trial_ev, sample_ev):
+    """``log P(trial evidence, samples 1..t)`` after each sample, float64, for long grasps.
+
+    The same definition as :func:`filter_trial` with ``evidence=True``, but each distinct
+    combination of sample evidence is enumerated once and the per-sample logs are added with
+    ``np.cumsum`` in float64, so 10^6 samples take a fraction of a second.
+    """
+    trial_vars = network.in_plate("trial")
+    sample_vars = network.in_plate("sample")
+    obs = sorted(sample_ev)
+    free = [n for n in sample_vars if n not in obs]
+    combos, inv = np.unique(np.stack([np.asarray(sample_ev[n]) for n in obs], 1), axis=0, return_inverse=True)
+    configs = [z for z in configurations(network, trial_vars) if all(z[n] == v for n, v in trial_ev.items())]
+    log_prior = np.log([joint_prob(network, tables, z, skip=sample_vars) for z in configs])
+    log_lik = np.zeros((len(configs), len(combos)))
+    for i, z in enumerate(configs):
+        for j, c in enumerate(combos):
+            a = {**z, **{n: int(v) for n, v in zip(obs, c)}}
+            log_lik[i, j] = np.log(sum(joint_prob(network, tables, {**a, **f}, skip=trial_vars)
+                                       for f in configurations(network, free)))
+    cum = log_prior[:, None] + np.cumsum(log_lik[:, inv.ravel()], axis=1)
+    top = cum.max(0)
+    return top + np.log(np.exp(cum - top).sum(0))
