@@ -330,6 +330,9 @@ def from_xarray(ds, source: str = "dataset") -> Dataset:
         rig = Rig.from_dict(json.loads(ds.attrs["rig"]))
     except (KeyError, ValueError, TypeError) as e:
         raise DataError(f"{source}: bad rig attribute ({e})") from None
+    for name in ("trial", "subject"):
+        if name not in ds.variables:
+            raise DataError(f"{source}: no {name!r} variable; every trial needs a {name} (docs/data-format.md)")
     ids = [str(x) for x in ds["trial"].values]
     subjects = [str(x) for x in ds["subject"].values]
     labels = {v[len("label_"):]: [str(x) for x in ds[v].values] for v in ds.data_vars if v.startswith("label_")}

@@ -504,7 +504,29 @@ class Discretiser:
 
     @classmethod
     def load(cls, path: str | Path) -> "Discretiser":
+        """From a discretiser JSON file, or from a features file (which carries the
+        discretiser that made it)."""
         path = Path(path)
+        with open(path, "rb") as fh:
+            netcdf = fh.read(8) == b"\x89HDF\r\n\x1a\n"
+        if netcdf:
+            import h5py
+
+            try:
+                with h5py.File(path, "r") as h:
+                    kind, text = h.attrs.get("kind"), h.attrs.get("discretiser")
+            except OSError as e:
+                raise DataError(f"{path}: not a readable NetCDF file ({e})") from None
+            if kind is None or (kind.decode() if isinstance(kind, bytes) else kind) != "grasp-hbm-features":
+                raise DataError(f"{path}: a NetCDF file but not a features file; a discretiser is a JSON file or "
+                                f"the features file it made")
+            if text is None:
+                raise DataError(f"{path}: a features file of an earlier version, without its discretiser; pass the "
+                                f"discretiser JSON written beside it")
+            try:
+                return cls.from_dict(json.loads(text))
+            except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+                raise DataError(f"{path}: its discretiser attribute is unreadable ({e})") from None
         try:
             return cls.from_dict(json.loads(path.read_text()))
         except (json.JSONDecodeError, UnicodeDecodeError) as e:
@@ -664,7 +686,42 @@ def feature_set(items: Sequence[Continuous], discretiser: Discretiser, spec: Fea
     ds.attrs["rate_hz"] = spec.rate
     ds.attrs["kind"] = "grasp-hbm-features"
     ds.attrs["features"] = json.dumps(spec.to_dict())
+    # the discretiser travels inside the file it made, so the two can never be mismatched
+    ds.attrs["discretiser"] = json.dumps(discretiser.to_dict())
     return ds
+
+
+def check_codes(fs, source: str = "features") -> None:
+    """Every feature's codes are integers in ``0 .. len(states) - 1``: a float code (0.9 is
+    not level 0), a NaN or one out of range is a :class:`DataError` naming feature, trial and
+    sample -- codes are never truncated or wrapped."""
+    ids = [str(t) for t in fs["trial"].values] if "trial" in fs.coords else None
+    for name in fs.data_vars:
+        states = fs[name].attrs.get("states")
+        if states is None or name.startswith("mask"):
+            continue
+        a = np.asarray(fs[name].values)
+        where = None
+        if a.dtype.kind == "f":
+            bad = ~np.isfinite(a)
+            if bad.any():
+                where, what = np.argwhere(bad)[0], "NaN"
+            else:
+                bad = a != np.round(a)
+                if bad.any():
+                    where = np.argwhere(bad)[0]
+                    what = f"{float(a[tuple(where)])!r} (not an integer code)"
+        elif a.dtype.kind not in "iu":
+            raise DataError(f"{source}: feature {name!r} holds {a.dtype} values, not integer level codes")
+        if where is None:
+            bad = (a < 0) | (a >= len(states))
+            if bad.any():
+                where = np.argwhere(bad)[0]
+                what = f"{int(a[tuple(where)])} (states are 0..{len(states) - 1}: {list(states)})"
+        if where is not None:
+            at = f"trial {ids[where[0]]!r}" if ids is not None and len(where) else "index"
+            rest = f", sample {int(where[1])}" if len(where) > 1 else ""
+            raise DataError(f"{source}: feature {name!r}, {at}{rest}: code {what}")
 
 
 def extract(dataset, spec: FeatureSpec | None = None, discretiser: Discretiser | None = None):
@@ -701,6 +758,6 @@ def with_method(spec: FeatureSpec, method: str) -> FeatureSpec:
     return replace(spec, features=tuple(out))
 
 
-__all__ = ["Feature", "FeatureSpec", "Discretise", "Discretiser", "Continuous", "FeatureWarning", "paper_features",
+__all__ = ["Feature", "FeatureSpec", "Discretise", "Discretiser", "Continuous", "FeatureWarning", "paper_features", "check_codes",
            "compute", "fit", "fit_edges", "feature_set", "extract", "continuous", "default_states", "hand_speed",
            "moving_average", "with_method", "METHODS", "REDUCTIONS"]

@@ -7,7 +7,7 @@
     grasp-hbm fit --features FEATURES.nc --prior bdeu --out POSTERIOR.nc [--exclude s6]
     grasp-hbm classify --posterior POSTERIOR.nc --features FEATURES.nc --out RUN [--subjects s6]
     grasp-hbm evaluate --run RUN                 # RUN/metrics.json
-    grasp-hbm report --run RUN                   # RUN/report.html, report.md, figures
+    grasp-hbm report --run RUN                   # RUN/report/: report.html, report.md, figures
 
 Formats are in ``docs/data-format.md`` and ``docs/metrics.md``. Every error is one line naming
 what is wrong, with exit status 2; no command overwrites existing output unless ``--force``,
@@ -20,9 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
 import sys
-import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -36,18 +34,25 @@ def _fail(msg: str) -> None:
     raise UsageError(msg)
 
 
-def _check_out_dir(path: Path, force: bool) -> None:
-    if path.exists() and not path.is_dir():
-        _fail(f"output {path} exists and is not a directory")
-    if path.exists() and any(path.iterdir()) and not force:
-        _fail(f"output directory {path} is not empty (use --force to write into it)")
-
-
 def _check_out_file(path: Path, force: bool) -> None:
+    if path.is_dir():
+        _fail(f"output {path} is a directory, not a file")
     if path.exists() and not force:
         _fail(f"output file {path} exists (use --force to replace it)")
-    if not path.parent.exists():
+    if not path.parent.is_dir():
         _fail(f"directory of the output file {path} does not exist")
+    if not os.access(path.parent, os.W_OK | os.X_OK):
+        _fail(f"cannot write into {path.parent} (Permission denied): choose another --out")
+
+
+def _write_file(path: Path, force: bool, write) -> Path:
+    """One output file, whole or not at all, never replacing one another process wrote."""
+    from hbm.outputs import OutputExists, write_file
+
+    try:
+        return write_file(path, write, force, say=_say)
+    except OutputExists as e:
+        _fail(str(e))
 
 
 def _need_file(path: Path, what: str) -> Path:
@@ -69,11 +74,27 @@ def _check_priors(names) -> tuple:
     return tuple(out)
 
 
-def _check_counts(a, names) -> None:
-    for n in names:
+_COUNTS = ("subjects", "reps", "samples", "warmup", "draws", "chains", "table_draws", "new_subject_draws",
+           "num_warmup", "num_samples", "num_chains", "n_draws", "bootstrap")
+
+
+def _check_options(a) -> None:
+    """Every numeric option in its range, before anything is read or written."""
+    for n in _COUNTS:
         v = getattr(a, n, None)
-        if v is not None and v < 1:
-            _fail(f"--{n.replace('_', '-')} must be >= 1, got {v}")
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and v < 1:
+            flag = {"num_warmup": "warmup", "num_samples": "draws", "num_chains": "chains",
+                    "n_draws": "table_draws"}.get(n, n) if a.command == "run" else n
+            _fail(f"--{flag.replace('_', '-')} must be >= 1, got {v}")
+    kappa = getattr(a, "kappa", None)
+    if kappa is not None and not kappa > 0:
+        _fail(f"--kappa must be > 0 (inf: every subject has the population tables), got {kappa}")
+    pers = getattr(a, "persistence", None)
+    if pers is not None and not 0 <= pers < 1:
+        _fail(f"--persistence must be in [0, 1), got {pers}")
+    seed = getattr(a, "seed", None)
+    if seed is not None and not 0 <= seed < 2**63:
+        _fail(f"--seed must be a non-negative integer below 2**63, got {seed}")
 
 
 def _load_study(name):
@@ -85,13 +106,21 @@ def _load_study(name):
         _fail(str(e))
 
 
-def _staged(out: Path, force: bool):
+def _staged(out: Path, force: bool, hint: str = " (use --force to replace it)"):
+    """The output folder, checked now (before any work) and written whole at the end."""
     from hbm.outputs import OutputExists, StagedDir
 
     try:
-        return StagedDir(out, force, say=_say)
+        staged = StagedDir(out, force, say=_say, hint=hint)
     except (OutputExists, NotADirectoryError) as e:
         _fail(str(e))
+    parent = out.parent if out.parent != Path("") else Path(".")
+    probe = parent
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    if not os.access(probe, os.W_OK | os.X_OK):
+        _fail(f"cannot write into {probe} (Permission denied): choose another --out")
+    return staged
 
 
 def _load_data(path: Path, study):
@@ -99,35 +128,26 @@ def _load_data(path: Path, study):
     study's rig."""
     from features.data import from_csv, load
 
+    from hbm import kinds
+
     if not path.exists():
         _fail(f"data {path} does not exist")
     if path.is_dir() and (path / "metadata.csv").is_file():
         return from_csv(path, study.rig if study is not None else None)
+    if path.is_file():
+        _require(path, kinds.DATASET, "--data")
     return load(path)
 
 
-class _Staging:
-    """Write into a temporary sibling directory; move the files into place only on success,
-    so a failed run leaves the output directory as it was."""
+def _require(path: Path, kind: str, option: str, *more: str) -> Path:
+    """``path`` exists and is a file of ``kind`` (or one of ``more``), by its kind marker."""
+    from hbm import kinds
 
-    def __init__(self, out: Path):
-        self.out = Path(out)
-
-    def __enter__(self) -> Path:
-        self.out.parent.mkdir(parents=True, exist_ok=True)
-        self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.partial-", dir=self.out.parent))
-        return self.tmp
-
-    def __exit__(self, exc_type, exc, tb):
-        if exc_type is None:
-            self.out.mkdir(parents=True, exist_ok=True)
-            for p in sorted(self.tmp.iterdir()):
-                target = self.out / p.name
-                if target.is_dir() and not target.is_symlink():
-                    shutil.rmtree(target)
-                os.replace(p, target)
-        shutil.rmtree(self.tmp, ignore_errors=True)
-        return False
+    try:
+        kinds.require(path, kind, *more, option=option)
+    except (kinds.KindError, FileNotFoundError) as e:
+        _fail(str(e))
+    return path
 
 
 def _say(msg: str) -> None:
@@ -140,7 +160,7 @@ def _say(msg: str) -> None:
 
 def cmd_demo(a) -> int:
     out = Path(a.out)
-    _check_out_dir(out, a.force)
+    staging = _staged(out, a.force)
     priors = _check_priors(a.priors)
     import jax
     import numpy as np
@@ -149,7 +169,7 @@ def cmd_demo(a) -> int:
 
     t_start = time.perf_counter()
     k_sim, k_loso = jax.random.split(jax.random.key(a.seed))
-    with _Staging(out) as tmp:
+    with staging as tmp:
         _say(f"[1/5] simulating {a.subjects} subjects x 2 objects x 2 tasks x 4 behaviours x {a.reps} repetitions "
              f"({a.samples} samples at 30 Hz) ...")
         t0 = time.perf_counter()
@@ -187,11 +207,8 @@ def cmd_demo(a) -> int:
 
 def cmd_simulate(a) -> int:
     out = Path(a.out)
-    _check_counts(a, ("subjects", "reps", "samples"))
-    if not a.kappa > 0:
-        _fail(f"--kappa must be > 0, got {a.kappa}")
     study = _load_study(a.study) if a.study else None
-    staging = _staged(out, False)
+    staging = _staged(out, False, hint=" (simulate never replaces a dataset: choose another --out)")
     import jax
 
     from features.data import save, to_csv
@@ -228,19 +245,19 @@ def cmd_simulate(a) -> int:
 def cmd_features(a) -> int:
     out = Path(a.out)
     _check_out_file(out, a.force)
-    disc_out = Path(str(out) + ".discretiser.json") if a.discretiser is None else None
-    if disc_out is not None:
-        _check_out_file(disc_out, a.force)
     data_dir = Path(a.data)
     study = _load_study(a.study) if a.study else None
     from features.extract import Discretiser, extract
+    from hbm import kinds
 
+    if a.discretiser:
+        _require(Path(a.discretiser), kinds.DISCRETISER, "--discretiser", kinds.FEATURES)
+    disc = Discretiser.load(Path(a.discretiser)) if a.discretiser else None
     ds = _load_data(data_dir, study)
     if a.exclude:
         unknown = [s for s in a.exclude if s not in ds.subjects]
         if unknown:
             _fail(f"--exclude: subject(s) {unknown} not in {data_dir}; it has {list(ds.subjects)}")
-    disc = Discretiser.load(_need_file(Path(a.discretiser), "discretiser")) if a.discretiser else None
     _say(f"extracting features of {len(ds)} trials ...")
     if study is not None:
         from features import spec as fspec
@@ -254,20 +271,20 @@ def cmd_features(a) -> int:
         if disc is None:
             _, disc = extract(ds.select(exclude=a.exclude) if a.exclude else ds, method=a.method)
         fs, _ = extract(ds, discretiser=disc)
-    tmp = out.with_name(out.name + ".tmp")
-    fs.to_netcdf(tmp, engine="h5netcdf")
-    os.replace(tmp, out)
-    if disc_out is not None:
-        disc.save(disc_out, overwrite=True)
-    print(f"wrote {out} ({fs.sizes['trial']} trials x {fs.sizes['time']} samples)"
-          + (f" and {disc_out}" if disc_out else ""))
+    # one file: the discretiser that made the codes is inside it (attribute "discretiser"),
+    # so features and edges are written together or not at all
+    _write_file(out, a.force, lambda tmp: fs.to_netcdf(tmp, engine="h5netcdf"))
+    print(f"wrote {out} ({fs.sizes['trial']} trials x {fs.sizes['time']} samples, with its discretiser)")
     return 0
 
 
-def _load_features(path: Path, study=None):
+def _load_features(path: Path, study=None, option: str = "--features"):
     import xarray as xr
 
-    _need_file(path, "features file")
+    from features.spec import check_codes
+    from hbm import kinds
+
+    _require(path, kinds.FEATURES, option)
     try:
         with xr.open_dataset(path, engine="h5netcdf") as ds:
             fs = ds.load()
@@ -281,6 +298,9 @@ def _load_features(path: Path, study=None):
             hint = "; it holds another study's features: pass that study with --study"
         _fail(f"{path}: not a features file" + (f" of study {study.name!r}" if study is not None else "")
               + f" (missing {missing}){hint}")
+    if "subject" not in fs.coords or "trial" not in fs.coords:
+        _fail(f"{path}: the features have no trial or subject coordinate")
+    check_codes(fs, str(path))
     return fs
 
 
@@ -315,20 +335,13 @@ def cmd_fit(a) -> int:
         import dataclasses
 
         from hbm import pipeline
-        from hbm.outputs import claim_file, temp_sibling
 
         study = dataclasses.replace(study, inference={**dict(study.inference), "num_warmup": a.warmup,
                                                       "num_samples": a.draws, "num_chains": a.chains})
         _say(f"study {study.name}: prior {prior} on {fs.sizes['trial']} trials"
              + (f" ({', '.join(study.latent)} latent: NUTS)" if study.latent or prior == "hierarchical" else ""))
         post = pipeline.fit_features(study, fs, prior, jax.random.key(a.seed), progress=not a.no_progress)
-        tmp = temp_sibling(out, ".nc")
-        try:
-            tmp.unlink()
-            post.save(tmp)
-            claim_file(tmp, out, a.force)
-        finally:
-            tmp.unlink(missing_ok=True)
+        _write_file(out, a.force, lambda tmp: (tmp.unlink(), post.save(tmp)))
         print(f"wrote {out} (study {study.name}, prior {prior}, {fs.sizes['trial']} trials)")
         return 0
 
@@ -340,52 +353,61 @@ def cmd_fit(a) -> int:
         data, mask = evaluation.labelled_data(net, fs)
     except ValueError as e:
         _fail(f"{fs_path}: {e}")
-    tmp = out.with_name(out.name + ".tmp")
     if prior == "hierarchical":
+        subjects = fs["subject"].values.astype(str)
+        if len(set(subjects.tolist())) < 2:
+            _fail(f"{fs_path}: the hierarchical prior needs at least 2 subjects to learn how subjects differ; "
+                  f"the features have {sorted(set(subjects.tolist()))}")
         _say(f"hierarchical NUTS on {fs.sizes['trial']} trials ({a.chains} chains x {a.warmup} + {a.draws}) ...")
-        post = fit.mcmc(net, data, jax.random.key(a.seed), "uniform", subjects=fs["subject"].values.astype(str),
+        post = fit.mcmc(net, data, jax.random.key(a.seed), "uniform", subjects=subjects,
                         hierarchical=True, num_warmup=a.warmup, num_samples=a.draws, num_chains=a.chains,
                         mask=mask, progress=not a.no_progress)
-        post.save(tmp)
+        _write_file(out, a.force, lambda tmp: (tmp.unlink(), post.save(tmp)))
     else:
         post = learn.conjugate(net, data, prior, mask=mask)
-        post.save(tmp, overwrite=True)
-    os.replace(tmp, out)
+        _write_file(out, a.force, lambda tmp: post.save(tmp, overwrite=True))
     print(f"wrote {out} (prior {prior}, {fs.sizes['trial']} trials)")
     return 0
 
 
 def cmd_classify(a) -> int:
     out = Path(a.out)
-    _check_out_dir(out, a.force)
+    staging = _staged(out, a.force)
     fs_path = Path(a.features)
     study = _load_study(a.study) if a.study else None
     fs = _load_features(fs_path, study)
     if a.subjects:
         fs = _select(fs, fs_path, subjects=a.subjects)
-    post_path = _need_file(Path(a.posterior), "posterior file")
+    from hbm import kinds
+
+    post_path = _require(Path(a.posterior), kinds.POSTERIOR, "--posterior")
     import jax
 
     from hbm import evaluation
     from hbm.fit import load_posterior
+    from hbm.outputs import safe_name
 
     try:
         post = load_posterior(post_path)
     except (OSError, ValueError, KeyError) as e:
         _fail(f"{post_path}: not a posterior file ({e})")
+    try:
+        safe_name(post.prior or "posterior", f"{post_path}: prior")
+    except ValueError as e:
+        _fail(f"{e}; the file's hbm_prior attribute is not a prior name")
     if study is not None:
         from hbm import pipeline
 
         if post.network != study.network:
             _fail(f"{post_path}: the posterior is of network {post.network.name!r}, not the study's "
                   f"{study.network.name!r}; fit it with 'grasp-hbm fit --study'")
-        with _staged(out, a.force) as tmp:
+        with staging as tmp:
             _say(f"study {study.name}: classifying {fs.sizes['trial']} trials ({', '.join(study.targets)}) ...")
             res = pipeline.classify(study, post, fs, jax.random.key(a.seed), n_draws=a.draws)
             pipeline.save(res, tmp)
         print(f"wrote {out}/predictions.nc ({len(res.trial_ids)} trials; targets {', '.join(study.targets)})")
         return 0
-    with _Staging(out) as tmp:
+    with staging as tmp:
         _say(f"classifying {fs.sizes['trial']} trials ...")
         res = evaluation.classify(post.network, post, fs, jax.random.key(a.seed), n_draws=a.draws)
         evaluation.save_result(res, tmp)
@@ -424,11 +446,20 @@ def cmd_run(a) -> int:
     check_dataset(study, dataset)
     truth = None
     if truth_path is not None:
-        _need_file(truth_path, "truth file")
+        from hbm import kinds
+
+        _require(truth_path, kinds.TRUTH, "--truth")
         truth = load_truth(truth_path)
         missing = [n for n in study.network.names if n not in truth["population"]]
         if missing:
             _fail(f"{truth_path}: the true tables lack {missing}; is it the truth of another study?")
+        for part, tabs in [("population", truth["population"])] + [(f"subject {s!r}", t)
+                                                                   for s, t in truth["subjects"].items()]:
+            for n in study.network.names:
+                want = study.network.table_shape(n)
+                if n in tabs and tabs[n].shape != want:
+                    _fail(f"{truth_path}: {part} table {n!r} has shape {tabs[n].shape}; the study's network "
+                          f"needs {want}")
         _say(f"true tables from {truth_path}: the references population_plugin and own_tables are computed")
     if truth is not None:
         unknown = sorted(set(dataset.subjects) - set(truth["subjects"]))
@@ -452,34 +483,38 @@ def cmd_run(a) -> int:
     return 0
 
 
-def _is_study_run(run: Path) -> bool:
-    """A run folder of ``grasp-hbm run`` (its predictions say so), not of ``demo``/``classify``."""
+def _run_kind(run: Path) -> str:
+    """The kind of a run folder's predictions: a study run's or the demo/classify one's."""
+    from hbm import kinds
+
+    if not run.is_dir():
+        _fail(f"run directory {run} does not exist" if not run.exists() else f"--run {run} is not a directory")
     f = run / "predictions.nc"
     if not f.is_file():
-        return False
+        _fail(f"{f} does not exist: not a run folder (run 'grasp-hbm demo', 'run' or 'classify' first)")
     try:
-        import h5py
+        return kinds.require(f, kinds.PREDICTIONS, kinds.PAPER_PREDICTIONS, option="--run")
+    except kinds.KindError as e:
+        _fail(str(e))
 
-        with h5py.File(f, "r") as h:
-            kind = h.attrs.get("kind")
-    except OSError:
-        return False
-    from hbm.pipeline import KIND
 
-    return (kind.decode() if isinstance(kind, bytes) else kind) == KIND
+def _is_study_run(run: Path) -> bool:
+    """A run folder of ``grasp-hbm run`` / ``classify --study`` (its predictions say so)."""
+    from hbm import kinds
+
+    return _run_kind(run) == kinds.PREDICTIONS
 
 
 def _load_run(run: Path):
     from hbm import evaluation
 
-    if not run.is_dir():
-        _fail(f"run directory {run} does not exist")
+    _run_kind(run)
     try:
         return evaluation.load_result(run)
     except FileNotFoundError as e:
         _fail(str(e))
     except (OSError, ValueError, KeyError) as e:
-        _fail(f"{run}/predictions.nc: unreadable ({e})")
+        _fail(f"{run}/predictions.nc: unreadable ({type(e).__name__}: {e})")
 
 
 def _metrics_of(res, seed, n_boot):
@@ -493,23 +528,36 @@ def _metrics_of(res, seed, n_boot):
     return evaluation.metrics(res, np.random.default_rng(seed), n_boot=n_boot)
 
 
+def _study_metrics(res, seed, n_boot):
+    import numpy as np
+
+    from hbm import pipeline
+
+    for t, codes in res.truth.items():
+        if (codes < 0).any():
+            _fail(f"trial {res.trial_ids[int((codes < 0).argmax())]!r} has no label for the target {t!r}; "
+                  f"scores need it")
+    return pipeline.scores(res, np.random.default_rng(seed), n_boot=n_boot)
+
+
+def _dump(m) -> str:
+    return json.dumps(m, indent=1)
+
+
 def cmd_evaluate(a) -> int:
     run = Path(a.run)
     target = run / "metrics.json"
-    if target.exists() and not a.force:
-        _fail(f"{target} exists (use --force to replace it)")
-    if _is_study_run(run):
+    study_run = _is_study_run(run)
+    _check_out_file(target, a.force)
+    if study_run:
         from hbm import pipeline
 
-        res = pipeline.load_run(run)
-        for t, codes in res.truth.items():
-            if (codes < 0).any():
-                _fail(f"trial {res.trial_ids[int((codes < 0).argmax())]!r} has no label for the target {t!r}; "
-                      f"scores need it")
-        m = pipeline.scores(res, __import__("numpy").random.default_rng(a.seed), n_boot=a.bootstrap)
-        tmp = target.with_name("metrics.json.tmp")
-        tmp.write_text(json.dumps(m, indent=1))
-        os.replace(tmp, target)
+        try:
+            res = pipeline.load_run(run)
+        except ValueError as e:
+            _fail(str(e))
+        m = _study_metrics(res, a.seed, a.bootstrap)
+        _write_file(target, a.force, lambda tmp: tmp.write_text(_dump(m)))
         for p, d in m["priors"].items():
             for sem, x in d.items():
                 if isinstance(x, dict):
@@ -520,9 +568,7 @@ def cmd_evaluate(a) -> int:
         return 0
     res = _load_run(run)
     m = _metrics_of(res, a.seed, a.bootstrap)
-    tmp = target.with_name("metrics.json.tmp")
-    tmp.write_text(json.dumps(m, indent=1))
-    os.replace(tmp, target)
+    _write_file(target, a.force, lambda tmp: tmp.write_text(_dump(m)))
     for p, d in m["priors"].items():
         for sem in ("trial", "paper"):
             x = d[sem]
@@ -532,56 +578,66 @@ def cmd_evaluate(a) -> int:
     return 0
 
 
+def _read_metrics(mpath: Path, kind: str, needed=()):
+    """A run's metrics.json, of the run's kind and with the fields the report reads."""
+    from hbm import kinds
+
+    if not mpath.exists():
+        return None
+    found = kinds.kind_of(mpath)
+    if found != kind:
+        _fail(f"{mpath} is {kinds.describe(found)}; this run needs {kinds.describe(kind)} "
+              f"(rewrite it with 'grasp-hbm evaluate --run {mpath.parent} --force')")
+    m = json.loads(mpath.read_text(encoding="utf-8-sig"))
+    missing = [k for k in needed if k not in m]
+    if missing:
+        _fail(f"{mpath}: no {missing} in it; rewrite it with 'grasp-hbm evaluate --run {mpath.parent} --force'")
+    return m
+
+
 def cmd_report(a) -> int:
+    from hbm import kinds
+
     run = Path(a.run)
-    out = Path(a.out) if a.out else run
-    for name in ("report.html", "report.md"):
-        if (out / name).exists() and not a.force:
-            _fail(f"{out / name} exists (use --force to replace it)")
-    if _is_study_run(run):
+    study_run = _is_study_run(run)
+    out = Path(a.out) if a.out else run / "report"
+    staging = _staged(out, a.force)
+    mpath = run / "metrics.json"
+    if study_run:
         from hbm import pipeline, report
 
-        res = pipeline.load_run(run)
-        mpath = run / "metrics.json"
-        try:
-            m = json.loads(mpath.read_text()) if mpath.exists() else None
-        except json.JSONDecodeError as e:
-            _fail(f"{mpath}: not valid JSON ({e})")
-        if m is not None and m.get("kind") != "grasp-hbm-metrics":
-            _fail(f"{mpath}: not the metrics of a study run (kind {m.get('kind')!r})")
+        m = _read_metrics(mpath, kinds.METRICS, ("priors", "comparison", "targets"))
         if m is None:
-            m = pipeline.scores(res, __import__("numpy").random.default_rng(a.seed), n_boot=a.bootstrap)
-        with _Staging(out) as tmp:
+            try:
+                res = pipeline.load_run(run)
+            except ValueError as e:
+                _fail(str(e))
+            m = _study_metrics(res, a.seed, a.bootstrap)
+        with staging as tmp:
             report.write_study(tmp, m, report.study_figures(m, tmp))
-            if not mpath.exists():
-                (tmp / "metrics.json").write_text(json.dumps(m, indent=1))
-        print(f"wrote {out}/report.html and report.md")
+            (tmp / "metrics.json").write_text(_dump(m))
+        print(f"wrote {out}/report.html, report.md and figures")
         return 0
     res = _load_run(run)
-    mpath = run / "metrics.json"
-    if mpath.exists():
-        try:
-            m = json.loads(mpath.read_text())
-        except json.JSONDecodeError as e:
-            _fail(f"{mpath}: not valid JSON ({e})")
-    else:
+    m = _read_metrics(mpath, kinds.PAPER_METRICS, ("priors", "comparison", "references"))
+    if m is None:
         m = _metrics_of(res, a.seed, a.bootstrap)
     truth = None
     if (run / "truth.json").exists():
         from hbm.evaluation import load_truth
 
+        _require(run / "truth.json", kinds.TRUTH, "truth")
         try:
             truth = load_truth(run / "truth.json")["population"]
         except ValueError as e:
             _fail(str(e))
     from hbm import report
 
-    with _Staging(out) as tmp:
+    with staging as tmp:
         figs = report.make_figures(res, m, tmp, truth)
         report.write(tmp, m, figs)
-        if not mpath.exists():
-            (tmp / "metrics.json").write_text(json.dumps(m, indent=1))
-    print(f"wrote {out}/report.html and report.md")
+        (tmp / "metrics.json").write_text(_dump(m))
+    print(f"wrote {out}/report.html, report.md and figures")
     return 0
 
 
@@ -656,12 +712,13 @@ def parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("features", help="raw dataset -> discrete features (NetCDF)",
                        description="Extracts F1..F3, X, V (and the labelled power level P) on a 30 Hz grid. The "
-                                   "discretiser is fitted on the data (without --exclude subjects) and written next "
-                                   "to the output, or applied unchanged from --discretiser.")
+                                   "discretiser is fitted on the data (without --exclude subjects) and stored inside "
+                                   "the output, or applied unchanged from --discretiser.")
     p.add_argument("--data", required=True, help="dataset file or directory, or a CSV folder (with --study)")
     p.add_argument("--out", required=True, help="features file to write (.nc)")
     p.add_argument("--study", help="extract this study's features (a study file or shipped name); default the paper's")
-    p.add_argument("--discretiser", help="apply this discretiser JSON instead of fitting one")
+    p.add_argument("--discretiser", help="apply this discretiser instead of fitting one: a features file (its "
+                                         "edges) or a discretiser JSON")
     p.add_argument("--exclude", nargs="+", default=[], help="subjects left out of fitting the discretiser")
     p.add_argument("--method", choices=("range", "quantile"), default="range", help="level edges (default range)")
     p.add_argument("--force", action="store_true", help="replace existing output files")
@@ -707,30 +764,62 @@ def parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=cmd_evaluate)
 
     p = sub.add_parser("report", help="figures, report.md and self-contained report.html of a run")
-    p.add_argument("--run", required=True, help="run directory (from 'classify' or 'demo')")
-    p.add_argument("--out", help="where to write (default: the run directory)")
+    p.add_argument("--run", required=True, help="run directory (from 'classify', 'run' or 'demo')")
+    p.add_argument("--out", help="report folder to write (default RUN/report; must be empty unless --force)")
     p.add_argument("--bootstrap", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--force", action="store_true", help="replace an existing report")
+    p.add_argument("--force", action="store_true", help="replace an existing report folder as a whole")
     p.set_defaults(fn=cmd_report)
     return ap
 
 
+def _terminate(signum, frame):
+    """SIGTERM (kill, a batch system's time limit) ends like an error: ``finally`` blocks run,
+    so staging folders are removed and nothing half-written is left."""
+    raise SystemExit(128 + signum)
+
+
 def main(argv=None) -> int:
+    import signal
+
     args = parser().parse_args(argv)
+    debug = bool(os.environ.get("GRASP_HBM_DEBUG"))
+    previous = None
     try:
+        previous = signal.signal(signal.SIGTERM, _terminate)
+    except ValueError:  # not the main thread (e.g. called from a notebook's worker thread)
+        pass
+    try:
+        _check_options(args)
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message=".*os.fork.*")
             return args.fn(args)
     except UsageError as e:
         print(f"grasp-hbm {args.command}: error: {e}", file=sys.stderr)
         return 2
-    except (ValueError, OSError) as e:  # DataError, StudyError are ValueErrors; OSError: files
-        if os.environ.get("GRASP_HBM_DEBUG"):
+    except KeyboardInterrupt:
+        print(f"grasp-hbm {args.command}: interrupted; no output was written", file=sys.stderr)
+        return 130
+    except Exception as e:  # every failure is one line (DataError, StudyError: ValueErrors; OSError: files)
+        if debug:
             raise
-        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
-        print(f"grasp-hbm {args.command}: error: {msg}", file=sys.stderr)
+        print(f"grasp-hbm {args.command}: error: {_one_line(e)}", file=sys.stderr)
         return 2
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _one_line(e: BaseException) -> str:
+    """A one-line message: the error's own for our errors and for OSError (with the file's
+    name); for anything unexpected, its type and text and how to see the traceback."""
+    if isinstance(e, OSError) and e.filename is not None:
+        return f"{e.filename}: {e.strerror or type(e).__name__}"
+    msg = str(e).splitlines()[0] if str(e) else ""
+    if isinstance(e, (ValueError, OSError)):
+        return msg or type(e).__name__
+    return (f"{type(e).__name__}: {msg} (an unexpected failure: set GRASP_HBM_DEBUG=1 for the traceback and "
+            f"please report it)")
 
 
 def entry() -> None:

@@ -30,6 +30,7 @@ import numpy as np
 from hbm import infer, metrics as _metrics
 from hbm.fit import PRIORS, table_draws
 from hbm.networks import Network, eq1
+from hbm.outputs import safe_name
 
 SEMANTICS = ("paper", "trial")
 #: The two grasps of the paper's Fig. 5: (name, behaviour, object, task, success).
@@ -308,6 +309,7 @@ def save_truth(population: Mapping, subject_tables: Mapping, path, settings: Map
     from pathlib import Path
 
     Path(path).write_text(json.dumps({
+        "kind": "grasp-hbm-truth",
         "population": {n: np.asarray(t).tolist() for n, t in population.items()},
         "subjects": {s: {n: np.asarray(t).tolist() for n, t in tabs.items()} for s, tabs in subject_tables.items()},
         "settings": dict(settings or {})}))
@@ -319,12 +321,33 @@ def load_truth(path) -> dict:
     from pathlib import Path
 
     try:
-        d = json.loads(Path(path).read_text())
-        return {"population": {n: np.asarray(t) for n, t in d["population"].items()},
-                "subjects": {s: {n: np.asarray(t) for n, t in tabs.items()} for s, tabs in d["subjects"].items()},
-                "settings": d.get("settings", {})}
-    except (OSError, json.JSONDecodeError, KeyError, TypeError, AttributeError) as e:
-        raise ValueError(f"{path}: not a truth file ({e})") from None
+        d = json.loads(Path(path).read_text(encoding="utf-8-sig"))
+        out = {"population": {n: _table(path, "population", n, t) for n, t in d["population"].items()},
+               "subjects": {s: {n: _table(path, f"subject {s!r}", n, t) for n, t in tabs.items()}
+                            for s, tabs in d["subjects"].items()},
+               "settings": d.get("settings", {})}
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, AttributeError) as e:
+        raise ValueError(f"{path}: not a truth file ({type(e).__name__}: {e})") from None
+    if d.get("kind", "grasp-hbm-truth") != "grasp-hbm-truth":
+        raise ValueError(f"{path}: not a truth file (kind {d.get('kind')!r})")
+    return out
+
+
+def _table(path, part: str, name: str, rows) -> np.ndarray:
+    """A conditional table read from a file: finite, non-negative, every row summing to 1."""
+    t = np.asarray(rows, dtype=np.float64)
+    if t.ndim < 1 or t.shape[-1] < 1:
+        raise ValueError(f"{path}: {part} table {name!r} has shape {t.shape}, not (parents..., states)")
+    bad = ~np.isfinite(t) | (t < 0)
+    if bad.any():
+        raise ValueError(f"{path}: {part} table {name!r}, entry {tuple(int(i) for i in np.argwhere(bad)[0])}: "
+                         f"{t[tuple(np.argwhere(bad)[0])]!r} is not a probability")
+    sums = t.sum(-1)
+    off = np.abs(sums - 1) > 1e-4
+    if off.any():
+        row = tuple(int(i) for i in np.argwhere(off)[0])
+        raise ValueError(f"{path}: {part} table {name!r}, row {row} sums to {float(sums[row]):.6g}, not 1")
+    return t
 
 
 def save_result(result: LosoResult, directory) -> list:
@@ -365,7 +388,10 @@ def save_result(result: LosoResult, directory) -> list:
                             if (p, sem) in r.bands[e]:
                                 a[ie, ip, isem] = r.bands[e][(p, sem)][var][j]
                 ds[f"band_{side}_{var}"] = (("example", "prior", "semantics", "time", var), a)
-    ds.attrs.update({"hbm_network": json.dumps(to_spec(net)), "hbm_network_name": net.name,
+    for p in r.full_fits:
+        safe_name(p, "prior")
+    ds.attrs.update({"kind": "grasp-hbm-paper-predictions",
+                     "hbm_network": json.dumps(to_spec(net)), "hbm_network_name": net.name,
                      "settings": json.dumps(r.settings), "timings": json.dumps(r.timings),
                      "diagnostics": json.dumps(r.diagnostics)})
     paths = [d / "predictions.nc"]
@@ -395,7 +421,7 @@ def load_result(directory) -> LosoResult:
     with xr.open_dataset(f, engine="h5netcdf") as ds:
         ds = ds.load()
     net = from_spec(json.loads(ds.attrs["hbm_network"]), name=ds.attrs.get("hbm_network_name", "network"))
-    priors = tuple(str(p) for p in ds["prior"].values)
+    priors = tuple(safe_name(str(p), f"{f}: prior") for p in ds["prior"].values)
     sems = [str(x) for x in ds["semantics"].values]
     probs = {(p, sem): ds["probs"].values[i, j] for i, p in enumerate(priors) for j, sem in enumerate(sems)}
     ess = {p: ds["ess"].values[i] for i, p in enumerate(priors)}
@@ -426,7 +452,7 @@ def metrics(result: LosoResult, rng: np.random.Generator, n_boot: int = 1000, bi
     comparison of the priors."""
     r = result
     sub = r.subjects
-    out = {"trials": len(r.trial_ids), "subjects": sorted(set(sub.tolist())), "bins": bins,
+    out = {"kind": "grasp-hbm-paper-metrics", "trials": len(r.trial_ids), "subjects": sorted(set(sub.tolist())), "bins": bins,
            "decision_threshold": threshold, "priors": {}}
 
     def pb(a):

@@ -622,6 +622,9 @@ def filter(network: Network, tables, evidence: Mapping[str, object], query=("B",
                          + ", ".join(f"{n}{tuple(ev[n].shape)}" for n in sample_names)) from None
     if len(full) < 1:
         raise ValueError("sample-level evidence needs a time axis: shape (*batch, time)")
+    if full[-1] == 0:
+        raise ValueError("sample-level evidence has no samples (its time axis has length 0): there is "
+                         "no answer after a sample to give; a grasp needs at least one")
     batch = full[:-1]
     tev = {}
     for n in trial_names:

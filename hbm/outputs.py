@@ -9,13 +9,16 @@
   whole (old and new files are never mixed). On any error the staging folder is removed and a
   name this run claimed is released.
 
-Stale staging folders of killed runs (``.NAME.partial-*``) are removed, with a message, the next
-time a run writes to the same name.
+Staging files and folders are named ``.NAME.partial-PID-*``; one whose process is gone (a run
+killed with SIGKILL or a power cut) is removed, with a message, the next time a run writes to
+the same name. Every other exit path removes its own (``grasp-hbm`` turns SIGTERM into a
+normal exit so that it does too).
 """
 
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import sys
 import tempfile
@@ -61,24 +64,83 @@ def claim_file(tmp: str | os.PathLike, path: str | os.PathLike, force: bool = Fa
 
 
 def temp_sibling(path: str | os.PathLike, suffix: str = "") -> Path:
-    """A new, empty temporary file next to ``path`` (so a rename onto it is atomic)."""
+    """A new, empty temporary file next to ``path`` (so a rename onto it is atomic); its name
+    carries this process's id, so a leftover of a killed run is recognised as stale."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.partial-", suffix=suffix, dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.partial-{os.getpid()}-", suffix=suffix, dir=path.parent)
     os.close(fd)
     return Path(tmp)
 
 
-def _clean_stale(out: Path, say) -> None:
-    for p in out.parent.glob(f".{out.name}.partial-*"):
-        try:
-            age = os.stat(p).st_mtime
-        except OSError:
-            continue
-        import time
+def write_file(path: str | os.PathLike, write, force: bool = False, say=None) -> Path:
+    """Write one output file whole or not at all: ``write(tmp)`` fills a temporary sibling,
+    which then claims ``path`` (:func:`claim_file`). On any error, the temporary file is
+    removed and ``path`` is untouched.
 
-        if time.time() - age > 60:  # a live run touches its folder as it writes
-            say(f"removing the staging folder {p} of an earlier run that did not finish")
-            shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+    Raises:
+        OutputExists: ``path`` exists (without ``force``), also if it appeared while writing.
+    """
+    path = Path(path)
+    if path.exists() and not force:
+        raise OutputExists(f"{path} exists (use --force to replace it)")
+    if path.is_dir():
+        raise IsADirectoryError(f"output {path} is a directory, not a file")
+    _clean_stale(path, say or _say)
+    tmp = temp_sibling(path, path.suffix)
+    try:
+        write(tmp)
+        return claim_file(tmp, path, force)
+    except OSError as e:
+        raise _as_output(e, tmp, path) from None
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _as_output(e: OSError, tmp: Path, out: Path) -> OSError:
+    """The same error, naming the output the user asked for instead of its temporary file."""
+    name = str(e.filename) if e.filename is not None else ""
+    if isinstance(e, OutputExists) or not name.startswith(str(tmp)):
+        return e
+    return type(e)(e.errno, e.strerror, str(out) + name[len(str(tmp)):])
+
+
+def _say(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _clean_stale(out: Path, say) -> None:
+    """Remove the staging files and folders of runs that were killed (their process is gone),
+    saying so; those of live runs are left alone."""
+    for p in out.parent.glob(f".{out.name}.partial-*"):
+        pid = p.name[len(f".{out.name}.partial-"):].split("-", 1)[0]
+        if not pid.isdigit() or _alive(int(pid)):
+            continue
+        say(f"removing {p}, left by an earlier run (process {pid}) that did not finish")
+        shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+
+
+_SAFE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]{0,63}")
+
+
+def safe_name(name: str, what: str) -> str:
+    """``name`` if it can be a file name inside a folder (letters, digits, ``_ . + -``, not
+    starting with a dot, no path separator, no ``..``), else a ``ValueError`` naming ``what``.
+    Names read from data (a prior, a trial id) never become paths outside their folder."""
+    name = str(name)
+    if not _SAFE.fullmatch(name) or ".." in name:
+        raise ValueError(f"{what} {name!r} cannot name a file: use letters, digits and _ . + - only "
+                         f"(at most 64, not starting with a dot)")
+    return name
 
 
 class StagedDir:
@@ -90,10 +152,11 @@ class StagedDir:
         NotADirectoryError: ``out`` is a file.
     """
 
-    def __init__(self, out: str | os.PathLike, force: bool = False, say=None):
+    def __init__(self, out: str | os.PathLike, force: bool = False, say=None, hint: str = " (use --force to replace it)"):
         self.out = Path(out)
         self.force = force
-        self.say = say or (lambda m: print(m, file=sys.stderr, flush=True))
+        self.hint = hint
+        self.say = say or _say
         self.claimed = False
         self.tmp: Path | None = None
         self.check()
@@ -103,7 +166,7 @@ class StagedDir:
         if out.exists() and not out.is_dir():
             raise NotADirectoryError(f"output {out} exists and is not a directory")
         if out.exists() and any(out.iterdir()) and not self.force:
-            raise OutputExists(f"output directory {out} is not empty (use --force to replace it)")
+            raise OutputExists(f"output directory {out} is not empty{self.hint}")
 
     def __enter__(self) -> Path:
         out = self.out
@@ -115,20 +178,34 @@ class StagedDir:
             except FileExistsError:
                 raise OutputExists(f"output {out} was created by another process meanwhile") from None
             self.claimed = True
-        self.tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
-        os.chmod(self.tmp, 0o777 & ~_umask())  # the run folder gets the user's normal permissions
+        try:
+            self.tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-{os.getpid()}-", dir=out.parent))
+            os.chmod(self.tmp, 0o777 & ~_umask())  # the run folder gets the user's normal permissions
+        except BaseException:
+            self.__exit__(*sys.exc_info())
+            raise
         return self.tmp
 
     def __exit__(self, exc_type, exc, tb):
         out, tmp = self.out, self.tmp
+        if isinstance(exc, OSError) and tmp is not None:
+            renamed = _as_output(exc, tmp, out)
+            if renamed is not exc:
+                self._cleanup()
+                raise renamed from None
+        self._cleanup(exc_type is None)
+        return False
+
+    def _cleanup(self, success: bool = False) -> None:
+        out, tmp = self.out, self.tmp
         try:
-            if exc_type is None:
+            if success:
                 try:
                     os.rename(tmp, out)  # replaces our claimed, empty directory in one step
                 except OSError:
                     if not self.force:
                         raise OutputExists(f"output {out} was written by another process meanwhile; this "
-                                           f"run's results are not kept (use --force to replace)") from None
+                                           f"run's results are not kept") from None
                     old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
                     os.rename(out, old / "x")
                     os.rename(tmp, out)
@@ -142,7 +219,7 @@ class StagedDir:
                     out.rmdir()  # release the name if it is still the empty directory we made
                 except OSError:
                     pass
-        return False
+                self.claimed = False
 
 
-__all__ = ["StagedDir", "claim_file", "temp_sibling", "OutputExists"]
+__all__ = ["StagedDir", "claim_file", "temp_sibling", "write_file", "safe_name", "OutputExists"]

@@ -68,7 +68,9 @@ def test_pipeline_of_subcommands_and_bad_input(tmp_path, capsys):
     assert cli.main(["simulate", "--out", str(data), *TINY_SIM]) == 0
     assert (data / "dataset.nc").exists() and (data / "truth.json").exists()
     assert cli.main(["features", "--data", str(data), "--out", str(feat), "--exclude", "s3"]) == 0
-    assert (tmp_path / "f.nc.discretiser.json").exists()
+    from features.spec import Discretiser
+
+    assert Discretiser.load(feat).method == "range"  # the discretiser travels inside the features file
     assert cli.main(["fit", "--features", str(feat), "--prior", "bdeu", "--exclude", "s3", "--out", str(post)]) == 0
     assert cli.main(["classify", "--posterior", str(post), "--features", str(feat), "--subjects", "s3",
                      "--out", str(run), "--draws", "20"]) == 0
@@ -76,7 +78,7 @@ def test_pipeline_of_subcommands_and_bad_input(tmp_path, capsys):
     m = json.loads((run / "metrics.json").read_text())
     assert m["subjects"] == ["s3"] and "bdeu" in m["priors"]
     assert cli.main(["report", "--run", str(run), "--bootstrap", "20"]) == 0
-    assert (run / "report.html").exists()
+    assert (run / "report" / "report.html").exists()
     capsys.readouterr()
 
     before = post.read_bytes()
