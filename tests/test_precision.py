@@ -1,18 +1,16 @@
 """Long grasps stay exact, and x64 on or off gives the same draws (issue 13, item 3)."""
 
-import json
 import os
 import subprocess
 import sys
 import textwrap
-import warnings
 from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
 
-from hbm import fit, infer, networks, sample
+from hbm import infer, networks, sample
 from tests import oracle
 from tests.helpers import random_codes, random_tables
 
@@ -61,36 +59,35 @@ def test_predictive_weights_a_long_grasp_as_float64_does(n_samples):
 
 
 _X64_SCRIPT = textwrap.dedent("""
-    import sys, numpy as np, jax
-    from hbm import fit, infer, tables, sample
+    import sys, numpy as np, jax, arviz as az
+    from hbm import fit, infer, networks, tables, sample
     from features.simulate import subject_tables
-    post = fit.load_posterior(sys.argv[1])
+    net = networks.Network((networks.Variable("Z", ("a", "b"), "trial"),
+                            networks.Variable("Y", ("u", "v", "w"), "sample", ("Z",))), "small")
+    # a hierarchical posterior of fixed float32 draws (as NUTS writes them): 2 chains x 50 draws
+    rng = np.random.default_rng(0)
+    mu = {n: rng.dirichlet(np.ones(net[n].card), (2, 50) + net.table_shape(n)[:-1]).astype(np.float32)
+          for n in net.names}
+    kappa = {n: rng.gamma(5.0, 4.0, (2, 50)).astype(np.float32) for n in net.names}
+    idata = az.from_dict(posterior={**{f"mu_{n}": m for n, m in mu.items()}, **{f"kappa_{n}": k for n, k in kappa.items()}})
+    post = fit.MCMCPosterior(net, idata, True, ("s1", "s2"), "hierarchical")
     new = post.tables(key=jax.random.key(3))
     ev = {"Y": np.array([[0, 1, 2, 1, 1, 0]], np.int32)}
-    pred = infer.predictive(post.network, new, ev, ("Z",))
-    rnd = tables.random(post.network, jax.random.key(4), n_draws=3)
-    anc = sample.ancestral(post.network, {n: t[0] for n, t in rnd.items()}, jax.random.key(5), 4, 5)
-    own = subject_tables(post.network, {n: t[0] for n, t in rnd.items()}, jax.random.key(6), ("s1", "s2"), 20.0)
-    np.savez(sys.argv[2], new_Y=np.asarray(new["Y"]), new_Z=np.asarray(new["Z"]), pred=pred.mean,
+    pred = infer.predictive(net, new, ev, ("Z",))
+    rnd = tables.random(net, jax.random.key(4), n_draws=3)
+    anc = sample.ancestral(net, {n: t[0] for n, t in rnd.items()}, jax.random.key(5), 4, 5)
+    own = subject_tables(net, {n: t[0] for n, t in rnd.items()}, jax.random.key(6), ("s1", "s2"), 20.0)
+    np.savez(sys.argv[1], new_Y=np.asarray(new["Y"]), new_Z=np.asarray(new["Z"]), pred=pred.mean,
              rnd=np.asarray(rnd["Y"]), anc=anc["Y"], own=own["s2"]["Y"])
 """)
 
 
 def test_x64_on_or_off_gives_the_same_draws_and_answers(tmp_path):
-    small = networks.Network((networks.Variable("Z", ("a", "b"), "trial"),
-                              networks.Variable("Y", ("u", "v", "w"), "sample", ("Z",))), "small")
-    truth = {"Z": np.array([0.5, 0.5], np.float32), "Y": np.array([[0.2, 0.5, 0.3], [0.6, 0.3, 0.1]], np.float32)}
-    data = sample.ancestral(small, truth, jax.random.key(1), 12, 4)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", fit.ConvergenceWarning)
-        post = fit.fit(small, data, "hierarchical", key=jax.random.key(2), subjects=np.array(["a", "b", "c"] * 4),
-                       num_warmup=30, num_samples=30, num_chains=2, progress=False)
-    post.save(tmp_path / "post.nc")
     (tmp_path / "x64.py").write_text(_X64_SCRIPT)
     out = {}
     for flag in ("0", "1"):
         env = {**os.environ, "JAX_ENABLE_X64": flag, "PYTHONPATH": str(ROOT)}
-        subprocess.run([sys.executable, str(tmp_path / "x64.py"), str(tmp_path / "post.nc"), str(tmp_path / f"{flag}.npz")],
+        subprocess.run([sys.executable, str(tmp_path / "x64.py"), str(tmp_path / f"{flag}.npz")],
                        check=True, env=env, cwd=ROOT, timeout=300)
         out[flag] = np.load(tmp_path / f"{flag}.npz")
     for name in out["0"].files:
