@@ -78,3 +78,16 @@ def run_loso(args, priors, seed: int | None = None, persistence: float | None = 
 
 def write_json(path: Path, obj) -> None:
     path.write_text(json.dumps(obj, indent=1))
+
+
+def staged(out: Path, force: bool = False):
+    """The output folder of an experiment, written whole at the end (``hbm.outputs.StagedDir``):
+    ``with staged(args.out, args.force) as d: ...write into d...``. A failure leaves no partial
+    folder, and a folder that another run filled meanwhile is not replaced."""
+    from hbm.outputs import OutputExists, StagedDir
+
+    try:
+        return StagedDir(out, force)
+    except (OutputExists, NotADirectoryError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None

@@ -17,7 +17,7 @@ from pathlib import Path
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from experiments._common import add_data_args, check_out, check_priors, run_loso, write_json  # noqa: E402
+from experiments._common import add_data_args, check_out, check_priors, run_loso, write_json, staged  # noqa: E402
 
 
 def main(argv=None) -> dict:
@@ -64,25 +64,25 @@ def main(argv=None) -> dict:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        args.out.mkdir(parents=True, exist_ok=True)
-        write_json(args.out / "comparison.json", out)
-        fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 3.4))
-        for ax, k in zip(axes, keys):
-            for j, p in enumerate(priors):
-                v = per_seed[p][k]
-                ax.plot(np.full(len(v), j), v, "o", alpha=0.5, color=f"C{j}")
-                ax.plot([j - 0.25, j + 0.25], [np.mean(v)] * 2, color=f"C{j}", lw=2)
-            if out["oracle"]:
-                ax.axhline(out["oracle"][k], color="k", ls="--", lw=1, label="oracle")
-                ax.legend(fontsize=7)
-            ax.set_xticks(range(len(priors)))
-            ax.set_xticklabels(priors, rotation=30, ha="right")
-            ax.set_title(f"{k} ({args.semantics} semantics)")
-        fig.suptitle(f"held-out subjects, {len(args.seeds)} simulated data sets (dots) and their mean")
-        fig.tight_layout()
-        fig.savefig(args.out / "compare_priors.png", dpi=110)
-        plt.close(fig)
-        print(f"wrote {args.out}/comparison.json and compare_priors.png")
+        with staged(args.out, args.force) as out_dir:  # appears whole, or not at all
+            write_json(out_dir / "comparison.json", out)
+            fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 3.4))
+            for ax, k in zip(axes, keys):
+                for j, p in enumerate(priors):
+                    v = per_seed[p][k]
+                    ax.plot(np.full(len(v), j), v, "o", alpha=0.5, color=f"C{j}")
+                    ax.plot([j - 0.25, j + 0.25], [np.mean(v)] * 2, color=f"C{j}", lw=2)
+                if out["oracle"]:
+                    ax.axhline(out["oracle"][k], color="k", ls="--", lw=1, label="oracle")
+                    ax.legend(fontsize=7)
+                ax.set_xticks(range(len(priors)))
+                ax.set_xticklabels(priors, rotation=30, ha="right")
+                ax.set_title(f"{k} ({args.semantics} semantics)")
+            fig.suptitle(f"held-out subjects, {len(args.seeds)} simulated data sets (dots) and their mean")
+            fig.tight_layout()
+            fig.savefig(out_dir / "compare_priors.png", dpi=110)
+            plt.close(fig)
+            print(f"wrote {args.out}/comparison.json and compare_priors.png")
     return out
 
 

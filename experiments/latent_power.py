@@ -15,7 +15,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from experiments._common import check_out, check_priors, write_json  # noqa: E402
+from experiments._common import check_out, check_priors, write_json, staged  # noqa: E402
 
 
 def latent_study(study, variable: str):
@@ -78,8 +78,8 @@ def main(argv=None) -> dict:
         print(f"  {name:10s} {p:12s} accuracy_B {acc.mean():.3f} +- {se(acc):.3f}   log_loss_B {ll.mean():.3f} "
               f"+- {se(ll):.3f}")
     if args.out is not None:
-        args.out.mkdir(parents=True, exist_ok=True)
-        write_json(args.out / "results.json", out)
+        with staged(args.out, False) as out_dir:  # appears whole, or not at all
+            write_json(out_dir / "results.json", out)
     return out
 
 

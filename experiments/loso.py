@@ -17,7 +17,7 @@ from pathlib import Path
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from experiments._common import add_data_args, check_out, check_priors, run_loso, write_json  # noqa: E402
+from experiments._common import add_data_args, check_out, check_priors, run_loso, write_json, staged  # noqa: E402
 
 
 def main(argv=None) -> dict:
@@ -43,12 +43,12 @@ def main(argv=None) -> dict:
     if args.out is not None:
         from hbm import evaluation, report
 
-        args.out.mkdir(parents=True, exist_ok=True)
-        evaluation.save_result(res, args.out)
-        figs = report.make_figures(res, m, args.out, None)
-        write_json(args.out / "metrics.json", m)
-        report.write(args.out, m, figs)
-        print(f"wrote {args.out}")
+        with staged(args.out, args.force) as out_dir:  # appears whole, or not at all
+            evaluation.save_result(res, out_dir)
+            figs = report.make_figures(res, m, out_dir, None)
+            write_json(out_dir / "metrics.json", m)
+            report.write(out_dir, m, figs)
+            print(f"wrote {args.out}")
     return m
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from experiments._common import add_data_args, check_out, check_priors, run_loso  # noqa: E402
+from experiments._common import add_data_args, check_out, check_priors, run_loso, staged  # noqa: E402
 
 
 def main(argv=None) -> dict:
@@ -53,17 +53,17 @@ def main(argv=None) -> dict:
     if prior not in res.priors:
         print(f"error: prior {prior!r} is not in the run; it has {list(res.priors)}", file=sys.stderr)
         raise SystemExit(2)
-    args.out.mkdir(parents=True, exist_ok=True)
-    written = {}
-    f3 = report.fig_tables(res, prior, args.out / "fig3_tables.png", truth)
-    if f3 is not None:
-        written["fig3"] = str(f3)
-    f5 = report.fig_belief(res, prior, args.out / "fig5_belief.png")
-    if f5 is not None:
-        written["fig5"] = str(f5)
-    missing = [name for name, _, _, _, _ in evaluation.EXAMPLES if name not in res.examples]
-    for name in missing:
-        print(f"note: no held-out trial '{name}' in the data; Fig. 5 shows the others")
+    with staged(args.out, args.force) as out_dir:  # appears whole, or not at all
+        written = {}
+        f3 = report.fig_tables(res, prior, out_dir / "fig3_tables.png", truth)
+        if f3 is not None:
+            written["fig3"] = str(args.out / Path(f3).name)
+        f5 = report.fig_belief(res, prior, out_dir / "fig5_belief.png")
+        if f5 is not None:
+            written["fig5"] = str(args.out / Path(f5).name)
+        missing = [name for name, _, _, _, _ in evaluation.EXAMPLES if name not in res.examples]
+        for name in missing:
+            print(f"note: no held-out trial '{name}' in the data; Fig. 5 shows the others")
     for k, v in written.items():
         print(f"wrote {v}")
     return written

@@ -98,21 +98,23 @@ def main(argv=None) -> dict:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / "results.json").write_text(json.dumps(results, indent=2))
-        t = np.arange(args.samples) / 30.0
-        fig, ax = plt.subplots(figsize=(6, 3.2))
-        for b, label in enumerate(net["B"].states):
-            q = np.quantile(belief[..., b], [0.05, 0.5, 0.95], axis=0)
-            ax.plot(t, q[1], label=label, lw=2 if b == true_b else 1)
-            ax.fill_between(t, q[0], q[2], alpha=0.2)
-        ax.set(xlabel="time (s)", ylabel="P(B | samples so far)", ylim=(0, 1),
-               title=f"test grasp 0, true behaviour {net['B'].states[true_b]} (trial semantics)")
-        ax.legend(fontsize=7, loc="center right")
-        fig.tight_layout()
-        fig.savefig(args.out / "belief.png", dpi=120)
-        plt.close(fig)
-        print(f"wrote {args.out / 'results.json'} and {args.out / 'belief.png'}")
+        from hbm.outputs import StagedDir
+
+        with StagedDir(args.out, args.force) as out_dir:  # appears whole, or not at all
+            (out_dir / "results.json").write_text(json.dumps(results, indent=2))
+            t = np.arange(args.samples) / 30.0
+            fig, ax = plt.subplots(figsize=(6, 3.2))
+            for b, label in enumerate(net["B"].states):
+                q = np.quantile(belief[..., b], [0.05, 0.5, 0.95], axis=0)
+                ax.plot(t, q[1], label=label, lw=2 if b == true_b else 1)
+                ax.fill_between(t, q[0], q[2], alpha=0.2)
+            ax.set(xlabel="time (s)", ylabel="P(B | samples so far)", ylim=(0, 1),
+                   title=f"test grasp 0, true behaviour {net['B'].states[true_b]} (trial semantics)")
+            ax.legend(fontsize=7, loc="center right")
+            fig.tight_layout()
+            fig.savefig(out_dir / "belief.png", dpi=120)
+            plt.close(fig)
+            print(f"wrote {args.out / 'results.json'} and {args.out / 'belief.png'}")
     return results
 
 

@@ -20,7 +20,7 @@ from pathlib import Path
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from experiments._common import add_data_args, check_out, check_priors, run_loso, write_json  # noqa: E402
+from experiments._common import add_data_args, check_out, check_priors, run_loso, write_json, staged  # noqa: E402
 
 
 def main(argv=None) -> dict:
@@ -64,27 +64,27 @@ def main(argv=None) -> dict:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        args.out.mkdir(parents=True, exist_ok=True)
-        write_json(args.out / "semantics.json", out)
-        vals = args.persistence_values
-        fig, axes = plt.subplots(1, len(vals), figsize=(3.6 * len(vals), 3.4), squeeze=False, sharey=True)
-        for ax, rho in zip(axes[0], vals):
-            ax.plot([0, 1], [0, 1], color="0.7", lw=1)
-            for j, p in enumerate(priors):
-                for sem, style in (("trial", "-"), ("paper", "--")):
-                    r = rel[(rho, p, sem)]
-                    ok = np.asarray(r["count"]) > 0
-                    ece = out["settings"][f"persistence={rho:g}"][p][sem]["ece_B"]
-                    ax.plot(np.asarray(r["confidence"])[ok], np.asarray(r["accuracy"])[ok], style, marker="o", ms=3,
-                            color=f"C{j}", label=f"{p} {sem} (ECE {ece:.3f})")
-            ax.set(xlim=(0, 1), ylim=(0, 1), xlabel="confidence in top B", title=f"persistence {rho:g}")
-            ax.legend(fontsize=6, loc="upper left")
-        axes[0][0].set_ylabel("accuracy")
-        fig.suptitle("reliability of B on held-out subjects: paper vs trial semantics")
-        fig.tight_layout()
-        fig.savefig(args.out / "semantics.png", dpi=110)
-        plt.close(fig)
-        print(f"wrote {args.out}/semantics.json and semantics.png")
+        with staged(args.out, args.force) as out_dir:  # appears whole, or not at all
+            write_json(out_dir / "semantics.json", out)
+            vals = args.persistence_values
+            fig, axes = plt.subplots(1, len(vals), figsize=(3.6 * len(vals), 3.4), squeeze=False, sharey=True)
+            for ax, rho in zip(axes[0], vals):
+                ax.plot([0, 1], [0, 1], color="0.7", lw=1)
+                for j, p in enumerate(priors):
+                    for sem, style in (("trial", "-"), ("paper", "--")):
+                        r = rel[(rho, p, sem)]
+                        ok = np.asarray(r["count"]) > 0
+                        ece = out["settings"][f"persistence={rho:g}"][p][sem]["ece_B"]
+                        ax.plot(np.asarray(r["confidence"])[ok], np.asarray(r["accuracy"])[ok], style, marker="o", ms=3,
+                                color=f"C{j}", label=f"{p} {sem} (ECE {ece:.3f})")
+                ax.set(xlim=(0, 1), ylim=(0, 1), xlabel="confidence in top B", title=f"persistence {rho:g}")
+                ax.legend(fontsize=6, loc="upper left")
+            axes[0][0].set_ylabel("accuracy")
+            fig.suptitle("reliability of B on held-out subjects: paper vs trial semantics")
+            fig.tight_layout()
+            fig.savefig(out_dir / "semantics.png", dpi=110)
+            plt.close(fig)
+            print(f"wrote {args.out}/semantics.json and semantics.png")
     return out
 
 
