@@ -89,31 +89,54 @@ def ece(probs, truth, bins: int = 10) -> float:
     return float(np.sum(count / count.sum() * gap))
 
 
-def decision_times(probs, times, threshold: float = 0.9) -> np.ndarray:
-    """Per trial, the time at which the top probability passes ``threshold`` and stays above it
-    until the end; NaN where it never settles. ``probs (trials, time, k)``, ``times (trials,
-    time)`` in seconds (NaN in padding, whose answers are held and so never change the result)."""
+def decisions(probs, times, threshold: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
+    """Per trial, the decision and when it was made: the first sample after which the top class
+    no longer changes and its probability stays at or above ``threshold`` to the end. Returns
+    ``(time, class)``: NaN and -1 where the answer never settles. A switch of the top class
+    between two confident answers (0 at 0.95, then 1 at 0.95) restarts the clock.
+
+    ``probs (trials, time, k)``, ``times (trials, time)`` in seconds (NaN in padding, whose
+    answers are held and so never change the result)."""
     p = np.asarray(probs)
     tm = np.asarray(times, np.float64)
     if p.ndim != 3 or tm.shape != p.shape[:2]:
         raise ValueError(f"expected probs (trials, time, k) and times (trials, time), got {p.shape}, {tm.shape}")
-    above = p.max(-1) >= threshold
-    # stays above from index j on: suffix-all along time
-    stays = np.flip(np.logical_and.accumulate(np.flip(above, axis=1), axis=1), axis=1)
+    n = len(p)
+    if p.shape[1] == 0:
+        return np.full(n, np.nan), np.full(n, -1)
+    top = p.argmax(-1)
+    last = top[:, -1:]
+    ok = (p.max(-1) >= threshold) & (top == last)
+    # holds from index j on: suffix-all along time
+    stays = np.flip(np.logical_and.accumulate(np.flip(ok, axis=1), axis=1), axis=1)
     first = np.argmax(stays, axis=1)
-    decided = stays[np.arange(len(p)), first]
-    t = tm[np.arange(len(p)), first]
-    return np.where(decided & np.isfinite(t), t, np.nan)
+    decided = stays[np.arange(n), first]
+    t = tm[np.arange(n), first]
+    decided &= np.isfinite(t)
+    return np.where(decided, t, np.nan), np.where(decided, last[:, 0], -1)
 
 
-def time_to_decision(probs, times, threshold: float = 0.9) -> dict:
-    """``median_s`` and ``mean_s`` over the trials that settle, and the ``decided`` fraction.
-    With no trial settling the times are ``None`` (JSON null), never NaN."""
-    d = decision_times(probs, times, threshold)
+def decision_times(probs, times, threshold: float = 0.9) -> np.ndarray:
+    """The times of :func:`decisions` (NaN where the answer never settles)."""
+    return decisions(probs, times, threshold)[0]
+
+
+def time_to_decision(probs, times, threshold: float = 0.9, truth=None) -> dict:
+    """``median_s`` and ``mean_s`` over the trials that settle, and the ``decided`` fraction
+    (:func:`decisions`). With ``truth``, also ``correct_median_s``: the median time to a
+    *correct* decision over the trials whose settled class is the true one, and their fraction
+    ``correct_fraction`` of all trials. With no trial settling the times are ``None`` (JSON
+    null), never NaN."""
+    d, cls = decisions(probs, times, threshold)
     ok = np.isfinite(d)
-    return {"median_s": float(np.median(d[ok])) if ok.any() else None,
-            "mean_s": float(np.mean(d[ok])) if ok.any() else None,
-            "decided": float(ok.mean()) if len(d) else 0.0, "threshold": threshold}
+    out = {"median_s": float(np.median(d[ok])) if ok.any() else None,
+           "mean_s": float(np.mean(d[ok])) if ok.any() else None,
+           "decided": float(ok.mean()) if len(d) else 0.0, "threshold": threshold}
+    if truth is not None:
+        right = ok & (cls == np.asarray(truth))
+        out["correct_median_s"] = float(np.median(d[right])) if right.any() else None
+        out["correct_fraction"] = float(right.mean()) if len(d) else 0.0
+    return out
 
 
 def scores(probs_bs, truth_b, truth_s, times, bins: int = 10, threshold: float = 0.9) -> dict:
@@ -122,11 +145,12 @@ def scores(probs_bs, truth_b, truth_s, times, bins: int = 10, threshold: float =
     if p.ndim != 4:
         raise ValueError(f"expected joint answers (trials, time, |B|, |S|), got shape {p.shape}")
     pb, ps = p.sum(-1), p.sum(-2)
-    ttd = time_to_decision(pb, times, threshold)
+    ttd = time_to_decision(pb, times, threshold, truth_b)
     return {"accuracy_B": accuracy(pb, truth_b), "accuracy_S": accuracy(ps, truth_s),
             "log_loss_B": log_loss(pb, truth_b), "brier_B": brier(pb, truth_b), "ece_B": ece(pb, truth_b, bins),
             "time_to_decision_s": ttd["median_s"], "time_to_decision_mean_s": ttd["mean_s"],
-            "decided_fraction": ttd["decided"], "n_trials": int(len(p))}
+            "decided_fraction": ttd["decided"], "time_to_correct_decision_s": ttd["correct_median_s"],
+            "correct_decided_fraction": ttd["correct_fraction"], "n_trials": int(len(p))}
 
 
 def per_subject(probs_bs, truth_b, truth_s, times, subjects, bins: int = 10, threshold: float = 0.9) -> dict:
@@ -155,5 +179,5 @@ def interval(stat: Callable[[np.ndarray], float], subjects, rng: np.random.Gener
     return [float(lo), float(hi)]
 
 
-__all__ = ["accuracy", "log_loss", "brier", "ece", "reliability", "decision_times", "time_to_decision", "scores",
+__all__ = ["accuracy", "log_loss", "brier", "ece", "reliability", "decisions", "decision_times", "time_to_decision", "scores",
            "per_subject", "cluster_bootstrap", "interval", "final", "EPS"]

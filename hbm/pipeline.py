@@ -397,9 +397,10 @@ def _target_scores(p: np.ndarray, truth: np.ndarray, times, mask, bins, threshol
     from hbm import metrics as M
 
     final = at_fraction(p, mask, 1.0)
-    ttd = M.time_to_decision(p, times, threshold)
+    ttd = M.time_to_decision(p, times, threshold, truth)
     out = {"accuracy": M.accuracy(final, truth), "log_loss": M.log_loss(final, truth), "brier": M.brier(final, truth),
            "ece": M.ece(final, truth, bins), "time_to_decision_s": ttd["median_s"], "decided_fraction": ttd["decided"],
+           "time_to_correct_decision_s": ttd["correct_median_s"], "correct_decided_fraction": ttd["correct_fraction"],
            "n_trials": int(len(truth))}
     out["along_grasp"] = {f"{int(f * 100)}%": {"accuracy": M.accuracy(at_fraction(p, mask, f), truth),
                                                "log_loss": M.log_loss(at_fraction(p, mask, f), truth)}

@@ -43,6 +43,24 @@ def test_time_to_decision_passes_and_stays():
     assert none["median_s"] is None and none["decided"] == 0.0
 
 
+def test_a_switch_between_confident_answers_restarts_the_decision_clock():
+    # class 0 at 0.95, then class 1 at 0.95 from index 2: the decision (1) is made at index 2
+    p0 = np.array([[0.95, 0.95, 0.05, 0.05, 0.05],   # switches 0 -> 1 at index 2
+                   [0.95, 0.95, 0.95, 0.95, 0.95],   # 0 from the start
+                   [0.05, 0.05, 0.05, 0.05, 0.95]])  # settles on 0 at the last sample only
+    p = np.stack([p0, 1 - p0], axis=-1)
+    t = np.tile(np.arange(5) / 30.0, (3, 1))
+    d, cls = metrics.decisions(p, t, 0.9)
+    np.testing.assert_allclose(d, [2 / 30, 0.0, 4 / 30])
+    np.testing.assert_array_equal(cls, [1, 0, 0])
+    truth = np.array([1, 1, 0])  # the second trial settles on the wrong class
+    s = metrics.time_to_decision(p, t, 0.9, truth)
+    assert s["decided"] == 1.0 and s["correct_fraction"] == pytest.approx(2 / 3)
+    assert s["correct_median_s"] == pytest.approx(3 / 30)  # median of 2/30 and 4/30
+    none = metrics.time_to_decision(np.full((2, 5, 2), 0.5), t[:2], 0.9, np.array([0, 1]))
+    assert none["correct_median_s"] is None and none["correct_fraction"] == 0.0
+
+
 def test_scores_of_joint_answers_and_per_subject(rng):
     p = rng.dirichlet(np.ones(8), size=(6, 4)).reshape(6, 4, 4, 2)
     tb, ts = rng.integers(0, 4, 6), rng.integers(0, 2, 6)
