@@ -38,6 +38,10 @@ from features.data import DataError
 from hbm.study import Study
 
 KIND = "grasp-hbm-predictions"
+#: a grasp whose answer rests on fewer effective table draws than this is named in a warning
+#: (docs/metrics.md): with ESS draws, the Monte Carlo standard error of a probability p is
+#: about sqrt(p (1 - p) / ESS), 0.16 at p = 0.5 and ESS = 10
+ESS_WARN = 10
 FRACTIONS = (0.25, 0.5, 0.75, 1.0)
 
 
@@ -338,6 +342,16 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
         data, s_all, mask = train_sets[-1]
         for p in priors:
             fits[p] = hier[None] if p == "hierarchical" and None in hier else _fit_all(study, p, data, mask, s_all, k_h)
+    for p in priors:
+        low = np.flatnonzero(ess[p] < ESS_WARN)
+        if low.size:
+            ids = [trials[i].trial_id for i in low]
+            msg = (f"prior {p}: {low.size} of {n} grasps have fewer than {ESS_WARN} effective table draws at the "
+                   f"last sample ({', '.join(map(repr, ids[:5]))}{', ...' if low.size > 5 else ''}); their answers "
+                   f"carry large Monte Carlo error: raise inference."
+                   f"{'new_subject_draws' if p == 'hierarchical' else 'n_draws'}")
+            caught.append(msg)
+            say(f"  warning: {msg}")
     for k, a in list(probs.items()) + list(refs.items()):
         if not np.all(np.isfinite(a[mask_all.any(axis=1)])):
             raise FloatingPointError(f"answers of {k} are not finite; this is a bug, please report it")
@@ -458,6 +472,9 @@ def scores(result: StudyResult, rng: np.random.Generator, n_boot: int | None = N
     for (p, sem), a in r.probs.items():
         out["priors"].setdefault(p, {})[sem] = one(a)
         out["priors"][p][sem]["effective_draws_median"] = float(np.nanmedian(r.ess[p]))
+        out["priors"][p][sem]["effective_draws_min"] = float(np.nanmin(r.ess[p]))
+        out["priors"][p][sem]["low_effective_draws_trials"] = [r.trial_ids[i] for i in
+                                                               np.flatnonzero(r.ess[p] < ESS_WARN)]
     for name, a in r.references.items():
         out["references"][name] = one(a, with_intervals=False)
     sem = "trial" if "trial" in st.semantics else st.semantics[0]

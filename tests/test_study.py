@@ -320,3 +320,19 @@ def test_folds_of_every_kind():
         if kind != "given":
             assert sorted(test.tolist()) == list(range(9)), kind
     assert [n for n, _ in pipeline.folds(st, trials)] == ["s0", "s1"]
+
+
+def test_grasps_with_few_effective_draws_are_named(key):
+    """Answers resting on fewer than ESS_WARN effective table draws are named in a warning and
+    in the scores -- on the second study (flex glove), where 2 draws make every grasp such."""
+    st = dataclasses.replace(hs.load("flex_glove"), inference={"n_draws": 2})
+    sim = simulate.simulate_study(st, jax.random.key(2), subjects=2, repetitions=1, n_samples=15)
+    said = []
+    res = pipeline.run(st, sim.dataset, key, priors=("uniform",), say=said.append)
+    assert np.all(res.ess["uniform"] <= 2 + 1e-6)
+    (w,) = [x for x in res.warnings if "effective table draws" in x]
+    assert f"{len(res.trial_ids)} of {len(res.trial_ids)} grasps" in w and repr(res.trial_ids[0]) in w
+    assert "inference.n_draws" in w and any(w in x for x in said)
+    m = pipeline.scores(res, np.random.default_rng(0), n_boot=20)
+    assert m["priors"]["uniform"]["trial"]["low_effective_draws_trials"] == res.trial_ids
+    assert m["priors"]["uniform"]["trial"]["effective_draws_min"] <= 2 + 1e-6
