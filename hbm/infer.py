@@ -686,12 +686,16 @@ class Predictive(NamedTuple):
         ess: ``(*batch, time)`` effective number of draws, ``(sum w)**2 / sum(w**2)``.
         draws: ``(n_draws, *batch, time, |q1|, ...)`` each draw's answer (``keep_draws``).
         weights: ``(n_draws, *batch, time)`` each draw's weight, summing to 1 (``keep_draws``).
+        se: ``(*batch, time, |q1|, ...)`` the Monte Carlo standard error of ``mean`` (the
+            delta-method estimate for a self-normalised importance sampler,
+            ``sqrt(sum w^2 (a - mean)^2) / sum w``; plain averaging: the standard error of a mean).
     """
 
     mean: np.ndarray
     ess: np.ndarray
     draws: np.ndarray | None = None
     weights: np.ndarray | None = None
+    se: np.ndarray | None = None
 
     def interval(self, prob: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
         """Central ``prob`` interval of the draws' answers under their weights, per entry."""
@@ -725,13 +729,16 @@ def _weighting_evidence(network: Network, evidence: Mapping, query) -> dict:
 
 @jax.jit
 def _mix(state, scale, w, answers):
-    """One chunk of draws into the running (sum w, sum w^2, sum w * answer); ``scale`` rescales
-    the old sums to the new reference, ``w`` are the chunk's weights against it (both in [0, 1],
-    computed in float64 on the host)."""
-    z, z2, acc = state
+    """One chunk of draws into the running sums (w, w^2, w a, w^2 a, w^2 a^2); ``scale``
+    rescales the old sums to the new reference, ``w`` are the chunk's weights against it (both
+    in [0, 1], computed in float64 on the host)."""
+    z, z2, acc, acc_w2, acc_w2a2 = state
     extra = (1,) * (answers.ndim - w.ndim)
-    acc = acc * scale.reshape(scale.shape + extra) + jnp.sum(w.reshape(w.shape + extra) * answers, axis=0)
-    return z * scale + w.sum(0), z2 * scale**2 + (w**2).sum(0), acc
+    s1 = scale.reshape(scale.shape + extra)
+    wa = w.reshape(w.shape + extra)
+    w2 = wa * wa
+    return (z * scale + w.sum(0), z2 * scale**2 + (w**2).sum(0), acc * s1 + jnp.sum(wa * answers, axis=0),
+            acc_w2 * s1**2 + jnp.sum(w2 * answers, axis=0), acc_w2a2 * s1**2 + jnp.sum(w2 * answers**2, axis=0))
 
 
 def _reference(top: np.ndarray, log_ev: np.ndarray):
@@ -811,7 +818,8 @@ def predictive(network: Network, draws, evidence: Mapping[str, object], query=("
             a = answers[sem]
             if state[sem] is None:
                 z = jnp.zeros(log_ev.shape[1:], a.dtype)
-                state[sem] = (z, z, jnp.zeros(a.shape[1:], a.dtype))
+                za = jnp.zeros(a.shape[1:], a.dtype)
+                state[sem] = (z, z, za, za, za)
             state[sem] = _mix(state[sem], scale, w, a)
             if keep_draws:
                 kept_a[sem].append(np.asarray(a[:stop - start]))
@@ -828,11 +836,18 @@ def predictive(network: Network, draws, evidence: Mapping[str, object], query=("
         w /= w.sum(0, keepdims=True)
     out = {}
     for sem in wanted:
-        z, z2, acc = state[sem]
+        acc_dtype = state[sem][2].dtype
+        z, z2, acc, acc_w2, acc_w2a2 = (np.asarray(x, np.float64) for x in state[sem])
         extra = (1,) * (acc.ndim - z.ndim)
-        mean = np.asarray(acc / z.reshape(z.shape + extra))
-        ess = np.asarray(z**2 / z2)
-        out[sem] = Predictive(mean, ess, np.concatenate(kept_a[sem]), w) if keep_draws else Predictive(mean, ess)
+        zz = z.reshape(z.shape + extra)
+        mean = acc / zz
+        ess = z**2 / z2
+        # delta-method variance of the self-normalised estimate: sum w^2 (a - mean)^2 / (sum w)^2
+        var = np.maximum(acc_w2a2 - 2 * mean * acc_w2 + mean**2 * z2.reshape(zz.shape), 0.0) / zz**2
+        dt = np.dtype(acc_dtype)
+        se, mean, ess = np.sqrt(var).astype(dt), mean.astype(dt), ess.astype(dt)
+        out[sem] = (Predictive(mean, ess, np.concatenate(kept_a[sem]), w, se) if keep_draws
+                    else Predictive(mean, ess, se=se))
     return out if several else out[wanted[0]]
 
 

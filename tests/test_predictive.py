@@ -123,3 +123,21 @@ def test_weighted_interval_against_sorting():
     w[7] = 1.0
     lo, hi = infer.weighted_interval(v, w, 0.9)
     assert lo[0] == hi[0] == 7.0
+
+
+def test_predictive_monte_carlo_error_matches_replicates():
+    """``se`` estimates the spread of the estimate over independent sets of draws (checked
+    against 40 replicates; the delta-method estimate is consistent, so 30% agreement)."""
+    from hbm import learn
+    from hbm.networks import Network, Variable
+
+    net = Network((Variable("Z", ("a", "b", "c"), "trial"), Variable("Y", ("u", "v"), "sample", ("Z",))), "small")
+    conc = {"Z": np.array([3.0, 2.0, 2.0]), "Y": np.array([[4.0, 2.0], [2.0, 4.0], [3.0, 3.0]])}
+    post = learn.DirichletPosterior(net, conc, {n: np.ones_like(c) for n, c in conc.items()})
+    ev = {"Y": np.array([[0, 0, 1, 0, 1, 0, 0, 0], [1, 1, 1, 0, 1, 1, 1, 1]], np.int32)}
+    reps = [infer.predictive(net, post.sample(k, 200), ev, ("Z",)) for k in jax.random.split(jax.random.key(0), 40)]
+    spread = np.std([r.mean for r in reps], axis=0, ddof=1)
+    se = np.mean([r.se for r in reps], axis=0)
+    assert se.shape == spread.shape and np.all(se > 0)
+    ratio = se[..., -1, :] / spread[..., -1, :]
+    assert np.all((ratio > 0.7) & (ratio < 1.4)), ratio
