@@ -175,6 +175,7 @@ class StudyResult:
     timings: dict = field(default_factory=dict)
     settings: dict = field(default_factory=dict)
     fits: dict = field(default_factory=dict)
+    mc_se: dict = field(default_factory=dict)  # (prior, semantics) -> Monte Carlo se of probs
 
 
 def _learn(study: Study, prior: str, data, mask, subjects, key, say) -> dict:
@@ -271,6 +272,7 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
     mask_all = np.asarray(fs0["mask"].values)
     shape = (n, m) + tuple(net[t].card for t in targets)
     probs = {(p, s): np.full(shape, np.nan, np.float32) for p in priors for s in study.semantics}
+    mc_se = {(p, s): np.full(shape, np.nan, np.float32) for p in priors for s in study.semantics}
     ess = {p: np.full(n, np.nan) for p in priors}
     refs = {}
     if truth is not None:
@@ -322,6 +324,7 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
             preds = infer.predictive(net, draws, ev, targets, semantics=study.semantics, mask=qmask)
             for sem, pr in preds.items():
                 probs[(p, sem)][test] = pr.mean
+                mc_se[(p, sem)][test] = pr.se
             if on_fold is not None:
                 on_fold(name, p, draws, ev, qmask, test)
             ess[p][test] = preds["trial"].ess[:, -1] if "trial" in preds else next(iter(preds.values())).ess[:, -1]
@@ -360,7 +363,7 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
                                                  "num_chains")}}
     return StudyResult(study, [t.trial_id for t in trials], subj, fold_of, codes_for(codes, targets), times,
                        mask_all, probs, refs, ess, {name: disc for name, _, _, disc, _ in per_fold}, diagnostics,
-                       caught, timings, settings, fits)
+                       caught, timings, settings, fits, mc_se)
 
 
 def _fit_all(study: Study, prior: str, data, mask, subjects, key):
@@ -426,6 +429,26 @@ def _target_scores(p: np.ndarray, truth: np.ndarray, times, mask, bins, threshol
     return out
 
 
+MC_REPLICATES = 50
+
+
+def _mc_error(final: np.ndarray, se: np.ndarray, truth: np.ndarray, bins: int, rng, n: int = MC_REPLICATES) -> dict:
+    """Monte Carlo standard error of the final-answer scores: their spread over ``n`` replicate
+    answers drawn around the estimate with its own Monte Carlo standard errors (independent
+    normal errors per entry, clipped and renormalised) -- the part of a score's uncertainty that
+    more table draws would remove, beside the bootstrap's over subjects."""
+    from hbm import metrics as M
+
+    vals = []
+    for _ in range(n):
+        q = np.clip(final + se * rng.standard_normal(final.shape), 1e-9, None)
+        q = q / q.sum(-1, keepdims=True)
+        vals.append((M.accuracy(q, truth), M.log_loss(q, truth), M.brier(q, truth), M.ece(q, truth, bins)))
+    sd = np.std(np.asarray(vals), axis=0, ddof=1)
+    return {"accuracy": float(sd[0]), "log_loss": float(sd[1]), "brier": float(sd[2]), "ece": float(sd[3]),
+            "replicates": n}
+
+
 def scores(result: StudyResult, rng: np.random.Generator, n_boot: int | None = None) -> dict:
     """Scores of every prior, semantics and target (and of the references), with 90% cluster
     bootstrap intervals over subjects, per-subject scores, reliability bins, confusion matrices,
@@ -440,7 +463,9 @@ def scores(result: StudyResult, rng: np.random.Generator, n_boot: int | None = N
     boot = list(M.cluster_bootstrap(r.subjects, rng, n_boot))
     subjects = sorted(set(r.subjects.tolist()))
 
-    def one(joint, with_intervals=True) -> dict:
+    mc_rng = np.random.default_rng(rng.integers(2**63))  # after the bootstrap: its draws are unchanged
+
+    def one(joint, with_intervals=True, se=None) -> dict:
         out = {}
         for t in targets:
             p = marginal(joint, targets, t)
@@ -452,6 +477,11 @@ def scores(result: StudyResult, rng: np.random.Generator, n_boot: int | None = N
                     "accuracy": _interval(lambda i: M.accuracy(final[i], truth[i]), boot),
                     "log_loss": _interval(lambda i: M.log_loss(final[i], truth[i]), boot),
                     "ece": _interval(lambda i: M.ece(final[i], truth[i], bins), boot)}
+            if se is not None:
+                # the se of a marginal is at most the sum of its joint entries' (a bound, exact
+                # for a single target)
+                sc["mc_se"] = _mc_error(final, at_fraction(marginal(se, targets, t), r.mask, 1.0), truth, bins,
+                                        mc_rng)
             sc["per_subject"] = {s: {k: v for k, v in _target_scores(p[r.subjects == s], truth[r.subjects == s],
                                                                       r.times[r.subjects == s], r.mask[r.subjects == s],
                                                                       bins, threshold).items()
@@ -470,7 +500,7 @@ def scores(result: StudyResult, rng: np.random.Generator, n_boot: int | None = N
            "subjects": subjects, "folds": st.folds.to_dict(), "bins": bins, "decision_threshold": threshold,
            "priors": {}, "references": {}}
     for (p, sem), a in r.probs.items():
-        out["priors"].setdefault(p, {})[sem] = one(a)
+        out["priors"].setdefault(p, {})[sem] = one(a, se=r.mc_se.get((p, sem)))
         out["priors"][p][sem]["effective_draws_median"] = float(np.nanmedian(r.ess[p]))
         out["priors"][p][sem]["effective_draws_min"] = float(np.nanmin(r.ess[p]))
         out["priors"][p][sem]["low_effective_draws_trials"] = [r.trial_ids[i] for i in
@@ -521,6 +551,9 @@ def save(result: StudyResult, directory) -> list:
     data = {"probs": (("prior", "semantics", "trial", "time") + tdims, probs),
             "times": (("trial", "time"), r.times), "mask": (("trial", "time"), r.mask),
             "ess": (("prior", "trial"), np.stack([r.ess[p] for p in priors]))}
+    if all((p, s_) in r.mc_se for p in priors for s_ in sems):
+        data["probs_mc_se"] = (("prior", "semantics", "trial", "time") + tdims,
+                               np.stack([np.stack([r.mc_se[(p, s_)] for s_ in sems]) for p in priors]))
     for t in targets:
         data[f"truth_{t}"] = ("trial", r.truth[t].astype(np.int16))
     for name, a in r.references.items():
@@ -570,7 +603,9 @@ def load_run(directory) -> StudyResult:
                        ds["times"].values, ds["mask"].values.astype(bool), probs, refs,
                        {p: ds["ess"].values[i] for i, p in enumerate(priors)}, {},
                        json.loads(ds.attrs.get("diagnostics", "{}")), json.loads(ds.attrs.get("warnings", "[]")),
-                       json.loads(ds.attrs.get("timings", "{}")), json.loads(ds.attrs.get("settings", "{}")))
+                       json.loads(ds.attrs.get("timings", "{}")), json.loads(ds.attrs.get("settings", "{}")),
+                       mc_se={(p, s): ds["probs_mc_se"].values[i, j] for i, p in enumerate(priors)
+                              for j, s in enumerate(sems)} if "probs_mc_se" in ds else {})
 
 
 # ------------------------------------------------------------------------------------------------
@@ -673,7 +708,8 @@ def classify(study: Study, posterior, fs, key: jax.Array, n_draws: int | None = 
     return StudyResult(study, [str(t) for t in fs["trial"].values], np.asarray(fs["subject"].values).astype(str),
                        np.array(["classified"] * len(idx), dtype=object), codes_for(codes, study.targets),
                        np.asarray(fs["t"].values), mask, probs, {}, {name: first.ess[:, -1]}, {}, {}, [], {},
-                       {"priors": [name], "n_draws": n, "folds": study.folds.to_dict()})
+                       {"priors": [name], "n_draws": n, "folds": study.folds.to_dict()},
+                       mc_se={(name, sem): np.asarray(p.se) for sem, p in preds.items()})
 
 
 __all__ = ["feature_codes", "check_features", "fit_features", "classify", "run", "scores", "save", "load_run", "StudyResult", "check_dataset", "folds", "trial_codes",

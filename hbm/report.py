@@ -530,7 +530,8 @@ def study_blocks(metrics: dict, figures: dict) -> list:
     out.append(("p", f"{m['trials']} trials from {len(m['subjects'])} subjects; {fold_text}. The discretiser and "
                      f"every prior's tables were learnt from the training trials of each fold only; answers "
                      f"integrate the table uncertainty. Targets: {', '.join(m['targets'])}. Intervals are 90% "
-                     f"bootstrap intervals that resample subjects, then trials within them."))
+                     f"bootstrap intervals that resample subjects, then trials within them; ±x is the Monte "
+                     f"Carlo standard error of the score (what more table draws would remove)."))
     x = m["priors"][best][sem0][first]
     out.append(("p", f"By held-out log loss of {first} ({sem0} semantics), the best prior is **{best}**: log loss "
                      f"{_f(x['log_loss'])} {_ci(x['intervals']['log_loss'])}, accuracy {_f(x['accuracy'])} "
@@ -546,9 +547,13 @@ def study_blocks(metrics: dict, figures: dict) -> list:
                     continue
                 z = y[t]
                 ag = z["along_grasp"]
-                rows.append([p, sem, f"{_f(z['accuracy'])} {_ci(z['intervals']['accuracy'])}",
-                             f"{_f(z['log_loss'])} {_ci(z['intervals']['log_loss'])}",
-                             f"{_f(z['ece'])} {_ci(z['intervals']['ece'])}", _f(z["brier"]),
+                mc = z.get("mc_se", {})
+
+                def cell(k, mc=mc, z=z):
+                    s_ = f"{_f(z[k])} {_ci(z['intervals'][k])}" if k in z.get("intervals", {}) else _f(z[k])
+                    return s_ + (f" ±{mc[k]:.3f}" if k in mc else "")
+
+                rows.append([p, sem, cell("accuracy"), cell("log_loss"), cell("ece"), cell("brier"),
                              _f(ag["25%"]["accuracy"]), _f(ag["50%"]["accuracy"]), _f(ag["75%"]["accuracy"]),
                              _f(z["time_to_decision_s"], 2)])
         for name, d in m.get("references", {}).items():

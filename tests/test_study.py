@@ -336,3 +336,21 @@ def test_grasps_with_few_effective_draws_are_named(key):
     m = pipeline.scores(res, np.random.default_rng(0), n_boot=20)
     assert m["priors"]["uniform"]["trial"]["low_effective_draws_trials"] == res.trial_ids
     assert m["priors"]["uniform"]["trial"]["effective_draws_min"] <= 2 + 1e-6
+
+
+def test_every_score_of_a_run_carries_its_monte_carlo_error(key, tmp_path):
+    """Scores carry a Monte Carlo standard error beside the bootstrap interval; it shrinks with
+    more table draws, and it survives save and load."""
+    st = hs.load("flex_glove")
+    sim = simulate.simulate_study(st, jax.random.key(4), subjects=2, repetitions=1, n_samples=10, concentration=1.0)
+    se = {}
+    for n in (10, 160):
+        res = pipeline.run(dataclasses.replace(st, inference={"n_draws": n}), sim.dataset, key, priors=("uniform",),
+                           say=lambda m: None)
+        m = pipeline.scores(res, np.random.default_rng(0), n_boot=20)
+        se[n] = m["priors"]["uniform"]["trial"]["grasp"]["mc_se"]
+        assert set(se[n]) >= {"accuracy", "log_loss", "brier", "ece"}
+    assert 0 < se[160]["log_loss"] < se[10]["log_loss"] and 0 < se[160]["brier"] < se[10]["brier"], se
+    pipeline.save(res, tmp_path)
+    again = pipeline.load_run(tmp_path)
+    np.testing.assert_array_equal(again.mc_se[("uniform", "trial")], res.mc_se[("uniform", "trial")])
