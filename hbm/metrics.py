@@ -11,11 +11,14 @@ last valid answer through masked or padded samples). Definitions, as in ``docs/m
 * ``brier``: mean over trials of ``sum_k (p_k - [k = true])**2`` (0 best, 2 worst);
 * ``ece``: expected calibration error of the top-state confidence over ``bins`` equal-width
   bins, ``sum_b n_b / N * |accuracy_b - confidence_b|``;
-* ``time_to_decision``: the first time the top probability passes ``threshold`` and stays
-  above it to the end of the trial (a trial that never settles has no decision time).
+* ``time_to_decision``: the first time after which the top class no longer changes and its
+  probability stays at or above ``threshold`` to the end of the trial (a trial that never
+  settles has no decision time).
 
-Intervals come from :func:`cluster_bootstrap`: subjects are resampled, then trials within each
-drawn subject, because trials of one subject are not independent.
+Intervals come from :func:`cluster_bootstrap`: subjects are resampled with all their trials,
+because trials of one subject are not independent. (Resampling trials again inside each drawn
+subject, as the first version did, counts the within-subject variance twice: the subject
+resample already carries it.)
 """
 
 from __future__ import annotations
@@ -162,13 +165,13 @@ def per_subject(probs_bs, truth_b, truth_s, times, subjects, bins: int = 10, thr
 
 
 def cluster_bootstrap(subjects: Sequence, rng: np.random.Generator, n_boot: int = 1000):
-    """Index arrays of ``n_boot`` two-stage bootstrap resamples: subjects with replacement, then
-    each drawn subject's trials with replacement."""
+    """Index arrays of ``n_boot`` cluster bootstrap resamples: subjects drawn with replacement,
+    each with all its trials."""
     subjects = np.asarray(subjects)
     groups = [np.flatnonzero(subjects == s) for s in sorted(set(subjects.tolist()))]
     for _ in range(n_boot):
         pick = rng.integers(0, len(groups), len(groups))
-        yield np.concatenate([rng.choice(groups[g], len(groups[g])) for g in pick])
+        yield np.concatenate([groups[g] for g in pick])
 
 
 def interval(stat: Callable[[np.ndarray], float], subjects, rng: np.random.Generator, n_boot: int = 1000,

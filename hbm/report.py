@@ -289,7 +289,7 @@ def blocks(metrics: dict, figures: dict) -> list:
              + ". Every subject was classified while held out (leave-one-subject-out): the discretiser and "
              "every prior's tables were learnt from the other subjects only. Answers integrate the table "
              "uncertainty (posterior draws weighted by the grasp's own likelihood). Intervals are 90% "
-             "bootstrap intervals that resample subjects, then trials within them.")
+             "bootstrap intervals that resample subjects (each with all its trials).")
     out.append(("p", setup))
     out.append(("h", 2, "Which prior won"))
     runner = cmp_["ranking"][1] if len(cmp_["ranking"]) > 1 else None
@@ -530,7 +530,7 @@ def study_blocks(metrics: dict, figures: dict) -> list:
     out.append(("p", f"{m['trials']} trials from {len(m['subjects'])} subjects; {fold_text}. The discretiser and "
                      f"every prior's tables were learnt from the training trials of each fold only; answers "
                      f"integrate the table uncertainty. Targets: {', '.join(m['targets'])}. Intervals are 90% "
-                     f"bootstrap intervals that resample subjects, then trials within them; ±x is the Monte "
+                     f"bootstrap intervals that resample subjects (each with all its trials); ±x is the Monte "
                      f"Carlo standard error of the score (what more table draws would remove)."))
     x = m["priors"][best][sem0][first]
     out.append(("p", f"By held-out log loss of {first} ({sem0} semantics), the best prior is **{best}**: log loss "

@@ -86,5 +86,10 @@ def test_cluster_bootstrap_is_reproducible_and_resamples_subjects():
     assert all(np.array_equal(x, y) for x, y in zip(one, two))
     sizes = {len(ix) for ix in one}
     assert len(sizes) > 1  # subjects of different sizes were drawn
+    groups = {"a": {0, 1, 2}, "b": {3, 4}, "c": {5, 6, 7, 8}}
+    for ix in one:  # each drawn subject comes with all its trials, once per draw: no second stage
+        counts = np.bincount(ix, minlength=9)
+        for g in groups.values():
+            assert len({counts[i] for i in g}) == 1
     lo, hi = metrics.interval(lambda ix: float(np.mean(ix)), subjects, np.random.default_rng(2), 200)
     assert 0 <= lo <= hi <= 8
