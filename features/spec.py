@@ -497,10 +497,30 @@ class Discretiser:
 
     @classmethod
     def from_dict(cls, d: Mapping) -> "Discretiser":
+        """Raises ``KeyError``/``TypeError``/``ValueError`` naming the field that is wrong."""
+        if not isinstance(d, Mapping):
+            raise TypeError(f"a discretiser is a JSON object, not {type(d).__name__}")
+        for k in ("edges", "method", "rate", "window", "polyorder"):
+            if k not in d:
+                raise KeyError(f"field {k!r} is missing")
+        if not isinstance(d["edges"], Mapping):
+            raise TypeError(f"field 'edges' must map feature names to lists of numbers, not {type(d['edges']).__name__}")
+        edges = {}
+        for k, v in d["edges"].items():
+            try:
+                e = tuple(float(x) for x in v)
+            except (TypeError, ValueError):
+                raise ValueError(f"edges of {k!r}: {v!r} is not a list of numbers") from None
+            if not all(np.isfinite(e)) or any(b <= a for a, b in zip(e, e[1:])):
+                raise ValueError(f"edges of {k!r}: {list(e)} must be finite and strictly increasing")
+            edges[k] = e
         spec = FeatureSpec.from_dict(d["spec"]) if d.get("spec") else None
-        return cls({k: tuple(float(e) for e in v) for k, v in d["edges"].items()}, d["method"], float(d["rate"]),
-                   int(d["window"]), int(d["polyorder"]), dict(d.get("meta", {})),
-                   {k: tuple(v) for k, v in d.get("states", {}).items()}, spec)
+        out = cls(edges, d["method"], float(d["rate"]), int(d["window"]), int(d["polyorder"]), dict(d.get("meta", {})),
+                  {k: tuple(v) for k, v in d.get("states", {}).items()}, spec)
+        missing = [f.name for f in out.feature_spec().features if f.name not in edges]
+        if missing:
+            raise ValueError(f"no edges for feature(s) {missing} (field 'edges')")
+        return out
 
     @classmethod
     def load(cls, path: str | Path) -> "Discretiser":

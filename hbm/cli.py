@@ -35,6 +35,7 @@ def _fail(msg: str) -> None:
 
 
 def _check_out_file(path: Path, force: bool) -> None:
+    _check_out_path(path)
     if path.is_dir():
         _fail(f"output {path} is a directory, not a file")
     if path.exists() and not force:
@@ -43,6 +44,45 @@ def _check_out_file(path: Path, force: bool) -> None:
         _fail(f"directory of the output file {path} does not exist")
     if not os.access(path.parent, os.W_OK | os.X_OK):
         _fail(f"cannot write into {path.parent} (Permission denied): choose another --out")
+
+
+_INPUTS = ("data", "features", "posterior", "discretiser", "run", "truth")
+
+
+def _not_an_input(out: Path, a) -> None:
+    """The output is none of the command's inputs, holds none and is inside none: with
+    ``--force`` it would be replaced, and the input lost."""
+    o = Path(os.path.abspath(out))
+    for name in _INPUTS:
+        v = getattr(a, name, None)
+        if not v:
+            continue
+        i = Path(os.path.abspath(v))
+        try:
+            i_real, o_real = i.resolve(), o.resolve()
+        except OSError:
+            i_real, o_real = i, o
+        if o_real == i_real or o_real in i_real.parents:
+            _fail(f"--out {out} is, or holds, the input --{name} {v}: writing it would replace the input; "
+                  f"choose another --out")
+
+
+def _check_out_path(out: Path) -> None:
+    """Paths no output can take: a symbolic link (its target would be replaced, or the rename
+    refused), the current directory, a path through a file."""
+    if out.is_symlink():
+        _fail(f"output {out} is a symbolic link{' to nothing' if not out.exists() else ''}; give the real "
+              f"path (or remove the link)")
+    try:
+        if out.exists() and out.resolve() in (Path.cwd().resolve(), *Path.cwd().resolve().parents):
+            _fail(f"output {out} is the current directory or one above it; give a folder of its own")
+    except OSError:
+        pass
+    for parent in out.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                _fail(f"output {out}: {parent} is a file, not a folder")
+            break
 
 
 def _write_file(path: Path, force: bool, write) -> Path:
@@ -110,6 +150,7 @@ def _staged(out: Path, force: bool, hint: str = " (use --force to replace it)"):
     """The output folder, checked now (before any work) and written whole at the end."""
     from hbm.outputs import OutputExists, StagedDir
 
+    _check_out_path(out)
     try:
         staged = StagedDir(out, force, say=_say, hint=hint)
     except (OutputExists, NotADirectoryError) as e:
@@ -135,6 +176,8 @@ def _load_data(path: Path, study):
     if path.is_dir() and (path / "metadata.csv").is_file():
         return from_csv(path, study.rig if study is not None else None)
     if path.is_file():
+        if path.name == "dataset.json":
+            _fail(f"--data {path}: give the dataset folder ({path.parent}), not its index file")
         _require(path, kinds.DATASET, "--data")
     return load(path)
 
@@ -300,6 +343,10 @@ def _load_features(path: Path, study=None, option: str = "--features"):
               + f" (missing {missing}){hint}")
     if "subject" not in fs.coords or "trial" not in fs.coords:
         _fail(f"{path}: the features have no trial or subject coordinate")
+    for v in needed[2:]:
+        if "states" not in fs[v].attrs:
+            _fail(f"{path}: feature {v!r} has no 'states' attribute (its level names); it was not written by "
+                  f"'grasp-hbm features'")
     check_codes(fs, str(path))
     return fs
 
@@ -407,6 +454,11 @@ def cmd_classify(a) -> int:
             pipeline.save(res, tmp)
         print(f"wrote {out}/predictions.nc ({len(res.trial_ids)} trials; targets {', '.join(study.targets)})")
         return 0
+    from hbm.networks import eq1
+
+    if post.network != eq1():
+        _fail(f"{post_path}: the posterior is of network {post.network.name!r}, not Eq. 1; pass its study with "
+              f"--study")
     with staging as tmp:
         _say(f"classifying {fs.sizes['trial']} trials ...")
         res = evaluation.classify(post.network, post, fs, jax.random.key(a.seed), n_draws=a.draws)
@@ -657,12 +709,18 @@ def _shipped() -> list:
     return sorted(p.stem for p in (Path(__file__).parent / "studies").glob("*.toml"))
 
 
+class _Parser(argparse.ArgumentParser):
+    """Option errors are one line too (the usage is one --help away)."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def parser() -> argparse.ArgumentParser:
     from hbm.fit import PRIORS
 
-    ap = argparse.ArgumentParser(prog="grasp-hbm", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = ap.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    ap = _Parser(prog="grasp-hbm", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="command", metavar="COMMAND", required=True, parser_class=_Parser)
 
     p = sub.add_parser("demo", help="simulate, learn with every prior, classify held-out subjects, report",
                        description="The main job on built-in simulated data: raw streams -> features -> every "
@@ -773,10 +831,19 @@ def parser() -> argparse.ArgumentParser:
     return ap
 
 
+class _Terminated(BaseException):
+    """SIGTERM arrived (kill, a batch system's time limit)."""
+
+
 def _terminate(signum, frame):
-    """SIGTERM (kill, a batch system's time limit) ends like an error: ``finally`` blocks run,
-    so staging folders are removed and nothing half-written is left."""
-    raise SystemExit(128 + signum)
+    """SIGTERM ends like an error: ``finally`` blocks run, so staging folders are removed and
+    nothing half-written is left."""
+    raise _Terminated()
+
+
+#: set when a run ended by a signal or an unexpected failure: :func:`entry` then leaves without
+#: the interpreter's teardown, which can crash in native libraries (XLA, HDF5) left mid-call
+_HARD_EXIT = {"rc": None}
 
 
 def main(argv=None) -> int:
@@ -791,6 +858,8 @@ def main(argv=None) -> int:
         pass
     try:
         _check_options(args)
+        if getattr(args, "out", None):
+            _not_an_input(Path(args.out), args)
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message=".*os.fork.*")
             return args.fn(args)
@@ -799,18 +868,25 @@ def main(argv=None) -> int:
         return 2
     except KeyboardInterrupt:
         print(f"grasp-hbm {args.command}: interrupted; no output was written", file=sys.stderr)
+        _HARD_EXIT["rc"] = 130
         return 130
+    except _Terminated:
+        print(f"grasp-hbm {args.command}: terminated (SIGTERM); no output was written", file=sys.stderr)
+        _HARD_EXIT["rc"] = 143
+        return 143
     except Exception as e:  # every failure is one line (DataError, StudyError: ValueErrors; OSError: files)
         if debug:
             raise
-        print(f"grasp-hbm {args.command}: error: {_one_line(e)}", file=sys.stderr)
+        print(f"grasp-hbm {args.command}: error: {_one_line(e, getattr(args, 'out', None))}", file=sys.stderr)
+        if not isinstance(e, (ValueError, OSError)):
+            _HARD_EXIT["rc"] = 2
         return 2
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
 
 
-def _one_line(e: BaseException) -> str:
+def _one_line(e: BaseException, out=None) -> str:
     """A one-line message: the error's own for our errors and for OSError (with the file's
     name); for anything unexpected, its type and text and how to see the traceback."""
     if isinstance(e, OSError) and e.filename is not None:
@@ -818,12 +894,20 @@ def _one_line(e: BaseException) -> str:
     msg = str(e).splitlines()[0] if str(e) else ""
     if isinstance(e, (ValueError, OSError)):
         return msg or type(e).__name__
+    if any(k in msg for k in ("errno = 27", "errno = 28", "File too large", "No space left")):
+        return (f"{out or 'the output'}: writing failed (no space left on the device, or the file too large: "
+                f"{msg[:120]}); nothing was kept")
     return (f"{type(e).__name__}: {msg} (an unexpected failure: set GRASP_HBM_DEBUG=1 for the traceback and "
             f"please report it)")
 
 
 def entry() -> None:
-    sys.exit(main())
+    rc = main()
+    if _HARD_EXIT["rc"] is not None:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(rc)
+    sys.exit(rc)
 
 
 if __name__ == "__main__":

@@ -335,7 +335,10 @@ def load_truth(path) -> dict:
 
 def _table(path, part: str, name: str, rows) -> np.ndarray:
     """A conditional table read from a file: finite, non-negative, every row summing to 1."""
-    t = np.asarray(rows, dtype=np.float64)
+    try:
+        t = np.asarray(rows, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{path}: {part} table {name!r} is not a nested list of numbers") from None
     if t.ndim < 1 or t.shape[-1] < 1:
         raise ValueError(f"{path}: {part} table {name!r} has shape {t.shape}, not (parents..., states)")
     bad = ~np.isfinite(t) | (t < 0)
@@ -404,6 +407,21 @@ def save_result(result: LosoResult, directory) -> list:
     return paths
 
 
+def check_answers(probs, what: str, time_axis: int = -2, n_event: int = 1, tol: float = 1e-3) -> None:
+    """Stored answers are probabilities: in [0, 1] and each distribution (the last ``n_event``
+    axes) summing to 1; NaN only where a whole distribution is padding."""
+    p = np.asarray(probs, np.float64)
+    axes = tuple(range(p.ndim - n_event, p.ndim))
+    known = ~np.all(np.isnan(p), axis=axes)
+    q = p[known]
+    if np.isnan(q).any() or (q < -tol).any() or (q > 1 + tol).any():
+        raise ValueError(f"{what}: values outside [0, 1] or NaN inside an answer; the file is not a run's")
+    sums = q.reshape(q.shape[0], -1).sum(-1) if q.size else q
+    if q.size and (np.abs(sums - 1) > tol).any():
+        raise ValueError(f"{what}: an answer sums to {float(sums[np.abs(sums - 1) > tol][0]):.6g}, not 1; "
+                         f"the file is not a run's")
+
+
 def load_result(directory) -> LosoResult:
     """Read what :func:`save_result` wrote (posteriors included, truth where present)."""
     import json
@@ -421,6 +439,11 @@ def load_result(directory) -> LosoResult:
     with xr.open_dataset(f, engine="h5netcdf") as ds:
         ds = ds.load()
     net = from_spec(json.loads(ds.attrs["hbm_network"]), name=ds.attrs.get("hbm_network_name", "network"))
+    check_answers(ds["probs"].values, f"{f}: probs", time_axis=-3, n_event=2)
+    for v, card in (("truth_B", net["B"].card), ("truth_S", net["S"].card)):
+        t = np.asarray(ds[v].values)
+        if ((t < -1) | (t >= card)).any():
+            raise ValueError(f"{f}: {v} holds code {int(t[(t < -1) | (t >= card)][0])}, not in -1 (unknown) .. {card - 1}")
     priors = tuple(safe_name(str(p), f"{f}: prior") for p in ds["prior"].values)
     sems = [str(x) for x in ds["semantics"].values]
     probs = {(p, sem): ds["probs"].values[i, j] for i, p in enumerate(priors) for j, sem in enumerate(sems)}
@@ -436,7 +459,10 @@ def load_result(directory) -> LosoResult:
     for p in priors:
         path = d / "posteriors" / f"{p}.nc"
         if path.exists():
-            fits[p] = load_posterior(path)
+            try:
+                fits[p] = load_posterior(path)
+            except Exception as e:  # h5py / ArviZ errors on a truncated or foreign file
+                raise ValueError(f"{path}: not a readable posterior ({type(e).__name__}: {str(e)[:120]})") from None
     return LosoResult(net, priors, [str(t) for t in ds["trial"].values], np.asarray(ds["subject"].values).astype(str),
                       ds["truth_B"].values.astype(int), ds["truth_S"].values.astype(int), ds["times"].values, probs,
                       ds["oracle"].values if "oracle" in ds else None,

@@ -112,6 +112,8 @@ class MCMCPosterior:
         import arviz as az
 
         idata = az.from_netcdf(str(path))
+        if "posterior" not in idata.groups():
+            raise ValueError(f"{path}: not a posterior file (no posterior group; kind marker unknown)")
         a = idata.posterior.attrs
         if "hbm_network" not in a:
             raise ValueError(f"{path}: not an hbm posterior (no network in its attributes)")

@@ -267,9 +267,31 @@ class DirichletPosterior:
             if ds.attrs.get("hbm_kind") != cls.KIND:
                 raise ValueError(f"{path}: not a Dirichlet posterior file")
             net = from_spec(json.loads(ds.attrs["hbm_network"]), name=ds.attrs.get("hbm_network_name", "network"))
+            missing = [f"{k}_{n}" for n in net.names for k in ("concentration", "prior") if f"{k}_{n}" not in ds]
+            if missing:
+                raise ValueError(f"{path}: not a complete posterior (no {missing[:3]})")
+            for n in net.names:  # the stored labels must be the network's: a tampered spec would remap codes
+                da = ds[f"concentration_{n}"]
+                for dim in da.dims:
+                    if dim in net and dim in da.coords and tuple(str(x) for x in da[dim].values) != net[dim].states:
+                        raise ValueError(f"{path}: the states of {dim!r} in the table of {n!r} "
+                                         f"{tuple(str(x) for x in da[dim].values)} are not the network's "
+                                         f"{net[dim].states}; the file is inconsistent")
             conc = {n: np.asarray(ds[f"concentration_{n}"].values, np.float64) for n in net.names}
             prior = {n: np.asarray(ds[f"prior_{n}"].values, np.float64) for n in net.names}
-            return cls(net, conc, prior, str(ds.attrs.get("hbm_prior", "custom")))
+            for n in net.names:
+                if conc[n].shape != net.table_shape(n):
+                    raise ValueError(f"{path}: table {n!r} has shape {conc[n].shape}, the network's {net.table_shape(n)}")
+                bad = ~np.isfinite(conc[n]) | (conc[n] <= 0)
+                if bad.any():
+                    raise ValueError(f"{path}: concentration of {n!r} at {tuple(int(i) for i in np.argwhere(bad)[0])} "
+                                     f"is {conc[n][tuple(np.argwhere(bad)[0])]!r}; Dirichlet concentrations are "
+                                     f"finite and > 0")
+            name = str(ds.attrs.get("hbm_prior", "custom"))
+            if name == "hierarchical":
+                raise ValueError(f"{path}: a Dirichlet (pooled) posterior cannot be of the hierarchical prior; "
+                                 f"its hbm_prior attribute is wrong")
+            return cls(net, conc, prior, name)
 
     def to_xarray(self) -> dict:
         """Concentrations as labelled ``xarray.DataArray`` s (dims: parents, then the variable)."""

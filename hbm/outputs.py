@@ -86,20 +86,37 @@ def write_file(path: str | os.PathLike, write, force: bool = False, say=None) ->
     if path.is_dir():
         raise IsADirectoryError(f"output {path} is a directory, not a file")
     _clean_stale(path, say or _say)
+    before = _identity(path)
     tmp = temp_sibling(path, path.suffix)
     try:
         write(tmp)
-        return claim_file(tmp, path, force)
+        if force and before is not None and _identity(path) != before:
+            raise OutputExists(f"{path} was replaced by another process while this one ran; this run's "
+                               f"result is not kept")
+        return claim_file(tmp, path, force and before is not None)
     except OSError as e:
         raise _as_output(e, tmp, path) from None
     finally:
         tmp.unlink(missing_ok=True)
 
 
+def _identity(path: Path):
+    """What the output is now (None: absent), to tell whether someone replaced it meanwhile."""
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return None
+    return (st.st_dev, st.st_ino, st.st_mtime_ns, st.st_size)
+
+
 def _as_output(e: OSError, tmp: Path, out: Path) -> OSError:
     """The same error, naming the output the user asked for instead of its temporary file."""
-    name = str(e.filename) if e.filename is not None else ""
-    if isinstance(e, OutputExists) or not name.startswith(str(tmp)):
+    if isinstance(e, OutputExists):
+        return e
+    if e.filename is None:  # a failed write() names no file: name the output
+        return type(e)(e.errno, e.strerror or str(e), str(out))
+    name = str(e.filename)
+    if not name.startswith(str(tmp)):
         return e
     return type(e)(e.errno, e.strerror, str(out) + name[len(str(tmp)):])
 
@@ -160,6 +177,7 @@ class StagedDir:
         self.claimed = False
         self.tmp: Path | None = None
         self.check()
+        self.before = _identity(self.out)
 
     def check(self) -> None:
         out = self.out
@@ -203,7 +221,7 @@ class StagedDir:
                 try:
                     os.rename(tmp, out)  # replaces our claimed, empty directory in one step
                 except OSError:
-                    if not self.force:
+                    if not self.force or self.before is None or _identity(out) != self.before:
                         raise OutputExists(f"output {out} was written by another process meanwhile; this "
                                            f"run's results are not kept") from None
                     old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))

@@ -594,6 +594,15 @@ def load_run(directory) -> StudyResult:
         raise DataError(f"{f}: not a study run's predictions (kind {ds.attrs.get('kind')!r}; the demo's "
                         f"run folders are read by 'grasp-hbm evaluate' / 'report')")
     st = Study.from_dict(json.loads(ds.attrs["study"]), str(f))
+    from hbm.evaluation import check_answers
+
+    check_answers(ds["probs"].values, f"{f}: probs", n_event=len(st.targets))
+    for t in st.targets:
+        c = np.asarray(ds[f"truth_{t}"].values)
+        card = st.network[t].card
+        if ((c < -1) | (c >= card)).any():
+            raise DataError(f"{f}: truth_{t} holds code {int(c[(c < -1) | (c >= card)][0])}, not in -1 (unknown) .. "
+                            f"{card - 1}")
     priors = [str(p) for p in ds["prior"].values]
     sems = [str(s) for s in ds["semantics"].values]
     probs = {(p, s): ds["probs"].values[i, j] for i, p in enumerate(priors) for j, s in enumerate(sems)}

@@ -394,3 +394,143 @@ def test_broken_dataset_files_name_the_field(made, tmp_path, capsys):
     one_line_error(capsys, ["features", "--data", tmp_path / "nosubject.nc", "--out", tmp_path / "g.nc"],
                    "nosubject.nc", "'subject'")
     assert not (tmp_path / "g.nc").exists()
+
+
+# ------------------------------------------------------------------------------------------------
+# found by the second audit (an outside run of 140 cases)
+
+
+def test_an_output_that_is_an_input_is_refused_even_with_force(made, tmp_path, capsys):
+    before = tree(made / "data")
+    one_line_error(capsys, ["features", "--data", made / "data" / "dataset.nc", "--out", made / "data" / "dataset.nc",
+                            "--force"], "is, or holds, the input --data")
+    one_line_error(capsys, ["fit", "--features", made / "f.nc", "--prior", "bdeu", "--out", made / "f.nc", "--force"],
+                   "the input --features")
+    one_line_error(capsys, ["run", "flex_glove", "--data", made / "data", "--out", made / "data", "--force"],
+                   "the input --data")
+    one_line_error(capsys, ["simulate", "--out", made / "data"], "not empty")
+    one_line_error(capsys, ["report", "--run", made / "run", "--out", made / "run", "--force"], "the input --run")
+    one_line_error(capsys, ["report", "--run", made / "run", "--out", made, "--force"], "holds, the input --run")
+    assert tree(made / "data") == before and (made / "run" / "predictions.nc").exists()
+
+
+def test_two_forced_writers_never_both_succeed(made, tmp_path):
+    out = tmp_path / "conc.nc"
+    out.write_bytes((made / "f.nc").read_bytes())
+    procs = [grasp_hbm("features", "--data", made / "data", "--out", out, "--force", "--method", m)
+             for m in ("range", "quantile")]
+    results = [(p.wait(timeout=300), p.communicate()[1]) for p in procs]
+    assert sorted(rc for rc, _ in results) in ([0, 2], [0, 0]), results
+    if sorted(rc for rc, _ in results) == [0, 0]:
+        # both may succeed only one after the other: the second saw the first's output at its start
+        pytest.skip("the two runs did not overlap on this machine")
+    err = next(e for rc, e in results if rc == 2)
+    assert "replaced by another process" in err or "exists" in err, err
+
+
+def test_sigterm_during_classify_exits_cleanly(made, tmp_path):
+    out = tmp_path / "term"
+    p = grasp_hbm("classify", "--posterior", made / "bdeu.nc", "--features", made / "f.nc", "--out", out,
+                  "--draws", "400")
+    try:
+        assert wait_for(tmp_path, ".term.partial-*", p), p.communicate()
+        time.sleep(1.0)  # inside the work (imports, compilation)
+        p.send_signal(signal.SIGTERM)
+        rc = p.wait(timeout=60)
+        err = p.communicate()[1]
+    finally:
+        p.kill()
+    assert rc == 143, (rc, err)  # not a crash of the interpreter's teardown (was SIGSEGV)
+    assert "terminated (SIGTERM)" in err and not list(tmp_path.iterdir())
+
+
+def test_tampered_posteriors_are_refused(made, tmp_path, capsys):
+    def tampered(name, edit):
+        f = tmp_path / name
+        f.write_bytes((made / "bdeu.nc").read_bytes())
+        with h5py.File(f, "a") as h:
+            edit(h)
+        return f
+
+    def reverse_b(h):
+        spec = json.loads(h.attrs["hbm_network"])
+        spec["B"]["states"] = list(reversed(spec["B"]["states"]))
+        h.attrs["hbm_network"] = json.dumps(spec)
+
+    out = tmp_path / "r"
+    cls = ["--features", made / "f.nc", "--out", out, "--draws", "5"]
+    one_line_error(capsys, ["classify", "--posterior", tampered("rev.nc", reverse_b), *cls], "states of 'B'", "inconsistent")
+    one_line_error(capsys, ["classify", "--posterior", tampered("hier.nc", lambda h: h.attrs.__setitem__("hbm_prior", "hierarchical")),
+                            *cls], "cannot be of the hierarchical prior")
+
+    def negative(h):
+        h["concentration_B"][0] = -5.0
+
+    one_line_error(capsys, ["classify", "--posterior", tampered("neg.nc", negative), *cls], "concentration of 'B'", "-5")
+    assert not out.exists()
+
+
+def test_broken_discretisers_name_the_field(made, tmp_path, capsys):
+    from features.spec import Discretiser
+
+    d = Discretiser.load(made / "f.nc").to_dict()
+    for name, edit, needle in [("nan", lambda d: d["edges"].__setitem__("F1", [float("nan"), 1.0]), "strictly increasing"),
+                               ("desc", lambda d: d["edges"].__setitem__("F1", [100.0, 1.0]), "strictly increasing"),
+                               ("str", lambda d: d.__setitem__("edges", "oops"), "'edges'"),
+                               ("nof2", lambda d: d["edges"].pop("F2"), "['F2']")]:
+        x = json.loads(json.dumps(d))
+        edit(x)
+        f = tmp_path / f"{name}.json"
+        f.write_text(json.dumps(x).replace("NaN", "NaN"))
+        one_line_error(capsys, ["features", "--data", made / "data", "--out", tmp_path / "g.nc", "--discretiser", f],
+                       f"{name}.json", needle)
+    assert not (tmp_path / "g.nc").exists()
+
+
+def test_tampered_runs_are_refused(made, tmp_path, capsys):
+    import shutil
+
+    for name, var, value, needle in [("probs", "probs", 5.0, "outside [0, 1]"), ("truth", "truth_B", 9, "truth_B holds code 9")]:
+        run = tmp_path / name
+        shutil.copytree(made / "run", run)
+        (run / "metrics.json").unlink()
+        with h5py.File(run / "predictions.nc", "a") as h:
+            h[var][...] = value
+        one_line_error(capsys, ["evaluate", "--run", run, "--bootstrap", "10"], "predictions.nc", needle)
+        assert not (run / "metrics.json").exists()
+
+
+def test_odd_output_paths(made, tmp_path, capsys, monkeypatch):
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "link").symlink_to(tmp_path / "empty")
+    cls = ["classify", "--posterior", made / "bdeu.nc", "--features", made / "f.nc", "--draws", "5"]
+    one_line_error(capsys, [*cls, "--out", tmp_path / "link"], "symbolic link")
+    (tmp_path / "dangling.nc").symlink_to(tmp_path / "nowhere.nc")
+    one_line_error(capsys, ["features", "--data", made / "data", "--out", tmp_path / "dangling.nc"], "symbolic link to nothing")
+    one_line_error(capsys, [*cls, "--out", made / "f.nc" / "x"], "is a file, not a folder")
+    monkeypatch.chdir(tmp_path / "empty")
+    one_line_error(capsys, ["report", "--run", made / "run", "--out", ".", "--force"], "current directory")
+    assert not list((tmp_path / "empty").iterdir()) and not list(tmp_path.glob("*.old-*"))
+
+
+def test_more_inputs_named(made, tmp_path, capsys):
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        main(["simulate", "--out", tmp_path / "x", "--subjects", "2.5"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(err) == 1 and "invalid int value" in err[0] and "--help" in err[0], err
+    one_line_error(capsys, ["features", "--data", made / "data" / "dataset.json", "--out", tmp_path / "g.nc"],
+                   "give the dataset folder") if (made / "data" / "dataset.json").exists() else None
+    with xr.open_dataset(made / "f.nc", engine="h5netcdf") as ds:
+        fs = ds.load()
+    del fs["F1"].attrs["states"]
+    fs.to_netcdf(tmp_path / "nostates.nc", engine="h5netcdf")
+    one_line_error(capsys, ["fit", "--features", tmp_path / "nostates.nc", "--prior", "k2", "--out", tmp_path / "p.nc"],
+                   "nostates.nc", "'F1'", "'states'")
+    run = tmp_path / "run"
+    assert main(["classify", "--posterior", made / "bdeu.nc", "--features", made / "f.nc", "--out", run,
+                 "--subjects", "s2", "--draws", "5"]) == 0
+    truth = json.loads((made / "data" / "truth.json").read_text())
+    truth["population"]["B"] = "uniform"
+    (run / "truth.json").write_text(json.dumps(truth))
+    one_line_error(capsys, ["report", "--run", run, "--bootstrap", "5"], "truth.json", "'B'", "not a nested list")
