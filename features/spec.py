@@ -511,8 +511,8 @@ class Discretiser:
                 e = tuple(float(x) for x in v)
             except (TypeError, ValueError):
                 raise ValueError(f"edges of {k!r}: {v!r} is not a list of numbers") from None
-            if not all(np.isfinite(e)) or any(b <= a for a, b in zip(e, e[1:])):
-                raise ValueError(f"edges of {k!r}: {list(e)} must be finite and strictly increasing")
+            if not all(np.isfinite(e)) or any(b < a for a, b in zip(e, e[1:])):
+                raise ValueError(f"edges of {k!r}: {list(e)} must be finite and in increasing order")
             edges[k] = e
         spec = FeatureSpec.from_dict(d["spec"]) if d.get("spec") else None
         out = cls(edges, d["method"], float(d["rate"]), int(d["window"]), int(d["polyorder"]), dict(d.get("meta", {})),

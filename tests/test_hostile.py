@@ -474,8 +474,8 @@ def test_broken_discretisers_name_the_field(made, tmp_path, capsys):
     from features.spec import Discretiser
 
     d = Discretiser.load(made / "f.nc").to_dict()
-    for name, edit, needle in [("nan", lambda d: d["edges"].__setitem__("F1", [float("nan"), 1.0]), "strictly increasing"),
-                               ("desc", lambda d: d["edges"].__setitem__("F1", [100.0, 1.0]), "strictly increasing"),
+    for name, edit, needle in [("nan", lambda d: d["edges"].__setitem__("F1", [float("nan"), 1.0]), "increasing order"),
+                               ("desc", lambda d: d["edges"].__setitem__("F1", [100.0, 1.0]), "increasing order"),
                                ("str", lambda d: d.__setitem__("edges", "oops"), "'edges'"),
                                ("nof2", lambda d: d["edges"].pop("F2"), "['F2']")]:
         x = json.loads(json.dumps(d))
