@@ -352,7 +352,7 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
             msg = (f"prior {p}: {low.size} of {n} grasps have fewer than {ESS_WARN} effective table draws at the "
                    f"last sample ({', '.join(map(repr, ids[:5]))}{', ...' if low.size > 5 else ''}); their answers "
                    f"carry large Monte Carlo error: raise inference."
-                   f"{'new_subject_draws' if p == 'hierarchical' else 'n_draws'}")
+                   f"{'new_subject_draws (--new-subject-draws)' if p == 'hierarchical' else 'n_draws (--table-draws)'}")
             caught.append(msg)
             say(f"  warning: {msg}")
     for k, a in list(probs.items()) + list(refs.items()):
