@@ -831,14 +831,24 @@ def parser() -> argparse.ArgumentParser:
     return ap
 
 
-class _Terminated(BaseException):
-    """SIGTERM arrived (kill, a batch system's time limit)."""
-
-
 def _terminate(signum, frame):
-    """SIGTERM ends like an error: ``finally`` blocks run, so staging folders are removed and
-    nothing half-written is left."""
-    raise _Terminated()
+    """SIGTERM ends the process at once, after removing this process's staging and releasing
+    the names it claimed (``hbm.outputs.abandon_all``). Raising an exception instead is not
+    enough: one raised while Python runs a finaliser or a callback is ignored, and the run
+    would go on."""
+    from hbm.outputs import abandon_all
+
+    abandon_all()
+    cmd = _CURRENT.get("command") or ""
+    try:
+        sys.stderr.write(f"grasp-hbm {cmd}: terminated (SIGTERM); unfinished output removed\n")
+        sys.stderr.flush()
+        sys.stdout.flush()
+    finally:
+        os._exit(128 + signum)
+
+
+_CURRENT = {"command": None}
 
 
 #: set when a run ended by a signal or an unexpected failure: :func:`entry` then leaves without
@@ -850,6 +860,7 @@ def main(argv=None) -> int:
     import signal
 
     args = parser().parse_args(argv)
+    _CURRENT["command"] = args.command
     debug = bool(os.environ.get("GRASP_HBM_DEBUG"))
     previous = None
     try:
@@ -870,10 +881,6 @@ def main(argv=None) -> int:
         print(f"grasp-hbm {args.command}: interrupted; no output was written", file=sys.stderr)
         _HARD_EXIT["rc"] = 130
         return 130
-    except _Terminated:
-        print(f"grasp-hbm {args.command}: terminated (SIGTERM); no output was written", file=sys.stderr)
-        _HARD_EXIT["rc"] = 143
-        return 143
     except Exception as e:  # every failure is one line (DataError, StudyError: ValueErrors; OSError: files)
         if debug:
             raise

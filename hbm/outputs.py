@@ -29,6 +29,28 @@ class OutputExists(FileExistsError):
     """The output exists (or appeared while the work ran)."""
 
 
+#: staging files and folders in use, and folder names claimed, by this process: what
+#: :func:`abandon_all` removes when a signal ends the process without unwinding
+_ACTIVE: dict = {}
+
+
+def abandon_all() -> None:
+    """Remove every staging file and folder of this process and release the names it claimed
+    (for a signal handler that ends the process at once)."""
+    for path, claimed in list(_ACTIVE.items()):
+        p = Path(path)
+        if claimed:
+            try:
+                p.rmdir()  # only if still the empty folder this process made
+            except OSError:
+                pass
+        elif p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+        _ACTIVE.pop(path, None)
+
+
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
@@ -88,6 +110,7 @@ def write_file(path: str | os.PathLike, write, force: bool = False, say=None) ->
     _clean_stale(path, say or _say)
     before = _identity(path)
     tmp = temp_sibling(path, path.suffix)
+    _ACTIVE[str(tmp)] = False
     try:
         write(tmp)
         if force and before is not None and _identity(path) != before:
@@ -98,6 +121,7 @@ def write_file(path: str | os.PathLike, write, force: bool = False, say=None) ->
         raise _as_output(e, tmp, path) from None
     finally:
         tmp.unlink(missing_ok=True)
+        _ACTIVE.pop(str(tmp), None)
 
 
 def _identity(path: Path):
@@ -196,8 +220,10 @@ class StagedDir:
             except FileExistsError:
                 raise OutputExists(f"output {out} was created by another process meanwhile") from None
             self.claimed = True
+            _ACTIVE[str(out)] = True
         try:
             self.tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-{os.getpid()}-", dir=out.parent))
+            _ACTIVE[str(self.tmp)] = False
             os.chmod(self.tmp, 0o777 & ~_umask())  # the run folder gets the user's normal permissions
         except BaseException:
             self.__exit__(*sys.exc_info())
@@ -230,14 +256,18 @@ class StagedDir:
                     shutil.rmtree(old, ignore_errors=True)
                 self.claimed = False
         finally:
-            if tmp is not None and tmp.exists():
-                shutil.rmtree(tmp, ignore_errors=True)
+            if tmp is not None:
+                _ACTIVE.pop(str(tmp), None)
+                if tmp.exists():
+                    shutil.rmtree(tmp, ignore_errors=True)
+            _ACTIVE.pop(str(out), None) if not self.claimed else None
             if self.claimed:
                 try:
                     out.rmdir()  # release the name if it is still the empty directory we made
                 except OSError:
                     pass
                 self.claimed = False
+                _ACTIVE.pop(str(out), None)
 
 
-__all__ = ["StagedDir", "claim_file", "temp_sibling", "write_file", "safe_name", "OutputExists"]
+__all__ = ["StagedDir", "claim_file", "temp_sibling", "write_file", "safe_name", "abandon_all", "OutputExists"]
