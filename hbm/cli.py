@@ -95,14 +95,6 @@ def _write_file(path: Path, force: bool, write) -> Path:
         _fail(str(e))
 
 
-def _need_file(path: Path, what: str) -> Path:
-    if not path.exists():
-        _fail(f"{what} {path} does not exist")
-    if not path.is_file():
-        _fail(f"{what} {path} is not a file")
-    return path
-
-
 def _check_priors(names) -> tuple:
     from hbm.fit import PRIORS
 
@@ -558,14 +550,14 @@ def _is_study_run(run: Path) -> bool:
 
 
 def _load_run(run: Path):
+    """The demo/classify run in ``run``, whose kind :func:`_is_study_run` has checked."""
     from hbm import evaluation
 
-    _run_kind(run)
     try:
         return evaluation.load_result(run)
-    except FileNotFoundError as e:
+    except (FileNotFoundError, ValueError) as e:  # these name their file already
         _fail(str(e))
-    except (OSError, ValueError, KeyError) as e:
+    except (OSError, KeyError) as e:
         _fail(f"{run}/predictions.nc: unreadable ({type(e).__name__}: {e})")
 
 

@@ -260,14 +260,13 @@ class StagedDir:
                 _ACTIVE.pop(str(tmp), None)
                 if tmp.exists():
                     shutil.rmtree(tmp, ignore_errors=True)
-            _ACTIVE.pop(str(out), None) if not self.claimed else None
+            _ACTIVE.pop(str(out), None)
             if self.claimed:
                 try:
                     out.rmdir()  # release the name if it is still the empty directory we made
                 except OSError:
                     pass
                 self.claimed = False
-                _ACTIVE.pop(str(out), None)
 
 
 __all__ = ["StagedDir", "claim_file", "temp_sibling", "write_file", "safe_name", "abandon_all", "OutputExists"]

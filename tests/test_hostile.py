@@ -62,6 +62,21 @@ def grasp_hbm(*argv, **kw):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
 
 
+def signalled(sig, where: Path, argv, settle: float = 0.0):
+    """Run ``grasp-hbm argv``, send ``sig`` once its staging (``where/.NAME.partial-*``) exists
+    (and ``settle`` seconds later); its exit status and stderr."""
+    name = Path(str(argv[argv.index("--out") + 1])).name
+    p = grasp_hbm(*argv)
+    try:
+        assert wait_for(where, f".{name}.partial-*", p), p.communicate()
+        time.sleep(settle)
+        p.send_signal(sig)
+        rc = p.wait(timeout=60)
+        return rc, p.communicate()[1]
+    finally:
+        p.kill()
+
+
 def wait_for(pattern_dir: Path, glob: str, proc, timeout=120.0):
     t0 = time.time()
     while time.time() - t0 < timeout:
@@ -137,13 +152,7 @@ def test_features_and_their_discretiser_are_one_file(made, tmp_path, capsys, mon
 
 def test_a_killed_run_leaves_no_partial_output_and_its_staging_is_cleaned(tmp_path):
     out = tmp_path / "data"
-    p = grasp_hbm("simulate", "--out", out, "--subjects", "6", "--reps", "3")
-    try:
-        assert wait_for(tmp_path, ".data.partial-*", p), p.communicate()
-        p.send_signal(signal.SIGKILL)
-        p.wait(timeout=60)
-    finally:
-        p.kill()
+    signalled(signal.SIGKILL, tmp_path, ["simulate", "--out", out, "--subjects", "6", "--reps", "3"])
     assert not out.exists() or not any(out.iterdir())  # never a dataset without truth.json
     stale = list(tmp_path.glob(".data.partial-*"))
     assert stale  # SIGKILL runs no code: the next run must recognise it
@@ -155,14 +164,7 @@ def test_a_killed_run_leaves_no_partial_output_and_its_staging_is_cleaned(tmp_pa
 
 
 def test_a_terminated_run_removes_its_staging(tmp_path):
-    out = tmp_path / "data"
-    p = grasp_hbm("simulate", "--out", out, "--subjects", "6", "--reps", "3")
-    try:
-        assert wait_for(tmp_path, ".data.partial-*", p), p.communicate()
-        p.send_signal(signal.SIGTERM)
-        rc = p.wait(timeout=60)
-    finally:
-        p.kill()
+    rc, _ = signalled(signal.SIGTERM, tmp_path, ["simulate", "--out", tmp_path / "data", "--subjects", "6", "--reps", "3"])
     assert rc == 128 + signal.SIGTERM
     assert not list(tmp_path.iterdir()), list(tmp_path.iterdir())  # staging removed, claimed name released
 
@@ -429,17 +431,9 @@ def test_two_forced_writers_never_both_succeed(made, tmp_path):
 
 
 def test_sigterm_during_classify_exits_cleanly(made, tmp_path):
-    out = tmp_path / "term"
-    p = grasp_hbm("classify", "--posterior", made / "bdeu.nc", "--features", made / "f.nc", "--out", out,
-                  "--draws", "400")
-    try:
-        assert wait_for(tmp_path, ".term.partial-*", p), p.communicate()
-        time.sleep(1.0)  # inside the work (imports, compilation)
-        p.send_signal(signal.SIGTERM)
-        rc = p.wait(timeout=60)
-        err = p.communicate()[1]
-    finally:
-        p.kill()
+    rc, err = signalled(signal.SIGTERM, tmp_path, ["classify", "--posterior", made / "bdeu.nc", "--features",
+                                                   made / "f.nc", "--out", tmp_path / "term", "--draws", "400"],
+                        settle=1.0)  # inside the work (imports, compilation)
     assert rc == 143, (rc, err)  # not a crash of the interpreter's teardown (was SIGSEGV)
     assert "terminated (SIGTERM)" in err and not list(tmp_path.iterdir())
 
