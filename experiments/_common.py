@@ -19,6 +19,7 @@ def add_data_args(ap: argparse.ArgumentParser, reps: int = 3) -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--table-draws", type=int, default=400)
     ap.add_argument("--new-subject-draws", type=int, default=4000)
+    ap.add_argument("--oracle-draws", type=int, default=4000, help="evaluations of the oracle_new_subject reference")
     ap.add_argument("--warmup", type=int, default=300)
     ap.add_argument("--draws", type=int, default=250)
     ap.add_argument("--chains", type=int, default=4)
@@ -52,24 +53,26 @@ def run_loso(args, priors, seed: int | None = None, persistence: float | None = 
 
     seed = args.seed if seed is None else seed
     k_sim, k_loso = jax.random.split(jax.random.key(seed))
-    population = subject_tables = None
+    population = subject_tables = kappa = None
     if args.data is not None:
         from features.data import load
 
         dataset = load(args.data)
         if (args.data / "truth.json").exists():
             truth = evaluation.load_truth(args.data / "truth.json")
-            population, subject_tables = truth["population"], truth["subjects"]
+            population, subject_tables, kappa = truth["population"], truth["subjects"], truth["kappa"]
         network, sim_settings = eq1(), {"data": str(args.data)}
     else:
         sim = evaluation.simulate(k_sim, args.subjects, args.reps, args.samples, args.kappa,
                                   args.persistence if persistence is None else persistence)
         dataset, network, sim_settings = sim.dataset, sim.network, sim.settings
         population, subject_tables = sim.population, sim.subject_tables
+        kappa = args.kappa if np.isfinite(args.kappa) else None
     items = evaluation.continuous_features(dataset)
     mc = {"num_warmup": args.warmup, "num_samples": args.draws, "num_chains": args.chains}
     res = evaluation.loso(network, items, k_loso, priors, population, subject_tables, n_draws=args.table_draws,
-                          new_subject_draws=args.new_subject_draws, mcmc=mc, progress=args.progress)
+                          new_subject_draws=args.new_subject_draws, mcmc=mc, progress=args.progress, kappa=kappa,
+                          oracle_draws=args.oracle_draws)
     res.settings["simulation"] = sim_settings
     res.settings["seed"] = seed
     m = evaluation.metrics(res, np.random.default_rng(seed), n_boot=args.bootstrap)

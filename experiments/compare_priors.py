@@ -43,9 +43,11 @@ def main(argv=None) -> dict:
         for p in priors:
             for k in keys:
                 per_seed[p][k].append(m["priors"][p][args.semantics][k])
-        if "oracle" in m.get("references", {}):
+        refs = m.get("references", {})
+        ref = next((r for r in ("oracle_new_subject", "population_plugin", "oracle") if r in refs), None)
+        if ref is not None:
             for k in keys:
-                oracle[k].append(m["references"]["oracle"][k])
+                oracle[k].append(refs[ref][k])
         wins[m["comparison"]["best_prior"]] += 1
     out = {"seeds": args.seeds, "semantics": args.semantics, "priors": {}, "wins": wins,
            "oracle": {k: float(np.mean(v)) for k, v in oracle.items() if v}}

@@ -39,6 +39,11 @@ from features.rig import rig_from_layouts
 RATE = 30.0
 
 
+#: Smallest concentration of a subject's row, ``max(kappa * row, floor)``: a population entry of
+#: zero still leaves the subject's row a proper Dirichlet.
+CONCENTRATION_FLOOR = 1e-3
+
+
 def default_population(network=None) -> dict:
     """The demo's population tables for Eq. 1: plausible, fixed (no randomness), documented.
 
@@ -109,7 +114,7 @@ def subject_tables(network, population, key: jax.Array, subjects, kappa: float) 
         ks = jax.random.split(k, len(network))
         tab = {}
         for kk, n in zip(ks, network.names):
-            a = np.maximum(kappa * np.asarray(population[n], dtype=np.float64), 1e-3)
+            a = np.maximum(kappa * np.asarray(population[n], dtype=np.float64), CONCENTRATION_FLOOR)
             g = jax.random.loggamma(kk, jnp.asarray(a, jnp.float32), dtype=jnp.float32)
             tab[n] = np.asarray(jax.nn.softmax(g, axis=-1), dtype=np.float32)
         out[s] = tab

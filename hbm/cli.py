@@ -218,7 +218,7 @@ def cmd_demo(a) -> int:
         mc = {"num_warmup": a.warmup, "num_samples": a.draws, "num_chains": a.chains}
         res = evaluation.loso(sim.network, items, k_loso, priors, sim.population, sim.subject_tables,
                               n_draws=a.table_draws, new_subject_draws=a.new_subject_draws, mcmc=mc,
-                              progress=not a.no_progress)
+                              progress=not a.no_progress, kappa=a.kappa, oracle_draws=a.oracle_draws)
         res.timings = {"simulate_s": t_sim, "features_s": t_feat, **res.timings}
         res.settings["simulation"] = sim.settings
         res.settings["seed"] = a.seed
@@ -233,9 +233,10 @@ def cmd_demo(a) -> int:
         report.write(tmp, m, figs)
     best = m["comparison"]["best_prior"]
     bt = m["priors"][best]["trial"]
-    o = m["references"]["oracle"]
-    print(f"best prior {best}: held-out accuracy_B {bt['accuracy_B']:.3f} (oracle {o['accuracy_B']:.3f}), "
-          f"log_loss_B {bt['log_loss_B']:.3f}, ece_B {bt['ece_B']:.3f}")
+    ref = "oracle_new_subject" if "oracle_new_subject" in m["references"] else "population_plugin"
+    o = m["references"][ref]
+    print(f"best prior {best}: held-out accuracy_B {bt['accuracy_B']:.3f} ({ref} {o['accuracy_B']:.3f}), "
+          f"log_loss_B {bt['log_loss_B']:.3f} ({o['log_loss_B']:.3f}), ece_B {bt['ece_B']:.3f}")
     print(f"wrote {out}/report.html, report.md, metrics.json and figures in {m['timings_s']['total_s']:.0f} s")
     return 0
 
@@ -504,7 +505,8 @@ def cmd_run(a) -> int:
                 if n in tabs and tabs[n].shape != want:
                     _fail(f"{truth_path}: {part} table {n!r} has shape {tabs[n].shape}; the study's network "
                           f"needs {want}")
-        _say(f"true tables from {truth_path}: the references population_plugin and own_tables are computed")
+        _say(f"true tables from {truth_path}: the references population_plugin, own_tables"
+             f"{' and oracle_new_subject' if truth.get('kappa') else ''} are computed")
     if truth is not None:
         unknown = sorted(set(dataset.subjects) - set(truth["subjects"]))
         if unknown:
@@ -727,6 +729,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--chains", type=int, default=4, help="NUTS chains")
     p.add_argument("--table-draws", type=int, default=400, help="posterior table draws per answer (pooled priors)")
     p.add_argument("--new-subject-draws", type=int, default=4000, help="new-subject table draws (hierarchical)")
+    p.add_argument("--oracle-draws", type=int, default=4000,
+                   help="evaluations of the reference oracle_new_subject (true tables and kappa)")
     p.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for the intervals")
     p.add_argument("--no-progress", action="store_true", help="no MCMC progress bar")
     p.set_defaults(fn=cmd_demo)

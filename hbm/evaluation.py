@@ -21,6 +21,7 @@ Randomness comes from one ``jax.random`` key; equal keys give equal results.
 from __future__ import annotations
 
 import sys
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Callable, Mapping, Sequence
 
@@ -156,6 +157,13 @@ class LosoResult:
     full_fits: dict
     timings: dict
     settings: dict = field(default_factory=dict)
+    oracle_new_subject: np.ndarray | None = None     # the exact new-subject predictive (true mu, kappa)
+    mc_se: dict = field(default_factory=dict)         # Monte Carlo se of probs and of the references
+
+    @property
+    def population_plugin(self) -> np.ndarray | None:
+        """The answers with the true population tables plugged in (``oracle`` before 2026-12)."""
+        return self.oracle
 
 
 def paper_study(network: Network | None = None, priors: Sequence[str] = PRIORS, n_draws: int = 400,
@@ -163,8 +171,6 @@ def paper_study(network: Network | None = None, priors: Sequence[str] = PRIORS, 
     """The paper's study file (``hbm/studies/paper.toml``) with these settings: its network
     replaced by ``network`` (Eq. 1 or a variant over the same variables), the force and flexure
     discretiser ``method``, and the inference settings."""
-    import dataclasses
-
     from features.spec import with_method
     from hbm import study as hs
 
@@ -180,7 +186,7 @@ def loso(network: Network, items: Sequence, key: jax.Array, priors: Sequence[str
          population: Mapping | None = None, subject_tables: Mapping | None = None, n_draws: int = 400,
          new_subject_draws: int = 4000,
          method: str = "range", mcmc: Mapping | None = None, progress: bool = True,
-         say: Callable[[str], None] = _say) -> LosoResult:
+         say: Callable[[str], None] = _say, kappa: float | None = None, oracle_draws: int = 4000) -> LosoResult:
     """Leave-one-subject-out classification of every trial, for each prior: the paper's study
     (:func:`paper_study`) through :func:`hbm.pipeline.run`, with the fits on all subjects, the
     Fig. 5 bands of the example grasps and the references, as a :class:`LosoResult`.
@@ -216,6 +222,7 @@ def loso(network: Network, items: Sequence, key: jax.Array, priors: Sequence[str
     if len(subjects) < 2:
         raise ValueError(f"leave-one-subject-out needs at least 2 subjects, got {subjects}")
     study = paper_study(network, priors, n_draws, new_subject_draws, method, mcmc)
+    study = dataclasses.replace(study, inference={**dict(study.inference), "oracle_draws": int(oracle_draws)})
     dataset = Dataset(tuple(c.resampled.trial for c in items), paper_rig())
     # Fig. 5: the bands of the example grasps, from the same draws as the answers
     fs_trials = [c.resampled.trial for c in items]
@@ -227,14 +234,16 @@ def loso(network: Network, items: Sequence, key: jax.Array, priors: Sequence[str
         for name, b in _example_bands(network, draws, ev, mask, rows).items():
             bands[name].update({(prior, sem): v for sem, v in b.items()})
 
-    truth = None if population is None else {"population": population, "subjects": subject_tables}
+    truth = None if population is None else {"population": population, "subjects": subject_tables, "kappa": kappa}
     r = pipeline.run(study, dataset, key, priors=priors, truth=truth, items=items, full_fit=True, on_fold=on_fold,
                      progress=progress, say=say)
     settings = {"n_draws": n_draws, "new_subject_draws": new_subject_draws, "method": method,
                 "mcmc": {k: study.setting(k) for k in ("num_warmup", "num_samples", "num_chains")}}
+    mc_se = dict(r.mc_se)
+    mc_se.update({(name, "reference"): a for name, a in r.reference_se.items()})
     return LosoResult(network, priors, r.trial_ids, r.subjects, r.truth["B"], r.truth["S"], r.times, r.probs,
-                      r.references.get("population_plugin"), r.references.get("own_tables"), r.ess, bands, examples, r.diagnostics, r.fits,
-                      r.timings, settings)
+                      r.references.get("population_plugin"), r.references.get("own_tables"), r.ess, bands, examples,
+                      r.diagnostics, r.fits, r.timings, settings, r.references.get("oracle_new_subject"), mc_se)
 
 
 def _examples_of(trials) -> dict:
@@ -287,9 +296,14 @@ def classify(network: Network, posterior, fs, key: jax.Array, n_draws: int = 400
         fs = fs.isel(trial=np.flatnonzero(np.isin(fs["subject"].values.astype(str), list(subjects))))
     name = prior or (posterior.prior if isinstance(posterior, DirichletPosterior) else
                      ("hierarchical" if posterior.hierarchical else posterior.prior)) or "posterior"
-    draws = table_draws(posterior, key, n_draws)
+    from hbm import collapsed
+    from hbm.pipeline import answers
+
     ev, mask = held_out_evidence(network, fs)
-    preds = infer.predictive(network, draws, ev, ("B", "S"), semantics=SEMANTICS, mask=mask)
+    dist = collapsed.from_posterior(posterior)
+    if dist is None:
+        dist = table_draws(posterior, key, n_draws)
+    preds, draws = answers(network, dist, ev, ("B", "S"), SEMANTICS, mask, key, n_draws)
     beh = [str(x) for x in fs["behaviour"].values]
     truth_b = np.array([network["B"].states.index(b) if b in network["B"].states else -1 for b in beh])
     truth_s = success_codes(fs, network["S"].states)
@@ -326,8 +340,14 @@ def load_truth(path) -> dict:
                "subjects": {s: {n: _table(path, f"subject {s!r}", n, t) for n, t in tabs.items()}
                             for s, tabs in d["subjects"].items()},
                "settings": d.get("settings", {})}
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, AttributeError) as e:
+        kappa = out["settings"].get("kappa") if isinstance(out["settings"], dict) else None
+        out["kappa"] = None if kappa is None else float(kappa)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, AttributeError, ValueError) as e:
+        if isinstance(e, ValueError) and str(e).startswith(str(path)):
+            raise
         raise ValueError(f"{path}: not a truth file ({type(e).__name__}: {e})") from None
+    if out["kappa"] is not None and not (np.isfinite(out["kappa"]) and out["kappa"] > 0):
+        out["kappa"] = None  # subjects identical to the population (kappa = inf): no new-subject oracle
     if d.get("kind", "grasp-hbm-truth") != "grasp-hbm-truth":
         raise ValueError(f"{path}: not a truth file (kind {d.get('kind')!r})")
     return out
@@ -375,9 +395,16 @@ def save_result(result: LosoResult, directory) -> list:
                      "times": (("trial", "time"), r.times), "truth_B": ("trial", r.truth_b.astype(np.int8)),
                      "truth_S": ("trial", r.truth_s.astype(np.int8)),
                      "ess": (("prior", "trial"), np.stack([r.ess[p] for p in r.priors]))}, coords=coords)
-    for name, arr in (("oracle", r.oracle), ("own_tables", r.own_tables)):
+    for name, arr in (("population_plugin", r.oracle), ("oracle_new_subject", r.oracle_new_subject),
+                      ("own_tables", r.own_tables)):
         if arr is not None:
             ds[name] = (bs, arr)
+    for (name, sem), se in r.mc_se.items():
+        if sem == "reference":
+            ds[f"mc_se_{name}"] = (bs, se)
+    if all((p, sem) in r.mc_se for p in r.priors for sem in SEMANTICS):
+        ds["probs_mc_se"] = (("prior", "semantics") + bs,
+                             np.stack([np.stack([r.mc_se[(p, sem)] for sem in SEMANTICS]) for p in r.priors]))
     examples = [e for e in r.examples if r.bands.get(e)]
     if examples:
         ds = ds.assign_coords(example=examples)
@@ -448,6 +475,10 @@ def load_result(directory) -> LosoResult:
     sems = [str(x) for x in ds["semantics"].values]
     probs = {(p, sem): ds["probs"].values[i, j] for i, p in enumerate(priors) for j, sem in enumerate(sems)}
     ess = {p: ds["ess"].values[i] for i, p in enumerate(priors)}
+    mc_se = {}
+    if "probs_mc_se" in ds:
+        mc_se = {(p, sem): ds["probs_mc_se"].values[i, j] for i, p in enumerate(priors) for j, sem in enumerate(sems)}
+    mc_se.update({(v[len("mc_se_"):], "reference"): ds[v].values for v in ds.data_vars if v.startswith("mc_se_")})
     examples, bands = {}, {}
     if "example" in ds.coords:
         for ie, e in enumerate(str(x) for x in ds["example"].values):
@@ -465,10 +496,11 @@ def load_result(directory) -> LosoResult:
                 raise ValueError(f"{path}: not a readable posterior ({type(e).__name__}: {str(e)[:120]})") from None
     return LosoResult(net, priors, [str(t) for t in ds["trial"].values], np.asarray(ds["subject"].values).astype(str),
                       ds["truth_B"].values.astype(int), ds["truth_S"].values.astype(int), ds["times"].values, probs,
-                      ds["oracle"].values if "oracle" in ds else None,
+                      next((ds[v].values for v in ("population_plugin", "oracle") if v in ds), None),
                       ds["own_tables"].values if "own_tables" in ds else None, ess, bands, examples,
                       json.loads(ds.attrs.get("diagnostics", "{}")), fits, json.loads(ds.attrs.get("timings", "{}")),
-                      json.loads(ds.attrs.get("settings", "{}")))
+                      json.loads(ds.attrs.get("settings", "{}")),
+                      ds["oracle_new_subject"].values if "oracle_new_subject" in ds else None, mc_se)
 
 
 def metrics(result: LosoResult, rng: np.random.Generator, n_boot: int = 1000, bins: int = 10,
@@ -487,15 +519,32 @@ def metrics(result: LosoResult, rng: np.random.Generator, n_boot: int = 1000, bi
     boot_idx = list(_metrics.cluster_bootstrap(sub, rng, n_boot))
 
     truth_b = r.truth_b
+    from hbm.pipeline import _mc_error
+
+    mc_rng = np.random.default_rng(rng.integers(2**63))  # after the bootstrap: its draws are unchanged
+
+    def mc(arr, se):
+        """Monte Carlo se of the final-answer scores of B (the se of P(B) bounded by the sum of
+        its joint entries' se)."""
+        if se is None:
+            return None
+        e = _mc_error(pb(arr)[:, -1], pb(se)[:, -1], truth_b, bins, mc_rng)
+        return {f"{k}_B" if k != "replicates" else k: v for k, v in e.items()}
+
     refs = {}
-    for name, arr in (("oracle", r.oracle), ("own_tables", r.own_tables)):
+    for name, arr in (("population_plugin", r.oracle), ("oracle_new_subject", r.oracle_new_subject),
+                      ("own_tables", r.own_tables)):
         if arr is not None:
             sc = _metrics.scores(arr, truth_b, r.truth_s, r.times, bins, threshold)
             sc["per_subject"] = _metrics.per_subject(arr, truth_b, r.truth_s, r.times, sub, bins, threshold)
             sc["reliability"] = _metrics.reliability(pb(arr), truth_b, bins)
+            m = mc(arr, r.mc_se.get((name, "reference")))
+            if m is not None:
+                sc["mc_se"] = m
             refs[name] = sc
     out["references"] = refs
-    ref = refs.get("oracle")
+    ref_name = "oracle_new_subject" if "oracle_new_subject" in refs else "population_plugin"
+    ref = refs.get(ref_name)
     up = refs.get("own_tables")
     for p in r.priors:
         out["priors"][p] = {}
@@ -508,18 +557,23 @@ def metrics(result: LosoResult, rng: np.random.Generator, n_boot: int = 1000, bi
                 "log_loss_B": _interval_of(lambda i: _metrics.log_loss(fb[i], truth_b[i]), boot_idx),
                 "ece_B": _interval_of(lambda i: _metrics.ece(fb[i], truth_b[i], bins), boot_idx),
             }
+            m = mc(a, r.mc_se.get((p, sem)))
+            if m is not None:
+                sc["mc_se"] = m
             sc["per_subject"] = _metrics.per_subject(a, truth_b, r.truth_s, r.times, sub, bins, threshold)
             sc["reliability"] = _metrics.reliability(fb, truth_b, bins)
             sc["confusion_B"] = _confusion(fb, truth_b, r.network["B"].card)
             if ref is not None:
+                sc["reference"] = ref_name
                 sc["oracle_accuracy_B"] = ref["accuracy_B"]
                 sc["oracle_log_loss_B"] = ref["log_loss_B"]
                 sc["gap_to_oracle_accuracy_B"] = ref["accuracy_B"] - sc["accuracy_B"]
+                sc["gap_to_oracle_log_loss_B"] = sc["log_loss_B"] - ref["log_loss_B"]
             if up is not None:
                 sc["own_tables_accuracy_B"] = up["accuracy_B"]
                 sc["own_tables_log_loss_B"] = up["log_loss_B"]
             if sem == "trial":
-                sc["effective_draws_median"] = float(np.median(r.ess[p]))
+                sc["effective_draws_median"] = _finite_or_none(np.median(r.ess[p]))
             out["priors"][p][sem] = sc
         if p == "hierarchical":
             out["priors"][p]["mcmc_diagnostics"] = {k: v for k, v in r.diagnostics.items()}
@@ -528,17 +582,42 @@ def metrics(result: LosoResult, rng: np.random.Generator, n_boot: int = 1000, bi
         p: {k: out["priors"][p]["trial"][k] - out["priors"][p]["paper"][k]
             for k in ("accuracy_B", "log_loss_B", "ece_B", "brier_B")} for p in r.priors}
     if ref is not None:
-        best = out["comparison"]["best_prior"]
-        gap = ref["accuracy_B"] - out["priors"][best]["trial"]["accuracy_B"]
-        out["goals"] = {"best_prior_accuracy_B_within_2pp_of_oracle": {
-            "best_prior": best, "accuracy_B": out["priors"][best]["trial"]["accuracy_B"],
-            "oracle_accuracy_B": ref["accuracy_B"], "gap": gap, "met": bool(gap <= 0.02)}}
-        if "hierarchical" in r.priors:
-            e = out["priors"]["hierarchical"]["trial"]["ece_B"]
-            out["goals"]["hierarchical_ece_B_at_most_0.05"] = {"ece_B": e, "met": bool(e <= 0.05)}
+        out["goals"] = _goals(out, ref_name, ref, r.priors)
     out["timings_s"] = dict(r.timings)
     out["settings"] = dict(r.settings)
     return out
+
+
+def _finite_or_none(x):
+    x = float(x)
+    return x if np.isfinite(x) else None
+
+
+def _mc_of(sc: Mapping, key: str) -> float:
+    return float(sc.get("mc_se", {}).get(key, 0.0))
+
+
+def _goals(out: dict, ref_name: str, ref: Mapping, priors) -> dict:
+    """The goals of issue 10, each with the Monte Carlo error of the compared quantity (the two
+    answers' errors are independent, so they add in quadrature)."""
+    best = out["comparison"]["best_prior"]
+    bt = out["priors"][best]["trial"]
+    goals = {}
+    gap = ref["accuracy_B"] - bt["accuracy_B"]
+    goals["best_prior_accuracy_B_within_2pp_of_oracle"] = {
+        "best_prior": best, "reference": ref_name, "accuracy_B": bt["accuracy_B"], "oracle_accuracy_B": ref["accuracy_B"],
+        "gap": gap, "gap_mc_se": float(np.hypot(_mc_of(bt, "accuracy_B"), _mc_of(ref, "accuracy_B"))),
+        "met": bool(gap <= 0.02)}
+    gap = bt["log_loss_B"] - ref["log_loss_B"]
+    goals["best_prior_log_loss_B_within_0.03_of_oracle"] = {
+        "best_prior": best, "reference": ref_name, "log_loss_B": bt["log_loss_B"], "oracle_log_loss_B": ref["log_loss_B"],
+        "gap": gap, "gap_mc_se": float(np.hypot(_mc_of(bt, "log_loss_B"), _mc_of(ref, "log_loss_B"))),
+        "met": bool(gap <= 0.03)}
+    if "hierarchical" in priors:
+        h = out["priors"]["hierarchical"]["trial"]
+        goals["hierarchical_ece_B_at_most_0.05"] = {"ece_B": h["ece_B"], "ece_B_mc_se": _mc_of(h, "ece_B"),
+                                                    "met": bool(h["ece_B"] <= 0.05)}
+    return goals
 
 
 def _interval_of(stat, boot_idx):

@@ -90,7 +90,7 @@ class MCMCPosterior:
         for k, n in zip(jax.random.split(key, len(net)), net.names):
             mu = self._stack(f"mu_{n}")
             kappa = self._stack(f"kappa_{n}").reshape((-1,) + (1,) * (mu.ndim - 1))
-            g = jax.random.loggamma(k, jnp.asarray(kappa * mu + 1e-6, dtype=jnp.float32), dtype=jnp.float32)
+            g = jax.random.loggamma(k, jnp.asarray(kappa * mu + _model.CONCENTRATION_FLOOR, dtype=jnp.float32), dtype=jnp.float32)
             out[n] = jax.nn.softmax(g, axis=-1)
         return out
 
@@ -300,7 +300,7 @@ def mcmc_folds(network: Network, parts: Sequence, key: jax.Array, prior: _priors
         theta_packed = {}
         for kc, kk in zip(packing.cards, jax.random.split(k_theta, len(packing.cards))):
             kap = raw["kappa"][..., packing.table_index[kc]][..., None]  # (chain, draw, part, rows, 1)
-            a = kap * raw[f"mu_card{kc}"] + 1e-6
+            a = kap * raw[f"mu_card{kc}"] + _model.CONCENTRATION_FLOOR
             a = a[:, :, :, None] + counts[kc][None, None]                 # (chain, draw, part, group, rows, k)
             g = jax.random.loggamma(kk, jnp.asarray(a, jnp.float32), dtype=jnp.float32)
             theta_packed[kc] = np.asarray(jax.nn.softmax(g, axis=-1))

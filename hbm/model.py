@@ -35,6 +35,8 @@ from hbm.infer import _eliminate, _gather
 from hbm.learn import prepare
 from hbm.networks import Network
 
+#: Added to ``kappa * mu`` so that no subject-level Dirichlet concentration is exactly zero.
+CONCENTRATION_FLOOR = 1e-6
 #: Hyperprior of the per-table concentration kappa: LogNormal(log(KAPPA_LOC), KAPPA_SCALE) -- a
 #: median of 20 pseudo-observations per row, with subjects from near-identical (kappa ~ 150,
 #: +2 sd) to very different (kappa ~ 3, -2 sd).
@@ -191,7 +193,7 @@ def hierarchical_model(stats: Stats, alpha: Mapping[str, np.ndarray], kappa_loc:
         mu = numpyro.sample(f"mu_{v.name}", dist.Dirichlet(jnp.asarray(alpha[v.name])))
         kappa = numpyro.sample(f"kappa_{v.name}", dist.LogNormal(jnp.log(kappa_loc), kappa_scale))
         with numpyro.plate("subject", stats.n_groups, dim=-(mu.ndim)):
-            theta = numpyro.sample(f"theta_{v.name}", dist.Dirichlet(kappa * mu + 1e-6))
+            theta = numpyro.sample(f"theta_{v.name}", dist.Dirichlet(kappa * mu + CONCENTRATION_FLOOR))
         log_theta[v.name] = _safe_log(theta)
     numpyro.factor("loglik", log_likelihood(stats, log_theta))
 
@@ -213,7 +215,7 @@ def collapsed_hierarchical_model(stats: Stats, alpha: Mapping[str, np.ndarray], 
         mu = numpyro.sample(f"mu_{v.name}", dist.Dirichlet(jnp.asarray(alpha[v.name])))
         kappa = numpyro.sample(f"kappa_{v.name}", dist.LogNormal(jnp.log(kappa_loc), kappa_scale))
         c = jnp.asarray(stats.counts[v.name])  # (groups, *rows, card)
-        a = kappa * mu + 1e-6
+        a = kappa * mu + CONCENTRATION_FLOOR
         ll = ll + jnp.sum(jax.scipy.special.gammaln(a.sum(-1)) - jax.scipy.special.gammaln(a.sum(-1) + c.sum(-1)))
         ll = ll + jnp.sum(jax.scipy.special.gammaln(a + c) - jax.scipy.special.gammaln(a))
     numpyro.factor("loglik", ll)
@@ -291,7 +293,7 @@ def collapsed_hierarchical_batch_model(counts: Mapping[int, np.ndarray], alpha: 
         c = jnp.asarray(c)
         a0 = jnp.broadcast_to(jnp.asarray(alpha[k]), (n_batch,) + c.shape[2:])
         mu = numpyro.sample(f"mu_card{k}", dist.Dirichlet(a0))
-        a = (kappa[:, jnp.asarray(table_index[k])][..., None] * mu + 1e-6)[:, None]  # group axis
+        a = (kappa[:, jnp.asarray(table_index[k])][..., None] * mu + CONCENTRATION_FLOOR)[:, None]  # group axis
         ll = ll + jnp.sum(jax.scipy.special.gammaln(a.sum(-1)) - jax.scipy.special.gammaln(a.sum(-1) + c.sum(-1)))
         ll = ll + jnp.sum(jax.scipy.special.gammaln(a + c) - jax.scipy.special.gammaln(a))
     numpyro.factor("loglik", ll)
@@ -308,7 +310,7 @@ def draw_subject_tables(stats: Stats, samples: Mapping[str, jax.Array], key: jax
         mu = jnp.asarray(samples[f"mu_{v}"])
         kappa = jnp.asarray(samples[f"kappa_{v}"])
         lead = kappa.ndim
-        a = kappa.reshape(kappa.shape + (1,) * (mu.ndim - lead)) * mu + 1e-6
+        a = kappa.reshape(kappa.shape + (1,) * (mu.ndim - lead)) * mu + CONCENTRATION_FLOOR
         a = jnp.expand_dims(a, lead) + jnp.asarray(stats.counts[v], a.dtype)
         out[f"theta_{v}"] = jax.nn.softmax(jax.random.loggamma(k, a.astype(jnp.float32), dtype=jnp.float32), axis=-1)
     return out

@@ -7,7 +7,8 @@
    split): fits the discretiser on the fold's training trials only, reads the training data
    (features, per-sample labels, metadata labels; latent variables left out), learns every
    prior's tables and answers the held-out trials' targets after every sample, with the table
-   uncertainty integrated out (:func:`hbm.infer.predictive`);
+   uncertainty integrated out (:func:`hbm.collapsed.predictive` where the rows are Dirichlet, else
+   :func:`hbm.infer.predictive`);
 3. with known true tables (a simulation), also answers with the population tables plugged in
    and with each subject's own tables (references).
 
@@ -176,12 +177,15 @@ class StudyResult:
     settings: dict = field(default_factory=dict)
     fits: dict = field(default_factory=dict)
     mc_se: dict = field(default_factory=dict)  # (prior, semantics) -> Monte Carlo se of probs
+    reference_se: dict = field(default_factory=dict)  # reference -> Monte Carlo se of its answers
 
 
-def _learn(study: Study, prior: str, data, mask, subjects, key, say) -> dict:
-    """Table draws ``{name: (n, ...)}`` of one prior on one training set (not hierarchical
-    without latent variables, which :func:`run` fits for all folds at once)."""
-    from hbm import fit, learn
+def _learn(study: Study, prior: str, data, mask, subjects, key, say):
+    """The tables of one prior on one training set (not hierarchical without latent variables,
+    which :func:`run` fits for all folds at once): :class:`hbm.collapsed.DirichletTables` where
+    the rows are Dirichlet (a conjugate posterior; a hierarchical new subject), else table draws
+    ``{name: (n, ...)}``."""
+    from hbm import collapsed, fit, learn
 
     net, latent = study.network, study.latent
     n_draws = study.setting("n_draws")
@@ -191,7 +195,7 @@ def _learn(study: Study, prior: str, data, mask, subjects, key, say) -> dict:
                         num_chains=study.setting("num_chains"), mask=mask, progress=False)
         return fit.table_draws(post, key, study.setting("new_subject_draws"))
     if not latent:
-        return learn.conjugate(net, data, prior, mask=mask).sample(key, n_draws)
+        return collapsed.from_posterior(learn.conjugate(net, data, prior, mask=mask))
     if study.setting("latent_method") == "nuts":
         post = fit.mcmc(net, data, key, prior, latent, num_warmup=study.setting("num_warmup"),
                         num_samples=study.setting("num_samples"), num_chains=study.setting("num_chains"),
@@ -201,6 +205,29 @@ def _learn(study: Study, prior: str, data, mask, subjects, key, say) -> dict:
     if not res.converged:
         say(f"    warning: EM ({prior}) did not converge in {study.setting('em_iterations')} iterations")
     return {n: np.asarray(t)[None] for n, t in res.tables.items()}
+
+
+def answers(network, tables, evidence, targets, semantics, mask, key: jax.Array, n_draws: int) -> tuple[dict, object]:
+    """``({semantics: Predictive}, draws)``: the answers of one table distribution.
+
+    :class:`hbm.collapsed.DirichletTables` answer the trial semantics with the collapsed
+    predictive (rows integrated where they can be, ``n_draws`` evaluations); the paper semantics
+    and table draws go through :func:`hbm.infer.predictive` (``n_draws`` Dirichlet draws). The
+    draws used, or drawn for the caller, are returned too."""
+    from hbm import collapsed, infer
+
+    k_c, k_d = jax.random.split(key)
+    semantics = tuple(semantics)
+    if not isinstance(tables, collapsed.DirichletTables):
+        return infer.predictive(network, tables, evidence, targets, semantics=semantics, mask=mask), tables
+    out = {}
+    draws = tables.sample(k_d, n_draws)
+    if "trial" in semantics:
+        out["trial"] = collapsed.predictive(tables, evidence, targets, key=k_c, n_draws=n_draws, mask=mask)
+    rest = tuple(s for s in semantics if s != "trial")
+    if rest:
+        out.update(infer.predictive(network, draws, evidence, targets, semantics=rest, mask=mask))
+    return {s: out[s] for s in semantics}, draws
 
 
 def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None = None,
@@ -223,7 +250,7 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
             prior's answers in each fold (for extra answers from the same draws).
     """
     from features import spec as fspec
-    from hbm import fit, infer
+    from hbm import collapsed, fit, infer
 
     priors = tuple(priors or study.priors)
     for p in priors:
@@ -274,9 +301,15 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
     probs = {(p, s): np.full(shape, np.nan, np.float32) for p in priors for s in study.semantics}
     mc_se = {(p, s): np.full(shape, np.nan, np.float32) for p in priors for s in study.semantics}
     ess = {p: np.full(n, np.nan) for p in priors}
-    refs = {}
+    refs, ref_se = {}, {}
+    oracle = None
     if truth is not None:
         refs["population_plugin"] = np.full(shape, np.nan, np.float32)
+        kappa = truth.get("kappa")
+        if kappa is not None and np.isfinite(kappa):
+            oracle = collapsed.known(net, truth["population"], float(kappa))
+            refs["oracle_new_subject"] = np.full(shape, np.nan, np.float32)
+            ref_se["oracle_new_subject"] = np.full(shape, np.nan, np.float32)
         if truth.get("subjects") is not None:
             refs["own_tables"] = np.full(shape, np.nan, np.float32)
     fold_of = np.empty(n, dtype=object)
@@ -315,13 +348,15 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
         spent = []
         for p, kp in zip(priors, jax.random.split(kf, len(priors))):
             tp = time.perf_counter()
+            k_learn, k_answer = jax.random.split(kp)
             if p == "hierarchical" and name in hier:
-                draws = fit.table_draws(hier[name], kp, study.setting("new_subject_draws"))
+                dist = collapsed.from_posterior(hier[name])
             else:
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore", UserWarning)
-                    draws = _learn(study, p, data, mask, s_train, kp, say)
-            preds = infer.predictive(net, draws, ev, targets, semantics=study.semantics, mask=qmask)
+                    dist = _learn(study, p, data, mask, s_train, k_learn, say)
+            n_ans = study.setting("new_subject_draws" if p == "hierarchical" else "n_draws")
+            preds, draws = answers(net, dist, ev, targets, study.semantics, qmask, k_answer, n_ans)
             for sem, pr in preds.items():
                 probs[(p, sem)][test] = pr.mean
                 mc_se[(p, sem)][test] = pr.se
@@ -329,6 +364,10 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
                 on_fold(name, p, draws, ev, qmask, test)
             ess[p][test] = preds["trial"].ess[:, -1] if "trial" in preds else next(iter(preds.values())).ess[:, -1]
             spent.append(f"{p} {time.perf_counter() - tp:.1f} s")
+        if oracle is not None:
+            o = collapsed.predictive(oracle, ev, targets, key=jax.random.fold_in(kf, 7919),
+                                     n_draws=study.setting("oracle_draws"), mask=qmask)
+            refs["oracle_new_subject"][test], ref_se["oracle_new_subject"][test] = o.mean, o.se
         if truth is not None:
             refs["population_plugin"][test] = np.asarray(
                 infer.filter(net, truth["population"], ev, targets, semantics="trial", mask=qmask))
@@ -359,11 +398,11 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
         if not np.all(np.isfinite(a[mask_all.any(axis=1)])):
             raise FloatingPointError(f"answers of {k} are not finite; this is a bug, please report it")
     settings = {"priors": list(priors), "folds": study.folds.to_dict(),
-                **{k: study.setting(k) for k in ("n_draws", "new_subject_draws", "num_warmup", "num_samples",
-                                                 "num_chains")}}
+                **{k: study.setting(k) for k in ("n_draws", "new_subject_draws", "oracle_draws", "num_warmup",
+                                                 "num_samples", "num_chains")}}
     return StudyResult(study, [t.trial_id for t in trials], subj, fold_of, codes_for(codes, targets), times,
                        mask_all, probs, refs, ess, {name: disc for name, _, _, disc, _ in per_fold}, diagnostics,
-                       caught, timings, settings, fits, mc_se)
+                       caught, timings, settings, fits, mc_se, ref_se)
 
 
 def _fit_all(study: Study, prior: str, data, mask, subjects, key):
@@ -430,6 +469,11 @@ def _target_scores(p: np.ndarray, truth: np.ndarray, times, mask, bins, threshol
 
 
 MC_REPLICATES = 50
+
+
+def _finite_or_none(x) -> float | None:
+    x = float(x)
+    return x if np.isfinite(x) else None
 
 
 def _mc_error(final: np.ndarray, se: np.ndarray, truth: np.ndarray, bins: int, rng, n: int = MC_REPLICATES) -> dict:
@@ -501,12 +545,13 @@ def scores(result: StudyResult, rng: np.random.Generator, n_boot: int | None = N
            "priors": {}, "references": {}}
     for (p, sem), a in r.probs.items():
         out["priors"].setdefault(p, {})[sem] = one(a, se=r.mc_se.get((p, sem)))
-        out["priors"][p][sem]["effective_draws_median"] = float(np.nanmedian(r.ess[p]))
-        out["priors"][p][sem]["effective_draws_min"] = float(np.nanmin(r.ess[p]))
+        # an exact answer (no table draws to weigh) has infinitely many: null in the JSON
+        out["priors"][p][sem]["effective_draws_median"] = _finite_or_none(np.nanmedian(r.ess[p]))
+        out["priors"][p][sem]["effective_draws_min"] = _finite_or_none(np.nanmin(r.ess[p]))
         out["priors"][p][sem]["low_effective_draws_trials"] = [r.trial_ids[i] for i in
                                                                np.flatnonzero(r.ess[p] < ESS_WARN)]
     for name, a in r.references.items():
-        out["references"][name] = one(a, with_intervals=False)
+        out["references"][name] = one(a, with_intervals=False, se=r.reference_se.get(name))
     sem = "trial" if "trial" in st.semantics else st.semantics[0]
     first = targets[0]
     ll = {p: out["priors"][p][sem][first]["log_loss"] for p in out["priors"]}
@@ -558,6 +603,8 @@ def save(result: StudyResult, directory) -> list:
         data[f"truth_{t}"] = ("trial", r.truth[t].astype(np.int16))
     for name, a in r.references.items():
         data[f"reference_{name}"] = (("trial", "time") + tdims, a)
+    for name, a in r.reference_se.items():
+        data[f"reference_mc_se_{name}"] = (("trial", "time") + tdims, a)
     ds = xr.Dataset(data, coords=coords)
     ds.attrs.update({"kind": KIND, "study": json.dumps(st.to_dict()), "timings": json.dumps(r.timings),
                      "settings": json.dumps(r.settings), "diagnostics": json.dumps(r.diagnostics, default=float),
@@ -606,7 +653,9 @@ def load_run(directory) -> StudyResult:
     priors = [str(p) for p in ds["prior"].values]
     sems = [str(s) for s in ds["semantics"].values]
     probs = {(p, s): ds["probs"].values[i, j] for i, p in enumerate(priors) for j, s in enumerate(sems)}
-    refs = {v[len("reference_"):]: ds[v].values for v in ds.data_vars if v.startswith("reference_")}
+    refs = {v[len("reference_"):]: ds[v].values for v in ds.data_vars
+            if v.startswith("reference_") and not v.startswith("reference_mc_se_")}
+    ref_se = {v[len("reference_mc_se_"):]: ds[v].values for v in ds.data_vars if v.startswith("reference_mc_se_")}
     return StudyResult(st, [str(t) for t in ds["trial"].values], ds["subject"].values.astype(str),
                        ds["fold"].values.astype(str), {t: ds[f"truth_{t}"].values.astype(int) for t in st.targets},
                        ds["times"].values, ds["mask"].values.astype(bool), probs, refs,
@@ -614,7 +663,7 @@ def load_run(directory) -> StudyResult:
                        json.loads(ds.attrs.get("diagnostics", "{}")), json.loads(ds.attrs.get("warnings", "[]")),
                        json.loads(ds.attrs.get("timings", "{}")), json.loads(ds.attrs.get("settings", "{}")),
                        mc_se={(p, s): ds["probs_mc_se"].values[i, j] for i, p in enumerate(priors)
-                              for j, s in enumerate(sems)} if "probs_mc_se" in ds else {})
+                              for j, s in enumerate(sems)} if "probs_mc_se" in ds else {}, reference_se=ref_se)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -690,7 +739,7 @@ def classify(study: Study, posterior, fs, key: jax.Array, n_draws: int | None = 
     """Answers of one posterior for every trial of a FeatureSet (a hierarchical posterior answers
     with a new subject's tables), as a one-prior :class:`StudyResult` (truth -1 where a trial has
     no label for a target)."""
-    from hbm import fit, infer, learn
+    from hbm import fit, learn
 
     check_features(study, fs)
     if posterior.network != study.network:
@@ -704,8 +753,12 @@ def classify(study: Study, posterior, fs, key: jax.Array, n_draws: int | None = 
     else:
         name = "hierarchical" if posterior.hierarchical else posterior.prior
     n = n_draws or study.setting("new_subject_draws" if name == "hierarchical" else "n_draws")
-    draws = fit.table_draws(posterior, key, n)
-    preds = infer.predictive(study.network, draws, ev, study.targets, semantics=study.semantics, mask=mask)
+    from hbm import collapsed
+
+    dist = collapsed.from_posterior(posterior)
+    if dist is None:
+        dist = fit.table_draws(posterior, key, n)
+    preds, _ = answers(study.network, dist, ev, study.targets, study.semantics, mask, key, n)
     probs = {(name, sem): np.asarray(p.mean) for sem, p in preds.items()}
     first = next(iter(preds.values()))
     import dataclasses

@@ -42,6 +42,19 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
+#: The references of a simulation, as drawn and named in figures and tables.
+REFERENCE_STYLES = (("oracle_new_subject", "--"), ("population_plugin", "-."), ("own_tables", ":"))
+REFERENCE_LABELS = {"oracle_new_subject": "oracle (new subject, true mu and kappa)",
+                    "population_plugin": "population tables plugged in",
+                    "own_tables": "own tables (bound)"}
+
+
+def _reference(metrics: dict) -> str | None:
+    """The reference the goals measure against: the new-subject oracle where there is one."""
+    refs = metrics.get("references", {})
+    return next((n for n in ("oracle_new_subject", "population_plugin", "oracle") if n in refs), None)
+
+
 def fig_priors(metrics: dict, path: Path) -> Path:
     """Accuracy, log loss and ECE of B per prior and semantics, with 90% bootstrap intervals."""
     plt = _plt()
@@ -56,10 +69,9 @@ def fig_priors(metrics: dict, path: Path) -> Path:
             ci = np.array([metrics["priors"][p][sem]["intervals"][key] for p in priors])
             err = np.clip([v - ci[:, 0], ci[:, 1] - v], 0, None)  # a percentile interval may miss the estimate
             ax.errorbar(x, v, yerr=err, fmt="o", capsize=3, label=f"{sem} semantics")
-        for name, style in (("oracle", "k--"), ("own_tables", "k:")):
+        for name, style in REFERENCE_STYLES:
             if name in refs and key in refs[name]:
-                ax.axhline(refs[name][key], ls=style[1:], color="k", lw=1,
-                           label="oracle (population tables)" if name == "oracle" else "own tables (bound)")
+                ax.axhline(refs[name][key], ls=style, color="k", lw=1, label=REFERENCE_LABELS[name])
         ax.set_xticks(np.arange(len(priors)))
         ax.set_xticklabels(priors, rotation=30, ha="right")
         ax.set_title(label)
@@ -124,9 +136,11 @@ def fig_per_subject(metrics: dict, path: Path, semantics: str = "trial") -> Path
     for i, p in enumerate(priors):
         v = [metrics["priors"][p][semantics]["per_subject"][s]["accuracy_B"] for s in subjects]
         ax.bar(np.arange(len(subjects)) + i * w, v, w, label=p)
-    if "oracle" in metrics.get("references", {}):
-        v = [metrics["references"]["oracle"]["per_subject"][s]["accuracy_B"] for s in subjects]
-        ax.bar(np.arange(len(subjects)) + len(priors) * w, v, w, color="k", alpha=0.6, label="oracle")
+    ref = _reference(metrics)
+    if ref is not None:
+        v = [metrics["references"][ref]["per_subject"][s]["accuracy_B"] for s in subjects]
+        ax.bar(np.arange(len(subjects)) + len(priors) * w, v, w, color="k", alpha=0.6,
+               label=REFERENCE_LABELS.get(ref, ref))
     ax.set_xticks(np.arange(len(subjects)) + 0.4 - w / 2)
     ax.set_xticklabels(subjects)
     ax.set(ylabel="accuracy of B", ylim=(0, 1), title=f"per held-out subject ({semantics} semantics)")
@@ -267,6 +281,12 @@ def _f(x, nd=3):
     return f"{(0.0 if abs(x) < 0.5 * 10.0 ** -nd else x):.{nd}f}"  # no "-0.000"
 
 
+def _pm(scores: dict, key: str, nd=3) -> str:
+    """`` ± x``: the Monte Carlo standard error of a score, where the scores carry one."""
+    se = scores.get("mc_se", {}).get(key)
+    return "" if se is None else f" ± {se:.{nd}f}"
+
+
 def _ci(c, nd=3):
     return f"[{c[0]:.{nd}f}, {c[1]:.{nd}f}]"
 
@@ -311,29 +331,44 @@ def blocks(metrics: dict, figures: dict) -> list:
             text += (" The intervals of " + ", ".join(overlap) + " include zero: on this data they cannot be "
                      "told apart from the best.")
     out.append(("p", text))
-    if "oracle" in refs:
-        o, u = refs["oracle"], refs.get("own_tables")
-        t2 = (f"Oracle (exact posterior under the true population tables, trial semantics -- the best a learner "
-              f"can know about an unseen subject): accuracy {_f(o['accuracy_B'])}, log loss {_f(o['log_loss_B'])}, "
-              f"ECE {_f(o['ece_B'])}.")
+    o, u, pl = refs.get("oracle_new_subject"), refs.get("own_tables"), refs.get("population_plugin", refs.get("oracle"))
+    if o or pl:
+        t2 = ""
+        if o:
+            t2 += (f"Oracle for a new subject (the exact posterior predictive under the simulator's true population "
+                   f"tables and concentration kappa -- the best any learner can do for an unseen subject): accuracy "
+                   f"{_f(o['accuracy_B'])}{_pm(o, 'accuracy_B')}, log loss {_f(o['log_loss_B'])}"
+                   f"{_pm(o, 'log_loss_B')}, ECE {_f(o['ece_B'])}{_pm(o, 'ece_B')} (± its Monte Carlo error). ")
+        if pl:
+            t2 += (f"The population tables plugged in (ignoring how subjects differ): accuracy {_f(pl['accuracy_B'])}, "
+                   f"log loss {_f(pl['log_loss_B'])}, ECE {_f(pl['ece_B'])}. ")
         if u:
-            t2 += (f" Upper bound with each subject's own true tables (not reachable from other subjects): accuracy "
+            t2 += (f"Upper bound with each subject's own true tables (not reachable from other subjects): accuracy "
                    f"{_f(u['accuracy_B'])}, log loss {_f(u['log_loss_B'])}.")
-        out.append(("p", t2))
+        out.append(("p", t2.strip()))
     goals = m.get("goals", {})
     if goals:
         rows = []
         g1 = goals.get("best_prior_accuracy_B_within_2pp_of_oracle")
         if g1:
-            rows.append(["accuracy of B of the best prior within 2 pp of the oracle",
-                         f"{_f(g1['accuracy_B'])} vs {_f(g1['oracle_accuracy_B'])} (gap {g1['gap'] * 100:+.1f} pp)",
-                         "met" if g1["met"] else "not met"])
+            rows.append([f"accuracy of B of the best prior within 2 pp of {g1.get('reference', 'the oracle')}",
+                         f"{_f(g1['accuracy_B'])} vs {_f(g1['oracle_accuracy_B'])} (gap {g1['gap'] * 100:+.1f} "
+                         f"± {g1.get('gap_mc_se', 0) * 100:.1f} pp)", "met" if g1["met"] else "not met"])
+        g3 = goals.get("best_prior_log_loss_B_within_0.03_of_oracle")
+        if g3:
+            rows.append([f"log loss of B of the best prior within 0.03 of {g3.get('reference', 'the oracle')}",
+                         f"{_f(g3['log_loss_B'])} vs {_f(g3['oracle_log_loss_B'])} (gap {g3['gap']:+.3f} "
+                         f"± {g3.get('gap_mc_se', 0):.3f})", "met" if g3["met"] else "not met"])
         g2 = goals.get("hierarchical_ece_B_at_most_0.05")
         if g2:
             ci = m["priors"]["hierarchical"]["trial"]["intervals"]["ece_B"]
-            rows.append(["ECE of B <= 0.05 for the hierarchical prior", f"{_f(g2['ece_B'])} {_ci(ci)}",
+            rows.append(["ECE of B <= 0.05 for the hierarchical prior",
+                         f"{_f(g2['ece_B'])} ± {g2.get('ece_B_mc_se', 0):.3f} {_ci(ci)}",
                          "met" if g2["met"] else "not met"])
-        out.append(("table", ["goal", "measured", ""], rows))
+        out.append(("table", ["goal", "measured (± Monte Carlo error) [90% interval over subjects]", ""], rows))
+        out.append(("p", "A goal's gap carries the Monte Carlo error of both answers (their table draws); the "
+                         "bootstrap interval over subjects is the sampling error. Goals are reported, not tuned for: "
+                         "the demo's seed and settings are fixed."))
     out.append(("h", 2, "Scores"))
     header = ["prior", "semantics", "accuracy B", "accuracy S", "log loss B", "Brier B", "ECE B",
               "time to decide (s)", "decided", "draws (ESS)"]
@@ -341,11 +376,12 @@ def blocks(metrics: dict, figures: dict) -> list:
     for p, d in m["priors"].items():
         for sem in ("trial", "paper"):
             x = d[sem]
-            rows.append([p, sem, f"{_f(x['accuracy_B'])} {_ci(x['intervals']['accuracy_B'], 2)}", _f(x["accuracy_S"]),
-                         f"{_f(x['log_loss_B'])} {_ci(x['intervals']['log_loss_B'], 2)}", _f(x["brier_B"]),
-                         f"{_f(x['ece_B'])} {_ci(x['intervals']['ece_B'], 2)}", _f(x["time_to_decision_s"], 2),
+            rows.append([p, sem, f"{_f(x['accuracy_B'])}{_pm(x, 'accuracy_B')} {_ci(x['intervals']['accuracy_B'], 2)}",
+                         _f(x["accuracy_S"]),
+                         f"{_f(x['log_loss_B'])}{_pm(x, 'log_loss_B')} {_ci(x['intervals']['log_loss_B'], 2)}",
+                         _f(x["brier_B"]), f"{_f(x['ece_B'])}{_pm(x, 'ece_B')} {_ci(x['intervals']['ece_B'], 2)}", _f(x["time_to_decision_s"], 2),
                          _f(x["decided_fraction"], 2), _f(x.get("effective_draws_median"), 0) if sem == "trial" else ""])
-    for name, label in (("oracle", "oracle (population tables)"), ("own_tables", "own tables (bound)")):
+    for name, label in ((n, REFERENCE_LABELS[n]) for n, _ in REFERENCE_STYLES):
         if name in refs:
             x = refs[name]
             rows.append([label, "trial", _f(x["accuracy_B"]), _f(x["accuracy_S"]), _f(x["log_loss_B"]),

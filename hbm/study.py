@@ -46,7 +46,7 @@ from hbm.networks import Network, eq1, five_fingers, force_velocity, from_spec, 
 SHIPPED_NETWORKS = {"eq1": eq1, "force_velocity": force_velocity, "five_fingers": five_fingers}
 FOLD_KINDS = ("loso", "leave_label_out", "kfold", "given")
 SEMANTICS = ("trial", "paper")
-INFERENCE_DEFAULTS = {"n_draws": 400, "new_subject_draws": 4000, "num_warmup": 300, "num_samples": 250,
+INFERENCE_DEFAULTS = {"n_draws": 400, "new_subject_draws": 4000, "oracle_draws": 4000, "num_warmup": 300, "num_samples": 250,
                       "num_chains": 4, "bootstrap": 1000, "bins": 10, "threshold": 0.9, "em_iterations": 300,
                       "latent_method": "em"}
 STUDY_DIR = Path(__file__).parent / "studies"
@@ -222,7 +222,7 @@ class Study:
         if unknown:
             self._fail("inference", f"unknown setting(s) {unknown}; known: {sorted(INFERENCE_DEFAULTS)}")
         for k, v in self.inference.items():
-            if k in ("bins", "n_draws", "new_subject_draws", "num_samples", "num_chains", "bootstrap",
+            if k in ("bins", "n_draws", "new_subject_draws", "oracle_draws", "num_samples", "num_chains", "bootstrap",
                      "em_iterations"):
                 if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                     self._fail("inference", f"{k} must be an integer >= 1, got {v!r}")

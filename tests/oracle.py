@@ -130,3 +130,62 @@ def log_evidence_trial(network, tables, trial_ev, sample_ev):
     cum = log_prior[:, None] + np.cumsum(log_lik[:, inv.ravel()], axis=1)
     top = cum.max(0)
     return top + np.log(np.exp(cum - top).sum(0))
+
+
+def dirichlet_trial(network, components, trial_ev, sample_ev, query, mask=None):
+    """Answers after each sample of one trial when every table row is Dirichlet: the exact
+    posterior predictive ``P(query | evidence so far)``, every row integrated analytically.
+
+    ``components``: a list of ``{name: concentration}`` (an equal-weight mixture). Every joint
+    state of the unobserved trial variables and every sequence of the unobserved sample variables
+    of ``sample_ev``'s variables' network is enumerated; each table row's counts give its
+    Dirichlet-multinomial factor ``B(a + n) / B(a)``. Variables in neither ``trial_ev`` nor
+    ``sample_ev`` are latent (barren ones too: their factors integrate to one anyway). Returns
+    ``(time, |q1|, ...)``.
+    """
+    from math import lgamma
+
+    trial_vars = network.in_plate("trial")
+    sample_vars = network.in_plate("sample")
+    n_t = len(next(iter(sample_ev.values())))
+    mask = np.ones(n_t, bool) if mask is None else np.asarray(mask)
+    hidden_t = [n for n in trial_vars if n not in trial_ev]
+    latent = [n for n in sample_vars if n not in sample_ev]
+    out = np.zeros((n_t,) + tuple(network[q].card for q in query))
+
+    def log_b(a):
+        return sum(lgamma(x) for x in a) - lgamma(sum(a))
+
+    for t in range(n_t):
+        valid = [s for s in range(t + 1) if mask[s]]
+        num = np.zeros(out.shape[1:])
+        for h in configurations(network, hidden_t):
+            a_t = dict(trial_ev, **h)
+            for seq in itertools.product(*(range(network[z].card) for z in latent for _ in valid)):
+                it = iter(seq)
+                per_sample = []
+                for _s in valid:
+                    per_sample.append({z: next(it) for z in latent})
+                # counts of every table cell over this trial
+                counts = {v.name: {} for v in network.variables}
+                for v in network.variables:
+                    if v.plate == "trial":
+                        rows = [a_t]
+                    else:
+                        rows = [dict(a_t, **{n: int(sample_ev[n][s]) for n in sample_ev}, **per_sample[i])
+                                for i, s in enumerate(valid)]
+                    for r in rows:
+                        pa = tuple(r[p] for p in v.parents)
+                        c = counts[v.name].setdefault(pa, np.zeros(v.card))
+                        c[r[v.name]] += 1
+                total = 0.0
+                for comp in components:
+                    lp = 0.0
+                    for name, rows in counts.items():
+                        a = np.asarray(comp[name], np.float64)
+                        for pa, c in rows.items():
+                            lp += log_b(a[pa] + c) - log_b(a[pa])
+                    total += np.exp(lp) / len(components)
+                num[tuple(h.get(q, trial_ev.get(q)) for q in query)] += total
+        out[t] = num / num.sum()
+    return out

@@ -257,11 +257,10 @@ def test_study_file_syntax_errors_name_the_file(tmp_path):
 def test_paper_study_equals_the_held_out_loop_written_out_by_hand(key):
     """The paper's study through hbm.pipeline equals the leave-one-subject-out loop written out
     with the paper's own functions: discretiser fitted without the held-out subject, conjugate
-    posterior of the others, draws from the fold's and prior's key, predictive on the held-out
-    grasps. (Before ``hbm.evaluation.loso`` became a wrapper of the pipeline, its answers were
+    posterior of the others, the fold's and prior's key, predictive on the held-out grasps. (Before ``hbm.evaluation.loso`` became a wrapper of the pipeline, its answers were
     checked to be bit-identical to the first implementation's, hierarchical and bands included.)"""
     from features import extract
-    from hbm import evaluation, infer, learn
+    from hbm import collapsed, evaluation, infer, learn
 
     sim = evaluation.simulate(jax.random.key(3), subjects=3, repetitions=1, n_samples=20)
     priors = ("uniform", "bdeu")
@@ -277,8 +276,13 @@ def test_paper_study_equals_the_held_out_loop_written_out_by_hand(key):
         data, mask = evaluation.labelled_data(net, fs.isel(trial=np.flatnonzero(subj != s)))
         ev, qmask = evaluation.held_out_evidence(net, fs.isel(trial=test))
         for p, kp in zip(priors, jax.random.split(kf, len(priors))):
-            draws = learn.conjugate(net, data, p, mask=mask).sample(kp, 30)
-            want = infer.predictive(net, draws, ev, ("B", "S"), semantics=("paper", "trial"), mask=qmask)
+            _, k_answer = jax.random.split(kp)
+            k_collapsed, k_draws = jax.random.split(k_answer)
+            tabs = collapsed.from_posterior(learn.conjugate(net, data, p, mask=mask))
+            # trial semantics: the collapsed predictive; the paper's recursion: Dirichlet draws
+            want = {"trial": collapsed.predictive(tabs, ev, ("B", "S"), key=k_collapsed, n_draws=30, mask=qmask),
+                    "paper": infer.predictive(net, tabs.sample(k_draws, 30), ev, ("B", "S"), semantics="paper",
+                                              mask=qmask)}
             for sem in ("paper", "trial"):
                 np.testing.assert_array_equal(res.probs[(p, sem)][test], want[sem].mean)
     assert res.truth["B"].tolist() == [net["B"].states.index(t.behaviour) for t in sim.dataset]
@@ -324,9 +328,13 @@ def test_folds_of_every_kind():
 
 def test_grasps_with_few_effective_draws_are_named(key):
     """Answers resting on fewer than ESS_WARN effective table draws are named in a warning and
-    in the scores -- on the second study (flex glove), where 2 draws make every grasp such."""
-    st = dataclasses.replace(hs.load("flex_glove"), inference={"n_draws": 2})
-    sim = simulate.simulate_study(st, jax.random.key(2), subjects=2, repetitions=1, n_samples=15)
+    in the scores -- on the paper's study, where P is labelled for training but latent at query
+    time, so its rows are sampled and 2 draws make every grasp such. (The flex study observes
+    every variable: its answers are exact and warn of nothing, tests/test_study_e2e.py.)"""
+    from hbm import evaluation
+
+    st = dataclasses.replace(hs.paper(), inference={"n_draws": 2})
+    sim = evaluation.simulate(jax.random.key(2), subjects=2, repetitions=1, n_samples=15)
     said = []
     res = pipeline.run(st, sim.dataset, key, priors=("uniform",), say=said.append)
     assert np.all(res.ess["uniform"] <= 2 + 1e-6)
@@ -340,15 +348,17 @@ def test_grasps_with_few_effective_draws_are_named(key):
 
 def test_every_score_of_a_run_carries_its_monte_carlo_error(key, tmp_path):
     """Scores carry a Monte Carlo standard error beside the bootstrap interval; it shrinks with
-    more table draws, and it survives save and load."""
-    st = hs.load("flex_glove")
-    sim = simulate.simulate_study(st, jax.random.key(4), subjects=2, repetitions=1, n_samples=10, concentration=1.0)
+    more table draws, and it survives save and load (the paper's study: P latent at query time)."""
+    from hbm import evaluation
+
+    st = hs.paper()
+    sim = evaluation.simulate(jax.random.key(4), subjects=2, repetitions=1, n_samples=10)
     se = {}
     for n in (10, 160):
         res = pipeline.run(dataclasses.replace(st, inference={"n_draws": n}), sim.dataset, key, priors=("uniform",),
                            say=lambda m: None)
         m = pipeline.scores(res, np.random.default_rng(0), n_boot=20)
-        se[n] = m["priors"]["uniform"]["trial"]["grasp"]["mc_se"]
+        se[n] = m["priors"]["uniform"]["trial"]["B"]["mc_se"]
         assert set(se[n]) >= {"accuracy", "log_loss", "brier", "ece"}
     assert 0 < se[160]["log_loss"] < se[10]["log_loss"] and 0 < se[160]["brier"] < se[10]["brier"], se
     pipeline.save(res, tmp_path)

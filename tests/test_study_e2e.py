@@ -52,7 +52,11 @@ def test_run_writes_a_report_for_the_studys_own_target(flex_run):
         assert set(g["along_grasp"]) == {"25%", "50%", "75%", "100%"} and len(g["curve"]["accuracy"]) == 20
         assert 0.2 < g["accuracy"] <= 1 and np.isfinite(g["log_loss"])
         assert g["intervals"]["accuracy"][0] <= g["intervals"]["accuracy"][1]
-    assert set(m["references"]) == {"population_plugin", "own_tables"}
+    assert set(m["references"]) == {"population_plugin", "own_tables", "oracle_new_subject"}
+    # every flex-study variable is observed: the new-subject oracle and the conjugate priors'
+    # answers are exact -- no Monte Carlo error, no low-ESS warning
+    assert m["references"]["oracle_new_subject"]["grasp"]["mc_se"]["accuracy"] == 0.0
+    assert not any("effective table draws" in w for w in m.get("warnings", []))
     assert sorted(m["priors"]["uniform"]["trial"]["grasp"]["per_subject"]) == ["s1", "s2", "s3"]
     assert "B" not in json.dumps(m["targets"])
     html = (flex_run / "report.html").read_text()

@@ -1,0 +1,155 @@
+"""Monte Carlo error of the new-subject predictive on the demo's data, measured.
+
+For each seed: simulate the demo's data (``grasp-hbm demo`` defaults), hold out one subject, fit
+the hierarchical prior on the others (the demo's NUTS settings), and answer the held-out grasps
+with a new subject's tables two ways at the same budget:
+
+* ``sampled`` -- every table drawn from ``Dirichlet(kappa mu)`` and weighted by the grasp's
+  likelihood (:func:`hbm.infer.predictive`, the estimator before 2026-12);
+* ``collapsed`` -- rows integrated where they can be, the rest from a per-grasp proposal
+  (:func:`hbm.collapsed.predictive`);
+
+and the reference ``oracle_new_subject`` (true mu and kappa) with the collapsed estimator. The
+error of P(true behaviour) at the last sample is measured against a reference run of the
+collapsed estimator with ``--reference-factor`` times the draws, and its spread over
+``--replicates`` independent runs; the reported standard errors are compared with both.
+
+    python -m experiments.predictive_error --seeds 0 1 --out results/predictive_error.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _p_true(pred, truth):
+    p = np.asarray(pred.mean, np.float64)[:, -1].sum(-1)
+    return p[np.arange(len(truth)), truth]
+
+
+def _se_true(pred, truth):
+    """The se of P(true B): bounded by the sum of its joint entries' se (over S)."""
+    se = np.asarray(pred.se, np.float64)[:, -1].sum(-1)
+    return se[np.arange(len(truth)), truth]
+
+
+def _summary(x) -> dict:
+    x = np.asarray(x, np.float64)
+    return {"median": float(np.median(x)), "q90": float(np.quantile(x, 0.9)), "q95": float(np.quantile(x, 0.95)),
+            "max": float(x.max())}
+
+
+def one_seed(seed: int, args, say) -> dict:
+    import jax
+
+    from features import spec as fspec
+    from hbm import collapsed, evaluation, fit, infer, pipeline
+
+    k_sim, k_fit, k_ans = jax.random.split(jax.random.key(seed), 3)
+    sim = evaluation.simulate(k_sim)
+    items = evaluation.continuous_features(sim.dataset)
+    study = evaluation.paper_study(sim.network, ("hierarchical",))
+    trials = list(sim.dataset)
+    codes = pipeline.trial_codes(study, trials)
+    subj = np.array([t.subject for t in trials])
+    held = sorted(set(subj.tolist()))[0]
+    test, train = np.flatnonzero(subj == held), np.flatnonzero(subj != held)
+    disc = fspec.fit([items[j] for j in train], study.features, sim.dataset.rig)
+    fs = fspec.feature_set(items, disc, study.features)
+    data, mask = pipeline.training_data(study, fs, train, codes)
+    say(f"  seed {seed}: NUTS on {len(train)} training grasps (held out {held}) ...")
+    t0 = time.perf_counter()
+    post = fit.mcmc_folds(study.network, [(data, subj[train], mask)], k_fit, "uniform", num_warmup=300,
+                          num_samples=250, num_chains=4, progress=False)[0]
+    t_fit = time.perf_counter() - t0
+    ev, qmask = pipeline.query_evidence(study, fs, test, codes)
+    if args.grasps:
+        test = test[:args.grasps]
+        ev, qmask = {k: v[:args.grasps] for k, v in ev.items()}, qmask[:args.grasps]
+    truth = np.asarray(codes["B"])[test]
+    n = args.draws
+    out = {"seed": seed, "held_out": held, "grasps": int(len(test)), "draws": n, "fit_s": t_fit}
+    sources = {"hierarchical": collapsed.from_posterior(post),
+               "oracle_new_subject": collapsed.known(study.network, sim.population, float(sim.settings["kappa"]))}
+    keys = iter(jax.random.split(k_ans, 1000))
+    for name, tables in sources.items():
+        say(f"  seed {seed}: {name}: reference with {args.reference_factor * n} draws ...")
+        t0 = time.perf_counter()
+        ref = collapsed.predictive(tables, ev, ("B", "S"), key=next(keys), n_draws=args.reference_factor * n,
+                                   mask=qmask)
+        t_ref = time.perf_counter() - t0
+        p_ref = _p_true(ref, truth)
+        res = {"reference_draws": args.reference_factor * n, "reference_s": t_ref,
+               "reference_se_of_p_true": _summary(_se_true(ref, truth))}
+        estimators = {"collapsed": lambda k: collapsed.predictive(tables, ev, ("B", "S"), key=k, n_draws=n,
+                                                                  mask=qmask)}
+        if name == "hierarchical":
+            estimators["sampled"] = lambda k: infer.predictive(study.network, fit.table_draws(post, k, n), ev,
+                                                               ("B", "S"), semantics="trial", mask=qmask)
+        for est, fn in estimators.items():
+            say(f"  seed {seed}: {name}: {est}, {args.replicates} replicates of {n} draws ...")
+            reps, ses, secs = [], [], []
+            for _ in range(args.replicates):
+                t0 = time.perf_counter()
+                pr = fn(next(keys))
+                secs.append(time.perf_counter() - t0)
+                reps.append(_p_true(pr, truth))
+                ses.append(_se_true(pr, truth))
+            reps, ses = np.asarray(reps), np.asarray(ses)
+            err = np.abs(reps - p_ref)
+            res[est] = {"seconds_per_run": float(np.mean(secs)),
+                        "abs_error_vs_reference": _summary(err.ravel()),
+                        "rms_error_vs_reference": float(np.sqrt(np.mean(err ** 2))),
+                        "replicate_sd": _summary(reps.std(0, ddof=1)) if args.replicates > 1 else None,
+                        "reported_se": _summary(ses.ravel()),
+                        "share_of_grasps_se_at_most_0.01": float(np.mean(ses <= 0.01)),
+                        "share_of_grasps_error_at_most_0.01": float(np.mean(err <= 0.01)),
+                        # calibration of the reported se: |error| / se should be ~ |N(0, 1)| (median 0.67)
+                        "median_error_over_se": float(np.median(err / np.maximum(ses, 1e-12)))}
+        out[name] = res
+    return out
+
+
+def say(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0])
+    ap.add_argument("--draws", type=int, default=4000, help="the budget compared (the demo's new_subject_draws)")
+    ap.add_argument("--reference-factor", type=int, default=25)
+    ap.add_argument("--replicates", type=int, default=3)
+    ap.add_argument("--grasps", type=int, default=0, help="only the first N held-out grasps (0: all)")
+    ap.add_argument("--out", type=Path)
+    args = ap.parse_args(argv)
+    results = []
+    for i, seed in enumerate(args.seeds):
+        say(f"[seed {seed}: {i + 1}/{len(args.seeds)}]")
+        r = one_seed(seed, args, say)
+        results.append(r)
+        for name in ("hierarchical", "oracle_new_subject"):
+            for est in ("sampled", "collapsed"):
+                if est in r[name]:
+                    x = r[name][est]
+                    print(f"seed {seed} {name:18s} {est:9s} |error| of P(true B) vs {r[name]['reference_draws']} "
+                          f"draws: median {x['abs_error_vs_reference']['median']:.4f} 95% "
+                          f"{x['abs_error_vs_reference']['q95']:.4f}; reported se median {x['reported_se']['median']:.4f}"
+                          f" 95% {x['reported_se']['q95']:.4f}; se <= 0.01 in {x['share_of_grasps_se_at_most_0.01']:.0%}"
+                          f"; {x['seconds_per_run']:.1f} s per run", flush=True)
+    if args.out:
+        from hbm.outputs import write_file
+
+        text = json.dumps({"settings": vars(args) | {"out": str(args.out)}, "seeds": results}, indent=1)
+        write_file(args.out, lambda tmp: Path(tmp).write_text(text))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

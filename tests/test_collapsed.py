@@ -1,0 +1,136 @@
+"""The collapsed predictive under Dirichlet tables against brute-force enumeration with exact
+Dirichlet integrals (tests/oracle.py: dirichlet_trial)."""
+
+import jax
+import numpy as np
+import pytest
+from hypothesis import given, strategies as st
+
+from hbm import collapsed, networks
+from hbm.networks import Network, Variable
+from tests import oracle
+from tests.helpers import small_networks
+
+
+def _conc(net, rng, n_comp, scale=3.0, shared=()):
+    out = {}
+    for v in net.variables:
+        shape = net.table_shape(v.name)
+        a = rng.gamma(2.0, scale / 2.0, (n_comp,) + shape) + 0.2
+        if v.name in shared:
+            a[:] = a[:1]
+        out[v.name] = a
+    return out
+
+
+def _eq1_evidence(net, rng, n, t, with_power=False):
+    names = ("F1", "F2", "F3", "X", "V") + (("P",) if with_power else ())
+    ev = {v: rng.integers(0, net[v].card, (n, t)) for v in names}
+    ev["O"] = rng.integers(0, net["O"].card, n)
+    ev["T"] = rng.integers(0, net["T"].card, n)
+    return ev
+
+
+def _reference(net, conc, ev, query, i, mask=None):
+    comps = [{k: v[d] for k, v in conc.items()} for d in range(next(iter(conc.values())).shape[0])]
+    trial = {k: int(v[i]) for k, v in ev.items() if net.plate(k) == "trial"}
+    sample = {k: v[i] for k, v in ev.items() if net.plate(k) == "sample"}
+    return oracle.dirichlet_trial(net, comps, trial, sample, query, None if mask is None else mask[i])
+
+
+@pytest.mark.parametrize("n_comp", [1, 3])
+def test_exact_without_latent_samples(rng, key, n_comp):
+    """Power observed: every sample row is closed, so the answer is exact -- one evaluation per
+    component, no Monte Carlo error."""
+    net = networks.eq1()
+    conc = _conc(net, rng, n_comp, shared=("X",))
+    ev = _eq1_evidence(net, rng, 2, 4, with_power=True)
+    mask = np.ones((2, 4), bool)
+    mask[1, 0] = mask[1, 2] = False
+    pred = collapsed.predictive(collapsed.DirichletTables(net, conc), ev, ("B", "S"), key=key, n_draws=7,
+                                mask=mask)
+    for i in range(2):
+        np.testing.assert_allclose(pred.mean[i], _reference(net, conc, ev, ("B", "S"), i, mask), atol=2e-6)
+    np.testing.assert_array_equal(pred.se, 0.0) if n_comp == 1 else None
+    assert pred.mean.shape == (2, 4, 4, 2)
+
+
+@pytest.mark.parametrize("n_comp", [1, 2])
+def test_latent_power_converges_to_the_exact_answer(rng, key, n_comp):
+    """Power latent: the open rows (P, F1..F3) are drawn; the estimate is within a few of its own
+    standard errors of the exact answer, and those errors are small with 20,000 draws."""
+    net = networks.eq1()
+    conc = _conc(net, rng, n_comp, shared=("X",))
+    ev = _eq1_evidence(net, rng, 2, 3)
+    pred = collapsed.predictive(collapsed.DirichletTables(net, conc), ev, ("B", "S"), key=key, n_draws=20000,
+                                chunk=2000)
+    for i in range(2):
+        want = _reference(net, conc, ev, ("B", "S"), i)
+        err = np.abs(pred.mean[i] - want)
+        assert np.all(err <= 4.5 * pred.se[i] + 2e-4), (err.max(), pred.se[i].max())
+        assert pred.se[i].max() < 0.01
+
+
+def test_monte_carlo_error_matches_replicates(rng):
+    net = networks.eq1()
+    conc = _conc(net, rng, 1)
+    ev = _eq1_evidence(net, rng, 2, 6)
+    dt = collapsed.DirichletTables(net, conc)
+    reps = [collapsed.predictive(dt, ev, ("B",), key=k, n_draws=300) for k in jax.random.split(jax.random.key(1), 30)]
+    spread = np.std([r.mean for r in reps], axis=0, ddof=1)[..., -1, :]
+    se = np.mean([r.se for r in reps], axis=0)[..., -1, :]
+    ratio = se / spread
+    assert np.all((ratio > 0.6) & (ratio < 1.6)), ratio
+
+
+def test_a_study_unlike_eq1_hidden_trial_label_and_latent_state(rng, key):
+    """Another network: a hidden trial label besides the query, a latent sample state with two
+    observed children, and an observed sample variable whose parent is another observed one."""
+    net = Network((
+        Variable("grip", ("pinch", "power", "lateral"), "trial"),
+        Variable("user", ("novice", "expert"), "trial", ("grip",)),
+        Variable("phase", ("reach", "hold"), "sample", ("grip",)),
+        Variable("flex", ("lo", "hi"), "sample", ("phase",)),
+        Variable("emg", ("off", "on", "max"), "sample", ("phase", "user")),
+        Variable("speed", ("slow", "fast"), "sample", ("grip",)),
+        Variable("jerk", ("lo", "hi"), "sample", ("speed", "user")),
+    ), "other")
+    conc = _conc(net, rng, 2)
+    n, t = 2, 3
+    ev = {v: rng.integers(0, net[v].card, (n, t)) for v in ("flex", "emg", "speed", "jerk")}
+    p = collapsed.plan(net, ev, ("grip",))
+    assert p.hyp == ("grip", "user") and set(p.closed) == {"speed", "jerk"}
+    assert set(p.open) == {"phase", "flex", "emg"}
+    pred = collapsed.predictive(collapsed.DirichletTables(net, conc), ev, ("grip",), key=key, n_draws=20000,
+                                chunk=2000)
+    for i in range(n):
+        want = _reference(net, conc, ev, ("grip",), i)
+        err = np.abs(pred.mean[i] - want)
+        assert np.all(err <= 4.5 * pred.se[i] + 2e-4), (err.max(), pred.se[i].max())
+
+
+@given(small_networks(max_trial=3, max_sample=3, max_card=3), st.integers(0, 2 ** 31 - 1))
+def test_exact_on_random_networks_with_every_sample_observed(net, seed):
+    rng = np.random.default_rng(seed)
+    trial = net.in_plate("trial")
+    query = (trial[int(rng.integers(len(trial)))],)
+    observed_trial = [n for n in trial if n not in query and rng.random() < 0.5]
+    ev = {n: rng.integers(0, net[n].card, (2, 3)) for n in net.in_plate("sample")}
+    ev.update({n: rng.integers(0, net[n].card, 2) for n in observed_trial})
+    conc = _conc(net, rng, 2, shared=tuple(net.in_plate("sample")))  # leaves dropped: keep them shared
+    pred = collapsed.predictive(collapsed.DirichletTables(net, conc), ev, query, key=jax.random.key(seed), n_draws=4)
+    for i in range(2):
+        np.testing.assert_allclose(pred.mean[i], _reference(net, conc, ev, query, i), atol=3e-6)
+
+
+def test_bad_tables_are_named(rng, key):
+    net = networks.eq1()
+    conc = _conc(net, rng, 1)
+    bad = dict(conc, V=conc["V"][..., :1])
+    with pytest.raises(ValueError, match="'V'"):
+        collapsed.DirichletTables(net, bad)
+    bad = dict(conc, F1=-conc["F1"])
+    with pytest.raises(ValueError, match="'F1'.*finite"):
+        collapsed.DirichletTables(net, bad)
+    with pytest.raises(ValueError, match="no concentration for table 'B'"):
+        collapsed.DirichletTables(net, {k: v for k, v in conc.items() if k != "B"})
