@@ -556,6 +556,7 @@ def metrics(result: LosoResult, rng: np.random.Generator, n_boot: int = 1000, bi
                 "accuracy_B": [float(x) for x in _interval_of(lambda i: np.mean(fb[i].argmax(-1) == truth_b[i]), boot_idx)],
                 "log_loss_B": _interval_of(lambda i: _metrics.log_loss(fb[i], truth_b[i]), boot_idx),
                 "ece_B": _interval_of(lambda i: _metrics.ece(fb[i], truth_b[i], bins), boot_idx),
+                "ece_debiased_B": _interval_of(lambda i: _metrics.ece_debiased(fb[i], truth_b[i], bins), boot_idx),
             }
             m = mc(a, r.mc_se.get((p, sem)))
             if m is not None:

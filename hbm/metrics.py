@@ -92,6 +92,24 @@ def ece(probs, truth, bins: int = 10) -> float:
     return float(np.sum(count / count.sum() * gap))
 
 
+def ece_debiased(probs, truth, bins: int = 10) -> float:
+    """The top-label calibration error with the binning bias removed (the debiased L2 estimator
+    of Kumar, Liang and Ma 2019): ``sqrt(max(0, sum_b n_b/N [(acc_b - conf_b)^2 -
+    acc_b (1 - acc_b) / (n_b - 1)]))``. The plain ECE of a perfectly calibrated model is
+    positive -- each bin's accuracy is a noisy mean -- and the more so the fewer trials per bin;
+    subtracting each bin's sampling variance removes that bias from the squared error, so the
+    estimate lies near zero for calibrated answers and inside its bootstrap interval. Bins with
+    one trial carry no variance estimate and count with their squared gap alone."""
+    r = reliability(probs, truth, bins)
+    n = np.asarray(r["count"], float)
+    if n.sum() == 0:
+        raise ValueError("ece of zero trials")
+    acc, conf = np.asarray(r["accuracy"]), np.asarray(r["confidence"])
+    var = np.where(n > 1, acc * (1 - acc) / np.maximum(n - 1, 1), 0.0)
+    sq = float(np.sum(n / n.sum() * ((acc - conf) ** 2 - var)))
+    return float(np.sqrt(max(sq, 0.0)))
+
+
 def decisions(probs, times, threshold: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
     """Per trial, the decision and when it was made: the first sample after which the top class
     no longer changes and its probability stays at or above ``threshold`` to the end. Returns
@@ -151,6 +169,7 @@ def scores(probs_bs, truth_b, truth_s, times, bins: int = 10, threshold: float =
     ttd = time_to_decision(pb, times, threshold, truth_b)
     return {"accuracy_B": accuracy(pb, truth_b), "accuracy_S": accuracy(ps, truth_s),
             "log_loss_B": log_loss(pb, truth_b), "brier_B": brier(pb, truth_b), "ece_B": ece(pb, truth_b, bins),
+            "ece_debiased_B": ece_debiased(pb, truth_b, bins),
             "time_to_decision_s": ttd["median_s"], "time_to_decision_mean_s": ttd["mean_s"],
             "decided_fraction": ttd["decided"], "time_to_correct_decision_s": ttd["correct_median_s"],
             "correct_decided_fraction": ttd["correct_fraction"], "n_trials": int(len(p))}
@@ -182,5 +201,5 @@ def interval(stat: Callable[[np.ndarray], float], subjects, rng: np.random.Gener
     return [float(lo), float(hi)]
 
 
-__all__ = ["accuracy", "log_loss", "brier", "ece", "reliability", "decisions", "decision_times", "time_to_decision", "scores",
+__all__ = ["accuracy", "log_loss", "brier", "ece", "ece_debiased", "reliability", "decisions", "decision_times", "time_to_decision", "scores",
            "per_subject", "cluster_bootstrap", "interval", "final", "EPS"]

@@ -455,7 +455,8 @@ def _target_scores(p: np.ndarray, truth: np.ndarray, times, mask, bins, threshol
     final = at_fraction(p, mask, 1.0)
     ttd = M.time_to_decision(p, times, threshold, truth)
     out = {"accuracy": M.accuracy(final, truth), "log_loss": M.log_loss(final, truth), "brier": M.brier(final, truth),
-           "ece": M.ece(final, truth, bins), "time_to_decision_s": ttd["median_s"], "decided_fraction": ttd["decided"],
+           "ece": M.ece(final, truth, bins), "ece_debiased": M.ece_debiased(final, truth, bins),
+           "time_to_decision_s": ttd["median_s"], "decided_fraction": ttd["decided"],
            "time_to_correct_decision_s": ttd["correct_median_s"], "correct_decided_fraction": ttd["correct_fraction"],
            "n_trials": int(len(truth))}
     out["along_grasp"] = {f"{int(f * 100)}%": {"accuracy": M.accuracy(at_fraction(p, mask, f), truth),
@@ -487,9 +488,11 @@ def _mc_error(final: np.ndarray, se: np.ndarray, truth: np.ndarray, bins: int, r
     for _ in range(n):
         q = np.clip(final + se * rng.standard_normal(final.shape), 1e-9, None)
         q = q / q.sum(-1, keepdims=True)
-        vals.append((M.accuracy(q, truth), M.log_loss(q, truth), M.brier(q, truth), M.ece(q, truth, bins)))
+        vals.append((M.accuracy(q, truth), M.log_loss(q, truth), M.brier(q, truth), M.ece(q, truth, bins),
+                     M.ece_debiased(q, truth, bins)))
     sd = np.std(np.asarray(vals), axis=0, ddof=1)
     return {"accuracy": float(sd[0]), "log_loss": float(sd[1]), "brier": float(sd[2]), "ece": float(sd[3]),
+            "ece_debiased": float(sd[4]),
             "replicates": n}
 
 
@@ -520,7 +523,8 @@ def scores(result: StudyResult, rng: np.random.Generator, n_boot: int | None = N
                 sc["intervals"] = {
                     "accuracy": _interval(lambda i: M.accuracy(final[i], truth[i]), boot),
                     "log_loss": _interval(lambda i: M.log_loss(final[i], truth[i]), boot),
-                    "ece": _interval(lambda i: M.ece(final[i], truth[i], bins), boot)}
+                    "ece": _interval(lambda i: M.ece(final[i], truth[i], bins), boot),
+                    "ece_debiased": _interval(lambda i: M.ece_debiased(final[i], truth[i], bins), boot)}
             if se is not None:
                 # the se of a marginal is at most the sum of its joint entries' (a bound, exact
                 # for a single target)

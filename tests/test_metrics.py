@@ -93,3 +93,28 @@ def test_cluster_bootstrap_is_reproducible_and_resamples_subjects():
             assert len({counts[i] for i in g}) == 1
     lo, hi = metrics.interval(lambda ix: float(np.mean(ix)), subjects, np.random.default_rng(2), 200)
     assert 0 <= lo <= hi <= 8
+
+
+def _calibrated(rng, n, k=4, shift=0.0):
+    """Answers whose top class is right with probability (confidence - shift)."""
+    p = rng.dirichlet(np.full(k, 0.7), n)
+    top = p.argmax(-1)
+    right = rng.random(n) < np.clip(p.max(-1) - shift, 0, 1)
+    other = (top + rng.integers(1, k, n)) % k
+    return p, np.where(right, top, other)
+
+
+def test_debiased_ece_removes_the_binning_bias():
+    """Calibrated answers: the plain ECE is biased upwards on 200 trials, the debiased one is
+    near zero; answers 0.2 overconfident: the debiased estimate finds the 0.2."""
+    rng = np.random.default_rng(5)
+    plain, debiased = [], []
+    for _ in range(40):
+        p, y = _calibrated(rng, 200)
+        plain.append(metrics.ece(p, y))
+        debiased.append(metrics.ece_debiased(p, y))
+    assert np.mean(plain) > 0.04 and np.mean(debiased) < 0.6 * np.mean(plain), (np.mean(plain), np.mean(debiased))
+    p, y = _calibrated(rng, 4000, shift=0.2)
+    conf = p.max(-1)
+    want = np.sqrt(np.mean(np.minimum(conf, 0.2) ** 2))  # per-trial gap conf - max(conf - 0.2, 0)
+    assert metrics.ece_debiased(p, y) == pytest.approx(want, abs=0.02)
