@@ -362,8 +362,11 @@ def blocks(metrics: dict, figures: dict) -> list:
         g2 = goals.get("hierarchical_ece_B_at_most_0.05")
         if g2:
             ci = m["priors"]["hierarchical"]["trial"]["intervals"]["ece_B"]
+            h = m["priors"]["hierarchical"]["trial"]
+            deb = (f"; debiased (L2) {_f(h['ece_debiased_B'])} {_ci(h['intervals']['ece_debiased_B'])}"
+                   if "ece_debiased_B" in h else "")
             rows.append(["ECE of B <= 0.05 for the hierarchical prior",
-                         f"{_f(g2['ece_B'])} ± {g2.get('ece_B_mc_se', 0):.3f} {_ci(ci)}",
+                         f"{_f(g2['ece_B'])} ± {g2.get('ece_B_mc_se', 0):.3f} {_ci(ci)}{deb}",
                          "met" if g2["met"] else "not met"])
         out.append(("table", ["goal", "measured (± Monte Carlo error) [90% interval over subjects]", ""], rows))
         out.append(("p", "A goal's gap carries the Monte Carlo error of both answers (their table draws); the "
