@@ -22,9 +22,10 @@ the query and any hidden ones). Under a fixed ``h`` the table rows split into th
   integrates to a Dirichlet-multinomial, computed one sample at a time as
   ``(a_k + n_k) / (sum(a) + n)`` with the counts of the samples before -- exact.
 * **open rows** (the tables of a latent sample-level variable and of its children): coupled
-  through the unobserved sequence, they are the only part sampled. Each inner draw takes these
-  rows from their Dirichlet and the latent sequence is summed out exactly by
-  :func:`hbm.infer.filter`.
+  through the unobserved sequence, they are the only part sampled -- by importance sampling from
+  a proposal fitted to each grasp (:func:`_proposals`: the prior plus half the grasp's expected
+  counts, with a share ``DEFENSIVE`` of draws from the prior itself) -- and given them the latent
+  sequence is summed out exactly by :func:`hbm.infer.filter`.
 
 So the only Monte Carlo error left is that of the open rows; with no latent sample variable the
 answer is exact (one evaluation per component). Compared with drawing every table
@@ -505,10 +506,6 @@ def _logsumexp(x: np.ndarray, axis) -> np.ndarray:
     m = np.where(np.isfinite(m), m, 0.0)
     with np.errstate(divide="ignore"):
         return np.squeeze(np.log(np.sum(np.exp(x - m), axis=axis, keepdims=True)) + m, axis=axis)
-
-
-def _logmeanexp(x: np.ndarray, axis: int) -> np.ndarray:
-    return _logsumexp(x, axis) - np.log(x.shape[axis])
 
 
 def from_posterior(posterior) -> DirichletTables | None:
