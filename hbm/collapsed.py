@@ -289,6 +289,8 @@ def predictive(tables: DirichletTables, evidence: Mapping[str, object], query=("
         return infer.Predictive(out.mean, np.full(out.ess.shape, np.inf, np.float32), se=out.se)
     # open rows: each grasp gets its own proposal, so grasps are evaluated one at a time
     flat = int(np.prod(batch, dtype=int))
+    if flat == 0:
+        raise ValueError(f"no grasps to answer: the evidence's batch shape is {batch}")
     ev_flat = {n: np.broadcast_to(e if network.plate(n) == "sample" or e.ndim == len(full) else e[..., None],
                                   full).reshape((flat, t)) for n, e in ev.items()}
     valid_flat = valid.reshape(flat, t)

@@ -134,3 +134,10 @@ def test_bad_tables_are_named(rng, key):
         collapsed.DirichletTables(net, bad)
     with pytest.raises(ValueError, match="no concentration for table 'B'"):
         collapsed.DirichletTables(net, {k: v for k, v in conc.items() if k != "B"})
+
+
+def test_no_grasps_is_a_clear_error(rng, key):
+    net = networks.eq1()
+    ev = {k: v[:0] for k, v in _eq1_evidence(net, rng, 2, 3).items()}
+    with pytest.raises(ValueError, match="no grasps"):
+        collapsed.predictive(collapsed.DirichletTables(net, _conc(net, rng, 1)), ev, ("B", "S"), key=key)
