@@ -303,7 +303,7 @@ def classify(network: Network, posterior, fs, key: jax.Array, n_draws: int = 400
     dist = collapsed.from_posterior(posterior)
     if dist is None:
         dist = table_draws(posterior, key, n_draws)
-    preds, draws = answers(network, dist, ev, ("B", "S"), SEMANTICS, mask, key, n_draws)
+    preds, draws = answers(network, dist, ev, ("B", "S"), SEMANTICS, mask, key, n_draws, want_draws=True)
     beh = [str(x) for x in fs["behaviour"].values]
     truth_b = np.array([network["B"].states.index(b) if b in network["B"].states else -1 for b in beh])
     truth_s = success_codes(fs, network["S"].states)
@@ -519,7 +519,7 @@ def metrics(result: LosoResult, rng: np.random.Generator, n_boot: int = 1000, bi
     boot_idx = list(_metrics.cluster_bootstrap(sub, rng, n_boot))
 
     truth_b = r.truth_b
-    from hbm.pipeline import _mc_error
+    from hbm.pipeline import _finite_or_none, _mc_error
 
     mc_rng = np.random.default_rng(rng.integers(2**63))  # after the bootstrap: its draws are unchanged
 
@@ -587,11 +587,6 @@ def metrics(result: LosoResult, rng: np.random.Generator, n_boot: int = 1000, bi
     out["timings_s"] = dict(r.timings)
     out["settings"] = dict(r.settings)
     return out
-
-
-def _finite_or_none(x):
-    x = float(x)
-    return x if np.isfinite(x) else None
 
 
 def _mc_of(sc: Mapping, key: str) -> float:

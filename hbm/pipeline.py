@@ -207,13 +207,14 @@ def _learn(study: Study, prior: str, data, mask, subjects, key, say):
     return {n: np.asarray(t)[None] for n, t in res.tables.items()}
 
 
-def answers(network, tables, evidence, targets, semantics, mask, key: jax.Array, n_draws: int) -> tuple[dict, object]:
+def answers(network, tables, evidence, targets, semantics, mask, key: jax.Array, n_draws: int,
+            want_draws: bool = False) -> tuple[dict, object]:
     """``({semantics: Predictive}, draws)``: the answers of one table distribution.
 
     :class:`hbm.collapsed.DirichletTables` answer the trial semantics with the collapsed
     predictive (rows integrated where they can be, ``n_draws`` evaluations); the paper semantics
     and table draws go through :func:`hbm.infer.predictive` (``n_draws`` Dirichlet draws). The
-    draws used, or drawn for the caller, are returned too."""
+    draws used (or drawn for the caller with ``want_draws``; else None) are returned too."""
     from hbm import collapsed, infer
 
     k_c, k_d = jax.random.split(key)
@@ -221,10 +222,10 @@ def answers(network, tables, evidence, targets, semantics, mask, key: jax.Array,
     if not isinstance(tables, collapsed.DirichletTables):
         return infer.predictive(network, tables, evidence, targets, semantics=semantics, mask=mask), tables
     out = {}
-    draws = tables.sample(k_d, n_draws)
+    rest = tuple(s for s in semantics if s != "trial")
+    draws = tables.sample(k_d, n_draws) if rest or want_draws else None
     if "trial" in semantics:
         out["trial"] = collapsed.predictive(tables, evidence, targets, key=k_c, n_draws=n_draws, mask=mask)
-    rest = tuple(s for s in semantics if s != "trial")
     if rest:
         out.update(infer.predictive(network, draws, evidence, targets, semantics=rest, mask=mask))
     return {s: out[s] for s in semantics}, draws
@@ -356,7 +357,8 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
                     warnings.simplefilter("ignore", UserWarning)
                     dist = _learn(study, p, data, mask, s_train, k_learn, say)
             n_ans = study.setting("new_subject_draws" if p == "hierarchical" else "n_draws")
-            preds, draws = answers(net, dist, ev, targets, study.semantics, qmask, k_answer, n_ans)
+            preds, draws = answers(net, dist, ev, targets, study.semantics, qmask, k_answer, n_ans,
+                                   want_draws=on_fold is not None)
             for sem, pr in preds.items():
                 probs[(p, sem)][test] = pr.mean
                 mc_se[(p, sem)][test] = pr.se
