@@ -63,13 +63,15 @@ def main(argv=None) -> dict:
         ds = fd.from_csv(root / "csv", st.rig)
         stages["csv import"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        res = pipeline.run(st, ds, jax.random.key(args.seed + 1), priors=args.priors, progress=False, say=lambda m: None)
+        # as 'grasp-hbm run' does: every prior also fitted on all trials (the run folder's posteriors/)
+        res = pipeline.run(st, ds, jax.random.key(args.seed + 1), priors=args.priors, full_fit=True, progress=False,
+                           say=lambda m: None)
         stages.update({"features + discretisers": res.timings["features_s"],
                        **({"hierarchical NUTS (all folds)": res.timings["hierarchical_mcmc_s"]}
                           if "hierarchical_mcmc_s" in res.timings else {}),
                        "learn + classify (all folds, priors)": res.timings["classify_s"]})
         other = time.perf_counter() - t0 - sum(v for k, v in stages.items() if k != "csv import")
-        stages["pipeline, other"] = other
+        stages["fits on all trials, pipeline other"] = other
         t0 = time.perf_counter()
         m = pipeline.scores(res, np.random.default_rng(0))
         stages["scores (bootstrap)"] = time.perf_counter() - t0
@@ -78,7 +80,7 @@ def main(argv=None) -> dict:
         t0 = time.perf_counter()
         pipeline.save(res, out)
         (out / "metrics.json").write_text(json.dumps(m))
-        report.write_study(out, m, report.study_figures(m, out))
+        report.write(out, m, report.make_figures(res, m, out))
         stages["save + figures + report"] = time.perf_counter() - t0
         total = time.perf_counter() - t_all
     finally:

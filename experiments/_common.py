@@ -48,7 +48,7 @@ def run_loso(args, priors, seed: int | None = None, persistence: float | None = 
     import jax
     import numpy as np
 
-    from hbm import evaluation
+    from hbm import evaluation, pipeline
     from hbm.networks import eq1
 
     seed = args.seed if seed is None else seed
@@ -70,13 +70,23 @@ def run_loso(args, priors, seed: int | None = None, persistence: float | None = 
         kappa = args.kappa if np.isfinite(args.kappa) else None
     items = evaluation.continuous_features(dataset)
     mc = {"num_warmup": args.warmup, "num_samples": args.draws, "num_chains": args.chains}
-    res = evaluation.loso(network, items, k_loso, priors, population, subject_tables, n_draws=args.table_draws,
-                          new_subject_draws=args.new_subject_draws, mcmc=mc, progress=args.progress, kappa=kappa,
-                          oracle_draws=args.oracle_draws)
+    res = evaluation.loso(network, items, k_loso, priors=priors, population=population, subject_tables=subject_tables,
+                          kappa=kappa, n_draws=args.table_draws, new_subject_draws=args.new_subject_draws,
+                          oracle_draws=args.oracle_draws, mcmc=mc, progress=args.progress)
     res.settings["simulation"] = sim_settings
     res.settings["seed"] = seed
-    m = evaluation.metrics(res, np.random.default_rng(seed), n_boot=args.bootstrap)
+    m = pipeline.scores(res, np.random.default_rng(seed), n_boot=args.bootstrap)
     return res, m
+
+
+def first_target(m: dict, prior: str | None = None, semantics: str = "trial") -> dict:
+    """The scores of the study's first target (the one priors are ranked by) for ``prior`` and
+    ``semantics``, or of the reference with ``prior=None`` (None where the run has none)."""
+    t = m["comparison"]["target"]
+    if prior is None:
+        ref = m.get("reference")
+        return m["references"][ref][t] if ref else None
+    return m["priors"][prior][semantics][t]
 
 
 def write_json(path: Path, obj) -> None:

@@ -1,5 +1,5 @@
 """Compare the priors across several simulated data sets (seeds): held-out log loss, accuracy
-and ECE of B per prior, the mean over seeds with the spread, and how often each prior wins.
+and ECE of the first target (the paper's B) per prior, the mean over seeds with the spread, and how often each prior wins.
 
 One seed's intervals (``grasp-hbm demo``) say how sure we are on that data; several seeds say
 whether the ranking holds on other draws of the same world.
@@ -17,7 +17,8 @@ from pathlib import Path
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from experiments._common import add_data_args, check_out, check_priors, run_loso, write_json, staged  # noqa: E402
+from experiments._common import (add_data_args, check_out, check_priors, first_target, run_loso,  # noqa: E402
+                                 staged, write_json)
 
 
 def main(argv=None) -> dict:
@@ -33,25 +34,26 @@ def main(argv=None) -> dict:
     args = ap.parse_args(argv)
     check_out(args.out, args.force)
     priors = check_priors(args.priors)
-    keys = ("log_loss_B", "accuracy_B", "ece_B")
+    keys = ("log_loss", "accuracy", "ece")
+    target = None
     per_seed = {p: {k: [] for k in keys} for p in priors}
     oracle = {k: [] for k in keys}
     wins = {p: 0 for p in priors}
     for i, seed in enumerate(args.seeds):
         print(f"[seed {seed}: {i + 1}/{len(args.seeds)}]", flush=True)
         _, m = run_loso(args, priors, seed=seed)
+        target = m["comparison"]["target"]
         for p in priors:
             for k in keys:
-                per_seed[p][k].append(m["priors"][p][args.semantics][k])
-        refs = m.get("references", {})
-        ref = next((r for r in ("oracle_new_subject", "population_plugin", "oracle") if r in refs), None)
+                per_seed[p][k].append(first_target(m, p, args.semantics)[k])
+        ref = first_target(m)
         if ref is not None:
             for k in keys:
-                oracle[k].append(refs[ref][k])
+                oracle[k].append(ref[k])
         wins[m["comparison"]["best_prior"]] += 1
-    out = {"seeds": args.seeds, "semantics": args.semantics, "priors": {}, "wins": wins,
+    out = {"seeds": args.seeds, "semantics": args.semantics, "target": target, "priors": {}, "wins": wins,
            "oracle": {k: float(np.mean(v)) for k, v in oracle.items() if v}}
-    print(f"{'prior':13s} " + "  ".join(f"{k:>20s}" for k in keys) + "   wins")
+    print(f"{'prior':13s} " + "  ".join(f"{k + ' of ' + target:>20s}" for k in keys) + "   wins")
     for p in priors:
         row = {k: {"mean": float(np.mean(v)), "sd": float(np.std(v, ddof=1)) if len(v) > 1 else 0.0, "values": v}
                for k, v in per_seed[p].items()}
@@ -79,7 +81,7 @@ def main(argv=None) -> dict:
                     ax.legend(fontsize=7)
                 ax.set_xticks(range(len(priors)))
                 ax.set_xticklabels(priors, rotation=30, ha="right")
-                ax.set_title(f"{k} ({args.semantics} semantics)")
+                ax.set_title(f"{k} of {target} ({args.semantics} semantics)")
             fig.suptitle(f"held-out subjects, {len(args.seeds)} simulated data sets (dots) and their mean")
             fig.tight_layout()
             fig.savefig(out_dir / "compare_priors.png", dpi=110)

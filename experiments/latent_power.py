@@ -36,6 +36,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--samples", type=int, default=90)
     ap.add_argument("--bootstrap", type=int, default=500)
+    ap.add_argument("--latent", default="P", help="the per-sample label to hide (default the paper's power level P)")
     ap.add_argument("--out", type=Path, default=None, help="write results.json here")
     args = ap.parse_args(argv)
     priors = check_priors(args.priors)
@@ -53,29 +54,30 @@ def main(argv=None) -> dict:
     from hbm import study as hs
 
     labelled = dataclasses.replace(hs.paper(), semantics=("trial",))
-    hidden = latent_study(labelled, "P")
+    hidden = latent_study(labelled, args.latent)
+    t = labelled.targets[0]
     rows = {}
     for seed in args.seeds:
         k_sim, k_run = jax.random.split(jax.random.key(seed))
         sim = evaluation.simulate(k_sim, args.subjects, args.reps, args.samples)
-        for name, st in (("P labelled", labelled), ("P latent", hidden)):
+        for name, st in ((f"{args.latent} labelled", labelled), (f"{args.latent} latent", hidden)):
             res = pipeline.run(st, sim.dataset, k_run, priors=priors, say=lambda m: None)
             m = pipeline.scores(res, np.random.default_rng(seed), n_boot=args.bootstrap)
             for p in priors:
-                b = m["priors"][p]["trial"]["B"]
+                b = m["priors"][p]["trial"][t]
                 rows.setdefault((name, p), []).append((b["accuracy"], b["log_loss"], b["intervals"]["accuracy"]))
-                print(f"seed {seed}  {name:10s}  {p:12s} accuracy_B {b['accuracy']:.3f} "
-                      f"{np.round(b['intervals']['accuracy'], 3)}  log_loss_B {b['log_loss']:.3f}", flush=True)
+                print(f"seed {seed}  {name:10s}  {p:12s} accuracy_{t} {b['accuracy']:.3f} "
+                      f"{np.round(b['intervals']['accuracy'], 3)}  log_loss_{t} {b['log_loss']:.3f}", flush=True)
     out = {"seeds": args.seeds, "settings": vars(args) | {"out": str(args.out)}, "results": {}}
     print(f"\nover {len(args.seeds)} seeds (mean +- standard error of the mean over seeds):")
     for (name, p), v in rows.items():
         acc = np.array([x[0] for x in v])
         ll = np.array([x[1] for x in v])
         se = (lambda a: float(a.std(ddof=1) / np.sqrt(len(a))) if len(a) > 1 else float("nan"))
-        out["results"][f"{name} / {p}"] = {"accuracy_B": acc.tolist(), "log_loss_B": ll.tolist(),
-                                           "accuracy_B_mean": float(acc.mean()), "accuracy_B_sem": se(acc),
-                                           "log_loss_B_mean": float(ll.mean()), "log_loss_B_sem": se(ll)}
-        print(f"  {name:10s} {p:12s} accuracy_B {acc.mean():.3f} +- {se(acc):.3f}   log_loss_B {ll.mean():.3f} "
+        out["results"][f"{name} / {p}"] = {"target": t, "accuracy": acc.tolist(), "log_loss": ll.tolist(),
+                                           "accuracy_mean": float(acc.mean()), "accuracy_sem": se(acc),
+                                           "log_loss_mean": float(ll.mean()), "log_loss_sem": se(ll)}
+        print(f"  {name:10s} {p:12s} accuracy_{t} {acc.mean():.3f} +- {se(acc):.3f}   log_loss_{t} {ll.mean():.3f} "
               f"+- {se(ll):.3f}")
     if args.out is not None:
         with staged(args.out, False) as out_dir:  # appears whole, or not at all

@@ -32,19 +32,23 @@ def main(argv=None) -> dict:
     check_out(args.out, args.force)
     priors = check_priors(args.priors)
     res, m = run_loso(args, priors)
+    t = m["comparison"]["target"]
     for p, d in m["priors"].items():
-        for sem in ("trial", "paper"):
-            x = d[sem]
-            print(f"{p:13s} {sem:5s} accuracy_B {x['accuracy_B']:.3f} {x['intervals']['accuracy_B']}  "
-                  f"log_loss_B {x['log_loss_B']:.3f}  ece_B {x['ece_B']:.3f}")
+        for sem, x in d.items():
+            if isinstance(x, dict) and t in x:
+                x = x[t]
+                print(f"{p:13s} {sem:5s} accuracy_{t} {x['accuracy']:.3f} {x['intervals']['accuracy']}  "
+                      f"log_loss_{t} {x['log_loss']:.3f}  ece_{t} {x['ece']:.3f}")
     for name, x in m.get("references", {}).items():
-        print(f"{name:13s} trial accuracy_B {x['accuracy_B']:.3f}  log_loss_B {x['log_loss_B']:.3f}  ece_B {x['ece_B']:.3f}")
+        x = x[t]
+        print(f"{name:13s} trial accuracy_{t} {x['accuracy']:.3f}  log_loss_{t} {x['log_loss']:.3f}  "
+              f"ece_{t} {x['ece']:.3f}")
     print(f"best prior: {m['comparison']['best_prior']}")
     if args.out is not None:
-        from hbm import evaluation, report
+        from hbm import pipeline, report
 
         with staged(args.out, args.force) as out_dir:  # appears whole, or not at all
-            evaluation.save_result(res, out_dir)
+            pipeline.save(res, out_dir)
             figs = report.make_figures(res, m, out_dir, None)
             write_json(out_dir / "metrics.json", m)
             report.write(out_dir, m, figs)

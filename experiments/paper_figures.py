@@ -32,13 +32,13 @@ def main(argv=None) -> dict:
     ap.add_argument("--force", action="store_true")
     args = ap.parse_args(argv)
     check_out(args.out, args.force)
-    from hbm import evaluation, report
+    from hbm import evaluation, pipeline, report
 
     truth = None
     if args.run is not None:
         try:
-            res = evaluation.load_result(args.run)
-        except FileNotFoundError as e:
+            res = pipeline.load_run(args.run)
+        except (FileNotFoundError, ValueError) as e:
             print(f"error: {e}", file=sys.stderr)
             raise SystemExit(2)
         if (args.run / "truth.json").exists():
@@ -48,7 +48,7 @@ def main(argv=None) -> dict:
         if args.data is None:
             from features.simulate import default_population
 
-            truth = default_population(res.network)
+            truth = default_population(res.study.network)
     prior = args.prior or ("hierarchical" if "hierarchical" in res.priors else res.priors[0])
     if prior not in res.priors:
         print(f"error: prior {prior!r} is not in the run; it has {list(res.priors)}", file=sys.stderr)
@@ -61,7 +61,7 @@ def main(argv=None) -> dict:
         f5 = report.fig_belief(res, prior, out_dir / "fig5_belief.png")
         if f5 is not None:
             written["fig5"] = str(args.out / Path(f5).name)
-        missing = [name for name, _, _, _, _ in evaluation.EXAMPLES if name not in res.examples]
+        missing = [name for name, _ in res.study.examples if name not in res.examples]
         for name in missing:
             print(f"note: no held-out trial '{name}' in the data; Fig. 5 shows the others")
     for k, v in written.items():

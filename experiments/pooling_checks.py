@@ -106,7 +106,7 @@ def main(argv=None) -> dict:
     tabs = post2.tables()
     err = max(float(np.abs(np.asarray(tabs[n]).mean(0) - pop[n]).max()) for n in ("F1", "F2", "F3"))
     cov = float(np.concatenate([_coverage(np.asarray(tabs[n]), pop[n]).ravel() for n in ("F1", "F2", "F3")]).mean())
-    em = fit.em(net, observed, k[4], "informative")
+    em = fit.em(net, observed, k[4], "informative", latent=("P",))
     em_err = max(float(np.abs(np.asarray(em.tables[n]) - pop[n]).max()) for n in ("F1", "F2", "F3"))
     out["latent"] = {**d2, "max_abs_error_F_given_P": err, "coverage90_F_given_P": cov, "em_max_abs_error": em_err}
     print(f"      max R-hat {d2['r_hat_max']:.4f}; F|P posterior mean max error {err:.3f}, 90% coverage {cov:.3f}; "

@@ -37,27 +37,32 @@ def main(argv=None) -> dict:
     priors = check_priors(args.priors)
     out = {"priors": list(priors), "settings": {}}
     rel = {}
-    print(f"{'persistence':>11s} {'prior':13s} {'semantics':9s} {'accuracy_B':>10s} {'log_loss_B':>10s} "
-          f"{'ece_B':>7s} {'accuracy_S':>10s}")
+    targets = None
     for rho in args.persistence_values:
         _, m = run_loso(args, priors, persistence=rho)
+        if targets is None:
+            targets = list(m["targets"])
+            first = targets[0]
+            print(f"{'persistence':>11s} {'prior':13s} {'semantics':9s} {'accuracy_' + first:>10s} "
+                  f"{'log_loss_' + first:>10s} {'ece_' + first:>7s} " + " ".join(f"{'accuracy_' + t:>10s}"
+                                                                             for t in targets[1:]))
         key = f"persistence={rho:g}"
         out["settings"][key] = {}
-        for p in priors:
-            out["settings"][key][p] = {}
-            for sem in ("paper", "trial"):
-                x = m["priors"][p][sem]
-                out["settings"][key][p][sem] = {k: x[k] for k in ("accuracy_B", "accuracy_S", "log_loss_B", "brier_B",
-                                                                  "ece_B", "time_to_decision_s")}
-                out["settings"][key][p][sem]["ece_B_interval"] = x["intervals"]["ece_B"]
-                rel[(rho, p, sem)] = x["reliability"]
-                print(f"{rho:11g} {p:13s} {sem:9s} {x['accuracy_B']:10.3f} {x['log_loss_B']:10.3f} "
-                      f"{x['ece_B']:7.3f} {x['accuracy_S']:10.3f}")
-        if "oracle" in m.get("references", {}):
-            o = m["references"]["oracle"]
-            out["settings"][key]["oracle"] = {k: o[k] for k in ("accuracy_B", "log_loss_B", "ece_B")}
-            print(f"{rho:11g} {'oracle':13s} {'trial':9s} {o['accuracy_B']:10.3f} {o['log_loss_B']:10.3f} "
-                  f"{o['ece_B']:7.3f}")
+        rows = [(p, sem, m["priors"][p][sem]) for p in priors for sem in ("paper", "trial")]
+        ref = m.get("reference")
+        if ref:
+            rows.append((ref, "trial", m["references"][ref]))
+        for p, sem, x in rows:
+            y = x[first]
+            out["settings"][key].setdefault(p, {})[sem] = {
+                **{f"{k}_{first}": y[k] for k in ("accuracy", "log_loss", "brier", "ece", "time_to_decision_s")},
+                **{f"accuracy_{t}": x[t]["accuracy"] for t in targets[1:]}}
+            if "intervals" in y:
+                out["settings"][key][p][sem][f"ece_{first}_interval"] = y["intervals"]["ece"]
+                rel[(rho, p, sem)] = y["reliability"]
+            print(f"{rho:11g} {p:13s} {sem:9s} {y['accuracy']:10.3f} {y['log_loss']:10.3f} {y['ece']:7.3f} "
+                  + " ".join(f"{x[t]['accuracy']:10.3f}" for t in targets[1:]))
+    out["targets"] = targets
     if args.out is not None:
         import matplotlib
 
@@ -74,13 +79,13 @@ def main(argv=None) -> dict:
                     for sem, style in (("trial", "-"), ("paper", "--")):
                         r = rel[(rho, p, sem)]
                         ok = np.asarray(r["count"]) > 0
-                        ece = out["settings"][f"persistence={rho:g}"][p][sem]["ece_B"]
+                        ece = out["settings"][f"persistence={rho:g}"][p][sem][f"ece_{first}"]
                         ax.plot(np.asarray(r["confidence"])[ok], np.asarray(r["accuracy"])[ok], style, marker="o", ms=3,
                                 color=f"C{j}", label=f"{p} {sem} (ECE {ece:.3f})")
-                ax.set(xlim=(0, 1), ylim=(0, 1), xlabel="confidence in top B", title=f"persistence {rho:g}")
+                ax.set(xlim=(0, 1), ylim=(0, 1), xlabel=f"confidence in top {first}", title=f"persistence {rho:g}")
                 ax.legend(fontsize=6, loc="upper left")
             axes[0][0].set_ylabel("accuracy")
-            fig.suptitle("reliability of B on held-out subjects: paper vs trial semantics")
+            fig.suptitle(f"reliability of {first} on held-out subjects: paper vs trial semantics")
             fig.tight_layout()
             fig.savefig(out_dir / "semantics.png", dpi=110)
             plt.close(fig)

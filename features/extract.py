@@ -17,12 +17,12 @@ subjects; it saves to and loads from JSON.
 
 from __future__ import annotations
 
-from typing import Iterable, Sequence
+from typing import Sequence
 
 import numpy as np
 
 from features import spec as _spec
-from features.data import DataError, Dataset
+from features.data import Dataset
 from features.layouts import GloveLayout, TactileLayout
 from features.resample import DEFAULT_RATE, Resampled
 from features.rig import rig_from_layouts
@@ -79,17 +79,3 @@ def extract(dataset: Dataset, discretiser: Discretiser | None = None, rate: floa
         raise ValueError(f"method must be 'range' or 'quantile', got {method!r}")
     spec = _spec.paper_features(rate, method, speed_threshold, window, polyorder)
     return _spec.extract(dataset, spec, discretiser)
-
-
-def evidence(fs, names: Iterable[str] = ("F1", "F2", "F3", "X", "V"), objects=None, tasks=None) -> dict:
-    """Integer evidence for :func:`hbm.infer.filter` from a FeatureSet: per-sample codes of
-    ``names`` and, if the label orders are given, per-trial O and T codes."""
-    ev = {n: np.asarray(fs[n].values, dtype=np.int32) for n in names}
-    for var, coord, labels in (("O", "object", objects), ("T", "task", tasks)):
-        if labels is not None:
-            vals = [str(x) for x in fs[coord].values]
-            unknown = sorted(set(vals) - set(labels))
-            if unknown:
-                raise DataError(f"FeatureSet: unknown {coord} labels {unknown}; expected {tuple(labels)}")
-            ev[var] = np.array([list(labels).index(x) for x in vals], dtype=np.int32)
-    return ev

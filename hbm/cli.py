@@ -200,12 +200,12 @@ def cmd_demo(a) -> int:
     import jax
     import numpy as np
 
-    from hbm import evaluation, report
+    from hbm import evaluation, pipeline, report
 
     t_start = time.perf_counter()
     k_sim, k_loso = jax.random.split(jax.random.key(a.seed))
     with staging as tmp:
-        _say(f"[1/5] simulating {a.subjects} subjects x 2 objects x 2 tasks x 4 behaviours x {a.reps} repetitions "
+        _say(f"[1/5] simulating {a.subjects} subjects x every condition of the paper's study x {a.reps} repetitions "
              f"({a.samples} samples at 30 Hz) ...")
         t0 = time.perf_counter()
         sim = evaluation.simulate(k_sim, a.subjects, a.reps, a.samples, a.kappa, a.persistence)
@@ -214,31 +214,39 @@ def cmd_demo(a) -> int:
         t0 = time.perf_counter()
         items = evaluation.continuous_features(sim.dataset)
         t_feat = time.perf_counter() - t0
-        _say(f"[3/5] leave-one-subject-out with priors {', '.join(priors)} ...")
+        _say(f"[3/5] study 'paper', leave-one-subject-out with priors {', '.join(priors)} ...")
         mc = {"num_warmup": a.warmup, "num_samples": a.draws, "num_chains": a.chains}
-        res = evaluation.loso(sim.network, items, k_loso, priors, sim.population, sim.subject_tables,
-                              n_draws=a.table_draws, new_subject_draws=a.new_subject_draws, mcmc=mc,
-                              progress=not a.no_progress, kappa=a.kappa, oracle_draws=a.oracle_draws)
-        res.timings = {"simulate_s": t_sim, "features_s": t_feat, **res.timings}
+        res = evaluation.loso(sim.network, items, k_loso, priors=priors, population=sim.population,
+                              subject_tables=sim.subject_tables, kappa=a.kappa, n_draws=a.table_draws,
+                              new_subject_draws=a.new_subject_draws, oracle_draws=a.oracle_draws, mcmc=mc,
+                              progress=not a.no_progress)
+        res.timings = {"simulate_s": t_sim, "continuous_features_s": t_feat, **res.timings}
         res.settings["simulation"] = sim.settings
         res.settings["seed"] = a.seed
         _say("[4/5] scoring ...")
-        m = evaluation.metrics(res, np.random.default_rng(a.seed), n_boot=a.bootstrap)
-        evaluation.save_result(res, tmp)
+        m = pipeline.scores(res, np.random.default_rng(a.seed), n_boot=a.bootstrap)
+        pipeline.save(res, tmp)
         evaluation.save_truth(sim.population, sim.subject_tables, tmp / "truth.json", sim.settings)
         _say("[5/5] figures and report ...")
         figs = report.make_figures(res, m, tmp, sim.population)
         m["timings_s"]["total_s"] = time.perf_counter() - t_start
         (tmp / "metrics.json").write_text(json.dumps(m, indent=1))
         report.write(tmp, m, figs)
-    best = m["comparison"]["best_prior"]
-    bt = m["priors"][best]["trial"]
-    ref = "oracle_new_subject" if "oracle_new_subject" in m["references"] else "population_plugin"
-    o = m["references"][ref]
-    print(f"best prior {best}: held-out accuracy_B {bt['accuracy_B']:.3f} ({ref} {o['accuracy_B']:.3f}), "
-          f"log_loss_B {bt['log_loss_B']:.3f} ({o['log_loss_B']:.3f}), ece_B {bt['ece_B']:.3f}")
+    _summary(m)
     print(f"wrote {out}/report.html, report.md, metrics.json and figures in {m['timings_s']['total_s']:.0f} s")
     return 0
+
+
+def _summary(m) -> None:
+    """The run's headline: the best prior's scores of the first target, beside the reference."""
+    cmp_ = m["comparison"]
+    best, t = cmp_["best_prior"], cmp_["target"]
+    x = m["priors"][best][cmp_["semantics"]][t]
+    ref = m.get("reference")
+    o = m["references"][ref][t] if ref else None
+    vs = (lambda k: f" ({ref} {o[k]:.3f})") if o else (lambda k: "")
+    print(f"best prior {best}: held-out accuracy of {t} {x['accuracy']:.3f}{vs('accuracy')}, "
+          f"log loss {x['log_loss']:.3f}{vs('log_loss')}, ECE {x['ece']:.3f}")
 
 
 def cmd_simulate(a) -> int:
@@ -326,14 +334,18 @@ def _load_features(path: Path, study=None, option: str = "--features"):
             fs = ds.load()
     except (OSError, ValueError) as e:
         _fail(f"{path}: not a readable features file ({e})")
-    needed = ("mask", "t") + (study.features.names if study is not None else ("F1", "F2", "F3", "X", "V"))
+    default = study is None
+    if default:
+        from hbm import study as hs
+
+        study = hs.paper()
+    needed = ("mask", "t") + study.features.names
     missing = [v for v in needed if v not in fs]
     if missing:
         hint = ""
-        if study is None and "features" in fs.attrs:
+        if default and "features" in fs.attrs:
             hint = "; it holds another study's features: pass that study with --study"
-        _fail(f"{path}: not a features file" + (f" of study {study.name!r}" if study is not None else "")
-              + f" (missing {missing}){hint}")
+        _fail(f"{path}: not a features file of study {study.name!r} (missing {missing}){hint}")
     if "subject" not in fs.coords or "trial" not in fs.coords:
         _fail(f"{path}: the features have no trial or subject coordinate")
     for v in needed[2:]:
@@ -362,51 +374,43 @@ def _select(fs, path, subjects=None, exclude=None):
     return fs.isel(trial=np.flatnonzero(keep))
 
 
+def _study_or_paper(a):
+    """The ``--study`` of a command, else the paper's (whose features the default
+    ``grasp-hbm features`` extracts)."""
+    from hbm import study as hs
+
+    return _load_study(a.study) if a.study else hs.paper()
+
+
 def cmd_fit(a) -> int:
     out = Path(a.out)
     _check_out_file(out, a.force)
     (prior,) = _check_priors([a.prior])
     fs_path = Path(a.features)
-    study = _load_study(a.study) if a.study else None
-    fs = _select(_load_features(fs_path, study), fs_path, exclude=a.exclude)
+    study = _study_or_paper(a)
+    fs = _select(_load_features(fs_path, study if a.study else None), fs_path, exclude=a.exclude)
+    import dataclasses
+
     import jax
 
-    if study is not None:
-        import dataclasses
+    from hbm import pipeline
 
-        from hbm import pipeline
-
-        study = dataclasses.replace(study, inference={**dict(study.inference), "num_warmup": a.warmup,
-                                                      "num_samples": a.draws, "num_chains": a.chains})
-        _say(f"study {study.name}: prior {prior} on {fs.sizes['trial']} trials"
-             + (f" ({', '.join(study.latent)} latent: NUTS)" if study.latent or prior == "hierarchical" else ""))
-        post = pipeline.fit_features(study, fs, prior, jax.random.key(a.seed), progress=not a.no_progress)
-        _write_file(out, a.force, lambda tmp: (tmp.unlink(), post.save(tmp)))
-        print(f"wrote {out} (study {study.name}, prior {prior}, {fs.sizes['trial']} trials)")
-        return 0
-
-    from hbm import evaluation, fit, learn
-    from hbm.networks import eq1
-
-    net = eq1()
+    study = dataclasses.replace(study, inference={**dict(study.inference), "num_warmup": a.warmup,
+                                                  "num_samples": a.draws, "num_chains": a.chains})
+    if study.latent or prior == "hierarchical":  # minutes of NUTS: say so (a conjugate fit takes a second)
+        _say(f"study {study.name}: prior {prior} on {fs.sizes['trial']} trials, NUTS ({a.chains} chains x "
+             f"{a.warmup} + {a.draws})" + (f" with {', '.join(study.latent)} summed out" if study.latent else ""))
     try:
-        data, mask = evaluation.labelled_data(net, fs)
+        post = pipeline.fit_features(study, fs, prior, jax.random.key(a.seed), progress=not a.no_progress)
     except ValueError as e:
         _fail(f"{fs_path}: {e}")
-    if prior == "hierarchical":
-        subjects = fs["subject"].values.astype(str)
-        if len(set(subjects.tolist())) < 2:
-            _fail(f"{fs_path}: the hierarchical prior needs at least 2 subjects to learn how subjects differ; "
-                  f"the features have {sorted(set(subjects.tolist()))}")
-        _say(f"hierarchical NUTS on {fs.sizes['trial']} trials ({a.chains} chains x {a.warmup} + {a.draws}) ...")
-        post = fit.mcmc(net, data, jax.random.key(a.seed), "uniform", subjects=subjects,
-                        hierarchical=True, num_warmup=a.warmup, num_samples=a.draws, num_chains=a.chains,
-                        mask=mask, progress=not a.no_progress)
-        _write_file(out, a.force, lambda tmp: (tmp.unlink(), post.save(tmp)))
-    else:
-        post = learn.conjugate(net, data, prior, mask=mask)
+    from hbm.learn import DirichletPosterior
+
+    if isinstance(post, DirichletPosterior):
         _write_file(out, a.force, lambda tmp: post.save(tmp, overwrite=True))
-    print(f"wrote {out} (prior {prior}, {fs.sizes['trial']} trials)")
+    else:
+        _write_file(out, a.force, lambda tmp: (tmp.unlink(), post.save(tmp)))
+    print(f"wrote {out} (study {study.name}, prior {prior}, {fs.sizes['trial']} trials)")
     return 0
 
 
@@ -414,8 +418,8 @@ def cmd_classify(a) -> int:
     out = Path(a.out)
     staging = _staged(out, a.force)
     fs_path = Path(a.features)
-    study = _load_study(a.study) if a.study else None
-    fs = _load_features(fs_path, study)
+    study = _study_or_paper(a)
+    fs = _load_features(fs_path, study if a.study else None)
     if a.subjects:
         fs = _select(fs, fs_path, subjects=a.subjects)
     from hbm import kinds
@@ -423,7 +427,7 @@ def cmd_classify(a) -> int:
     post_path = _require(Path(a.posterior), kinds.POSTERIOR, "--posterior")
     import jax
 
-    from hbm import evaluation
+    from hbm import pipeline
     from hbm.fit import load_posterior
     from hbm.outputs import safe_name
 
@@ -435,28 +439,16 @@ def cmd_classify(a) -> int:
         safe_name(post.prior or "posterior", f"{post_path}: prior")
     except ValueError as e:
         _fail(f"{e}; the file's hbm_prior attribute is not a prior name")
-    if study is not None:
-        from hbm import pipeline
-
-        if post.network != study.network:
-            _fail(f"{post_path}: the posterior is of network {post.network.name!r}, not the study's "
-                  f"{study.network.name!r}; fit it with 'grasp-hbm fit --study'")
-        with staging as tmp:
-            _say(f"study {study.name}: classifying {fs.sizes['trial']} trials ({', '.join(study.targets)}) ...")
-            res = pipeline.classify(study, post, fs, jax.random.key(a.seed), n_draws=a.draws)
-            pipeline.save(res, tmp)
-        print(f"wrote {out}/predictions.nc ({len(res.trial_ids)} trials; targets {', '.join(study.targets)})")
-        return 0
-    from hbm.networks import eq1
-
-    if post.network != eq1():
-        _fail(f"{post_path}: the posterior is of network {post.network.name!r}, not Eq. 1; pass its study with "
-              f"--study")
+    if post.network != study.network:
+        _fail(f"{post_path}: the posterior is of network {post.network.name!r}, not the study's "
+              f"{study.network.name!r}; " + ("pass its study with --study" if not a.study else
+                                              "fit it with 'grasp-hbm fit --study'"))
     with staging as tmp:
-        _say(f"classifying {fs.sizes['trial']} trials ...")
-        res = evaluation.classify(post.network, post, fs, jax.random.key(a.seed), n_draws=a.draws)
-        evaluation.save_result(res, tmp)
-    print(f"wrote {out}/predictions.nc ({len(res.trial_ids)} trials, both semantics)")
+        _say(f"study {study.name}: classifying {fs.sizes['trial']} trials ({', '.join(study.targets)}) ...")
+        res = pipeline.classify(study, post, fs, jax.random.key(a.seed), n_draws=a.draws)
+        pipeline.save(res, tmp)
+    print(f"wrote {out}/predictions.nc ({len(res.trial_ids)} trials; targets {', '.join(study.targets)}; "
+          f"semantics {', '.join(study.semantics)})")
     return 0
 
 
@@ -513,24 +505,25 @@ def cmd_run(a) -> int:
             _fail(f"{truth_path}: no true tables for subject(s) {unknown}")
     t0 = time.perf_counter()
     with staging as tmp:
-        res = pipeline.run(study, dataset, jax.random.key(a.seed), priors=priors, truth=truth,
+        res = pipeline.run(study, dataset, jax.random.key(a.seed), priors=priors, truth=truth, full_fit=True,
                            progress=not a.no_progress)
         _say("[3/3] scores, figures and report ...")
         m = pipeline.scores(res, np.random.default_rng(a.seed))
         m["timings_s"]["total_s"] = time.perf_counter() - t0
         pipeline.save(res, tmp)
         (tmp / "metrics.json").write_text(json.dumps(m, indent=1))
-        report.write_study(tmp, m, report.study_figures(m, tmp))
-    best = m["comparison"]["best_prior"]
-    x = m["priors"][best][m["comparison"]["semantics"]][m["comparison"]["target"]]
-    print(f"best prior {best}: held-out accuracy of {m['comparison']['target']} {x['accuracy']:.3f}, "
-          f"log loss {x['log_loss']:.3f}, ECE {x['ece']:.3f}")
+        report.write(tmp, m, report.make_figures(res, m, tmp, None if truth is None else truth["population"]))
+        if truth_path is not None:
+            from hbm.evaluation import save_truth
+
+            save_truth(truth["population"], truth["subjects"], tmp / "truth.json", truth.get("settings"))
+    _summary(m)
     print(f"wrote {out}/report.html, report.md, metrics.json, predictions.nc in {m['timings_s']['total_s']:.0f} s")
     return 0
 
 
-def _run_kind(run: Path) -> str:
-    """The kind of a run folder's predictions: a study run's or the demo/classify one's."""
+def _check_run(run: Path) -> None:
+    """``run`` is a run folder: its predictions are a run's (a study run's, or an older demo's)."""
     from hbm import kinds
 
     if not run.is_dir():
@@ -539,39 +532,21 @@ def _run_kind(run: Path) -> str:
     if not f.is_file():
         _fail(f"{f} does not exist: not a run folder (run 'grasp-hbm demo', 'run' or 'classify' first)")
     try:
-        return kinds.require(f, kinds.PREDICTIONS, kinds.PAPER_PREDICTIONS, option="--run")
+        kinds.require(f, kinds.PREDICTIONS, kinds.PAPER_PREDICTIONS, option="--run")
     except kinds.KindError as e:
         _fail(str(e))
 
 
-def _is_study_run(run: Path) -> bool:
-    """A run folder of ``grasp-hbm run`` / ``classify --study`` (its predictions say so)."""
-    from hbm import kinds
-
-    return _run_kind(run) == kinds.PREDICTIONS
-
-
 def _load_run(run: Path):
-    """The demo/classify run in ``run``, whose kind :func:`_is_study_run` has checked."""
-    from hbm import evaluation
+    from hbm import pipeline
 
+    _check_run(run)
     try:
-        return evaluation.load_result(run)
+        return pipeline.load_run(run)
     except (FileNotFoundError, ValueError) as e:  # these name their file already
         _fail(str(e))
     except (OSError, KeyError) as e:
         _fail(f"{run}/predictions.nc: unreadable ({type(e).__name__}: {e})")
-
-
-def _metrics_of(res, seed, n_boot):
-    import numpy as np
-
-    from hbm import evaluation
-
-    bad = np.flatnonzero((res.truth_b < 0) | (res.truth_s < 0))
-    if bad.size:
-        _fail(f"trial {res.trial_ids[bad[0]]!r} has no behaviour or success label; scores need them")
-    return evaluation.metrics(res, np.random.default_rng(seed), n_boot=n_boot)
 
 
 def _study_metrics(res, seed, n_boot):
@@ -593,46 +568,30 @@ def _dump(m) -> str:
 def cmd_evaluate(a) -> int:
     run = Path(a.run)
     target = run / "metrics.json"
-    study_run = _is_study_run(run)
+    _check_run(run)
     _check_out_file(target, a.force)
-    if study_run:
-        from hbm import pipeline
-
-        try:
-            res = pipeline.load_run(run)
-        except ValueError as e:
-            _fail(str(e))
-        m = _study_metrics(res, a.seed, a.bootstrap)
-        _write_file(target, a.force, lambda tmp: tmp.write_text(_dump(m)))
-        for p, d in m["priors"].items():
-            for sem, x in d.items():
-                if isinstance(x, dict):
-                    print(f"{p:13s} {sem:5s} " + "  ".join(f"{t}: accuracy {x[t]['accuracy']:.3f} log_loss "
-                                                        f"{x[t]['log_loss']:.3f} ece {x[t]['ece']:.3f}"
-                                                        for t in m["targets"]))
-        print(f"wrote {target}")
-        return 0
     res = _load_run(run)
-    m = _metrics_of(res, a.seed, a.bootstrap)
+    m = _study_metrics(res, a.seed, a.bootstrap)
     _write_file(target, a.force, lambda tmp: tmp.write_text(_dump(m)))
     for p, d in m["priors"].items():
-        for sem in ("trial", "paper"):
-            x = d[sem]
-            print(f"{p:13s} {sem:5s} accuracy_B {x['accuracy_B']:.3f} accuracy_S {x['accuracy_S']:.3f} "
-                  f"log_loss_B {x['log_loss_B']:.3f} ece_B {x['ece_B']:.3f}")
+        for sem, x in d.items():
+            if isinstance(x, dict):
+                print(f"{p:13s} {sem:5s} " + "  ".join(f"{t}: accuracy {x[t]['accuracy']:.3f} log_loss "
+                                                    f"{x[t]['log_loss']:.3f} ece {x[t]['ece']:.3f}"
+                                                    for t in m["targets"]))
     print(f"wrote {target}")
     return 0
 
 
-def _read_metrics(mpath: Path, kind: str, needed=()):
-    """A run's metrics.json, of the run's kind and with the fields the report reads."""
+def _read_metrics(mpath: Path, needed=()):
+    """A run's metrics.json, with the fields the report reads (None where there is none)."""
     from hbm import kinds
 
     if not mpath.exists():
         return None
     found = kinds.kind_of(mpath)
-    if found != kind:
-        _fail(f"{mpath} is {kinds.describe(found)}; this run needs {kinds.describe(kind)} "
+    if found != kinds.METRICS:
+        _fail(f"{mpath} is {kinds.describe(found)}; the report needs {kinds.describe(kinds.METRICS)} "
               f"(rewrite it with 'grasp-hbm evaluate --run {mpath.parent} --force')")
     m = json.loads(mpath.read_text(encoding="utf-8-sig"))
     missing = [k for k in needed if k not in m]
@@ -645,29 +604,13 @@ def cmd_report(a) -> int:
     from hbm import kinds
 
     run = Path(a.run)
-    study_run = _is_study_run(run)
+    _check_run(run)
     out = Path(a.out) if a.out else run / "report"
     staging = _staged(out, a.force)
-    mpath = run / "metrics.json"
-    if study_run:
-        from hbm import pipeline, report
-
-        m = _read_metrics(mpath, kinds.METRICS, ("priors", "comparison", "targets"))
-        if m is None:
-            try:
-                res = pipeline.load_run(run)
-            except ValueError as e:
-                _fail(str(e))
-            m = _study_metrics(res, a.seed, a.bootstrap)
-        with staging as tmp:
-            report.write_study(tmp, m, report.study_figures(m, tmp))
-            (tmp / "metrics.json").write_text(_dump(m))
-        print(f"wrote {out}/report.html, report.md and figures")
-        return 0
     res = _load_run(run)
-    m = _read_metrics(mpath, kinds.PAPER_METRICS, ("priors", "comparison", "references"))
+    m = _read_metrics(run / "metrics.json", ("priors", "comparison", "targets", "folds"))
     if m is None:
-        m = _metrics_of(res, a.seed, a.bootstrap)
+        m = _study_metrics(res, a.seed, a.bootstrap)
     truth = None
     if (run / "truth.json").exists():
         from hbm.evaluation import load_truth
@@ -680,8 +623,7 @@ def cmd_report(a) -> int:
     from hbm import report
 
     with staging as tmp:
-        figs = report.make_figures(res, m, tmp, truth)
-        report.write(tmp, m, figs)
+        report.write(tmp, m, report.make_figures(res, m, tmp, truth))
         (tmp / "metrics.json").write_text(_dump(m))
     print(f"wrote {out}/report.html, report.md and figures")
     return 0
@@ -778,13 +720,13 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="replace existing output files")
     p.set_defaults(fn=cmd_features)
 
-    p = sub.add_parser("fit", help="learn the tables of Eq. 1 with a named prior",
+    p = sub.add_parser("fit", help="learn the tables of a study's network (default the paper's Eq. 1) with a prior",
                        description="Conjugate posterior for uniform, jeffreys, bdeu, k2, informative; hierarchical "
                                    "NUTS for hierarchical. Writes a NetCDF posterior.")
     p.add_argument("--features", required=True, help="labelled features file (.nc)")
     p.add_argument("--prior", required=True, help=f"one of {', '.join(PRIORS)}")
     p.add_argument("--study", help="learn this study's network from its labels (latent variables summed out by "
-                                   "NUTS); default Eq. 1 with the paper's labels")
+                                   "NUTS); default the paper's study (Eq. 1)")
     p.add_argument("--out", required=True, help="posterior file to write (.nc)")
     p.add_argument("--exclude", nargs="+", default=[], help="subjects to hold out of the fit")
     p.add_argument("--warmup", type=int, default=500)
@@ -795,15 +737,17 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="replace an existing output file")
     p.set_defaults(fn=cmd_fit)
 
-    p = sub.add_parser("classify", help="P(B, S | evidence) along every grasp, both semantics",
+    p = sub.add_parser("classify", help="a study's targets (default the paper's B and S) along every grasp",
                        description="Answers after every sample with the table uncertainty integrated out; a "
                                    "hierarchical posterior answers for a new subject. Writes RUN/predictions.nc.")
     p.add_argument("--posterior", required=True, help="posterior file from 'fit'")
     p.add_argument("--features", required=True, help="features file (.nc)")
-    p.add_argument("--study", help="answer this study's targets (its posterior from 'fit --study'); default B and S")
+    p.add_argument("--study", help="answer this study's targets (its posterior from 'fit --study'); default the "
+                                   "paper's study")
     p.add_argument("--out", required=True, help="run directory to write (must be empty unless --force)")
     p.add_argument("--subjects", nargs="+", help="classify only these subjects' trials")
-    p.add_argument("--draws", type=int, default=400, help="table draws per answer")
+    p.add_argument("--draws", type=int, default=None, help="evaluations per answer (default the study's n_draws; "
+                                                           "new_subject_draws for a hierarchical posterior)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--force", action="store_true")
     p.set_defaults(fn=cmd_classify)
@@ -811,7 +755,7 @@ def parser() -> argparse.ArgumentParser:
     p = sub.add_parser("evaluate", help="scores of a run -> RUN/metrics.json",
                        description="accuracy, log loss, Brier, ECE, time to decision, per subject, with bootstrap "
                                    "intervals (docs/metrics.md).")
-    p.add_argument("--run", required=True, help="run directory (from 'classify' or 'demo')")
+    p.add_argument("--run", required=True, help="run directory (from 'demo', 'run' or 'classify')")
     p.add_argument("--bootstrap", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--force", action="store_true", help="replace an existing metrics.json")

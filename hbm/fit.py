@@ -30,6 +30,44 @@ RHAT_MAX = 1.01
 ESS_MIN = 400
 
 
+@dataclass(frozen=True)
+class NutsSettings:
+    """How NUTS runs: warmup and kept draws per chain, chains, the target acceptance rate, how
+    chains share the devices (``None``: in parallel when there are enough devices, else
+    vectorised) and the log-normal prior on each table's concentration ``kappa`` (hierarchical).
+    :func:`mcmc`, :func:`mcmc_folds` and :func:`fit` take it as ``nuts=`` and any field as a
+    keyword that overrides it."""
+
+    num_warmup: int = 500
+    num_samples: int = 1000
+    num_chains: int = 4
+    target_accept: float = 0.9
+    chain_method: str | None = None
+    kappa_loc: float = _model.KAPPA_LOC
+    kappa_scale: float = _model.KAPPA_SCALE
+
+    def replace(self, **changes) -> "NutsSettings":
+        """These settings with some changed; an unknown name is a ``TypeError`` naming it."""
+        import dataclasses
+
+        unknown = sorted(set(changes) - {f.name for f in dataclasses.fields(self)})
+        if unknown:
+            raise TypeError(f"unknown NUTS setting(s) {unknown}; known: "
+                            f"{[f.name for f in dataclasses.fields(self)]}")
+        return dataclasses.replace(self, **changes)
+
+
+def _population_prior(prior, hierarchical):
+    """``(pseudo-counts prior, hierarchical)``: a :class:`hbm.priors.Hierarchical` prior runs the
+    hierarchical model with its base prior on the population tables."""
+    prior = _priors.get(prior)
+    if prior.hierarchical:
+        if hierarchical is False:
+            raise ValueError("prior 'hierarchical' with hierarchical=False: a pooled model has no subject tables")
+        return prior.base, True
+    return prior, bool(hierarchical)
+
+
 def _double_precision():
     """A context in which JAX computes in float64 (restored on exit)."""
     enable = getattr(jax, "enable_x64", None)
@@ -135,17 +173,21 @@ def diagnostics(idata) -> dict:
             "ess_tail_min": worst(ess_t, np.nanmin), "divergences": div}
 
 
-def mcmc(network: Network, data: Mapping[str, object], key: jax.Array, prior: _priors.Prior | str = "uniform",
-         latent: Sequence[str] = (), subjects=None, hierarchical: bool = False, num_warmup: int = 500,
-         num_samples: int = 1000, num_chains: int = 4, mask=None, trial_axes: int | None = None,
-         progress: bool = True, kappa_loc: float = _model.KAPPA_LOC, kappa_scale: float = _model.KAPPA_SCALE,
-         target_accept: float = 0.9, chain_method: str | None = None, init: str | Mapping | None = "auto") -> MCMCPosterior:
+def mcmc(network: Network, data: Mapping[str, object], key: jax.Array, prior: _priors.Prior | str = "uniform", *,
+         latent: Sequence[str] = (), subjects=None, hierarchical: bool | None = None, nuts: NutsSettings | None = None,
+         mask=None, trial_axes: int | None = None, progress: bool = True, init: str | Mapping | None = "auto",
+         **settings) -> MCMCPosterior:
     """NUTS on the network's NumPyro model, on sufficient statistics of ``data``.
 
     Args:
         key: PRNG key of the run (chains are seeded from it).
         prior: Dirichlet pseudo-counts on every row (pooled) or on the population rows
-            (hierarchical).
+            (hierarchical); the prior ``"hierarchical"`` (:class:`hbm.priors.Hierarchical`) is
+            the hierarchical model with its base prior.
+        hierarchical: subject-level tables around population tables (default: as the prior
+            says).
+        nuts, settings: :class:`NutsSettings`, and any of its fields as keywords
+            (``num_warmup=300``) overriding them.
         latent: unlabelled sample-level variables, summed out exactly (e.g. ``("P",)``).
         subjects: ``(n_trials,)`` subject labels; required when ``hierarchical``. With every
             family observed the subject tables are integrated out for NUTS and drawn exactly
@@ -165,29 +207,29 @@ def mcmc(network: Network, data: Mapping[str, object], key: jax.Array, prior: _p
     import arviz as az
     from numpyro.infer import MCMC, NUTS
 
-    prior = _priors.get(prior)
+    s = (nuts or NutsSettings()).replace(**settings)
+    prior, hierarchical = _population_prior(prior, hierarchical)
     if hierarchical and subjects is None:
         raise ValueError("hierarchical model needs subjects: one label per trial")
     if hierarchical and not latent and trial_axes is None:
         # every family observed: the collapsed model, packed (one site per cardinality), which
         # compiles and runs faster than one site per table -- the same target
-        return mcmc_folds(network, [(data, subjects, mask)], key, prior, num_warmup, num_samples, num_chains,
-                          progress, kappa_loc, kappa_scale, target_accept, chain_method, stacklevel=3)[0]
+        return mcmc_folds(network, [(data, subjects, mask)], key, prior, nuts=s, progress=progress, stacklevel=3)[0]
     stats = _model.sufficient_stats(network, data, latent, subjects if hierarchical else None, mask, trial_axes)
     _warn_empty_rows(network, stats)
     alpha = prior.concentration(network)
     collapsed = hierarchical and not stats.latent_tables
     if hierarchical:
         fn = _model.collapsed_hierarchical_model if collapsed else _model.hierarchical_model
-        kwargs = {"kappa_loc": kappa_loc, "kappa_scale": kappa_scale}
+        kwargs = {"kappa_loc": s.kappa_loc, "kappa_scale": s.kappa_scale}
     else:
         fn, kwargs = _model.pooled_model, {}
     key, k_theta = jax.random.split(key)
-    if chain_method is None:
-        chain_method = "parallel" if jax.local_device_count() >= num_chains else "vectorized"
+    num_chains = s.num_chains
+    chain_method = s.chain_method or ("parallel" if jax.local_device_count() >= num_chains else "vectorized")
     init_strategy = None
     if init == "auto" and stats.latent_tables and not hierarchical:
-        init = em(network, data, key, prior, latent, mask=mask, trial_axes=trial_axes).tables
+        init = em(network, data, key, prior, latent=latent, mask=mask, trial_axes=trial_axes).tables
     if isinstance(init, Mapping):
         from numpyro.infer import init_to_value
 
@@ -196,9 +238,9 @@ def mcmc(network: Network, data: Mapping[str, object], key: jax.Array, prior: _p
             t = np.clip(np.asarray(init[n], np.float64), 1e-4, None)
             values[f"theta_{n}"] = t / t.sum(-1, keepdims=True)
         init_strategy = init_to_value(values=values)
-    nuts = NUTS(fn, target_accept_prob=target_accept) if init_strategy is None else \
-        NUTS(fn, target_accept_prob=target_accept, init_strategy=init_strategy)
-    run = MCMC(nuts, num_warmup=num_warmup, num_samples=num_samples,
+    kernel = NUTS(fn, target_accept_prob=s.target_accept) if init_strategy is None else \
+        NUTS(fn, target_accept_prob=s.target_accept, init_strategy=init_strategy)
+    run = MCMC(kernel, num_warmup=s.num_warmup, num_samples=s.num_samples,
                num_chains=num_chains, chain_method=chain_method, progress_bar=progress)
     # float64: with thousands of counts per row the float32 rounding of the log density is
     # large enough to make NUTS shrink its step and hit the maximum tree depth (measured: 1023
@@ -238,10 +280,8 @@ def _posterior(network, idata, hierarchical, subjects, prior_name, num_chains, l
     return post
 
 
-def mcmc_folds(network: Network, parts: Sequence, key: jax.Array, prior: _priors.Prior | str = "uniform",
-               num_warmup: int = 500, num_samples: int = 1000, num_chains: int = 4, progress: bool = True,
-               kappa_loc: float = _model.KAPPA_LOC, kappa_scale: float = _model.KAPPA_SCALE,
-               target_accept: float = 0.9, chain_method: str | None = None, stacklevel: int = 2) -> list:
+def mcmc_folds(network: Network, parts: Sequence, key: jax.Array, prior: _priors.Prior | str = "uniform", *,
+               nuts: NutsSettings | None = None, progress: bool = True, stacklevel: int = 2, **settings) -> list:
     """Hierarchical NUTS on several data sets at once -- e.g. the training sets of the
     leave-one-subject-out folds -- in a single run of the sampler.
 
@@ -255,6 +295,8 @@ def mcmc_folds(network: Network, parts: Sequence, key: jax.Array, prior: _priors
     Args:
         parts: a sequence of ``(data, subjects)`` or ``(data, subjects, mask)``: fully labelled
             codes as for :func:`mcmc`, one subject label per trial, optional sample validity.
+        prior: pseudo-counts on the population rows (``"hierarchical"``: its base prior).
+        nuts, settings: as for :func:`mcmc`.
 
     Returns:
         One :class:`MCMCPosterior` per part, each with its own diagnostics (a
@@ -263,7 +305,8 @@ def mcmc_folds(network: Network, parts: Sequence, key: jax.Array, prior: _priors
     import arviz as az
     from numpyro.infer import MCMC, NUTS
 
-    prior = _priors.get(prior)
+    s = (nuts or NutsSettings()).replace(**settings)
+    prior, _ = _population_prior(prior, True)
     if not parts:
         raise ValueError("mcmc_folds needs at least one data set")
     stats = []
@@ -282,14 +325,15 @@ def mcmc_folds(network: Network, parts: Sequence, key: jax.Array, prior: _priors
     packing = _model.Packing.of(network)
     counts = packing.pack({n: np.stack([padded(st.counts[n]) for st in stats]) for n in network.names}, lead=2)
     alpha = packing.pack(prior.concentration(network))
-    if chain_method is None:
-        chain_method = "parallel" if jax.local_device_count() >= num_chains else "vectorized"
-    run = MCMC(NUTS(_model.collapsed_hierarchical_batch_model, target_accept_prob=target_accept),
-               num_warmup=num_warmup, num_samples=num_samples, num_chains=num_chains,
+    num_chains = s.num_chains
+    chain_method = s.chain_method or ("parallel" if jax.local_device_count() >= num_chains else "vectorized")
+    run = MCMC(NUTS(_model.collapsed_hierarchical_batch_model, target_accept_prob=s.target_accept),
+               num_warmup=s.num_warmup, num_samples=s.num_samples, num_chains=num_chains,
                chain_method=chain_method, progress_bar=progress)
     key, k_theta = jax.random.split(key)
     with _double_precision():
-        run.run(key, counts, alpha, packing.table_index, len(network), kappa_loc=kappa_loc, kappa_scale=kappa_scale)
+        run.run(key, counts, alpha, packing.table_index, len(network), kappa_loc=s.kappa_loc,
+                kappa_scale=s.kappa_scale)
         raw = {k: np.asarray(v) for k, v in run.get_samples(group_by_chain=True).items()}
         diverging = np.asarray(run.get_extra_fields(group_by_chain=True)["diverging"])
         mus = packing.unpack({k: raw[f"mu_card{k}"] for k in packing.cards}, network)
@@ -374,8 +418,8 @@ class EMResult:
     converged: bool
 
 
-def em(network: Network, data: Mapping[str, object], key: jax.Array, prior: _priors.Prior | str = "informative",
-       latent: Sequence[str] = ("P",), n_iter: int = 500, tol: float = 1e-9, mask=None,
+def em(network: Network, data: Mapping[str, object], key: jax.Array, prior: _priors.Prior | str = "informative", *,
+       latent: Sequence[str], n_iter: int = 500, tol: float = 1e-9, mask=None,
        trial_axes: int | None = None) -> EMResult:
     """Point estimate with latent variables by EM, on sufficient statistics.
 
@@ -439,13 +483,14 @@ def em(network: Network, data: Mapping[str, object], key: jax.Array, prior: _pri
     return EMResult({n: jnp.asarray(t, dtype=jnp.float32) for n, t in tables.items()}, tuple(trace), converged)
 
 
-def fit(network: Network, data: Mapping[str, object], prior: str | _priors.Prior = "uniform",
+def fit(network: Network, data: Mapping[str, object], prior: str | _priors.Prior = "uniform", *,
         key: jax.Array | None = None, latent: Sequence[str] = (), subjects=None, **mcmc_kwargs):
-    """One interface over the named priors.
+    """One interface over the named priors (:mod:`hbm.priors`).
 
-    ``"hierarchical"`` runs NUTS on the subject-pooled model (needs ``subjects`` and ``key``);
+    A hierarchical prior runs NUTS on the subject-level model (needs ``subjects`` and ``key``);
     any other prior gives the exact conjugate posterior when nothing is ``latent``, else NUTS
-    on the pooled model with the latent variables summed out.
+    on the pooled model with the latent variables summed out. ``mcmc_kwargs`` go to
+    :func:`mcmc` (``nuts=``, ``mask=``, ``num_warmup=``, ...).
 
     Returns:
         :class:`hbm.learn.DirichletPosterior` or :class:`MCMCPosterior`; both have
@@ -453,16 +498,16 @@ def fit(network: Network, data: Mapping[str, object], prior: str | _priors.Prior
     """
     from hbm import learn
 
-    if isinstance(prior, str) and prior.lower() == "hierarchical":
+    prior = _priors.get(prior)
+    if prior.hierarchical:
         if key is None:
             raise ValueError("prior 'hierarchical' runs MCMC: pass key=jax.random.key(...)")
-        return mcmc(network, data, key, "uniform", latent, subjects, hierarchical=True, **mcmc_kwargs)
-    prior = _priors.get(prior)
+        return mcmc(network, data, key, prior, latent=latent, subjects=subjects, **mcmc_kwargs)
     if not latent:
         return learn.conjugate(network, data, prior)
     if key is None:
         raise ValueError("a latent variable needs MCMC: pass key=jax.random.key(...)")
-    return mcmc(network, data, key, prior, latent, **mcmc_kwargs)
+    return mcmc(network, data, key, prior, latent=latent, **mcmc_kwargs)
 
 
-PRIORS = ("uniform", "jeffreys", "bdeu", "k2", "informative", "hierarchical")
+PRIORS = _priors.NAMES

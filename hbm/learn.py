@@ -313,6 +313,9 @@ def conjugate(network: Network, data: Mapping[str, object], prior: _priors.Prior
             per sample.
     """
     prior = _priors.get(prior)
+    if prior.hierarchical:
+        raise ValueError("prior 'hierarchical' learns subject-level tables by NUTS, not a conjugate posterior: "
+                         "use hbm.fit.fit(..., 'hierarchical', key=..., subjects=...)")
     alpha = prior.concentration(network)
     c = counts(network, data, mask=mask, trial_axes=trial_axes)
     conc = {n: alpha[n] + c[n] for n in network.names}

@@ -160,29 +160,6 @@ def time_to_decision(probs, times, threshold: float = 0.9, truth=None) -> dict:
     return out
 
 
-def scores(probs_bs, truth_b, truth_s, times, bins: int = 10, threshold: float = 0.9) -> dict:
-    """All trial-level scores of joint answers ``(trials, time, |B|, |S|)``."""
-    p = np.asarray(probs_bs, np.float64)
-    if p.ndim != 4:
-        raise ValueError(f"expected joint answers (trials, time, |B|, |S|), got shape {p.shape}")
-    pb, ps = p.sum(-1), p.sum(-2)
-    ttd = time_to_decision(pb, times, threshold, truth_b)
-    return {"accuracy_B": accuracy(pb, truth_b), "accuracy_S": accuracy(ps, truth_s),
-            "log_loss_B": log_loss(pb, truth_b), "brier_B": brier(pb, truth_b), "ece_B": ece(pb, truth_b, bins),
-            "ece_debiased_B": ece_debiased(pb, truth_b, bins),
-            "time_to_decision_s": ttd["median_s"], "time_to_decision_mean_s": ttd["mean_s"],
-            "decided_fraction": ttd["decided"], "time_to_correct_decision_s": ttd["correct_median_s"],
-            "correct_decided_fraction": ttd["correct_fraction"], "n_trials": int(len(p))}
-
-
-def per_subject(probs_bs, truth_b, truth_s, times, subjects, bins: int = 10, threshold: float = 0.9) -> dict:
-    """:func:`scores` of each subject's trials."""
-    subjects = np.asarray(subjects)
-    return {str(s): scores(np.asarray(probs_bs)[subjects == s], np.asarray(truth_b)[subjects == s],
-                           np.asarray(truth_s)[subjects == s], np.asarray(times)[subjects == s], bins, threshold)
-            for s in sorted(set(subjects.tolist()))}
-
-
 def cluster_bootstrap(subjects: Sequence, rng: np.random.Generator, n_boot: int = 1000):
     """Index arrays of ``n_boot`` cluster bootstrap resamples: subjects drawn with replacement,
     each with all its trials."""
@@ -201,5 +178,5 @@ def interval(stat: Callable[[np.ndarray], float], subjects, rng: np.random.Gener
     return [float(lo), float(hi)]
 
 
-__all__ = ["accuracy", "log_loss", "brier", "ece", "ece_debiased", "reliability", "decisions", "decision_times", "time_to_decision", "scores",
-           "per_subject", "cluster_bootstrap", "interval", "final", "EPS"]
+__all__ = ["accuracy", "log_loss", "brier", "ece", "ece_debiased", "reliability", "decisions", "decision_times", "time_to_decision",
+           "cluster_bootstrap", "interval", "final", "EPS"]

@@ -39,6 +39,7 @@ from features.data import DataError
 from hbm.study import Study
 
 KIND = "grasp-hbm-predictions"
+PAPER_KIND = "grasp-hbm-paper-predictions"  # the demo's run folders before 2026-12 (read by load_run)
 #: a grasp whose answer rests on fewer effective table draws than this is named in a warning
 #: (docs/metrics.md): with ESS draws, the Monte Carlo standard error of a probability p is
 #: about sqrt(p (1 - p) / ESS), 0.16 at p = 0.5 and ESS = 10
@@ -178,6 +179,41 @@ class StudyResult:
     fits: dict = field(default_factory=dict)
     mc_se: dict = field(default_factory=dict)  # (prior, semantics) -> Monte Carlo se of probs
     reference_se: dict = field(default_factory=dict)  # reference -> Monte Carlo se of its answers
+    examples: dict = field(default_factory=dict)  # example name -> trial index (the study's [report.examples])
+    bands: dict = field(default_factory=dict)  # example -> (prior, semantics) -> target -> (lower, upper)
+
+    @property
+    def priors(self) -> tuple:
+        return tuple(dict.fromkeys(p for p, _ in self.probs))
+
+
+def example_trials(study: Study, trials) -> dict:
+    """``{name: index}`` of the first trial matching each of the study's examples (its metadata
+    columns equal to the given values); examples no trial matches are left out."""
+    out = {}
+    for name, match in study.examples:
+        for j, t in enumerate(trials):
+            if all(t.labels.get(c) == v for c, v in match):
+                out[name] = j
+                break
+    return out
+
+
+def bands(network, draws, evidence, mask, rows: Mapping[str, int], targets: Sequence[str],
+          semantics: Sequence[str], prob: float = 0.9) -> dict:
+    """``{name: {semantics: {target: (lower, upper)}}}``: the central ``prob`` interval, after
+    every sample, of the answer about each target over the table draws (weighted by the grasp's
+    own likelihood), for the trials at ``rows`` of ``evidence``."""
+    from hbm import infer
+
+    targets = list(targets)
+    out = {}
+    for name, r in rows.items():
+        ones = infer.predictive(network, draws, {k: v[r:r + 1] for k, v in evidence.items()}, tuple(targets),
+                                semantics=tuple(semantics), mask=mask[r:r + 1], keep_draws=True)
+        out[name] = {sem: {t: infer.weighted_interval(marginal(one.draws[:, 0], targets, t), one.weights[:, 0], prob)
+                           for t in targets} for sem, one in ones.items()}
+    return out
 
 
 def _learn(study: Study, prior: str, data, mask, subjects, key, say):
@@ -186,22 +222,21 @@ def _learn(study: Study, prior: str, data, mask, subjects, key, say):
     the rows are Dirichlet (a conjugate posterior; a hierarchical new subject), else table draws
     ``{name: (n, ...)}``."""
     from hbm import collapsed, fit, learn
+    from hbm import priors as _priors
 
     net, latent = study.network, study.latent
-    n_draws = study.setting("n_draws")
-    if prior == "hierarchical":
-        post = fit.mcmc(net, data, key, "uniform", latent, subjects, hierarchical=True,
-                        num_warmup=study.setting("num_warmup"), num_samples=study.setting("num_samples"),
-                        num_chains=study.setting("num_chains"), mask=mask, progress=False)
-        return fit.table_draws(post, key, study.setting("new_subject_draws"))
+    prior = _priors.get(prior)
+    n_draws = study.setting(prior.draws_setting)
+    if prior.hierarchical:
+        post = fit.mcmc(net, data, key, prior, latent=latent, subjects=subjects, nuts=study.nuts, mask=mask,
+                        progress=False)
+        return fit.table_draws(post, key, n_draws)
     if not latent:
         return collapsed.from_posterior(learn.conjugate(net, data, prior, mask=mask))
     if study.setting("latent_method") == "nuts":
-        post = fit.mcmc(net, data, key, prior, latent, num_warmup=study.setting("num_warmup"),
-                        num_samples=study.setting("num_samples"), num_chains=study.setting("num_chains"),
-                        mask=mask, progress=False)
+        post = fit.mcmc(net, data, key, prior, latent=latent, nuts=study.nuts, mask=mask, progress=False)
         return fit.table_draws(post, key, n_draws)
-    res = fit.em(net, data, key, prior, latent, n_iter=study.setting("em_iterations"), mask=mask)
+    res = fit.em(net, data, key, prior, latent=latent, n_iter=study.setting("em_iterations"), mask=mask)
     if not res.converged:
         say(f"    warning: EM ({prior}) did not converge in {study.setting('em_iterations')} iterations")
     return {n: np.asarray(t)[None] for n, t in res.tables.items()}
@@ -252,18 +287,21 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
     """
     from features import spec as fspec
     from hbm import collapsed, fit, infer
+    from hbm import priors as _priors
 
     priors = tuple(priors or study.priors)
     for p in priors:
         if p not in fit.PRIORS:
             raise ValueError(f"unknown prior {p!r}; known: {fit.PRIORS}")
+    prior_of = {p: _priors.get(p) for p in priors}
+    pooled_over_folds = [p for p in priors if prior_of[p].hierarchical and not study.latent]
     check_dataset(study, dataset)
     net, targets = study.network, study.targets
     trials = list(dataset)
     fold_list = folds(study, trials)
     codes = trial_codes(study, trials)
     subj = np.array([t.subject for t in trials])
-    if "hierarchical" in priors:
+    if any(prior_of[p].hierarchical for p in priors):
         for name, test in fold_list:
             left = sorted(set(np.delete(subj, test).tolist()))
             if len(left) < 2:
@@ -314,6 +352,13 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
         if truth.get("subjects") is not None:
             refs["own_tables"] = np.full(shape, np.nan, np.float32)
     fold_of = np.empty(n, dtype=object)
+    examples = example_trials(study, trials)
+    band = {name: {} for name in examples}
+    for name, match in study.examples:
+        if name not in examples:
+            msg = f"example {name!r}: no trial has {dict(match)}; the report draws no belief for it"
+            caught.append(msg)
+            say(f"  note: {msg}")
     say(f"[2/3] {len(fold_list)} folds ({study.folds.kind}) x priors {', '.join(priors)}; targets "
         f"{', '.join(targets)}; {'latent ' + ', '.join(study.latent) if study.latent else 'nothing latent'}")
     k_h, k_rest = jax.random.split(key)
@@ -323,15 +368,14 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
         train_sets.append((data, subj[train], mask))
     diagnostics = {}
     hier = {}
-    if "hierarchical" in priors and not study.latent:
-        say(f"  hierarchical: NUTS on all {len(per_fold)} training sets in one run "
+    if pooled_over_folds:  # every hierarchical prior is the same model here: one NUTS run serves them all
+        say(f"  {', '.join(pooled_over_folds)}: NUTS on all {len(per_fold)} training sets in one run "
             f"({study.setting('num_chains')} chains x {study.setting('num_warmup')} + {study.setting('num_samples')})")
         t1 = time.perf_counter()
         with warnings.catch_warnings(record=True) as w:
             warnings.simplefilter("always", fit.ConvergenceWarning)
             warnings.simplefilter("ignore", UserWarning)
-            posts = fit.mcmc_folds(net, train_sets, k_h, "uniform", num_warmup=study.setting("num_warmup"),
-                                   num_samples=study.setting("num_samples"), num_chains=study.setting("num_chains"),
+            posts = fit.mcmc_folds(net, train_sets, k_h, prior_of[pooled_over_folds[0]], nuts=study.nuts,
                                    progress=progress)
         for x in w:
             if issubclass(x.category, fit.ConvergenceWarning):
@@ -346,22 +390,25 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
             zip(per_fold, train_sets, jax.random.split(k_rest, len(per_fold)))):
         fold_of[test] = name
         ev, qmask = query_evidence(study, fs, test, codes)
+        rows = {e: int(np.flatnonzero(test == j)[0]) for e, j in examples.items() if j in test}
         spent = []
         for p, kp in zip(priors, jax.random.split(kf, len(priors))):
             tp = time.perf_counter()
             k_learn, k_answer = jax.random.split(kp)
-            if p == "hierarchical" and name in hier:
+            if p in pooled_over_folds and name in hier:
                 dist = collapsed.from_posterior(hier[name])
             else:
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore", UserWarning)
                     dist = _learn(study, p, data, mask, s_train, k_learn, say)
-            n_ans = study.setting("new_subject_draws" if p == "hierarchical" else "n_draws")
+            n_ans = study.setting(prior_of[p].draws_setting)
             preds, draws = answers(net, dist, ev, targets, study.semantics, qmask, k_answer, n_ans,
-                                   want_draws=on_fold is not None)
+                                   want_draws=on_fold is not None or bool(rows))
             for sem, pr in preds.items():
                 probs[(p, sem)][test] = pr.mean
                 mc_se[(p, sem)][test] = pr.se
+            for e, b in bands(net, draws, ev, qmask, rows, targets, study.semantics).items():
+                band[e].update({(p, sem): v for sem, v in b.items()})
             if on_fold is not None:
                 on_fold(name, p, draws, ev, qmask, test)
             ess[p][test] = preds["trial"].ess[:, -1] if "trial" in preds else next(iter(preds.values())).ess[:, -1]
@@ -385,7 +432,8 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
     if full_fit:
         data, s_all, mask = train_sets[-1]
         for p in priors:
-            fits[p] = hier[None] if p == "hierarchical" and None in hier else _fit_all(study, p, data, mask, s_all, k_h)
+            fits[p] = hier[None] if p in pooled_over_folds and None in hier else _fit_all(study, p, data, mask, s_all,
+                                                                                          k_h)
     for p in priors:
         low = np.flatnonzero(ess[p] < ESS_WARN)
         if low.size:
@@ -393,7 +441,7 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
             msg = (f"prior {p}: {low.size} of {n} grasps have fewer than {ESS_WARN} effective table draws at the "
                    f"last sample ({', '.join(map(repr, ids[:5]))}{', ...' if low.size > 5 else ''}); their answers "
                    f"carry large Monte Carlo error: raise inference."
-                   f"{'new_subject_draws (--new-subject-draws)' if p == 'hierarchical' else 'n_draws (--table-draws)'}")
+                   f"{'new_subject_draws (--new-subject-draws)' if prior_of[p].hierarchical else 'n_draws (--table-draws)'}")
             caught.append(msg)
             say(f"  warning: {msg}")
     for k, a in list(probs.items()) + list(refs.items()):
@@ -404,23 +452,25 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
                                                  "num_samples", "num_chains")}}
     return StudyResult(study, [t.trial_id for t in trials], subj, fold_of, codes_for(codes, targets), times,
                        mask_all, probs, refs, ess, {name: disc for name, _, _, disc, _ in per_fold}, diagnostics,
-                       caught, timings, settings, fits, mc_se, ref_se)
+                       caught, timings, settings, fits, mc_se, ref_se, examples, band)
 
 
 def _fit_all(study: Study, prior: str, data, mask, subjects, key):
     """A prior's posterior on all trials (conjugate; with latent variables the EM tables, or
     NUTS for ``hierarchical`` / ``latent_method = "nuts"``)."""
     from hbm import fit, learn
+    from hbm import priors as _priors
 
     net, latent = study.network, study.latent
-    mc = {k: study.setting(k) for k in ("num_warmup", "num_samples", "num_chains")}
-    if prior == "hierarchical":
-        return fit.mcmc(net, data, key, "uniform", latent, subjects, hierarchical=True, mask=mask, progress=False, **mc)
+    prior = _priors.get(prior)
+    if prior.hierarchical:
+        return fit.mcmc(net, data, key, prior, latent=latent, subjects=subjects, nuts=study.nuts, mask=mask,
+                        progress=False)
     if not latent:
         return learn.conjugate(net, data, prior, mask=mask)
     if study.setting("latent_method") == "nuts":
-        return fit.mcmc(net, data, key, prior, latent, mask=mask, progress=False, **mc)
-    return fit.em(net, data, key, prior, latent, n_iter=study.setting("em_iterations"), mask=mask)
+        return fit.mcmc(net, data, key, prior, latent=latent, nuts=study.nuts, mask=mask, progress=False)
+    return fit.em(net, data, key, prior, latent=latent, n_iter=study.setting("em_iterations"), mask=mask)
 
 
 def codes_for(codes: Mapping, targets: Sequence[str]) -> dict:
@@ -563,11 +613,86 @@ def scores(result: StudyResult, rng: np.random.Generator, n_boot: int | None = N
     ll = {p: out["priors"][p][sem][first]["log_loss"] for p in out["priors"]}
     ranking = sorted(ll, key=ll.get)
     out["comparison"] = {"criterion": f"log_loss of {first}, {sem} semantics, held-out folds", "semantics": sem,
-                         "target": first, "ranking": ranking, "best_prior": ranking[0], "log_loss": ll}
+                         "target": first, "ranking": ranking, "best_prior": ranking[0], "log_loss": ll,
+                         "versus_best": _versus_best(r, ranking, ll, sem, first, boot)}
+    others = [s_ for s_ in st.semantics if s_ != sem]
+    if others:
+        keys = ("accuracy", "log_loss", "ece", "brier")
+        out["semantics_effect"] = {
+            "target": first, "semantics": sem, "versus": others[0],
+            "by_prior": {p: {k: d[sem][first][k] - d[others[0]][first][k] for k in keys}
+                         for p, d in out["priors"].items() if others[0] in d}}
+    ref_name = next((n for n in REFERENCE_ORDER if n in out["references"]), None)
+    out["reference"] = ref_name
+    if st.goals:
+        out["goals"] = _goals(out, st, ref_name)
+    if r.diagnostics:
+        # R-hat of one chain is undefined: null in the JSON, not NaN
+        out["mcmc_diagnostics"] = {f: {k: (_finite_or_none(v) if isinstance(v, float) else v) for k, v in d.items()}
+                                   for f, d in r.diagnostics.items()}
     out["warnings"] = list(r.warnings)
     out["timings_s"] = dict(r.timings)
     out["settings"] = {**dict(r.settings), "bootstrap": n_boot}
     return out
+
+
+#: the reference scores are read against, the first present: the exact new-subject predictive
+#: under the true population tables and concentration, else those tables plugged in
+REFERENCE_ORDER = ("oracle_new_subject", "population_plugin")
+
+
+def _versus_best(r: StudyResult, ranking, ll, sem, target, boot) -> dict:
+    """Every prior against the best: its excess log loss and accuracy deficit on ``target``, each
+    with a paired 90% bootstrap interval (the same resampled subjects for both priors)."""
+    from hbm import metrics as M
+
+    targets = list(r.study.targets)
+    truth = r.truth[target]
+    finals = {p: at_fraction(marginal(r.probs[(p, sem)], targets, target), r.mask, 1.0) for p in ranking}
+    best = ranking[0]
+    out = {}
+    for p in ranking[1:]:
+        def d_ll(i, p=p):
+            return M.log_loss(finals[p][i], truth[i]) - M.log_loss(finals[best][i], truth[i])
+
+        def d_acc(i, p=p):
+            return M.accuracy(finals[best][i], truth[i]) - M.accuracy(finals[p][i], truth[i])
+
+        out[p] = {"log_loss_excess": ll[p] - ll[best], "log_loss_excess_interval": _interval(d_ll, boot),
+                  "accuracy_deficit": d_acc(np.arange(len(truth))), "accuracy_deficit_interval": _interval(d_acc, boot)}
+    return out
+
+
+def _goals(out: dict, st: Study, ref_name: str | None) -> dict:
+    """The study's goals (``[goals]``) on its first target, each with the Monte Carlo error of
+    the compared quantity (the two answers' errors are independent: they add in quadrature).
+    The gaps need a reference (a simulation's true tables); without one they are left out."""
+    g, cmp_ = st.goals, out["comparison"]
+    first, sem, best = cmp_["target"], cmp_["semantics"], cmp_["best_prior"]
+    bt = out["priors"][best][sem][first]
+
+    def mc(sc, k):
+        return float(sc.get("mc_se", {}).get(k, 0.0))
+
+    goals = {}
+    if ref_name is not None:
+        ref = out["references"][ref_name][first]
+        for key, limit, sign in (("accuracy", "accuracy_gap", 1.0), ("log_loss", "log_loss_gap", -1.0)):
+            if limit in g:
+                gap = sign * (ref[key] - bt[key])
+                goals[key] = {"target": first, "semantics": sem, "prior": best, "reference": ref_name,
+                              "value": bt[key], "reference_value": ref[key], "gap": gap,
+                              "gap_mc_se": float(np.hypot(mc(bt, key), mc(ref, key))), "at_most": float(g[limit]),
+                              "met": bool(gap <= g[limit])}
+    if "ece" in g:
+        prior = g.get("ece_prior", best)
+        if prior in out["priors"] and sem in out["priors"][prior]:
+            sc = out["priors"][prior][sem][first]
+            goals["ece"] = {"target": first, "semantics": sem, "prior": prior, "value": sc["ece"],
+                            "mc_se": mc(sc, "ece"), "interval": sc["intervals"]["ece"],
+                            "ece_debiased": sc["ece_debiased"], "ece_debiased_interval": sc["intervals"]["ece_debiased"],
+                            "at_most": float(g["ece"]), "met": bool(sc["ece"] <= g["ece"])}
+    return goals
 
 
 def _interval(stat, boot):
@@ -611,6 +736,20 @@ def save(result: StudyResult, directory) -> list:
         data[f"reference_{name}"] = (("trial", "time") + tdims, a)
     for name, a in r.reference_se.items():
         data[f"reference_mc_se_{name}"] = (("trial", "time") + tdims, a)
+    examples = [e for e in r.examples if r.bands.get(e)]
+    if examples:
+        coords["example"] = examples
+        data["example_trial"] = ("example", np.array([r.examples[e] for e in examples], np.int32))
+        for t in targets:
+            for side, j in (("lower", 0), ("upper", 1)):
+                a = np.full((len(examples), len(priors), len(sems), r.times.shape[1], st.network[t].card), np.nan,
+                            np.float32)
+                for ie, e in enumerate(examples):
+                    for ip, p in enumerate(priors):
+                        for isem, sem in enumerate(sems):
+                            if (p, sem) in r.bands[e]:
+                                a[ie, ip, isem] = r.bands[e][(p, sem)][t][j]
+                data[f"band_{side}_{t}"] = (("example", "prior", "semantics", "time", f"state_{t}"), a)
     ds = xr.Dataset(data, coords=coords)
     ds.attrs.update({"kind": KIND, "study": json.dumps(st.to_dict()), "timings": json.dumps(r.timings),
                      "settings": json.dumps(r.settings), "diagnostics": json.dumps(r.diagnostics, default=float),
@@ -618,10 +757,19 @@ def save(result: StudyResult, directory) -> list:
     paths = [d / "predictions.nc"]
     ds.to_netcdf(paths[0], engine="h5netcdf")
     paths.append(st.save(d / "study.json"))
-    (d / "discretisers").mkdir(exist_ok=True)
+    if r.discretisers:
+        (d / "discretisers").mkdir(exist_ok=True)
     for i, (name, disc) in enumerate(r.discretisers.items()):
         safe = re.sub(r"[^A-Za-z0-9_.=+-]", "_", str(name))[:60] or "fold"
         paths.append(disc.save(d / "discretisers" / f"{i:02d}-{safe}.json"))
+    if r.fits:
+        from hbm.outputs import safe_name
+
+        (d / "posteriors").mkdir(exist_ok=True)
+        for p, post in r.fits.items():
+            path = d / "posteriors" / f"{safe_name(p, 'prior')}.nc"
+            post.save(path)
+            paths.append(path)
     return paths
 
 
@@ -643,12 +791,11 @@ def load_run(directory) -> StudyResult:
             ds = ds.load()
     except Exception as e:
         raise DataError(f"{f}: not a readable predictions file ({type(e).__name__})") from None
-    if ds.attrs.get("kind") != KIND:
-        raise DataError(f"{f}: not a study run's predictions (kind {ds.attrs.get('kind')!r}; the demo's "
-                        f"run folders are read by 'grasp-hbm evaluate' / 'report')")
+    if ds.attrs.get("kind") == PAPER_KIND:
+        ds = _from_paper_run(ds, f)
+    elif ds.attrs.get("kind") != KIND:
+        raise DataError(f"{f}: not a run's predictions (kind {ds.attrs.get('kind')!r})")
     st = Study.from_dict(json.loads(ds.attrs["study"]), str(f))
-    from hbm.evaluation import check_answers
-
     check_answers(ds["probs"].values, f"{f}: probs", n_event=len(st.targets))
     for t in st.targets:
         c = np.asarray(ds[f"truth_{t}"].values)
@@ -656,12 +803,24 @@ def load_run(directory) -> StudyResult:
         if ((c < -1) | (c >= card)).any():
             raise DataError(f"{f}: truth_{t} holds code {int(c[(c < -1) | (c >= card)][0])}, not in -1 (unknown) .. "
                             f"{card - 1}")
-    priors = [str(p) for p in ds["prior"].values]
+    from hbm.outputs import safe_name
+
+    try:
+        priors = [safe_name(str(p), f"{f}: prior") for p in ds["prior"].values]
+    except ValueError as e:
+        raise DataError(str(e)) from None
     sems = [str(s) for s in ds["semantics"].values]
     probs = {(p, s): ds["probs"].values[i, j] for i, p in enumerate(priors) for j, s in enumerate(sems)}
     refs = {v[len("reference_"):]: ds[v].values for v in ds.data_vars
             if v.startswith("reference_") and not v.startswith("reference_mc_se_")}
     ref_se = {v[len("reference_mc_se_"):]: ds[v].values for v in ds.data_vars if v.startswith("reference_mc_se_")}
+    examples, band = {}, {}
+    if "example" in ds.coords:
+        for ie, e in enumerate(str(x) for x in ds["example"].values):
+            examples[e] = int(ds["example_trial"].values[ie])
+            band[e] = {(p, sem): {t: (ds[f"band_lower_{t}"].values[ie, ip, isem], ds[f"band_upper_{t}"].values[ie, ip, isem])
+                                  for t in st.targets}
+                       for ip, p in enumerate(priors) for isem, sem in enumerate(sems)}
     return StudyResult(st, [str(t) for t in ds["trial"].values], ds["subject"].values.astype(str),
                        ds["fold"].values.astype(str), {t: ds[f"truth_{t}"].values.astype(int) for t in st.targets},
                        ds["times"].values, ds["mask"].values.astype(bool), probs, refs,
@@ -669,7 +828,75 @@ def load_run(directory) -> StudyResult:
                        json.loads(ds.attrs.get("diagnostics", "{}")), json.loads(ds.attrs.get("warnings", "[]")),
                        json.loads(ds.attrs.get("timings", "{}")), json.loads(ds.attrs.get("settings", "{}")),
                        mc_se={(p, s): ds["probs_mc_se"].values[i, j] for i, p in enumerate(priors)
-                              for j, s in enumerate(sems)} if "probs_mc_se" in ds else {}, reference_se=ref_se)
+                              for j, s in enumerate(sems)} if "probs_mc_se" in ds else {}, reference_se=ref_se,
+                       examples=examples, bands=band, fits=_load_fits(d, priors))
+
+
+def _from_paper_run(ds, f):
+    """A run folder written by the demo before it ran the paper's study file (2026-12): the same
+    answers, renamed into a study run's layout (the study: ``hbm/studies/paper.toml`` with the
+    file's network)."""
+    import dataclasses
+    import json
+
+    from hbm import study as hs
+    from hbm.networks import from_spec
+
+    try:
+        net = from_spec(json.loads(ds.attrs["hbm_network"]), name=ds.attrs.get("hbm_network_name", "network"))
+        st = dataclasses.replace(hs.paper(), network=net, priors=tuple(str(p) for p in ds["prior"].values),
+                                 semantics=tuple(str(s) for s in ds["semantics"].values),
+                                 source=f"{f} (a demo run folder of grasp-hbm before 2026-12)")
+    except (KeyError, ValueError) as e:
+        raise DataError(f"{f}: an older demo run that no longer reads ({type(e).__name__}: {e}); run the demo "
+                        f"again") from None
+    targets = list(st.targets)
+    ren = {t: f"state_{t}" for t in targets}
+    out = ds.rename({t: ren[t] for t in targets if t in ds.dims or t in ds.coords})
+    for old, new in (("population_plugin", "reference_population_plugin"), ("oracle", "reference_population_plugin"),
+                     ("oracle_new_subject", "reference_oracle_new_subject"), ("own_tables", "reference_own_tables")):
+        if old in out.data_vars:
+            out = out.rename({old: new})
+    out = out.rename({v: "reference_mc_se_" + v[len("mc_se_"):] for v in out.data_vars if v.startswith("mc_se_")})
+    times = np.asarray(out["times"].values)
+    out["mask"] = (("trial", "time"), np.isfinite(times))
+    if "fold" not in out.coords:
+        out = out.assign_coords(fold=("trial", np.asarray(out["subject"].values).astype(str)))
+    out.attrs = {"kind": KIND, "study": json.dumps(st.to_dict()), "timings": ds.attrs.get("timings", "{}"),
+                 "settings": ds.attrs.get("settings", "{}"), "diagnostics": ds.attrs.get("diagnostics", "{}"),
+                 "warnings": "[]"}
+    return out
+
+
+def check_answers(probs, what: str, n_event: int = 1, tol: float = 1e-3) -> None:
+    """Stored answers are probabilities: in [0, 1] and each distribution (the last ``n_event``
+    axes) summing to 1; NaN only where a whole distribution is padding."""
+    p = np.asarray(probs, np.float64)
+    axes = tuple(range(p.ndim - n_event, p.ndim))
+    known = ~np.all(np.isnan(p), axis=axes)
+    q = p[known]
+    if np.isnan(q).any() or (q < -tol).any() or (q > 1 + tol).any():
+        raise DataError(f"{what}: values outside [0, 1] or NaN inside an answer; the file is not a run's")
+    sums = q.reshape(q.shape[0], -1).sum(-1) if q.size else q
+    if q.size and (np.abs(sums - 1) > tol).any():
+        raise DataError(f"{what}: an answer sums to {float(sums[np.abs(sums - 1) > tol][0]):.6g}, not 1; "
+                        f"the file is not a run's")
+
+
+def _load_fits(d, priors) -> dict:
+    """The posteriors of a run folder's ``posteriors/<prior>.nc`` (those present)."""
+    from hbm.fit import load_posterior
+    from hbm.outputs import safe_name
+
+    fits = {}
+    for p in priors:
+        path = d / "posteriors" / f"{safe_name(p, 'prior')}.nc"
+        if path.exists():
+            try:
+                fits[p] = load_posterior(path)
+            except Exception as e:  # h5py / ArviZ errors on a truncated or foreign file
+                raise DataError(f"{path}: not a readable posterior ({type(e).__name__}: {str(e)[:120]})") from None
+    return fits
 
 
 # ------------------------------------------------------------------------------------------------
@@ -724,20 +951,22 @@ def fit_features(study: Study, fs, prior: str, key: jax.Array, progress: bool = 
     """A posterior of ``prior`` from every trial of a FeatureSet (conjugate; NUTS for
     ``hierarchical`` or with latent variables, which are summed out)."""
     from hbm import fit, learn
+    from hbm import priors as _priors
 
     check_features(study, fs)
     codes = feature_codes(study, fs)
     data, mask = training_data(study, fs, np.arange(fs.sizes["trial"]), codes)
     subjects = np.asarray(fs["subject"].values).astype(str)
-    mc = {k: study.setting(k) for k in ("num_warmup", "num_samples", "num_chains")}
-    if prior == "hierarchical":
+    prior = _priors.get(prior)
+    if prior.hierarchical:
         if len(set(subjects.tolist())) < 2:
             raise DataError(f"the hierarchical prior needs at least 2 subjects to learn how subjects differ; the "
                             f"features have {sorted(set(subjects.tolist()))}")
-        return fit.mcmc(study.network, data, key, "uniform", study.latent, subjects, hierarchical=True, mask=mask,
-                        progress=progress, **mc)
+        return fit.mcmc(study.network, data, key, prior, latent=study.latent, subjects=subjects, nuts=study.nuts,
+                        mask=mask, progress=progress)
     if study.latent:
-        return fit.mcmc(study.network, data, key, prior, study.latent, mask=mask, progress=progress, **mc)
+        return fit.mcmc(study.network, data, key, prior, latent=study.latent, nuts=study.nuts, mask=mask,
+                        progress=progress)
     return learn.conjugate(study.network, data, prior, mask=mask)
 
 
@@ -754,11 +983,9 @@ def classify(study: Study, posterior, fs, key: jax.Array, n_draws: int | None = 
     codes = feature_codes(study, fs, required=[v for v in study.evidence if v in study.label_of])
     idx = np.arange(fs.sizes["trial"])
     ev, mask = query_evidence(study, fs, idx, codes)
-    if isinstance(posterior, learn.DirichletPosterior):
-        name = posterior.prior
-    else:
-        name = "hierarchical" if posterior.hierarchical else posterior.prior
-    n = n_draws or study.setting("new_subject_draws" if name == "hierarchical" else "n_draws")
+    hier = not isinstance(posterior, learn.DirichletPosterior) and posterior.hierarchical
+    name = "hierarchical" if hier else posterior.prior
+    n = n_draws or study.setting("new_subject_draws" if hier else "n_draws")
     from hbm import collapsed
 
     dist = collapsed.from_posterior(posterior)
@@ -776,7 +1003,7 @@ def classify(study: Study, posterior, fs, key: jax.Array, n_draws: int | None = 
     return StudyResult(study, [str(t) for t in fs["trial"].values], np.asarray(fs["subject"].values).astype(str),
                        np.array(["classified"] * len(idx), dtype=object), codes_for(codes, study.targets),
                        np.asarray(fs["t"].values), mask, probs, {}, {name: first.ess[:, -1]}, {}, {}, [], {},
-                       {"priors": [name], "n_draws": n, "folds": study.folds.to_dict()},
+                       {"priors": [name], "n_draws": n, "folds": study.folds.to_dict()}, fits={name: posterior},
                        mc_se={(name, sem): np.asarray(p.se) for sem, p in preds.items()})
 
 

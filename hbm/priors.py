@@ -10,6 +10,8 @@ Every prior turns a network into pseudo-counts ``alpha[name]`` with the table's 
 ``Jeffreys()``         Dirichlet(0.5) everywhere
 ``BDeu(ess)``          alpha = ess / (q * r): q parent configurations, r states (Heckerman 1995)
 ``K2()``               Dirichlet(1) everywhere, named as in Cooper & Herskovits (1992)
+``Informative()``      a base prior plus pseudo-counts tying the paper's power level to B
+``Hierarchical()``     subject-level tables around population tables (NUTS; ``hierarchical``)
 =====================  =========================================================================
 
 ``BDeu`` spreads one equivalent sample of size ``ess`` over each whole table, so it is score
@@ -27,9 +29,19 @@ from hbm.networks import Network
 
 
 class Prior:
-    """Base class: a named rule mapping a network to Dirichlet pseudo-counts."""
+    """Base class: a named rule mapping a network to Dirichlet pseudo-counts.
+
+    ``hierarchical`` says whether the prior pools the subjects (False: one set of tables for
+    everyone, a conjugate posterior) or learns each subject's tables around population tables
+    (:class:`Hierarchical`: NUTS, and a new subject's answers integrate its tables);
+    ``draws_setting`` is the study setting that sizes its answers' Monte Carlo budget."""
 
     name: str = "prior"
+    hierarchical = False
+
+    @property
+    def draws_setting(self) -> str:
+        return "new_subject_draws" if self.hierarchical else "n_draws"
 
     def concentration(self, network: Network) -> dict[str, np.ndarray]:  # pragma: no cover
         raise NotImplementedError
@@ -122,7 +134,7 @@ _NAMED = {"uniform": Uniform, "dirichlet": Uniform, "jeffreys": Jeffreys, "k2": 
 
 
 def get(name: str | Prior, **kwargs) -> Prior:
-    """A prior by name (``"uniform"``, ``"jeffreys"``, ``"bdeu"``, ``"k2"``); a Prior passes through."""
+    """A prior by name (:data:`NAMES`, and ``"dirichlet"`` for uniform); a Prior passes through."""
     if isinstance(name, Prior):
         return name
     try:
@@ -166,3 +178,23 @@ class Informative(Prior):
 
 
 _NAMED["informative"] = Informative
+
+
+@dataclass(frozen=True)
+class Hierarchical(Prior):
+    """Subjects' tables drawn around population tables: ``theta_s ~ Dirichlet(kappa mu)`` per
+    row, with ``mu ~ Dirichlet(base)`` and a log-normal ``kappa`` per table (:mod:`hbm.model`),
+    learnt by NUTS (:func:`hbm.fit.mcmc` with ``hierarchical=True``). Its pseudo-counts are the
+    base prior's, on the population tables."""
+
+    base: Prior = field(default_factory=lambda: Uniform())
+    name: str = "hierarchical"
+    hierarchical = True
+
+    def concentration(self, network: Network) -> dict[str, np.ndarray]:
+        return self.base.concentration(network)
+
+
+_NAMED["hierarchical"] = Hierarchical
+#: the names a study, the command line and :func:`hbm.fit.fit` accept, in the order reports use
+NAMES = ("uniform", "jeffreys", "bdeu", "k2", "informative", "hierarchical")

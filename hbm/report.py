@@ -1,19 +1,22 @@
-"""Figures and the held-out-subject report (``report.md``, self-contained ``report.html``).
+"""Figures and the held-out report of a run (``report.md``, self-contained ``report.html``).
 
 The report is built once as a list of blocks (headings, paragraphs, tables, figures) and
 rendered to Markdown (figures linked as PNG files) and to HTML (figures embedded as base64, so
-the file can be mailed or archived alone). Every number in the text comes from ``metrics.json``.
+the file can be mailed or archived alone). Every number in the text comes from the scores of
+:func:`hbm.pipeline.scores` (``metrics.json``); nothing here names a variable of any network:
+targets, states and priors come from the scores and the run.
 
-Figures:
+Figures (:func:`make_figures`), for any study:
 
-* ``tables.png`` -- the paper's Fig. 3: learnt tables (posterior mean and 90% interval over
-  table draws, fitted on all subjects) against the simulator's true population tables;
-* ``belief.png`` -- the paper's Fig. 5: belief in B and S along two held-out grasps (a
-  successful strong/sustained mug pour, an unsuccessful light/sudden cube place) with 90% bands
-  over the weighted table draws;
-* ``priors.png`` -- prior comparison: accuracy, log loss and ECE of B with 90% intervals,
-  against the oracle and the own-tables bound;
-* ``confusion.png``, ``reliability.png``, ``per_subject.png``.
+* ``priors.png`` -- accuracy, log loss and ECE of the first target per prior and semantics, with
+  90% intervals over subjects, against the references of a simulation;
+* ``along_<target>.png`` -- accuracy and log loss after each fraction of the grasp;
+* ``confusion_<target>.png``, ``reliability_<target>.png`` -- every prior;
+* ``per_subject.png`` -- accuracy of the first target per held-out subject;
+* ``belief.png`` -- belief in every target along the study's example grasps
+  (``[report.examples]``; the paper's Fig. 5), with 90% bands over the table draws;
+* ``tables.png`` -- the tables learnt on all trials, each entry's posterior mean and 90%
+  interval, against the true tables where a simulation knows them (the paper's Fig. 3).
 """
 
 from __future__ import annotations
@@ -49,225 +52,266 @@ REFERENCE_LABELS = {"oracle_new_subject": "oracle (new subject, true mu and kapp
                     "own_tables": "own tables (bound)"}
 
 
-def _reference(metrics: dict) -> str | None:
-    """The reference the goals measure against: the new-subject oracle where there is one."""
-    refs = metrics.get("references", {})
-    return next((n for n in ("oracle_new_subject", "population_plugin", "oracle") if n in refs), None)
+def _sems(metrics: dict, prior: str) -> list:
+    return [s for s, x in metrics["priors"][prior].items() if isinstance(x, dict) and metrics["targets"][0] in x]
 
 
 def fig_priors(metrics: dict, path: Path) -> Path:
-    """Accuracy, log loss and ECE of B per prior and semantics, with 90% bootstrap intervals."""
+    """Accuracy, log loss and ECE of the first target per prior and semantics, with 90%
+    bootstrap intervals, and the references as lines."""
     plt = _plt()
+    t = metrics["comparison"]["target"]
     priors = list(metrics["priors"])
     refs = metrics.get("references", {})
+    sems = list(dict.fromkeys(s for p in priors for s in _sems(metrics, p)))
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
-    for ax, key, label in zip(axes, ("accuracy_B", "log_loss_B", "ece_B"),
-                              ("accuracy of B", "log loss of B (nats)", "ECE of B (10 bins)")):
-        for j, sem in enumerate(("trial", "paper")):
-            x = np.arange(len(priors)) + (j - 0.5) * 0.3
-            v = np.array([metrics["priors"][p][sem][key] for p in priors])
-            ci = np.array([metrics["priors"][p][sem]["intervals"][key] for p in priors])
+    for ax, key, label in zip(axes, ("accuracy", "log_loss", "ece"),
+                              (f"accuracy of {t}", f"log loss of {t} (nats)", f"ECE of {t} ({metrics['bins']} bins)")):
+        for j, sem in enumerate(sems):
+            x = np.arange(len(priors)) + (j - (len(sems) - 1) / 2) * 0.3
+            v = np.array([metrics["priors"][p][sem][t][key] for p in priors])
+            ci = np.array([metrics["priors"][p][sem][t]["intervals"][key] for p in priors])
             err = np.clip([v - ci[:, 0], ci[:, 1] - v], 0, None)  # a percentile interval may miss the estimate
             ax.errorbar(x, v, yerr=err, fmt="o", capsize=3, label=f"{sem} semantics")
         for name, style in REFERENCE_STYLES:
-            if name in refs and key in refs[name]:
-                ax.axhline(refs[name][key], ls=style, color="k", lw=1, label=REFERENCE_LABELS[name])
+            if name in refs:
+                ax.axhline(refs[name][t][key], ls=style, color="k", lw=1, label=REFERENCE_LABELS[name])
         ax.set_xticks(np.arange(len(priors)))
         ax.set_xticklabels(priors, rotation=30, ha="right")
         ax.set_title(label)
     axes[0].legend(fontsize=7)
-    fig.suptitle("held-out subjects: every prior, both query semantics (90% intervals, subjects resampled)")
+    fig.suptitle(f"{metrics['study']}: every prior and query semantics on held-out data (90% intervals, subjects "
+                 f"resampled)")
     fig.tight_layout()
     return _save(fig, path)
 
 
-def fig_confusion(metrics: dict, states, path: Path, semantics: str = "trial") -> Path:
+def fig_along(metrics: dict, target: str, path: Path) -> Path:
+    """Accuracy and log loss of ``target`` after each fraction of the grasp, every prior."""
     plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.4))
+    for p in metrics["priors"]:
+        for sem in _sems(metrics, p):
+            c = metrics["priors"][p][sem][target]["curve"]
+            for ax, key in zip(axes, ("accuracy", "log_loss")):
+                ax.plot(c["fraction"], c[key], SEM_STYLE.get(sem, "-"), label=f"{p} ({sem})")
+    for name, style in REFERENCE_STYLES:
+        if name in metrics.get("references", {}):
+            c = metrics["references"][name][target]["curve"]
+            for ax, key in zip(axes, ("accuracy", "log_loss")):
+                ax.plot(c["fraction"], c[key], color="k", ls=style, lw=1, label=REFERENCE_LABELS[name])
+    for ax, key in zip(axes, ("accuracy", "log loss (nats)")):
+        ax.set_xlabel("fraction of the grasp seen")
+        ax.set_ylabel(f"{key} of {target}")
+    axes[1].legend(fontsize=6)
+    fig.suptitle(f"{metrics['study']}: held-out answers about {target} along the grasp")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def fig_confusion(metrics: dict, target: str, path: Path) -> Path:
+    """Confusion of ``target`` after the last sample, one panel per prior (comparison semantics)."""
+    plt = _plt()
+    sem = metrics["comparison"]["semantics"]
     priors = list(metrics["priors"])
-    fig, axes = plt.subplots(1, len(priors), figsize=(2.6 * len(priors), 2.9), squeeze=False)
-    short = [s.replace("_", "/\n") for s in states]
+    states = metrics["states"][target]
+    k = len(states)
+    size = 1.0 + 0.45 * k
+    fig, axes = plt.subplots(1, len(priors), figsize=(size * len(priors), size + 0.6), squeeze=False)
+    short = [s_.replace("_", "/\n") for s_ in states]
     for ax, p in zip(axes[0], priors):
-        c = np.asarray(metrics["priors"][p][semantics]["confusion_B"], float)
+        x = metrics["priors"][p][sem][target]
+        c = np.asarray(x["confusion"], float)
         rows = c / np.maximum(c.sum(1, keepdims=True), 1)
         ax.imshow(rows, vmin=0, vmax=1, cmap="Blues")
-        for i in range(len(states)):
-            for j in range(len(states)):
-                ax.text(j, i, int(c[i, j]), ha="center", va="center", fontsize=8,
+        for i in range(k):
+            for j in range(k):
+                ax.text(j, i, int(c[i, j]), ha="center", va="center", fontsize=7,
                         color="white" if rows[i, j] > 0.5 else "black")
-        ax.set_xticks(range(len(states)))
+        ax.set_xticks(range(k))
         ax.set_xticklabels(short, fontsize=6)
-        ax.set_yticks(range(len(states)))
+        ax.set_yticks(range(k))
         ax.set_yticklabels(short if ax is axes[0][0] else [], fontsize=6)
-        ax.set_title(f"{p}\nacc {metrics['priors'][p][semantics]['accuracy_B']:.3f}", fontsize=9)
+        ax.set_title(f"{p}\nacc {x['accuracy']:.3f}", fontsize=8)
         ax.set_xlabel("answer", fontsize=7)
-    axes[0][0].set_ylabel("true behaviour", fontsize=7)
-    fig.suptitle(f"confusion of B after the last sample ({semantics} semantics, held-out subjects)", fontsize=10)
+    axes[0][0].set_ylabel(f"true {target}", fontsize=7)
+    fig.suptitle(f"confusion of {target} after the last sample ({sem} semantics, held out)", fontsize=9)
     fig.tight_layout()
     return _save(fig, path)
 
 
-def fig_reliability(metrics: dict, path: Path) -> Path:
+def fig_reliability(metrics: dict, target: str, path: Path) -> Path:
+    """Reliability diagram of ``target``, one panel per prior, every semantics."""
     plt = _plt()
     priors = list(metrics["priors"])
     fig, axes = plt.subplots(1, len(priors), figsize=(2.6 * len(priors), 2.9), squeeze=False, sharey=True)
     for ax, p in zip(axes[0], priors):
         ax.plot([0, 1], [0, 1], color="0.7", lw=1)
-        for sem in ("trial", "paper"):
-            r = metrics["priors"][p][sem]["reliability"]
-            n = np.asarray(r["count"])
-            ok = n > 0
-            ax.plot(np.asarray(r["confidence"])[ok], np.asarray(r["accuracy"])[ok], SEM_STYLE[sem], marker="o",
-                    ms=3, label=f"{sem}: ECE {metrics['priors'][p][sem]['ece_B']:.3f}")
-        ax.set(xlim=(0, 1), ylim=(0, 1), xlabel="confidence in top B")
+        for sem in _sems(metrics, p):
+            x = metrics["priors"][p][sem][target]
+            r = x["reliability"]
+            ok = np.asarray(r["count"]) > 0
+            ax.plot(np.asarray(r["confidence"])[ok], np.asarray(r["accuracy"])[ok], SEM_STYLE.get(sem, "-"),
+                    marker="o", ms=3, label=f"{sem}: ECE {x['ece']:.3f}")
+        ax.set(xlim=(0, 1), ylim=(0, 1), xlabel=f"confidence in top {target}")
         ax.set_title(p, fontsize=9)
         ax.legend(fontsize=6, loc="upper left")
     axes[0][0].set_ylabel("accuracy")
-    fig.suptitle("reliability of B (held-out subjects; equal-width bins)", fontsize=10)
+    fig.suptitle(f"reliability of {target} (held out; equal-width bins)", fontsize=10)
     fig.tight_layout()
     return _save(fig, path)
 
 
-def fig_per_subject(metrics: dict, path: Path, semantics: str = "trial") -> Path:
+def fig_per_subject(metrics: dict, path: Path) -> Path:
+    """Accuracy of the first target per held-out subject, every prior and the reference."""
     plt = _plt()
+    t, sem = metrics["comparison"]["target"], metrics["comparison"]["semantics"]
     priors = list(metrics["priors"])
     subjects = list(metrics["subjects"])
     fig, ax = plt.subplots(figsize=(max(6, 1.3 * len(subjects)), 3.4))
-    w = 0.8 / (len(priors) + 1)
+    ref = metrics.get("reference")
+    w = 0.8 / (len(priors) + (ref is not None))
     for i, p in enumerate(priors):
-        v = [metrics["priors"][p][semantics]["per_subject"][s]["accuracy_B"] for s in subjects]
+        v = [metrics["priors"][p][sem][t]["per_subject"][s]["accuracy"] for s in subjects]
         ax.bar(np.arange(len(subjects)) + i * w, v, w, label=p)
-    ref = _reference(metrics)
     if ref is not None:
-        v = [metrics["references"][ref]["per_subject"][s]["accuracy_B"] for s in subjects]
+        v = [metrics["references"][ref][t]["per_subject"][s]["accuracy"] for s in subjects]
         ax.bar(np.arange(len(subjects)) + len(priors) * w, v, w, color="k", alpha=0.6,
                label=REFERENCE_LABELS.get(ref, ref))
     ax.set_xticks(np.arange(len(subjects)) + 0.4 - w / 2)
     ax.set_xticklabels(subjects)
-    ax.set(ylabel="accuracy of B", ylim=(0, 1), title=f"per held-out subject ({semantics} semantics)")
+    ax.set(ylabel=f"accuracy of {t}", ylim=(0, 1), title=f"per held-out subject ({sem} semantics)")
     ax.legend(fontsize=7, ncol=4, loc="lower right")
     fig.tight_layout()
     return _save(fig, path)
 
 
 def fig_belief(result, prior: str, path: Path) -> Path | None:
-    """Fig. 5: belief in B and in S along the two example grasps, with 90% bands over the
-    weighted table draws (trial semantics solid, paper semantics dashed)."""
-    plt = _plt()
+    """Belief in every target along the study's example grasps (the paper's Fig. 5), with 90%
+    bands over the weighted table draws (trial semantics solid, paper semantics dashed)."""
+    from hbm.pipeline import marginal
+
     if not result.examples:
         return None
-    net = result.network
+    plt = _plt()
+    net, targets = result.study.network, list(result.study.targets)
     names = list(result.examples)
-    fig, axes = plt.subplots(len(names), 2, figsize=(11, 3.2 * len(names)), squeeze=False)
+    fig, axes = plt.subplots(len(names), len(targets), figsize=(5.5 * len(targets), 3.2 * len(names)), squeeze=False)
+    sems = sorted((s for s in result.study.semantics if (prior, s) in result.probs), key=lambda s: s != "trial")
     for row, name in enumerate(names):
         j = result.examples[name]
         t = result.times[j]
-        ok = np.isfinite(t)
-        true_b, true_s = int(result.truth_b[j]), int(result.truth_s[j])
-        for col, (var, states, truth) in enumerate((("B", net["B"].states, true_b), ("S", net["S"].states, true_s))):
+        ok = np.isfinite(t) & result.mask[j]
+        for col, var in enumerate(targets):
             ax = axes[row][col]
-            for sem in ("trial", "paper"):
-                p = np.asarray(result.probs[(prior, sem)][j])
-                marg = p.sum(-1) if var == "B" else p.sum(-2)
+            states, truth = net[var].states, int(result.truth[var][j])
+            for sem in sems:
+                marg = marginal(result.probs[(prior, sem)][j:j + 1], targets, var)[0]
                 band = result.bands.get(name, {}).get((prior, sem))
                 for k, label in enumerate(states):
                     color = f"C{k}"
-                    ax.plot(t[ok], marg[ok, k], SEM_STYLE[sem], color=color, lw=2 if k == truth else 1,
-                            label=f"{label}" if sem == "trial" else None)
-                    if band is not None and sem == "trial":
+                    ax.plot(t[ok], marg[ok, k], SEM_STYLE.get(sem, "-"), color=color, lw=2 if k == truth else 1,
+                            label=label if sem == sems[0] else None)
+                    if band is not None and sem == sems[0]:
                         lo, hi = band[var]
                         ax.fill_between(t[ok], np.asarray(lo)[ok, k], np.asarray(hi)[ok, k], color=color, alpha=0.15)
             ax.set(ylim=(-0.02, 1.02), xlabel="time (s)", ylabel=f"P({var} | samples so far)")
-            ax.set_title(f"{name.replace('_', ' ')}: {var} (true: {states[truth]})", fontsize=9)
+            ax.set_title(f"{name.replace('_', ' ')}: {var} (true: {states[truth] if truth >= 0 else '?'})",
+                         fontsize=9)
             ax.legend(fontsize=7, loc="center right")
-    fig.suptitle(f"belief along held-out grasps, prior '{prior}' (solid: trial semantics with 90% band over "
-                 f"table draws; dashed: paper semantics)", fontsize=10)
+    fig.suptitle(f"belief along held-out grasps, prior '{prior}' ({sems[0]} semantics solid, with a 90% band over "
+                 f"table draws" + (f"; {', '.join(sems[1:])} dashed)" if len(sems) > 1 else ")"), fontsize=10)
     fig.tight_layout()
     return _save(fig, path)
 
 
-_SHORT = {"strong_sudden": "str/sud", "light_sudden": "lig/sud", "strong_sustained": "str/sus",
-          "light_sustained": "lig/sus", "rubik_cube": "cube", "pickup_place": "place", "pickup_pour": "pour",
-          "failure": "fail", "success": "succ"}
-
-
-def _short(state: str) -> str:
-    return _SHORT.get(state, state[:6])
-
-
-def fig_tables(result, prior: str, path: Path, truth: dict | None = None, n_draws: int = 400, seed: int = 0) -> Path | None:
-    """Fig. 3: learnt tables of the fit on all subjects -- posterior mean bars with 90% intervals
-    (population tables for the hierarchical prior) -- with the true tables as markers."""
+def _table_draws(post, n_draws: int, seed: int) -> dict:
+    """Table draws of a fitted posterior: the population tables of a hierarchical one."""
     import jax
 
     from hbm import learn
+
+    if isinstance(post, learn.DirichletPosterior):
+        return {n: np.asarray(a) for n, a in post.sample(jax.random.key(seed), n_draws).items()}
+    if post.hierarchical:
+        return {n: np.asarray(a) for n, a in post.population().items()}
+    return {n: np.asarray(a) for n, a in post.tables().items()}
+
+
+def fig_tables(result, prior: str, path: Path, truth: dict | None = None, n_draws: int = 400, seed: int = 0) -> Path | None:
+    """The tables learnt on all trials (the paper's Fig. 3), one panel per variable: every
+    entry's posterior mean with its 90% interval (population tables for the hierarchical prior),
+    against the true entry where ``truth`` is given, else in row order."""
     from hbm.infer import summarize
 
-    plt = _plt()
-    post = result.full_fits.get(prior)
+    post = result.fits.get(prior)
     if post is None:
         return None
-    net = result.network
-    if isinstance(post, learn.DirichletPosterior):
-        draws = {n: np.asarray(a) for n, a in post.sample(jax.random.key(seed), n_draws).items()}
-    elif post.hierarchical:
-        draws = {n: np.asarray(a) for n, a in post.population().items()}
-    else:
-        draws = {n: np.asarray(a) for n, a in post.tables().items()}
-    panels = [("F1", "P"), ("F2", "P"), ("F3", "P"), ("X", "O,T"), ("V", "S,O,T"), ("P", "B,S,O,T"), ("S", "B")]
-    panels = [p for p in panels if p[0] in net]
-    ncol = 4
-    nrow = -(-len(panels) // ncol)
-    fig, axes = plt.subplots(nrow, ncol, figsize=(3.4 * ncol, 3.3 * nrow), squeeze=False)
-    for ax in axes.ravel()[len(panels):]:
+    plt = _plt()
+    net = result.study.network
+    draws = _table_draws(post, n_draws, seed)
+    names = [n for n in net.names if n in draws]
+    ncol = min(4, len(names))
+    nrow = -(-len(names) // ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(3.2 * ncol, 3.0 * nrow), squeeze=False)
+    for ax in axes.ravel()[len(names):]:
         ax.axis("off")
-    for ax, (name, _) in zip(axes.ravel(), panels):
+    for ax, name in zip(axes.ravel(), names):
         d = draws[name]
-        rows = int(np.prod(d.shape[1:-1]))
-        k = d.shape[-1]
-        flat = d.reshape(d.shape[0], rows, k)
-        s = summarize(flat)
+        flat = d.reshape(d.shape[0], -1, d.shape[-1])
+        sm = summarize(flat)
+        m, lo, hi = (np.asarray(a).ravel() for a in (sm.mean, sm.lower, sm.upper))
+        err = np.clip([m - lo, hi - m], 0, None)
+        state = np.tile(np.arange(d.shape[-1]), flat.shape[1])
+        if truth is not None and name in truth:
+            x = np.asarray(truth[name], np.float64).ravel()
+            ax.plot([0, 1], [0, 1], color="0.6", lw=1)
+            ax.set_xlabel("true probability", fontsize=7)
+            ax.set_xlim(-0.02, 1.02)
+        else:
+            x = np.arange(m.size)
+            ax.set_xlabel("table entry (row order)", fontsize=7)
+        for k, label in enumerate(net[name].states):
+            sel = state == k
+            ax.errorbar(x[sel], m[sel], yerr=err[:, sel], fmt="o", ms=2.5, lw=0.8, color=f"C{k % 10}", label=label)
         parents = net.parents(name)
-        labels = [",".join(_short(net[p].states[i]) for p, i in zip(parents, idx))
-                  for idx in np.ndindex(*net.table_shape(name)[:-1])] if parents else [""]
-        show = list(range(rows))
-        if name == "P":  # P(strong) per behaviour and success, for the mug pour
-            show = [r for r, idx in enumerate(np.ndindex(*net.table_shape(name)[:-1]))
-                    if idx[2] == 0 and idx[3] == net["T"].card - 1]
-        w = 0.8 / k
-        for j in range(k):
-            x = np.arange(len(show)) + j * w
-            m, lo, hi = s.mean[show, j], s.lower[show, j], s.upper[show, j]
-            ax.bar(x, m, w, yerr=np.clip([m - lo, hi - m], 0, None), capsize=2, label=net[name].states[j], color=f"C{j}", alpha=0.8)
-            if truth is not None and name in truth:
-                tv = np.asarray(truth[name]).reshape(rows, k)[show, j]
-                ax.plot(x, tv, "k_", ms=10, mew=2)
-        ax.set_xticks(np.arange(len(show)) + 0.4 - w / 2)
-        ax.set_xticklabels([labels[r] for r in show], rotation=60, ha="right", fontsize=6)
-        ax.set_ylim(0, 1)
-        ax.set_title(f"P({name} | {','.join(parents)})" if parents else f"P({name})", fontsize=9)
-        ax.legend(fontsize=6)
-    fig.suptitle(f"learnt tables, prior '{prior}', all subjects (bars: posterior mean, whiskers: 90% HDI; "
-                 f"black ticks: true population table{'; P shown for the mug pour' if 'P' in net else ''})",
-                 fontsize=10)
+        ax.set_ylim(-0.02, 1.02)
+        ax.set_ylabel("learnt", fontsize=7)
+        ax.set_title(f"P({name} | {', '.join(parents)})" if parents else f"P({name})", fontsize=8)
+        ax.legend(fontsize=5, loc="upper left")
+    fig.suptitle(f"tables learnt on all trials, prior '{prior}' (posterior mean and 90% interval of every entry"
+                 + ("; against the true population tables)" if truth is not None else ")"), fontsize=10)
     fig.tight_layout()
     return _save(fig, path)
 
 
+def _belief_prior(result, metrics: dict) -> str:
+    """The prior whose belief and tables are drawn: the study's ECE-goal prior (the paper's:
+    hierarchical) where present, else the best."""
+    want = result.study.goals.get("ece_prior")
+    return want if want in metrics["priors"] else metrics["comparison"]["best_prior"]
+
+
 def make_figures(result, metrics: dict, out: Path, truth: dict | None = None) -> dict:
-    """All figures as PNG files in ``out``; returns ``{name: path}``."""
+    """All figures of a run as PNG files in ``out``; returns ``{name: path}``. ``result`` is the
+    :class:`hbm.pipeline.StudyResult` (None: only the figures drawn from ``metrics``),
+    ``truth`` the true population tables of a simulation."""
     out = Path(out)
-    best = metrics["comparison"]["best_prior"]
-    figs = {"priors": fig_priors(metrics, out / "priors.png"),
-            "confusion": fig_confusion(metrics, result.network["B"].states, out / "confusion.png"),
-            "reliability": fig_reliability(metrics, out / "reliability.png"),
-            "per_subject": fig_per_subject(metrics, out / "per_subject.png")}
-    b = fig_belief(result, "hierarchical" if "hierarchical" in result.priors else best, out / "belief.png")
-    if b is not None:
-        figs["belief"] = b
-    fit_prior = "hierarchical" if "hierarchical" in result.full_fits else best
-    t = fig_tables(result, fit_prior, out / "tables.png", truth)
-    if t is not None:
-        figs["tables"] = t
+    figs = {"priors": fig_priors(metrics, out / "priors.png")}
+    for t in metrics["targets"]:
+        figs[f"along_{t}"] = fig_along(metrics, t, out / f"along_{t}.png")
+        figs[f"confusion_{t}"] = fig_confusion(metrics, t, out / f"confusion_{t}.png")
+        figs[f"reliability_{t}"] = fig_reliability(metrics, t, out / f"reliability_{t}.png")
+    figs["per_subject"] = fig_per_subject(metrics, out / "per_subject.png")
+    if result is not None:
+        prior = _belief_prior(result, metrics)
+        b = fig_belief(result, prior, out / "belief.png")
+        if b is not None:
+            figs["belief"] = b
+        fit_prior = prior if prior in result.fits else metrics["comparison"]["best_prior"]
+        tb = fig_tables(result, fit_prior, out / "tables.png", truth)
+        if tb is not None:
+            figs["tables"] = tb
     return figs
 
 
@@ -284,151 +328,179 @@ def _f(x, nd=3):
 def _pm(scores: dict, key: str, nd=3) -> str:
     """`` ± x``: the Monte Carlo standard error of a score, where the scores carry one."""
     se = scores.get("mc_se", {}).get(key)
-    return "" if se is None else f" ± {se:.{nd}f}"
+    return "" if se is None or se == 0 else f" ± {se:.{nd}f}"
 
 
 def _ci(c, nd=3):
     return f"[{c[0]:.{nd}f}, {c[1]:.{nd}f}]"
 
 
+_FOLDS = {"loso": "every subject was held out in turn (leave-one-subject-out)",
+          "leave_label_out": "every value of the label {label!r} was held out in turn",
+          "kfold": "{k}-fold cross-validation over trials",
+          "given": "the answers are for subject(s) {subjects}, held out of the fit"}
+
+
 def blocks(metrics: dict, figures: dict) -> list:
     """The report as blocks: ``("h", level, text)``, ``("p", text)``, ``("table", header, rows)``,
     ``("fig", name, path, caption)``."""
     m = metrics
-    out = [("h", 1, "grasp-hbm: held-out-subject report")]
     cmp_ = m["comparison"]
-    best = cmp_["best_prior"]
-    bt = m["priors"][best]["trial"]
+    best, sem0, first = cmp_["best_prior"], cmp_["semantics"], cmp_["target"]
     refs = m.get("references", {})
-    s = m.get("settings", {})
-    sim = s.get("simulation", {})
-    setup = (f"{m['trials']} trials from {len(m['subjects'])} subjects"
-             + (f" (simulated: {sim.get('repetitions')} repetitions of every object x task x behaviour, "
-                f"{sim.get('n_samples')} samples at 30 Hz, subject concentration kappa = {sim.get('kappa')}, "
-                f"persistence {sim.get('persistence')})" if sim else "")
-             + ". Every subject was classified while held out (leave-one-subject-out): the discretiser and "
-             "every prior's tables were learnt from the other subjects only. Answers integrate the table "
-             "uncertainty (posterior draws weighted by the grasp's own likelihood). Intervals are 90% "
-             "bootstrap intervals that resample subjects (each with all its trials).")
-    out.append(("p", setup))
+    fo = m["folds"]
+    fold_text = _FOLDS[fo["kind"]].format(label=fo.get("label"), k=fo.get("k"),
+                                          subjects=", ".join(fo.get("test_subjects") or []))
+    sim = m.get("settings", {}).get("simulation", {})
+    out = [("h", 1, f"grasp-hbm: study {m['study']}")]
+    out.append(("p", f"{m['trials']} trials from {len(m['subjects'])} subjects"
+                + (f" (simulated: {sim.get('repetitions')} repetitions of every condition, {sim.get('n_samples')} "
+                   f"samples per grasp, subject concentration kappa = {sim.get('kappa')}, persistence "
+                   f"{sim.get('persistence')})" if sim else "")
+                + f"; {fold_text}. The discretiser and every prior's tables were learnt from the training trials "
+                  f"of each fold only; answers integrate the table uncertainty. Targets: {', '.join(m['targets'])}. "
+                  "Intervals are 90% bootstrap intervals that resample subjects (each with all its trials); ± x is "
+                  "the Monte Carlo standard error of a score (what more evaluations would remove)."))
     out.append(("h", 2, "Which prior won"))
-    runner = cmp_["ranking"][1] if len(cmp_["ranking"]) > 1 else None
-    text = (f"By held-out log loss of B (trial semantics; a proper score), the best prior is **{best}**: "
-            f"log loss {_f(bt['log_loss_B'])} {_ci(bt['intervals']['log_loss_B'])}, accuracy "
-            f"{_f(bt['accuracy_B'])} {_ci(bt['intervals']['accuracy_B'])}, ECE {_f(bt['ece_B'])} "
-            f"{_ci(bt['intervals']['ece_B'])}.")
-    if runner:
-        d = cmp_["versus_best"][runner]
-        text += (f" The runner-up, {runner}, has {_f(d['log_loss_B_excess'])} nats more log loss (paired 90% "
-                 f"interval {_ci(d['log_loss_B_excess_interval'])}) and {_f(d['accuracy_B_deficit'])} lower "
-                 f"accuracy ({_ci(d['accuracy_B_deficit_interval'])}).")
-        worst = cmp_["ranking"][-1]
-        dw = cmp_["versus_best"][worst]
-        text += (f" The last, {worst}, is {_f(dw['log_loss_B_excess'])} nats behind "
-                 f"({_ci(dw['log_loss_B_excess_interval'])}).")
-        overlap = [p for p, dd in cmp_["versus_best"].items() if dd["log_loss_B_excess_interval"][0] <= 0]
-        if overlap:
-            text += (" The intervals of " + ", ".join(overlap) + " include zero: on this data they cannot be "
-                     "told apart from the best.")
+    x = m["priors"][best][sem0][first]
+    text = (f"By held-out log loss of {first} ({sem0} semantics; a proper score), the best prior is **{best}**: "
+            f"log loss {_f(x['log_loss'])}{_pm(x, 'log_loss')} {_ci(x['intervals']['log_loss'])}, accuracy "
+            f"{_f(x['accuracy'])}{_pm(x, 'accuracy')} {_ci(x['intervals']['accuracy'])}, ECE {_f(x['ece'])}"
+            f"{_pm(x, 'ece')} {_ci(x['intervals']['ece'])}.")
+    vb = cmp_.get("versus_best", {})
+    if len(cmp_["ranking"]) > 1 and vb:
+        runner, worst = cmp_["ranking"][1], cmp_["ranking"][-1]
+        d = vb[runner]
+        text += (f" The runner-up, {runner}, has {_f(d['log_loss_excess'])} nats more log loss (paired 90% "
+                 f"interval {_ci(d['log_loss_excess_interval'])}) and {_f(d['accuracy_deficit'])} lower accuracy "
+                 f"({_ci(d['accuracy_deficit_interval'])}).")
+        if worst != runner:
+            dw = vb[worst]
+            text += (f" The last, {worst}, is {_f(dw['log_loss_excess'])} nats behind "
+                     f"({_ci(dw['log_loss_excess_interval'])}).")
+        tied = [p for p, dd in vb.items() if dd["log_loss_excess_interval"][0] <= 0]
+        if tied:
+            text += (" The intervals of " + ", ".join(tied) + " include zero: on this data they cannot be told "
+                     "apart from the best.")
     out.append(("p", text))
-    o, u, pl = refs.get("oracle_new_subject"), refs.get("own_tables"), refs.get("population_plugin", refs.get("oracle"))
+    o, pl, u = (refs.get(n, {}).get(first) for n in ("oracle_new_subject", "population_plugin", "own_tables"))
     if o or pl:
         t2 = ""
         if o:
             t2 += (f"Oracle for a new subject (the exact posterior predictive under the simulator's true population "
-                   f"tables and concentration kappa -- the best any learner can do for an unseen subject): accuracy "
-                   f"{_f(o['accuracy_B'])}{_pm(o, 'accuracy_B')}, log loss {_f(o['log_loss_B'])}"
-                   f"{_pm(o, 'log_loss_B')}, ECE {_f(o['ece_B'])}{_pm(o, 'ece_B')} (± its Monte Carlo error). ")
+                   f"tables and concentration -- the best any learner can do for an unseen subject): accuracy of "
+                   f"{first} {_f(o['accuracy'])}{_pm(o, 'accuracy')}, log loss {_f(o['log_loss'])}"
+                   f"{_pm(o, 'log_loss')}, ECE {_f(o['ece'])}{_pm(o, 'ece')}. ")
         if pl:
-            t2 += (f"The population tables plugged in (ignoring how subjects differ): accuracy {_f(pl['accuracy_B'])}, "
-                   f"log loss {_f(pl['log_loss_B'])}, ECE {_f(pl['ece_B'])}. ")
+            t2 += (f"The population tables plugged in (ignoring how subjects differ): accuracy {_f(pl['accuracy'])}, "
+                   f"log loss {_f(pl['log_loss'])}, ECE {_f(pl['ece'])}. ")
         if u:
             t2 += (f"Upper bound with each subject's own true tables (not reachable from other subjects): accuracy "
-                   f"{_f(u['accuracy_B'])}, log loss {_f(u['log_loss_B'])}.")
+                   f"{_f(u['accuracy'])}, log loss {_f(u['log_loss'])}.")
         out.append(("p", t2.strip()))
     goals = m.get("goals", {})
     if goals:
         rows = []
-        g1 = goals.get("best_prior_accuracy_B_within_2pp_of_oracle")
-        if g1:
-            rows.append([f"accuracy of B of the best prior within 2 pp of {g1.get('reference', 'the oracle')}",
-                         f"{_f(g1['accuracy_B'])} vs {_f(g1['oracle_accuracy_B'])} (gap {g1['gap'] * 100:+.1f} "
-                         f"± {g1.get('gap_mc_se', 0) * 100:.1f} pp)", "met" if g1["met"] else "not met"])
-        g3 = goals.get("best_prior_log_loss_B_within_0.03_of_oracle")
-        if g3:
-            rows.append([f"log loss of B of the best prior within 0.03 of {g3.get('reference', 'the oracle')}",
-                         f"{_f(g3['log_loss_B'])} vs {_f(g3['oracle_log_loss_B'])} (gap {g3['gap']:+.3f} "
-                         f"± {g3.get('gap_mc_se', 0):.3f})", "met" if g3["met"] else "not met"])
-        g2 = goals.get("hierarchical_ece_B_at_most_0.05")
-        if g2:
-            ci = m["priors"]["hierarchical"]["trial"]["intervals"]["ece_B"]
-            h = m["priors"]["hierarchical"]["trial"]
-            deb = (f"; debiased (L2) {_f(h['ece_debiased_B'])} {_ci(h['intervals']['ece_debiased_B'])}"
-                   if "ece_debiased_B" in h else "")
-            rows.append(["ECE of B <= 0.05 for the hierarchical prior",
-                         f"{_f(g2['ece_B'])} ± {g2.get('ece_B_mc_se', 0):.3f} {_ci(ci)}{deb}",
-                         "met" if g2["met"] else "not met"])
+        for key, what in (("accuracy", "accuracy"), ("log_loss", "log loss")):
+            g = goals.get(key)
+            if g:
+                scale, unit = (100, " pp") if key == "accuracy" else (1, "")
+                rows.append([f"{what} of {g['target']} of the best prior ({g['prior']}) within {g['at_most'] * scale:g}"
+                             f"{unit} of {g['reference']}",
+                             f"{_f(g['value'])} vs {_f(g['reference_value'])} (gap {g['gap'] * scale:+.{1 if scale > 1 else 3}f}"
+                             f" ± {g['gap_mc_se'] * scale:.{1 if scale > 1 else 3}f}{unit})",
+                             "met" if g["met"] else "not met"])
+        g = goals.get("ece")
+        if g:
+            rows.append([f"ECE of {g['target']} <= {g['at_most']:g} for the {g['prior']} prior",
+                         f"{_f(g['value'])}{' ± %.3f' % g['mc_se'] if g.get('mc_se') else ''} {_ci(g['interval'])}; "
+                         f"debiased (L2) {_f(g['ece_debiased'])} {_ci(g['ece_debiased_interval'])}",
+                         "met" if g["met"] else "not met"])
         out.append(("table", ["goal", "measured (± Monte Carlo error) [90% interval over subjects]", ""], rows))
-        out.append(("p", "A goal's gap carries the Monte Carlo error of both answers (their table draws); the "
-                         "bootstrap interval over subjects is the sampling error. Goals are reported, not tuned for: "
-                         "the demo's seed and settings are fixed."))
-    out.append(("h", 2, "Scores"))
-    header = ["prior", "semantics", "accuracy B", "accuracy S", "log loss B", "Brier B", "ECE B",
-              "time to decide (s)", "decided", "draws (ESS)"]
-    rows = []
-    for p, d in m["priors"].items():
-        for sem in ("trial", "paper"):
-            x = d[sem]
-            rows.append([p, sem, f"{_f(x['accuracy_B'])}{_pm(x, 'accuracy_B')} {_ci(x['intervals']['accuracy_B'], 2)}",
-                         _f(x["accuracy_S"]),
-                         f"{_f(x['log_loss_B'])}{_pm(x, 'log_loss_B')} {_ci(x['intervals']['log_loss_B'], 2)}",
-                         _f(x["brier_B"]), f"{_f(x['ece_B'])}{_pm(x, 'ece_B')} {_ci(x['intervals']['ece_B'], 2)}", _f(x["time_to_decision_s"], 2),
-                         _f(x["decided_fraction"], 2), _f(x.get("effective_draws_median"), 0) if sem == "trial" else ""])
-    for name, label in ((n, REFERENCE_LABELS[n]) for n, _ in REFERENCE_STYLES):
-        if name in refs:
-            x = refs[name]
-            rows.append([label, "trial", _f(x["accuracy_B"]), _f(x["accuracy_S"]), _f(x["log_loss_B"]),
-                         _f(x["brier_B"]), _f(x["ece_B"]), _f(x["time_to_decision_s"], 2), _f(x["decided_fraction"], 2), ""])
-    out.append(("table", header, rows))
-    out.append(("p", "Time to decide: median over the trials whose top P(B) passes 0.9 and stays above it to the end; "
-                     "'decided' is the fraction of such trials. ESS: median effective number of table draws "
-                     "carrying the final answer."))
-    out.append(("h", 2, "Paper vs trial semantics"))
-    eff = m["semantics_effect"]
-    lines = []
-    for p, e in eff.items():
-        lines.append(f"{p}: accuracy {e['accuracy_B'] * 100:+.1f} pp, log loss {e['log_loss_B']:+.3f}, "
-                     f"ECE {e['ece_B']:+.3f}")
-    worse = [p for p, e in eff.items() if e["log_loss_B"] < 0]
-    out.append(("p", "The paper's recursion (section 5) treats every sample as a full instance of the network and "
-                     "carries only the posterior of B; it counts the object and task again at every sample and "
-                     "lets S be re-decided per sample. The exact plate model (trial semantics) keeps one B and one "
-                     "S per grasp. Trial minus paper, per prior: " + "; ".join(lines) + ". "
-                + (f"The trial semantics has the lower log loss for {len(worse)} of {len(eff)} priors." if eff else "")))
-    if "hierarchical" in m["priors"] and "mcmc_diagnostics" in m["priors"]["hierarchical"]:
-        dg = m["priors"]["hierarchical"]["mcmc_diagnostics"]
-        worst = max(v["r_hat_max"] for v in dg.values())
+        out.append(("p", "A goal's gap carries the Monte Carlo error of both answers; the bootstrap interval over "
+                         "subjects is the sampling error. Goals are reported, not tuned for: the seed and settings "
+                         "are fixed."))
+    for t in m["targets"]:
+        out.append(("h", 2, f"Scores of {t}"))
+        head = ["prior", "semantics", "accuracy", "log loss", "ECE", "Brier", "acc. 25%", "acc. 50%", "acc. 75%",
+                "time to decide (s)", "decided", "draws (ESS)"]
+        rows = []
+        for p, d in m["priors"].items():
+            for sem in _sems(m, p):
+                z = d[sem][t]
+                ag = z["along_grasp"]
+
+                def cell(k, z=z):
+                    return f"{_f(z[k])}{_pm(z, k)}" + (f" {_ci(z['intervals'][k], 2)}" if k in z.get("intervals", {})
+                                                      else "")
+
+                ess = d[sem].get("effective_draws_median")
+                rows.append([p, sem, cell("accuracy"), cell("log_loss"), cell("ece"), _f(z["brier"]),
+                             _f(ag["25%"]["accuracy"]), _f(ag["50%"]["accuracy"]), _f(ag["75%"]["accuracy"]),
+                             _f(z["time_to_decision_s"], 2), _f(z["decided_fraction"], 2),
+                             "exact" if ess is None else _f(ess, 0)])
+        for name, _ in REFERENCE_STYLES:
+            if name in refs:
+                z = refs[name][t]
+                ag = z["along_grasp"]
+                rows.append([f"*{REFERENCE_LABELS[name]}*", "trial", f"{_f(z['accuracy'])}{_pm(z, 'accuracy')}",
+                             f"{_f(z['log_loss'])}{_pm(z, 'log_loss')}", f"{_f(z['ece'])}{_pm(z, 'ece')}",
+                             _f(z["brier"]), _f(ag["25%"]["accuracy"]), _f(ag["50%"]["accuracy"]),
+                             _f(ag["75%"]["accuracy"]), _f(z["time_to_decision_s"], 2), _f(z["decided_fraction"], 2),
+                             ""])
+        out.append(("table", head, rows))
+    out.append(("p", f"Time to decide: median over the trials whose top answer passes {m['decision_threshold']} and "
+                     "stays above it to the end; 'decided' is the fraction of such trials. ESS: median effective "
+                     "number of evaluations carrying the final answer ('exact': no Monte Carlo error)."))
+    eff = m.get("semantics_effect")
+    if eff and eff["by_prior"]:
+        lines = [f"{p}: accuracy {e['accuracy'] * 100:+.1f} pp, log loss {e['log_loss']:+.3f}, ECE {e['ece']:+.3f}"
+                 for p, e in eff["by_prior"].items()]
+        better = [p for p, e in eff["by_prior"].items() if e["log_loss"] < 0]
+        out.append(("h", 2, f"{eff['semantics'].capitalize()} vs {eff['versus']} semantics"))
+        out.append(("p", "The paper's recursion (its section 5) treats every sample as a full instance of the network "
+                         "and carries only the posterior of the first target: it counts the trial-level evidence "
+                         "again at every sample and lets the other targets be re-decided per sample. The exact plate "
+                         "model (trial semantics) keeps one value of every trial-level variable per grasp. "
+                         f"{eff['semantics'].capitalize()} minus {eff['versus']}, on {eff['target']}, per prior: "
+                    + "; ".join(lines) + f". The {eff['semantics']} semantics has the lower log loss for "
+                                         f"{len(better)} of {len(lines)} priors."))
+    dg = m.get("mcmc_diagnostics", {})
+    if dg:
+        r_hats = [v["r_hat_max"] for v in dg.values() if v.get("r_hat_max") is not None and np.isfinite(v["r_hat_max"])]
+        worst = max(r_hats) if r_hats else float("nan")  # R-hat is undefined with one chain
         ess = min(v["ess_bulk_min"] for v in dg.values())
         div = sum(v["divergences"] for v in dg.values())
-        mc = s.get("mcmc", {})
+        st = m.get("settings", {})
         out.append(("h", 2, "MCMC of the hierarchical prior"))
-        out.append(("p", f"{len(dg)} fits (one per held-out subject and one on all subjects) in one NUTS run, "
-                         f"{mc.get('num_chains')} chains x {mc.get('num_warmup')} warmup + {mc.get('num_samples')} "
-                         f"draws: worst R-hat {worst:.3f}, lowest bulk ESS {ess:.0f}, {div} divergences"
-                         + (" (the package's thresholds are R-hat <= 1.01 and ESS >= 400; these short demo chains "
-                            "miss them, so treat the hierarchical figures' third digit with care)."
-                            if worst > 1.01 or ess < 400 else ".")))
-    captions = {"priors": "Prior comparison on held-out subjects, with 90% intervals; lines: oracle and own-tables bound.",
-                "belief": "Fig. 5 of the paper: belief in B and S along two held-out grasps, 90% band over table draws.",
-                "tables": "Fig. 3 of the paper: learnt tables with 90% intervals; black bars: the true population tables.",
-                "confusion": "Confusion of B after the last sample (trial semantics).",
-                "reliability": "Reliability diagrams of B; the diagonal is perfect calibration.",
-                "per_subject": "Accuracy of B per held-out subject."}
+        out.append(("p", f"{len(dg)} fits (one per fold{' and one on all trials' if 'all' in dg else ''}) in one "
+                         f"NUTS run, {st.get('num_chains')} chains x {st.get('num_warmup')} warmup + "
+                         f"{st.get('num_samples')} draws: worst R-hat "
+                         f"{'undefined (one chain)' if np.isnan(worst) else f'{worst:.3f}'}, lowest bulk ESS {ess:.0f}, "
+                         f"{div} divergences"
+                    + (" (the package's thresholds are R-hat <= 1.01 and ESS >= 400; these chains miss them, so "
+                       "treat the hierarchical figures' third digit with care)."
+                       if not worst <= 1.01 or ess < 400 else ".")))
+    captions = {"belief": "Belief in each target along the study's example grasps (the paper's Fig. 5), 90% band "
+                          "over table draws.",
+                "tables": "Learnt tables (the paper's Fig. 3): every entry's posterior mean and 90% interval, against "
+                          "the true one where known.",
+                "priors": f"Prior comparison on held-out data ({first}), 90% intervals; lines: the references.",
+                "per_subject": f"Accuracy of {first} per held-out subject."}
+    for t in m["targets"]:
+        captions[f"along_{t}"] = f"Accuracy and log loss of {t} after each fraction of the grasp, every prior."
+        captions[f"reliability_{t}"] = f"Reliability diagrams of {t}; the diagonal is perfect calibration."
+        captions[f"confusion_{t}"] = f"Confusion of {t} after the last sample ({sem0} semantics)."
     out.append(("h", 2, "Figures"))
-    for name in ("belief", "tables", "priors", "reliability", "confusion", "per_subject"):
+    order = ["belief", "tables", "priors"] + [f"{k}_{t}" for t in m["targets"]
+                                              for k in ("along", "reliability", "confusion")] + ["per_subject"]
+    for name in order:
         if name in figures:
             out.append(("fig", name, figures[name], captions[name]))
-    if "timings_s" in m:
+    if m.get("warnings"):
+        out.append(("h", 2, "Warnings"))
+        out += [("p", w) for w in m["warnings"]]
+    if m.get("timings_s"):
         out.append(("p", "Wall time (s): " + ", ".join(f"{k} {v:.1f}" for k, v in m["timings_s"].items()) + "."))
     return out
 
@@ -490,134 +562,5 @@ def _write_blocks(out: Path, bl: list) -> tuple[Path, Path]:
     return md, ht
 
 
-# ------------------------------------------------------------------------------------------------
-# The report of any study (hbm.pipeline): every target of the study, every prior and semantics.
-
-
-def study_figures(metrics: dict, out: Path) -> dict:
-    """Figures of a study run: for each target, accuracy and log loss along the grasp
-    (``along_<target>.png``), the best prior's confusion matrix (``confusion_<target>.png``) and
-    reliability diagram (``reliability_<target>.png``)."""
-    plt = _plt()
-    out = Path(out)
-    figs = {}
-    best = metrics["comparison"]["best_prior"]
-    sem0 = metrics["comparison"]["semantics"]
-    for t in metrics["targets"]:
-        fig, axes = plt.subplots(1, 2, figsize=(10, 3.4))
-        for p, d in metrics["priors"].items():
-            for sem, x in d.items():
-                if not isinstance(x, dict) or t not in x:
-                    continue
-                c = x[t]["curve"]
-                for ax, key in zip(axes, ("accuracy", "log_loss")):
-                    ax.plot(c["fraction"], c[key], SEM_STYLE.get(sem, "-"), label=f"{p} ({sem})")
-        for name, d in metrics.get("references", {}).items():
-            c = d[t]["curve"]
-            for ax, key in zip(axes, ("accuracy", "log_loss")):
-                ax.plot(c["fraction"], c[key], "k:" if name == "own_tables" else "k--", lw=1, label=name)
-        for ax, key in zip(axes, ("accuracy", "log loss (nats)")):
-            ax.set_xlabel("fraction of the grasp seen")
-            ax.set_ylabel(f"{key} of {t}")
-        axes[1].legend(fontsize=7)
-        fig.suptitle(f"{metrics['study']}: held-out answers about {t} along the grasp")
-        fig.tight_layout()
-        figs[f"along_{t}"] = _save(fig, out / f"along_{t}.png")
-        states = metrics["states"][t]
-        x = metrics["priors"][best][sem0][t]
-        conf = np.asarray(x["confusion"], float)
-        fig, ax = plt.subplots(figsize=(1.2 + 0.6 * len(states), 1.0 + 0.55 * len(states)))
-        rows = conf / np.maximum(conf.sum(1, keepdims=True), 1)
-        ax.imshow(rows, vmin=0, vmax=1, cmap="Blues")
-        for i in range(len(states)):
-            for j in range(len(states)):
-                ax.text(j, i, int(conf[i, j]), ha="center", va="center", fontsize=8,
-                        color="white" if rows[i, j] > 0.6 else "black")
-        ax.set_xticks(range(len(states)))
-        ax.set_xticklabels(states, rotation=40, ha="right", fontsize=8)
-        ax.set_yticks(range(len(states)))
-        ax.set_yticklabels(states, fontsize=8)
-        ax.set_xlabel("answer after the last sample")
-        ax.set_ylabel("truth")
-        ax.set_title(f"{t}: {best} ({sem0})", fontsize=9)
-        figs[f"confusion_{t}"] = _save(fig, out / f"confusion_{t}.png")
-        rel = x["reliability"]
-        fig, ax = plt.subplots(figsize=(3.8, 3.4))
-        cnt = np.asarray(rel["count"])
-        nz = cnt > 0
-        ax.plot([0, 1], [0, 1], "k:", lw=1)
-        ax.plot(np.asarray(rel["confidence"])[nz], np.asarray(rel["accuracy"])[nz], "o-")
-        ax.set_xlabel("confidence of the top state")
-        ax.set_ylabel("accuracy")
-        ax.set_title(f"reliability of {t}: {best} ({sem0})", fontsize=9)
-        figs[f"reliability_{t}"] = _save(fig, out / f"reliability_{t}.png")
-    return figs
-
-
-def study_blocks(metrics: dict, figures: dict) -> list:
-    """The report of a study run as blocks (see :func:`blocks`); numbers from ``metrics``."""
-    m = metrics
-    cmp_ = m["comparison"]
-    best, sem0, first = cmp_["best_prior"], cmp_["semantics"], cmp_["target"]
-    folds = m["folds"]
-    fold_text = {"loso": "every subject was held out in turn (leave-one-subject-out)",
-                 "leave_label_out": f"every value of the label {folds.get('label')!r} was held out in turn",
-                 "kfold": f"{folds.get('k')}-fold cross-validation over trials",
-                 "given": f"the answers are for subject(s) {', '.join(folds.get('test_subjects') or [])}, "
-                          f"held out of the fit"}[folds["kind"]]
-    out = [("h", 1, f"grasp-hbm: study {m['study']}")]
-    out.append(("p", f"{m['trials']} trials from {len(m['subjects'])} subjects; {fold_text}. The discretiser and "
-                     f"every prior's tables were learnt from the training trials of each fold only; answers "
-                     f"integrate the table uncertainty. Targets: {', '.join(m['targets'])}. Intervals are 90% "
-                     f"bootstrap intervals that resample subjects (each with all its trials); ±x is the Monte "
-                     f"Carlo standard error of the score (what more table draws would remove)."))
-    x = m["priors"][best][sem0][first]
-    out.append(("p", f"By held-out log loss of {first} ({sem0} semantics), the best prior is **{best}**: log loss "
-                     f"{_f(x['log_loss'])} {_ci(x['intervals']['log_loss'])}, accuracy {_f(x['accuracy'])} "
-                     f"{_ci(x['intervals']['accuracy'])}, ECE {_f(x['ece'])} {_ci(x['intervals']['ece'])}."))
-    for t in m["targets"]:
-        out.append(("h", 2, f"Target {t}"))
-        head = ["prior", "semantics", "accuracy", "log loss", "ECE", "Brier", "acc. 25%", "acc. 50%", "acc. 75%",
-                "time to decision (s)"]
-        rows = []
-        for p, d in m["priors"].items():
-            for sem, y in d.items():
-                if not isinstance(y, dict) or t not in y:
-                    continue
-                z = y[t]
-                ag = z["along_grasp"]
-                mc = z.get("mc_se", {})
-
-                def cell(k, mc=mc, z=z):
-                    s_ = f"{_f(z[k])} {_ci(z['intervals'][k])}" if k in z.get("intervals", {}) else _f(z[k])
-                    return s_ + (f" ±{mc[k]:.3f}" if k in mc else "")
-
-                rows.append([p, sem, cell("accuracy"), cell("log_loss"), cell("ece"), cell("brier"),
-                             _f(ag["25%"]["accuracy"]), _f(ag["50%"]["accuracy"]), _f(ag["75%"]["accuracy"]),
-                             _f(z["time_to_decision_s"], 2)])
-        for name, d in m.get("references", {}).items():
-            z = d[t]
-            ag = z["along_grasp"]
-            rows.append([f"*{name}* (reference)", "trial", _f(z["accuracy"]), _f(z["log_loss"]), _f(z["ece"]),
-                         _f(z["brier"]), _f(ag["25%"]["accuracy"]), _f(ag["50%"]["accuracy"]),
-                         _f(ag["75%"]["accuracy"]), _f(z["time_to_decision_s"], 2)])
-        out.append(("table", head, rows))
-        for kind, cap in (("along", f"accuracy and log loss of {t} after each fraction of the grasp, every prior"),
-                          ("confusion", f"confusion matrix of {t}, best prior"),
-                          ("reliability", f"reliability of {t}, best prior")):
-            if f"{kind}_{t}" in figures:
-                out.append(("fig", f"{kind}_{t}", figures[f"{kind}_{t}"], cap))
-    if m.get("warnings"):
-        out.append(("h", 2, "Warnings"))
-        out += [("p", w) for w in m["warnings"]]
-    return out
-
-
-def write_study(out: Path, metrics: dict, figures: dict) -> tuple[Path, Path]:
-    """``report.md`` and ``report.html`` of a study run in ``out``."""
-    return _write_blocks(Path(out), study_blocks(metrics, figures))
-
-
-__all__ = ["make_figures", "write", "blocks", "to_markdown", "to_html", "fig_priors", "fig_confusion",
-           "fig_reliability", "fig_per_subject", "fig_belief", "fig_tables", "study_figures", "study_blocks",
-           "write_study"]
+__all__ = ["make_figures", "write", "blocks", "to_markdown", "to_html", "fig_priors", "fig_along", "fig_confusion",
+           "fig_reliability", "fig_per_subject", "fig_belief", "fig_tables", "REFERENCE_LABELS"]

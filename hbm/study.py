@@ -25,6 +25,12 @@ has these parts; ``docs/studies.md`` has complete examples and :func:`paper` /
 ``semantics``  ``["trial"]`` and/or ``"paper"`` (:func:`hbm.infer.filter`)
 ``inference``  ``n_draws``, ``new_subject_draws``, ``num_warmup``, ``num_samples``, ``num_chains``,
                ``bootstrap``, ``bins``, ``threshold``
+``report``     ``examples``: named grasps whose belief the report draws, each picked by metadata
+               (``mug_pour = {object = "mug", task = "pickup_pour"}``: the first trial matching)
+``goals``      targets the scores are read against, on the first target and the best prior:
+               ``accuracy_gap`` and ``log_loss_gap`` (at most this far from the reference, the
+               new-subject oracle where there is one), ``ece`` (at most this, for prior
+               ``ece_prior``, default the best)
 =============  ====================================================================================
 
 Every variable of the network must be accounted for: a feature (per-sample evidence or a
@@ -50,6 +56,8 @@ INFERENCE_DEFAULTS = {"n_draws": 400, "new_subject_draws": 4000, "oracle_draws":
                       "num_chains": 4, "bootstrap": 1000, "bins": 10, "threshold": 0.9, "em_iterations": 300,
                       "latent_method": "em"}
 STUDY_DIR = Path(__file__).parent / "studies"
+#: the goals a study may declare (docs/studies.md)
+GOALS = ("accuracy_gap", "log_loss_gap", "ece", "ece_prior")
 
 
 class StudyError(ValueError):
@@ -104,6 +112,8 @@ class Study:
     semantics: tuple[str, ...] = ("trial",)
     inference: Mapping = field(default_factory=dict)
     source: str = "<study>"
+    examples: tuple[tuple[str, tuple[tuple[str, str], ...]], ...] = ()
+    goals: Mapping = field(default_factory=dict)
 
     def __post_init__(self):
         self.validate()
@@ -128,6 +138,14 @@ class Study:
 
     def setting(self, name: str):
         return {**INFERENCE_DEFAULTS, **dict(self.inference)}[name]
+
+    @property
+    def nuts(self):
+        """The study's NUTS settings (:class:`hbm.fit.NutsSettings`)."""
+        from hbm.fit import NutsSettings
+
+        return NutsSettings(num_warmup=self.setting("num_warmup"), num_samples=self.setting("num_samples"),
+                            num_chains=self.setting("num_chains"))
 
     # -- validation -----------------------------------------------------------------------------
     def _fail(self, part: str, msg: str):
@@ -233,6 +251,21 @@ class Study:
                 self._fail("inference", f"threshold must be in (0, 1), got {v!r}")
             elif k == "latent_method" and v not in ("em", "nuts"):
                 self._fail("inference", f"latent_method must be 'em' or 'nuts', got {v!r}")
+        names = [n for n, _ in self.examples]
+        if len(set(names)) != len(names):
+            self._fail("report", f"repeated example name in {names}")
+        for n, match in self.examples:
+            if not match:
+                self._fail("report", f"example {n!r}: give at least one metadata column = value to pick it by")
+        unknown = sorted(set(self.goals) - set(GOALS))
+        if unknown:
+            self._fail("goals", f"unknown goal(s) {unknown}; known: {list(GOALS)}")
+        for k, v in self.goals.items():
+            if k == "ece_prior":
+                if v not in PRIORS:  # a run without it skips the goal (priors can be overridden)
+                    self._fail("goals", f"ece_prior {v!r} is not a prior; known: {PRIORS}")
+            elif isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0:
+                self._fail("goals", f"{k} must be a number >= 0, got {v!r}")
 
     # -- plain data -------------------------------------------------------------------------------
     def to_dict(self) -> dict:
@@ -243,7 +276,8 @@ class Study:
                            for lab in self.labels},
                 "latent": list(self.latent), "targets": list(self.targets), "hidden": list(self.hidden),
                 "folds": self.folds.to_dict(), "priors": list(self.priors), "semantics": list(self.semantics),
-                "inference": dict(self.inference)}
+                "inference": dict(self.inference),
+                "report": {"examples": {n: dict(m) for n, m in self.examples}}, "goals": dict(self.goals)}
 
     @classmethod
     def from_dict(cls, d: Mapping, source: str = "<study>") -> "Study":
@@ -253,7 +287,7 @@ class Study:
         if not isinstance(d, Mapping):
             fail("study", "expected a table")
         known = {"name", "description", "rig", "features", "network", "labels", "latent", "targets", "hidden",
-                 "folds", "priors", "semantics", "inference"}
+                 "folds", "priors", "semantics", "inference", "report", "goals"}
         unknown = sorted(set(d) - known)
         if unknown:
             fail("study", f"unknown part(s) {unknown}; known: {sorted(known)}")
@@ -327,9 +361,19 @@ class Study:
         inference = d.get("inference", {})
         if not isinstance(inference, Mapping):
             fail("inference", "expected a table of settings")
+        rep = d.get("report", {})
+        if not isinstance(rep, Mapping) or sorted(set(rep) - {"examples"}):
+            fail("report", "expected a table with 'examples' (and nothing else)")
+        ex = rep.get("examples", {})
+        if not isinstance(ex, Mapping) or not all(isinstance(m, Mapping) for m in ex.values()):
+            fail("report", "examples: expected a table name = {column = value, ...}")
+        examples = tuple((str(n), tuple((str(k), str(v)) for k, v in m.items())) for n, m in ex.items())
+        goals = d.get("goals", {})
+        if not isinstance(goals, Mapping):
+            fail("goals", "expected a table of goals")
         return cls(str(d.get("name", Path(source).stem)), rig, spec, net, tuple(labels), names("latent"),
                    names("targets"), names("hidden"), folds, names("priors", ("uniform",)),
-                   names("semantics", ("trial",)), dict(inference), source)
+                   names("semantics", ("trial",)), dict(inference), source, examples, dict(goals))
 
     def save(self, path) -> Path:
         """As JSON (the same structure a TOML study file has)."""
@@ -376,4 +420,4 @@ def paper() -> Study:
 
 
 __all__ = ["Study", "Label", "Folds", "StudyError", "load", "shipped", "paper", "FOLD_KINDS", "SEMANTICS",
-           "INFERENCE_DEFAULTS"]
+           "INFERENCE_DEFAULTS", "GOALS"]

@@ -204,35 +204,42 @@ with tempfile.TemporaryDirectory() as d:
 # 04 - Uncertainty on held-out subjects
 
 Leave-one-subject-out: every subject is classified while held out, with the discretiser and the
-tables learnt from the others. The answers integrate the table uncertainty; the oracle (true
-population tables) and the own-tables bound put the scores in context. This is what
-`grasp-hbm demo` does at full size; here with tiny settings.
+tables learnt from the others -- the paper's study file (`hbm/studies/paper.toml`) run by
+`hbm.pipeline.run`. The answers integrate the table uncertainty; three references put the scores
+in context: the exact new-subject predictive under the true population tables and concentration
+(`oracle_new_subject`), those tables plugged in, and each subject's own tables (a bound). This is
+what `grasp-hbm demo` does at full size; here with tiny settings.
 """),
         SETUP,
         code("""
-from hbm import evaluation, report
+from hbm import evaluation, pipeline, report
 sim = evaluation.simulate(jax.random.key(0), subjects=3, repetitions=1, n_samples=30, kappa=50.0)
 items = evaluation.continuous_features(sim.dataset)
 res = evaluation.loso(sim.network, items, jax.random.key(1), priors=("uniform", "hierarchical"),
-                      population=sim.population, subject_tables=sim.subject_tables, n_draws=100,
-                      new_subject_draws=400, mcmc={"num_warmup": 60, "num_samples": 60, "num_chains": 2},
-                      progress=False)
-m = evaluation.metrics(res, np.random.default_rng(0), n_boot=100)
+                      population=sim.population, subject_tables=sim.subject_tables, kappa=50.0, n_draws=100,
+                      new_subject_draws=400, oracle_draws=400,
+                      mcmc={"num_warmup": 60, "num_samples": 60, "num_chains": 2}, progress=False)
+m = pipeline.scores(res, np.random.default_rng(0), n_boot=100)
 for prior in res.priors:
     for sem in ("trial", "paper"):
-        x = m["priors"][prior][sem]
-        print(f"{prior:12s} {sem:5s} accuracy_B {x['accuracy_B']:.3f} {np.round(x['intervals']['accuracy_B'], 3)} "
-              f"log_loss_B {x['log_loss_B']:.3f} ece_B {x['ece_B']:.3f}")
-print("oracle accuracy_B", round(m["references"]["oracle"]["accuracy_B"], 3),
-      "| own tables", round(m["references"]["own_tables"]["accuracy_B"], 3))
+        x = m["priors"][prior][sem]["B"]
+        print(f"{prior:12s} {sem:5s} accuracy of B {x['accuracy']:.3f} ± {x['mc_se']['accuracy']:.3f} "
+              f"{np.round(x['intervals']['accuracy'], 3)}  log loss {x['log_loss']:.3f}  ECE {x['ece']:.3f}")
+for name in ("oracle_new_subject", "population_plugin", "own_tables"):
+    print(f"{name:18s} accuracy of B {m['references'][name]['B']['accuracy']:.3f}")
 """),
-        md("Reliability and per-subject accuracy, and the belief along held-out grasps with bands over the weighted table draws (Fig. 5 of the paper, where such grasps exist in this small sample)."),
+        md("The scores carry two errors: `± x` is the Monte Carlo standard error (what more evaluations would remove), the interval is over subjects resampled. The study's goals (`[goals]` in `hbm/studies/paper.toml`) are read against the new-subject oracle:"),
+        code("""
+for name, g in m["goals"].items():
+    print(name, {k: (round(v, 3) if isinstance(v, float) else v) for k, v in g.items() if k not in ("interval", "ece_debiased_interval")})
+"""),
+        md("Reliability and per-subject accuracy, and the belief along the study's example grasps with bands over the weighted table draws (Fig. 5 of the paper, where such grasps exist in this small sample)."),
         code("""
 import tempfile, pathlib
 from IPython.display import Image, display
 d = pathlib.Path(tempfile.mkdtemp())
 figs = report.make_figures(res, m, d, sim.population)
-for name in ("reliability", "per_subject", "belief"):
+for name in ("reliability_B", "per_subject", "belief", "tables"):
     if name in figs:
         display(Image(filename=str(figs[name])))
 """),
@@ -284,7 +291,7 @@ print(len(recordings), "trials; subjects", recordings.subjects, "; labels", reco
         code('''
 from hbm import pipeline
 res = pipeline.run(st, recordings, jax.random.key(1), priors=("uniform", "bdeu"),
-                   truth={"population": sim.population, "subjects": sim.subject_tables})
+                   truth={"population": sim.population, "subjects": sim.subject_tables}, full_fit=True)
 m = pipeline.scores(res, np.random.default_rng(0), n_boot=200)
 for prior, d in m["priors"].items():
     g = d["trial"]["grasp"]
@@ -293,14 +300,15 @@ for prior, d in m["priors"].items():
 for name, d in m["references"].items():
     print(f"{name:18s} accuracy {d['grasp']['accuracy']:.3f}")
 '''),
-        md("The report: accuracy and log loss along the grasp, the confusion matrix and reliability of the best prior, and `report.md` / a self-contained `report.html` -- what `grasp-hbm run` writes."),
+        md("The report: accuracy and log loss along the grasp, the confusion matrices, the belief along the study's example grasps (`[report.examples]`), the learnt tables against the true ones, and `report.md` / a self-contained `report.html` -- what `grasp-hbm run` writes."),
         code('''
 from IPython.display import Image, display
 from hbm import report
-figs = report.study_figures(m, work)
-for f in figs.values():
-    display(Image(filename=str(f)))
-md_path, html_path = report.write_study(work, m, figs)
+figs = report.make_figures(res, m, work, sim.population)
+for name in ("along_grasp", "confusion_grasp", "belief", "tables"):
+    if name in figs:
+        display(Image(filename=str(figs[name])))
+md_path, html_path = report.write(work, m, figs)
 print(md_path.read_text()[:800])
 '''),
         md("From the command line the same is two commands: `grasp-hbm simulate --study flex_glove --csv --out DATA` (or your own CSV folder) and `grasp-hbm run my_study.toml --data DATA --out RUN`."),

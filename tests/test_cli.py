@@ -23,24 +23,56 @@ def demo_dir(tmp_path_factory):
 
 
 def test_demo_writes_every_output(demo_dir):
-    for name in ("metrics.json", "report.html", "report.md", "predictions.nc", "truth.json", "priors.png",
-                 "belief.png", "tables.png", "confusion.png", "reliability.png", "per_subject.png"):
+    for name in ("metrics.json", "report.html", "report.md", "predictions.nc", "truth.json", "study.json",
+                 "priors.png", "belief.png", "tables.png", "confusion_B.png", "reliability_B.png", "along_S.png",
+                 "per_subject.png", "posteriors/uniform.nc", "posteriors/hierarchical.nc"):
         assert (demo_dir / name).stat().st_size > 0, name
     m = json.loads((demo_dir / "metrics.json").read_text())
+    assert m["kind"] == "grasp-hbm-metrics" and m["study"] == "paper" and m["targets"] == ["B", "S"]
     for prior in ("uniform", "hierarchical"):
         for sem in ("paper", "trial"):
-            x = m["priors"][prior][sem]
-            for k in ("accuracy_B", "accuracy_S", "log_loss_B", "brier_B", "ece_B", "time_to_decision_s",
-                      "per_subject", "oracle_accuracy_B", "oracle_log_loss_B", "own_tables_accuracy_B"):
-                assert k in x, (prior, sem, k)
-            assert 0 <= x["accuracy_B"] <= 1 and np.isfinite(x["log_loss_B"])
-            assert sorted(x["per_subject"]) == ["s1", "s2", "s3"]
-    assert m["comparison"]["best_prior"] in ("uniform", "hierarchical")
+            for t in ("B", "S"):
+                x = m["priors"][prior][sem][t]
+                for k in ("accuracy", "log_loss", "brier", "ece", "ece_debiased", "time_to_decision_s",
+                          "per_subject", "intervals", "mc_se", "along_grasp", "confusion"):
+                    assert k in x, (prior, sem, t, k)
+                assert 0 <= x["accuracy"] <= 1 and np.isfinite(x["log_loss"])
+                assert sorted(x["per_subject"]) == ["s1", "s2", "s3"]
+    assert set(m["references"]) == {"oracle_new_subject", "population_plugin", "own_tables"}
+    assert m["reference"] == "oracle_new_subject"
+    assert m["comparison"]["best_prior"] in ("uniform", "hierarchical") and m["comparison"]["target"] == "B"
+    assert set(m["goals"]) == {"accuracy", "log_loss", "ece"} and m["goals"]["ece"]["prior"] == "hierarchical"
+    g = m["goals"]["accuracy"]
+    ref = m["references"]["oracle_new_subject"]["B"]["accuracy"]
+    assert g["gap"] == pytest.approx(ref - m["priors"][g["prior"]]["trial"]["B"]["accuracy"])
+    assert set(m["semantics_effect"]["by_prior"]) == {"uniform", "hierarchical"}
+    assert set(m["mcmc_diagnostics"]) == {"s1", "s2", "s3", "all"}
     html = (demo_dir / "report.html").read_text()
-    assert html.count("data:image/png;base64,") >= 5
+    assert html.count("data:image/png;base64,") >= 8
     assert not re.search(r'src="(?!data:)', html)  # self-contained: no external images
     md = (demo_dir / "report.md").read_text()
-    assert "Which prior won" in md and "oracle" in md
+    assert "Which prior won" in md and "oracle" in md and "| goal |" in md and "Scores of S" in md
+
+
+def test_demo_run_folder_is_a_study_run(demo_dir):
+    """The demo writes the same run folder as 'grasp-hbm run': the study, the answers with their
+    Monte Carlo errors, the belief bands of the study's example grasps and the fits on all
+    subjects read back as they were."""
+    from hbm import pipeline
+
+    res = pipeline.load_run(demo_dir)
+    assert res.study.name == "paper" and res.priors == ("uniform", "hierarchical")
+    assert set(res.fits) == {"uniform", "hierarchical"} and res.fits["hierarchical"].hierarchical
+    assert set(res.references) == {"oracle_new_subject", "population_plugin", "own_tables"}
+    for name, j in res.examples.items():
+        want = dict(dict(res.study.examples)[name])
+        assert res.trial_ids[j].startswith(res.subjects[j]) and want["behaviour"] == res.study.network["B"].states[
+            res.truth["B"][j]]
+        lo, hi = res.bands[name][("hierarchical", "trial")]["B"]
+        p = res.probs[("hierarchical", "trial")][j].sum(-1)
+        ok = res.mask[j]
+        assert lo.shape == p.shape and np.all(lo[ok] <= hi[ok] + 1e-6)
+    assert np.isfinite(res.mc_se[("hierarchical", "trial")][res.mask]).all()
 
 
 def test_demo_refuses_non_empty_output_and_bad_priors(tmp_path, capsys):
@@ -117,9 +149,9 @@ def test_experiment_scripts_tiny(tmp_path, demo_dir, capsys):
     assert set(s["settings"]) == {"persistence=0", "persistence=0.9"}
     assert (tmp_path / "sem" / "semantics.png").exists()
     f = paper_figures.main(["--run", str(demo_dir), "--out", str(tmp_path / "figs")])
-    from hbm.evaluation import load_result
+    from hbm.pipeline import load_run
 
-    assert "fig3" in f and (("fig5" in f) == bool(load_result(demo_dir).examples))
+    assert "fig3" in f and (("fig5" in f) == bool(load_run(demo_dir).examples))
     with pytest.raises(SystemExit) as e:
         loso.main([*common, "--priors", "flat"])
     assert e.value.code == 2

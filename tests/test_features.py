@@ -116,8 +116,12 @@ def test_featureset_layout():
     assert list(fs["trial"].values) == ["a", "b"]
     assert fs["subject"].values.tolist() == ["s1", "s1"]
     assert not fs["mask"].values[1, 40:].any()  # shorter trial padded with mask False
-    ev = fx.evidence(fs, objects=("mug", "rubik_cube"), tasks=("pickup_place", "pickup_pour"))
-    assert ev["O"].tolist() == [0, 0] and ev["F1"].shape == fs["F1"].shape
+    from hbm import pipeline
+    from hbm import study as hs
+
+    st = hs.paper()
+    ev, mask = pipeline.query_evidence(st, fs, np.arange(2), pipeline.feature_codes(st, fs, required=["O", "T"]))
+    assert ev["O"].tolist() == [0, 0] and ev["F1"].shape == fs["F1"].shape and mask.shape == fs["F1"].shape
 
 
 def test_dataset_round_trip_exact(tmp_path):

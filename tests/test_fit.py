@@ -84,7 +84,7 @@ def test_em_with_latent_power_is_monotone_and_recovers_the_tables():
     truth = powered_truth(jax.random.key(7))
     data = sample.ancestral(EQ1, truth, jax.random.key(8), 600, 20)
     observed = {n: v for n, v in data.items() if n != "P"}
-    r = fit.em(EQ1, observed, jax.random.key(9), "informative")
+    r = fit.em(EQ1, observed, jax.random.key(9), "informative", latent=("P",))
     assert r.converged
     assert np.all(np.diff(r.log_posterior) >= -1e-9 * abs(r.log_posterior[-1]))
     for n in ("F1", "F2", "F3"):
@@ -155,8 +155,16 @@ def test_bad_input(key):
     with pytest.raises(ValueError, match="'F1'.*out of range"):
         model.sufficient_stats(EQ1, dict(data, F1=data["F1"] + 3))
     with pytest.warns(UserWarning, match="table 'X': 2 row\\(s\\) without data"):
-        fit.em(EQ1, {n: v for n, v in data.items() if n != "P"}, key, n_iter=2)
+        fit.em(EQ1, {n: v for n, v in data.items() if n != "P"}, key, latent=("P",), n_iter=2)
     assert isinstance(fit.fit(EQ1, data, "bdeu"), learn.DirichletPosterior)
+    with pytest.raises(TypeError, match="unknown NUTS setting\\(s\\) \\['num_warmpu'\\]"):
+        fit.mcmc(EQ1, data, key, num_warmpu=10)
+    with pytest.raises(ValueError, match="learns subject-level tables by NUTS"):
+        learn.conjugate(EQ1, data, "hierarchical")
+    with pytest.raises(ValueError, match="pooled model has no subject tables"):
+        fit.mcmc(EQ1, data, key, "hierarchical", hierarchical=False)
+    with pytest.raises(TypeError):  # settings are keywords, never a positional chain
+        fit.mcmc(EQ1, data, key, "uniform", ("P",))
 
 
 def test_collapsed_hierarchical_likelihood_integrates_the_subject_tables_out():

@@ -187,7 +187,8 @@ def test_force_replaces_a_run_folder_as_a_whole(made, tmp_path, capsys):
                    "not empty", "--force")
     assert main(["classify", "--posterior", made / "bdeu.nc", "--features", made / "f.nc", "--out", run,
                      "--subjects", "s1", "--draws", "10", "--force"]) == 0
-    assert sorted(tree(run)) == ["posteriors/bdeu.nc", "predictions.nc"]  # no old metrics beside new answers
+    # no old metrics beside new answers
+    assert sorted(tree(run)) == ["posteriors/bdeu.nc", "predictions.nc", "study.json"]
     assert main(["report", "--run", run, "--bootstrap", "10"]) == 0
     assert (run / "report" / "report.html").exists()
 

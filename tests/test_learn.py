@@ -69,6 +69,12 @@ def test_named_priors():
     assert np.allclose(bdeu["P"], 8 / (32 * 2)) and np.allclose(bdeu["B"], 8 / 4)
     assert np.isclose(bdeu["T"].sum(), 8)  # one equivalent sample spread over the whole table
     assert priors.get("bdeu", ess=2).ess == 2
+    # one registry: every name a study may give is a prior object, the hierarchical one included
+    assert [priors.get(n).name for n in priors.NAMES] == list(priors.NAMES)
+    assert [n for n in priors.NAMES if priors.get(n).hierarchical] == ["hierarchical"]
+    h = priors.get("hierarchical", base=priors.BDeu(ess=8))
+    assert h.draws_setting == "new_subject_draws" and priors.get("k2").draws_setting == "n_draws"
+    assert np.allclose(h.concentration(EQ1)["P"], bdeu["P"])  # pseudo-counts on the population tables
     with pytest.raises(ValueError, match="unknown prior 'flat'"):
         priors.get("flat")
     with pytest.raises(ValueError, match="'P'.*do not broadcast"):

@@ -61,15 +61,20 @@ def test_a_switch_between_confident_answers_restarts_the_decision_clock():
     assert none["correct_median_s"] is None and none["correct_fraction"] == 0.0
 
 
-def test_scores_of_joint_answers_and_per_subject(rng):
-    p = rng.dirichlet(np.ones(8), size=(6, 4)).reshape(6, 4, 4, 2)
-    tb, ts = rng.integers(0, 4, 6), rng.integers(0, 2, 6)
-    t = np.tile(np.arange(4) / 30.0, (6, 1))
-    s = metrics.scores(p, tb, ts, t)
-    assert s["accuracy_B"] == metrics.accuracy(p.sum(-1), tb)
-    assert s["accuracy_S"] == metrics.accuracy(p.sum(-2), ts)
-    per = metrics.per_subject(p, tb, ts, t, np.array(list("aabbbc")))
-    assert sorted(per) == ["a", "b", "c"] and per["b"]["n_trials"] == 3
+def test_marginals_of_joint_answers(rng):
+    from hbm.pipeline import at_fraction, marginal
+
+    p = rng.dirichlet(np.ones(24), size=(6, 4)).reshape(6, 4, 4, 2, 3)
+    targets = ["a", "b", "c"]
+    np.testing.assert_allclose(marginal(p, targets, "a"), p.sum((-1, -2)))
+    np.testing.assert_allclose(marginal(p, targets, "b"), p.sum((-1, -3)))
+    np.testing.assert_allclose(marginal(p, targets, "c"), p.sum((-2, -3)))
+    mask = np.ones((6, 4), bool)
+    mask[2, 2:] = False  # a shorter grasp: its final answer is at its last valid sample
+    fin = at_fraction(marginal(p, targets, "a"), mask, 1.0)
+    np.testing.assert_allclose(fin[2], p[2, 1].sum((-1, -2)))
+    np.testing.assert_allclose(fin[0], p[0, 3].sum((-1, -2)))
+    np.testing.assert_allclose(at_fraction(p[..., 0, 0], mask, 0.5)[0], p[0, 1, :, 0, 0])
 
 
 def test_bad_answers_are_named():

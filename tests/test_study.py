@@ -233,6 +233,11 @@ def _flex_dict():
     (lambda d: d["features"]["thumb"].update(source="glove"), "\\[features\\] feature 'thumb': source stream 'glove' is not in the rig"),
     (lambda d: d.update(folds={"kind": "leave_label_out"}), "\\[folds\\] kind 'leave_label_out' needs label"),
     (lambda d: d.update(inference={"n_draws": 0}), "\\[inference\\] n_draws must be an integer >= 1"),
+    (lambda d: d.update(goals={"accuracy": 0.02}), "\\[goals\\] unknown goal\\(s\\) \\['accuracy'\\]"),
+    (lambda d: d.update(goals={"ece": -1}), "\\[goals\\] ece must be a number >= 0"),
+    (lambda d: d.update(goals={"ece_prior": "flat"}), "\\[goals\\] ece_prior 'flat' is not a prior"),
+    (lambda d: d.update(report={"examples": {"tip": {}}}), "\\[report\\] example 'tip': give at least one"),
+    (lambda d: d.update(report={"figures": 1}), "\\[report\\] expected a table with 'examples'"),
 ])
 def test_study_errors_name_the_part_and_the_variable(change, match):
     d = _flex_dict()
@@ -254,6 +259,19 @@ def test_study_file_syntax_errors_name_the_file(tmp_path):
 # the pipeline
 
 
+def _paper_codes(net, fs, labels=False):
+    """Eq. 1's codes of a paper FeatureSet, read by hand: the features, O and T from the metadata,
+    and for training also P (per sample), B and S; with the sample mask."""
+    ev = {n: np.asarray(fs[n].values, np.int32) for n in ("F1", "F2", "F3", "X", "V")}
+    for var, col in (("O", "object"), ("T", "task")) + ((("B", "behaviour"), ("S", "success")) if labels else ()):
+        ev[var] = np.array([net[var].states.index(str(x)) for x in fs[col].values], np.int32)
+    mask = np.asarray(fs["mask"].values)
+    if labels:
+        ev["P"] = np.asarray(fs["P"].values, np.int32)
+        mask = mask & np.asarray(fs["mask_P"].values)
+    return ev, mask
+
+
 def test_paper_study_equals_the_held_out_loop_written_out_by_hand(key):
     """The paper's study through hbm.pipeline equals the leave-one-subject-out loop written out
     with the paper's own functions: discretiser fitted without the held-out subject, conjugate
@@ -273,8 +291,8 @@ def test_paper_study_equals_the_held_out_loop_written_out_by_hand(key):
         _, disc = extract.extract(sim.dataset.select(exclude=[s]))
         fs, _ = extract.extract(sim.dataset, discretiser=disc)
         test = np.flatnonzero(subj == s)
-        data, mask = evaluation.labelled_data(net, fs.isel(trial=np.flatnonzero(subj != s)))
-        ev, qmask = evaluation.held_out_evidence(net, fs.isel(trial=test))
+        data, mask = _paper_codes(net, fs.isel(trial=np.flatnonzero(subj != s)), labels=True)
+        ev, qmask = _paper_codes(net, fs.isel(trial=test))
         for p, kp in zip(priors, jax.random.split(kf, len(priors))):
             _, k_answer = jax.random.split(kp)
             k_collapsed, k_draws = jax.random.split(k_answer)
@@ -364,3 +382,40 @@ def test_every_score_of_a_run_carries_its_monte_carlo_error(key, tmp_path):
     pipeline.save(res, tmp_path)
     again = pipeline.load_run(tmp_path)
     np.testing.assert_array_equal(again.mc_se[("uniform", "trial")], res.mc_se[("uniform", "trial")])
+
+
+def test_a_demo_run_folder_of_before_the_study_pipeline_still_reads(tmp_path, rng):
+    """Run folders the demo wrote before it ran the paper's study file (kind
+    grasp-hbm-paper-predictions: B and S as dimensions, references by their own names) read as
+    a study run of the paper's study, and score."""
+    import json
+
+    import xarray as xr
+
+    from hbm.networks import eq1, to_spec
+
+    net = eq1()
+    n, m = 6, 5
+    probs = rng.dirichlet(np.ones(8), size=(1, 2, n, m)).reshape(1, 2, n, m, 4, 2)
+    plug = rng.dirichlet(np.ones(8), size=(n, m)).reshape(n, m, 4, 2)
+    ds = xr.Dataset({"probs": (("prior", "semantics", "trial", "time", "B", "S"), probs),
+                     "times": (("trial", "time"), np.tile(np.arange(m) / 30.0, (n, 1))),
+                     "truth_B": ("trial", rng.integers(0, 4, n).astype(np.int8)),
+                     "truth_S": ("trial", rng.integers(0, 2, n).astype(np.int8)),
+                     "ess": (("prior", "trial"), np.full((1, n), 50.0)),
+                     "population_plugin": (("trial", "time", "B", "S"), plug)},
+                    coords={"prior": ["uniform"], "semantics": ["paper", "trial"], "trial": [f"t{i}" for i in range(n)],
+                            "B": list(net["B"].states), "S": list(net["S"].states),
+                            "subject": ("trial", ["s1", "s1", "s2", "s2", "s3", "s3"])})
+    ds.attrs.update({"kind": "grasp-hbm-paper-predictions", "hbm_network": json.dumps(to_spec(net)),
+                     "hbm_network_name": net.name, "settings": "{}", "timings": "{}", "diagnostics": "{}"})
+    ds.to_netcdf(tmp_path / "predictions.nc", engine="h5netcdf")
+    res = pipeline.load_run(tmp_path)
+    assert res.study.name == "paper" and res.priors == ("uniform",) and res.study.semantics == ("paper", "trial")
+    np.testing.assert_array_equal(res.probs[("uniform", "trial")], probs[0, 1])
+    np.testing.assert_array_equal(res.references["population_plugin"], plug)
+    assert res.truth["B"].tolist() == ds["truth_B"].values.tolist() and res.mask.all()
+    sc = pipeline.scores(res, np.random.default_rng(0), n_boot=20)
+    assert sc["reference"] == "population_plugin" and set(sc["priors"]["uniform"]["trial"]) >= {"B", "S"}
+    assert sc["priors"]["uniform"]["trial"]["B"]["accuracy"] == pytest.approx(
+        np.mean(probs[0, 1, :, -1].sum(-1).argmax(-1) == res.truth["B"]))

@@ -43,7 +43,8 @@ def test_simulated_csv_files_are_the_declared_rig(flex_csv):
 
 def test_run_writes_a_report_for_the_studys_own_target(flex_run):
     for name in ("metrics.json", "report.html", "report.md", "predictions.nc", "study.json", "along_grasp.png",
-                 "confusion_grasp.png", "reliability_grasp.png"):
+                 "confusion_grasp.png", "reliability_grasp.png", "priors.png", "per_subject.png", "belief.png",
+                 "tables.png", "truth.json", "posteriors/uniform.nc", "posteriors/bdeu.nc"):
         assert (flex_run / name).stat().st_size > 0, name
     m = json.loads((flex_run / "metrics.json").read_text())
     assert m["targets"] == ["grasp"] and m["subjects"] == ["s1", "s2", "s3"] and m["trials"] == 30
@@ -60,8 +61,8 @@ def test_run_writes_a_report_for_the_studys_own_target(flex_run):
     assert sorted(m["priors"]["uniform"]["trial"]["grasp"]["per_subject"]) == ["s1", "s2", "s3"]
     assert "B" not in json.dumps(m["targets"])
     html = (flex_run / "report.html").read_text()
-    assert html.count("data:image/png;base64,") == 3 and not re.search(r'src="(?!data:)', html)
-    assert "Target grasp" in (flex_run / "report.md").read_text()
+    assert html.count("data:image/png;base64,") == 7 and not re.search(r'src="(?!data:)', html)
+    assert "Scores of grasp" in (flex_run / "report.md").read_text()
     assert len(list((flex_run / "discretisers").iterdir())) == 3  # one per fold, fitted on its training trials
 
 
@@ -123,7 +124,7 @@ def test_evaluate_and_report_read_a_study_run(flex_run, tmp_path, capsys):
     for p in ("uniform", "bdeu"):  # the point scores do not depend on the bootstrap
         assert again["priors"][p]["trial"]["grasp"]["accuracy"] == before["priors"][p]["trial"]["grasp"]["accuracy"]
     assert cli.main(["report", "--run", str(run), "--out", str(tmp_path / "rep")]) == 0
-    assert "Target grasp" in (tmp_path / "rep" / "report.md").read_text()
+    assert "Scores of grasp" in (tmp_path / "rep" / "report.md").read_text()
 
 
 def test_features_fit_classify_evaluate_step_by_step_with_a_study(flex_csv, tmp_path, capsys):
@@ -142,7 +143,7 @@ def test_features_fit_classify_evaluate_step_by_step_with_a_study(flex_csv, tmp_
     # the paper's commands refuse the flex features with one line naming what is missing
     assert cli.main(["fit", "--features", str(feat), "--prior", "bdeu", "--out", str(tmp_path / "x.nc")]) == 2
     err = capsys.readouterr().err.strip()
-    assert "not a features file (missing ['F1'" in err and "pass that study with --study" in err
+    assert "not a features file of study 'paper' (missing ['F1'" in err and "pass that study with --study" in err
     assert len(err.splitlines()) == 1
     paper_post = tmp_path / "paper.nc"
     from hbm import learn, networks
