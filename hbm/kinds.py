@@ -19,10 +19,10 @@ DATASET = "grasp-hbm-dataset"
 FEATURES = "grasp-hbm-features"
 DISCRETISER = "grasp-hbm-discretiser"
 POSTERIOR = "grasp-hbm-posterior"
-PREDICTIONS = "grasp-hbm-predictions"              # a study run's (grasp-hbm run, classify --study)
-PAPER_PREDICTIONS = "grasp-hbm-paper-predictions"  # demo / classify of Eq. 1
+PREDICTIONS = "grasp-hbm-predictions"              # a run's (grasp-hbm demo, run, classify)
+PAPER_PREDICTIONS = "grasp-hbm-paper-predictions"  # a demo / classify run of before 2026-12 (still read)
 METRICS = "grasp-hbm-metrics"
-PAPER_METRICS = "grasp-hbm-paper-metrics"
+PAPER_METRICS = "grasp-hbm-paper-metrics"          # their metrics.json (rewritten by evaluate --force)
 TRUTH = "grasp-hbm-truth"
 
 WORDS = {
@@ -30,10 +30,10 @@ WORDS = {
     FEATURES: "a features file (grasp-hbm features)",
     DISCRETISER: "a discretiser (JSON)",
     POSTERIOR: "a posterior (grasp-hbm fit)",
-    PREDICTIONS: "a study run's predictions (grasp-hbm run / classify --study)",
-    PAPER_PREDICTIONS: "the predictions of a demo or classify run",
-    METRICS: "a study run's metrics (grasp-hbm evaluate / run)",
-    PAPER_METRICS: "the metrics of a demo or classify run",
+    PREDICTIONS: "a run's predictions (grasp-hbm demo / run / classify)",
+    PAPER_PREDICTIONS: "the predictions of a demo or classify run of before 2026-12",
+    METRICS: "a run's metrics (grasp-hbm evaluate / run / demo)",
+    PAPER_METRICS: "the metrics of a demo or classify run of before 2026-12",
     TRUTH: "the true tables of a simulation (truth.json)",
 }
 
