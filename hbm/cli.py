@@ -549,10 +549,19 @@ def _load_run(run: Path):
         _fail(f"{run}/predictions.nc: unreadable ({type(e).__name__}: {e})")
 
 
-def _study_metrics(res, seed, n_boot):
+def _study_metrics(res, seed, n_boot, run: Path | None = None):
     import numpy as np
 
     from hbm import pipeline
+
+    if n_boot is None and run is not None and (run / "metrics.json").is_file():
+        try:  # rescoring keeps the run's own number of resamples
+            n_boot = json.loads((run / "metrics.json").read_text(encoding="utf-8-sig")).get("settings", {}).get(
+                "bootstrap")
+        except (OSError, ValueError, AttributeError):
+            n_boot = None
+        if isinstance(n_boot, bool) or not isinstance(n_boot, int) or n_boot < 1:
+            n_boot = None
 
     for t, codes in res.truth.items():
         if (codes < 0).any():
@@ -571,7 +580,7 @@ def cmd_evaluate(a) -> int:
     _check_run(run)
     _check_out_file(target, a.force)
     res = _load_run(run)
-    m = _study_metrics(res, a.seed, a.bootstrap)
+    m = _study_metrics(res, a.seed, a.bootstrap, run)
     _write_file(target, a.force, lambda tmp: tmp.write_text(_dump(m)))
     for p, d in m["priors"].items():
         for sem, x in d.items():
@@ -756,7 +765,8 @@ def parser() -> argparse.ArgumentParser:
                        description="accuracy, log loss, Brier, ECE, time to decision, per subject, with bootstrap "
                                    "intervals (docs/metrics.md).")
     p.add_argument("--run", required=True, help="run directory (from 'demo', 'run' or 'classify')")
-    p.add_argument("--bootstrap", type=int, default=1000)
+    p.add_argument("--bootstrap", type=int, default=None,
+                   help="bootstrap resamples (default: the run's, as its metrics.json says, else the study's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--force", action="store_true", help="replace an existing metrics.json")
     p.set_defaults(fn=cmd_evaluate)
@@ -764,7 +774,8 @@ def parser() -> argparse.ArgumentParser:
     p = sub.add_parser("report", help="figures, report.md and self-contained report.html of a run")
     p.add_argument("--run", required=True, help="run directory (from 'classify', 'run' or 'demo')")
     p.add_argument("--out", help="report folder to write (default RUN/report; must be empty unless --force)")
-    p.add_argument("--bootstrap", type=int, default=1000)
+    p.add_argument("--bootstrap", type=int, default=None,
+                   help="bootstrap resamples when the run has no metrics.json (default: the study's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--force", action="store_true", help="replace an existing report folder as a whole")
     p.set_defaults(fn=cmd_report)

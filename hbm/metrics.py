@@ -56,7 +56,7 @@ def accuracy(probs, truth) -> float:
 
 def log_loss(probs, truth) -> float:
     p, t = _check(final(probs), truth)
-    return float(-np.mean(np.log(np.clip(p[np.arange(len(t)), t], EPS, 1.0))))
+    return float(-np.mean(np.log(np.clip(p[np.arange(len(t)), t], EPS, 1.0)))) + 0.0  # never -0.0
 
 
 def brier(probs, truth) -> float:

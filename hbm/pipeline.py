@@ -622,15 +622,22 @@ def scores(result: StudyResult, rng: np.random.Generator, n_boot: int | None = N
             "target": first, "semantics": sem, "versus": others[0],
             "by_prior": {p: {k: d[sem][first][k] - d[others[0]][first][k] for k in keys}
                          for p, d in out["priors"].items() if others[0] in d}}
+    out["warnings"] = list(r.warnings)
     ref_name = next((n for n in REFERENCE_ORDER if n in out["references"]), None)
     out["reference"] = ref_name
     if st.goals:
         out["goals"] = _goals(out, st, ref_name)
+        skipped = []
+        if ref_name is None and ({"accuracy_gap", "log_loss_gap"} & set(st.goals)):
+            skipped.append("the accuracy and log-loss goals need a reference (the true tables of a simulation: "
+                           "--truth or DATA/truth.json); this run has none")
+        if "ece" in st.goals and "ece" not in out["goals"]:
+            skipped.append(f"the ECE goal is of prior {st.goals.get('ece_prior')!r}, which this run does not have")
+        out["warnings"] += [f"goals: {msg}" for msg in skipped]
     if r.diagnostics:
         # R-hat of one chain is undefined: null in the JSON, not NaN
         out["mcmc_diagnostics"] = {f: {k: (_finite_or_none(v) if isinstance(v, float) else v) for k, v in d.items()}
                                    for f, d in r.diagnostics.items()}
-    out["warnings"] = list(r.warnings)
     out["timings_s"] = dict(r.timings)
     out["settings"] = {**dict(r.settings), "bootstrap": n_boot}
     return out
@@ -1003,7 +1010,8 @@ def classify(study: Study, posterior, fs, key: jax.Array, n_draws: int | None = 
     return StudyResult(study, [str(t) for t in fs["trial"].values], np.asarray(fs["subject"].values).astype(str),
                        np.array(["classified"] * len(idx), dtype=object), codes_for(codes, study.targets),
                        np.asarray(fs["t"].values), mask, probs, {}, {name: first.ess[:, -1]}, {}, {}, [], {},
-                       {"priors": [name], "n_draws": n, "folds": study.folds.to_dict()}, fits={name: posterior},
+                       {"priors": [name], "n_draws": n, "folds": study.folds.to_dict(), "one_posterior": True},
+                       fits={name: posterior},
                        mc_se={(name, sem): np.asarray(p.se) for sem, p in preds.items()})
 
 

@@ -332,7 +332,7 @@ def _pm(scores: dict, key: str, nd=3) -> str:
 
 
 def _ci(c, nd=3):
-    return f"[{c[0]:.{nd}f}, {c[1]:.{nd}f}]"
+    return f"[{_f(c[0], nd)}, {_f(c[1], nd)}]"
 
 
 _FOLDS = {"loso": "every subject was held out in turn (leave-one-subject-out)",
@@ -352,18 +352,25 @@ def blocks(metrics: dict, figures: dict) -> list:
     fold_text = _FOLDS[fo["kind"]].format(label=fo.get("label"), k=fo.get("k"),
                                           subjects=", ".join(fo.get("test_subjects") or []))
     sim = m.get("settings", {}).get("simulation", {})
+    one = bool(m.get("settings", {}).get("one_posterior"))  # grasp-hbm classify: one fitted posterior
+    held = "" if one else "held-out "
+    how = (f"the answers of one fitted posterior for subject(s) {', '.join(m['subjects'])} (grasp-hbm classify): "
+           "they are held out only if the posterior and the discretiser were fitted without these subjects "
+           "(fit --exclude, features --exclude), which this run cannot check; answers integrate the table "
+           "uncertainty" if one else
+           f"{fold_text}. The discretiser and every prior's tables were learnt from the training trials of each "
+           "fold only; answers integrate the table uncertainty")
     out = [("h", 1, f"grasp-hbm: study {m['study']}")]
     out.append(("p", f"{m['trials']} trials from {len(m['subjects'])} subjects"
-                + (f" (simulated: {sim.get('repetitions')} repetitions of every condition, {sim.get('n_samples')} "
+                + (f" (simulated: {sim.get('repetitions')} repetition(s) of every condition, {sim.get('n_samples')} "
                    f"samples per grasp, subject concentration kappa = {sim.get('kappa')}, persistence "
                    f"{sim.get('persistence')})" if sim else "")
-                + f"; {fold_text}. The discretiser and every prior's tables were learnt from the training trials "
-                  f"of each fold only; answers integrate the table uncertainty. Targets: {', '.join(m['targets'])}. "
+                + f"; {how}. Targets: {', '.join(m['targets'])}. "
                   "Intervals are 90% bootstrap intervals that resample subjects (each with all its trials); ± x is "
                   "the Monte Carlo standard error of a score (what more evaluations would remove)."))
     out.append(("h", 2, "Which prior won"))
     x = m["priors"][best][sem0][first]
-    text = (f"By held-out log loss of {first} ({sem0} semantics; a proper score), the best prior is **{best}**: "
+    text = (f"By {held}log loss of {first} ({sem0} semantics; a proper score), the best prior is **{best}**: "
             f"log loss {_f(x['log_loss'])}{_pm(x, 'log_loss')} {_ci(x['intervals']['log_loss'])}, accuracy "
             f"{_f(x['accuracy'])}{_pm(x, 'accuracy')} {_ci(x['intervals']['accuracy'])}, ECE {_f(x['ece'])}"
             f"{_pm(x, 'ece')} {_ci(x['intervals']['ece'])}.")
@@ -395,8 +402,9 @@ def blocks(metrics: dict, figures: dict) -> list:
             t2 += (f"The population tables plugged in (ignoring how subjects differ): accuracy {_f(pl['accuracy'])}, "
                    f"log loss {_f(pl['log_loss'])}, ECE {_f(pl['ece'])}. ")
         if u:
-            t2 += (f"Upper bound with each subject's own true tables (not reachable from other subjects): accuracy "
-                   f"{_f(u['accuracy'])}, log loss {_f(u['log_loss'])}.")
+            t2 += (f"With each subject's own true tables (the best possible in expectation, not reachable from "
+                   f"other subjects; on a small sample it can come out behind): accuracy {_f(u['accuracy'])}, "
+                   f"log loss {_f(u['log_loss'])}.")
         out.append(("p", t2.strip()))
     goals = m.get("goals", {})
     if goals:
@@ -404,7 +412,7 @@ def blocks(metrics: dict, figures: dict) -> list:
         for key, what in (("accuracy", "accuracy"), ("log_loss", "log loss")):
             g = goals.get(key)
             if g:
-                scale, unit = (100, " pp") if key == "accuracy" else (1, "")
+                scale, unit = (100, " pp") if key == "accuracy" else (1, " nats")
                 rows.append([f"{what} of {g['target']} of the best prior ({g['prior']}) within {g['at_most'] * scale:g}"
                              f"{unit} of {g['reference']}",
                              f"{_f(g['value'])} vs {_f(g['reference_value'])} (gap {g['gap'] * scale:+.{1 if scale > 1 else 3}f}"
@@ -474,7 +482,7 @@ def blocks(metrics: dict, figures: dict) -> list:
         st = m.get("settings", {})
         out.append(("h", 2, "MCMC of the hierarchical prior"))
         out.append(("p", f"{len(dg)} fits (one per fold{' and one on all trials' if 'all' in dg else ''}) in one "
-                         f"NUTS run, {st.get('num_chains')} chains x {st.get('num_warmup')} warmup + "
+                         f"NUTS run, {st.get('num_chains')} chain(s) x {st.get('num_warmup')} warmup + "
                          f"{st.get('num_samples')} draws: worst R-hat "
                          f"{'undefined (one chain)' if np.isnan(worst) else f'{worst:.3f}'}, lowest bulk ESS {ess:.0f}, "
                          f"{div} divergences"

@@ -264,8 +264,8 @@ class Study:
             if k == "ece_prior":
                 if v not in PRIORS:  # a run without it skips the goal (priors can be overridden)
                     self._fail("goals", f"ece_prior {v!r} is not a prior; known: {PRIORS}")
-            elif isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0:
-                self._fail("goals", f"{k} must be a number >= 0, got {v!r}")
+            elif isinstance(v, bool) or not isinstance(v, (int, float)) or not (v >= 0 and v < float("inf")):
+                self._fail("goals", f"{k} must be a finite number >= 0, got {v!r}")
 
     # -- plain data -------------------------------------------------------------------------------
     def to_dict(self) -> dict:
@@ -367,6 +367,10 @@ class Study:
         ex = rep.get("examples", {})
         if not isinstance(ex, Mapping) or not all(isinstance(m, Mapping) for m in ex.values()):
             fail("report", "examples: expected a table name = {column = value, ...}")
+        for n, m in ex.items():
+            for k, v in m.items():
+                if isinstance(v, bool) or not isinstance(v, (str, int, float)):
+                    fail("report", f"example {n!r}: {k} = {v!r}; a metadata value is a string or a number")
         examples = tuple((str(n), tuple((str(k), str(v)) for k, v in m.items())) for n, m in ex.items())
         goals = d.get("goals", {})
         if not isinstance(goals, Mapping):

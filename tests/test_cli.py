@@ -111,6 +111,9 @@ def test_pipeline_of_subcommands_and_bad_input(tmp_path, capsys):
     assert m["subjects"] == ["s3"] and "bdeu" in m["priors"]
     assert cli.main(["report", "--run", str(run), "--bootstrap", "20"]) == 0
     assert (run / "report" / "report.html").exists()
+    # one posterior's answers: the report does not claim they are held out (the run cannot know)
+    text = (run / "report" / "report.md").read_text()
+    assert "answers of one fitted posterior" in text and "held-out log loss" not in text
     capsys.readouterr()
 
     before = post.read_bytes()

@@ -234,7 +234,10 @@ def _flex_dict():
     (lambda d: d.update(folds={"kind": "leave_label_out"}), "\\[folds\\] kind 'leave_label_out' needs label"),
     (lambda d: d.update(inference={"n_draws": 0}), "\\[inference\\] n_draws must be an integer >= 1"),
     (lambda d: d.update(goals={"accuracy": 0.02}), "\\[goals\\] unknown goal\\(s\\) \\['accuracy'\\]"),
-    (lambda d: d.update(goals={"ece": -1}), "\\[goals\\] ece must be a number >= 0"),
+    (lambda d: d.update(goals={"ece": -1}), "\\[goals\\] ece must be a finite number >= 0"),
+    (lambda d: d.update(goals={"accuracy_gap": float("inf")}), "\\[goals\\] accuracy_gap must be a finite number"),
+    (lambda d: d.update(report={"examples": {"tip": {"grasp": ["tip"]}}}),
+     "\\[report\\] example 'tip': grasp = \\['tip'\\]; a metadata value is a string or a number"),
     (lambda d: d.update(goals={"ece_prior": "flat"}), "\\[goals\\] ece_prior 'flat' is not a prior"),
     (lambda d: d.update(report={"examples": {"tip": {}}}), "\\[report\\] example 'tip': give at least one"),
     (lambda d: d.update(report={"figures": 1}), "\\[report\\] expected a table with 'examples'"),
@@ -417,5 +420,12 @@ def test_a_demo_run_folder_of_before_the_study_pipeline_still_reads(tmp_path, rn
     assert res.truth["B"].tolist() == ds["truth_B"].values.tolist() and res.mask.all()
     sc = pipeline.scores(res, np.random.default_rng(0), n_boot=20)
     assert sc["reference"] == "population_plugin" and set(sc["priors"]["uniform"]["trial"]) >= {"B", "S"}
+    # the paper study's goals: the gaps against the reference; the ECE goal is of a prior this
+    # run lacks, which is said, not silently dropped
+    assert set(sc["goals"]) == {"accuracy", "log_loss"}
+    assert any("ECE goal is of prior 'hierarchical'" in w for w in sc["warnings"])
+    res.references.clear()
+    sc = pipeline.scores(res, np.random.default_rng(0), n_boot=20)
+    assert sc["goals"] == {} and any("need a reference" in w for w in sc["warnings"])
     assert sc["priors"]["uniform"]["trial"]["B"]["accuracy"] == pytest.approx(
         np.mean(probs[0, 1, :, -1].sum(-1).argmax(-1) == res.truth["B"]))
