@@ -224,22 +224,14 @@ def _learn(study: Study, prior: str, data, mask, subjects, key, say):
     from hbm import collapsed, fit, learn
     from hbm import priors as _priors
 
-    net, latent = study.network, study.latent
-    prior = _priors.get(prior)
-    n_draws = study.setting(prior.draws_setting)
-    if prior.hierarchical:
-        post = fit.mcmc(net, data, key, prior, latent=latent, subjects=subjects, nuts=study.nuts, mask=mask,
-                        progress=False)
-        return fit.table_draws(post, key, n_draws)
-    if not latent:
-        return collapsed.from_posterior(learn.conjugate(net, data, prior, mask=mask))
-    if study.setting("latent_method") == "nuts":
-        post = fit.mcmc(net, data, key, prior, latent=latent, nuts=study.nuts, mask=mask, progress=False)
-        return fit.table_draws(post, key, n_draws)
-    res = fit.em(net, data, key, prior, latent=latent, n_iter=study.setting("em_iterations"), mask=mask)
-    if not res.converged:
-        say(f"    warning: EM ({prior}) did not converge in {study.setting('em_iterations')} iterations")
-    return {n: np.asarray(t)[None] for n, t in res.tables.items()}
+    post = _fit_all(study, prior, data, mask, subjects, key)
+    if isinstance(post, learn.DirichletPosterior):
+        return collapsed.from_posterior(post)
+    if isinstance(post, fit.EMResult):
+        if not post.converged:
+            say(f"    warning: EM ({prior}) did not converge in {study.setting('em_iterations')} iterations")
+        return {n: np.asarray(t)[None] for n, t in post.tables.items()}
+    return fit.table_draws(post, key, study.setting(_priors.get(prior).draws_setting))
 
 
 def answers(network, tables, evidence, targets, semantics, mask, key: jax.Array, n_draws: int,
