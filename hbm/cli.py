@@ -96,7 +96,7 @@ def _write_file(path: Path, force: bool, write) -> Path:
 
 
 def _check_priors(names) -> tuple:
-    from hbm.fit import PRIORS
+    from hbm.priors import NAMES as PRIORS
 
     out = []
     for n in names:
@@ -662,7 +662,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def parser() -> argparse.ArgumentParser:
-    from hbm.fit import PRIORS
+    from hbm.priors import NAMES as PRIORS
 
     ap = _Parser(prog="grasp-hbm", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="command", metavar="COMMAND", required=True, parser_class=_Parser)

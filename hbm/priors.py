@@ -21,11 +21,15 @@ equivalent; ``Uniform``/``K2`` give every row one pseudo-count per state whateve
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Mapping
-
-import numpy as np
+from typing import TYPE_CHECKING, Mapping
 
 from hbm.networks import Network
+
+if TYPE_CHECKING:
+    import numpy as np
+
+# numpy loads inside the functions that build pseudo-counts: the command line reads NAMES to
+# print its --help, which must not wait for numpy (issue 12, item 3).
 
 
 class Prior:
@@ -51,6 +55,8 @@ class Prior:
 
 
 def _full(network: Network, value: float) -> dict[str, np.ndarray]:
+    import numpy as np
+
     return {v.name: np.full(network.table_shape(v.name), float(value)) for v in network.variables}
 
 
@@ -67,6 +73,8 @@ class Dirichlet(Prior):
     name: str = "dirichlet"
 
     def concentration(self, network: Network) -> dict[str, np.ndarray]:
+        import numpy as np
+
         if isinstance(self.alpha, Mapping):
             unknown = [n for n in self.alpha if n not in network]
             if unknown:
@@ -121,6 +129,8 @@ class BDeu(Prior):
     name: str = field(default="bdeu")
 
     def concentration(self, network: Network) -> dict[str, np.ndarray]:
+        import numpy as np
+
         if not (np.isfinite(self.ess) and self.ess > 0):
             raise ValueError(f"prior 'bdeu': equivalent sample size must be > 0, got {self.ess}")
         return {

@@ -95,6 +95,27 @@ def test_every_subcommand_has_help(capsys):
         assert "usage: grasp-hbm " + sub in capsys.readouterr().out
 
 
+def test_help_and_option_errors_import_nothing_heavy():
+    """``--help`` and a bad option answer before numpy, JAX, NumPyro or xarray are imported (issue 12)."""
+    import subprocess
+    import sys
+
+    probe = (
+        "import sys\n"
+        "from hbm import cli\n"
+        "for argv in (['--help'], ['demo', '--help'], ['run', '--help'], ['demo', '--bogus'],\n"
+        "             ['demo', '--out', 'x', '--priors', 'flat'], ['fit', '--features', 'f.nc']):\n"
+        "    try:\n"
+        "        cli.main(argv)\n"
+        "    except SystemExit:\n"
+        "        pass\n"
+        "heavy = sorted(m for m in ('numpy', 'jax', 'numpyro', 'xarray', 'matplotlib', 'arviz') if m in sys.modules)\n"
+        "print('HEAVY', heavy)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout
+    assert "HEAVY []" in out, out
+
+
 def test_pipeline_of_subcommands_and_bad_input(tmp_path, capsys):
     data, feat, post, run = tmp_path / "data", tmp_path / "f.nc", tmp_path / "bdeu.nc", tmp_path / "run"
     assert cli.main(["simulate", "--out", str(data), *TINY_SIM]) == 0

@@ -83,3 +83,12 @@ def test_study_benchmarks_tiny():
     assert r["speedup"] > 0
     r = study_end_to_end.main(["--trials", "15", "--min-seconds", "0.5", "--max-seconds", "1", "--priors", "uniform"])
     assert r["trials"] == 15 and r["total_s"] > 0
+
+
+def test_cli_startup_benchmark(tmp_path):
+    from benchmarks import cli_startup
+
+    assert cli_startup.main(["--repeats", "1", "--json", str(tmp_path / "s.json")]) == 0
+    rows = json.loads((tmp_path / "s.json").read_text())["rows"]
+    assert set(rows) == set(cli_startup.CASES)
+    assert all(r["median_s"] > 0 for r in rows.values())
