@@ -57,4 +57,7 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
+    import hbm.cache
+
+    hbm.cache.enable()  # compile once per machine (docs/architecture.md; GRASP_HBM_CACHE=off: never)
     main()

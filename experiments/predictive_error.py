@@ -152,4 +152,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    import hbm.cache
+
+    hbm.cache.enable()  # compile once per machine (docs/architecture.md; GRASP_HBM_CACHE=off: never)
     raise SystemExit(main())

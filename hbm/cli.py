@@ -820,6 +820,9 @@ def main(argv=None) -> int:
         pass
     try:
         _check_options(args)
+        from hbm import cache
+
+        cache.enable()  # before anything compiles; imports nothing heavy (GRASP_HBM_CACHE=off: no cache)
         if getattr(args, "out", None):
             _not_an_input(Path(args.out), args)
         with warnings.catch_warnings():

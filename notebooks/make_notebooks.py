@@ -23,6 +23,8 @@ import sys, pathlib
 # run from a checkout without installing: make the package importable
 root = pathlib.Path.cwd() if (pathlib.Path.cwd() / "hbm").exists() else pathlib.Path.cwd().parent
 sys.path.insert(0, str(root))
+import hbm.cache
+hbm.cache.enable()  # compiled programs kept for the next run (GRASP_HBM_CACHE=off: not)
 import jax, numpy as np
 """)
 PLOTS = "import matplotlib.pyplot as plt\n"

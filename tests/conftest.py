@@ -1,8 +1,17 @@
 import contextlib
 import gc
 import os
+import tempfile
 
-import jax
+# One compilation cache for the whole run, empty at its start (so no test depends on an earlier
+# run's state): programs that several tests, notebook kernels and CLI subprocesses compile are
+# compiled once. GRASP_HBM_CACHE set by the caller (a folder, or off) wins.
+os.environ.setdefault("GRASP_HBM_CACHE", tempfile.mkdtemp(prefix="grasp-hbm-test-cache-"))
+import hbm.cache  # noqa: E402
+
+hbm.cache.enable()
+
+import jax  # noqa: E402
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, settings
