@@ -40,6 +40,7 @@ component are averaged into it) or, with a single component, the inner draws. Th
 
 from __future__ import annotations
 
+import functools
 import itertools
 from dataclasses import dataclass
 from typing import Mapping, Sequence
@@ -285,8 +286,9 @@ def predictive(tables: DirichletTables, evidence: Mapping[str, object], query=("
     run = dict(network=network, p=p, conc=conc, mean=mean, comps=comps, inner=inner, batches=batches,
                width=width, query=query, t=t)
     if not p.open:  # exact: no Monte Carlo error, infinitely many effective draws
-        out = _finish(_evaluate(ev=ev, valid=valid, mask=mask, batch=batch, key=key, proposal=None, **run), inner)
-        return infer.Predictive(out.mean, np.full(out.ess.shape, np.inf, np.float32), se=out.se)
+        mean_ = _exact(network, p, tables, ev, valid, batch, t, query)
+        return infer.Predictive(mean_, np.full(mean_.shape[:len(batch) + 1], np.inf, np.float32),
+                                se=np.zeros_like(mean_))
     # open rows: each grasp gets its own proposal, so grasps are evaluated one at a time
     flat = int(np.prod(batch, dtype=int))
     if flat == 0:
@@ -305,6 +307,131 @@ def predictive(tables: DirichletTables, evidence: Mapping[str, object], query=("
     out = _finish(acc, inner)
     return infer.Predictive(*(x.reshape(batch + x.shape[1:]) for x in (out.mean, out.ess)),
                             se=out.se.reshape(batch + out.se.shape[1:]))
+
+
+#: grasps per call of the compiled exact sum (memory: components x hypotheses x grasps, float64)
+EXACT_GRASPS = 64
+
+
+def _bucket(n: int) -> int:
+    """``n`` rounded up to the next of 1, 2, 3, 4, 6, 8, 12, 16, 24, ...: padded shapes repeat
+    across folds and studies, so the compiled sum is reused (at most a third is padding)."""
+    b = 1
+    while b < n:
+        b = b * 3 // 2 if b >= 2 and (b & (b - 1)) == 0 else (1 << b.bit_length() if b > 1 else 2)
+    return b
+
+
+def _exact(network: Network, p: _Plan, tables: DirichletTables, ev: Mapping, valid: np.ndarray, batch, t: int,
+           query) -> np.ndarray:
+    """The answers when every relevant sample row is closed: for each hypothesis h,
+
+        ``log P_d(h, data_1..t) = log P_d(h, trial evidence) + sum over closed tables of the
+        Dirichlet-multinomial terms of samples 1..t``
+
+    for every component d, then ``P(h | data_1..t) ∝ sum_d exp(...)`` -- no filter, no draws.
+    The trial part is small and computed here; the closed terms and the sum over components run
+    in one compiled float64 program (:func:`_exact_sum`) over padded (bucketed) shapes."""
+    hyp = p.hyp
+    cards = tuple(network[h].card for h in hyp)
+    n_h = int(np.prod(cards, dtype=int))
+    hcfg = np.array(list(itertools.product(*(range(c) for c in cards))), np.int64).reshape(n_h, len(hyp))
+    g = int(np.prod(batch, dtype=int))
+    if g == 0:
+        raise ValueError(f"no grasps to answer: the evidence's batch shape is {batch}")
+    d = tables.n_components
+    mean = tables.mean()
+    # log P_d(h, trial evidence): the trial tables at their means, (D, H, G)
+    prior = np.zeros((d, n_h, g))
+    for n in p.trial:
+        idx = []
+        for v in network.parents(n) + (n,):
+            if v in hyp:
+                idx.append(np.broadcast_to(hcfg[:, hyp.index(v)][:, None], (n_h, g)))
+            else:
+                e = np.asarray(ev[v])
+                e = e if e.ndim == len(batch) else e[..., 0]
+                idx.append(np.broadcast_to(np.broadcast_to(e, batch).reshape(1, g), (n_h, g)))
+        flat = np.ravel_multi_index(idx, network.table_shape(n))
+        prior += np.log(mean[n].reshape(d, -1)[:, flat])
+    # shapes padded to buckets: components (weight zero), grasps (copies of the first) and
+    # samples (not valid) -- the compiled sum is reused across folds, priors and studies
+    dp, tp = _bucket(d), _bucket(t)
+    gb = min(_bucket(g), EXACT_GRASPS)
+    gp = -(-g // gb) * gb
+    prior = np.pad(prior, ((0, dp - d), (0, 0), (0, gp - g)), constant_values=-np.inf)
+
+    def pad(x, fill=0):  # (..., *batch, T) -> (..., gp, tp)
+        x = x.reshape(x.shape[:x.ndim - len(batch) - 1] + (g, t))
+        return np.pad(x, [(0, 0)] * (x.ndim - 2) + [(0, gp - g), (0, tp - t)], constant_values=fill)
+
+    closed, concs, ks = [], [], []
+    for n in p.closed:
+        c = _Closed(network, n, hyp, ev, batch, t, valid)
+        hmap = np.zeros(n_h, np.int32)
+        if c.hp:
+            hmap = np.ravel_multi_index(tuple(hcfg[:, hyp.index(q)] for q in c.hp), c.cfg_shape).astype(np.int32)
+        concs.append(np.pad(tables.concentration[n].reshape(d, -1), ((0, dp - d), (0, 0)), constant_values=1.0))
+        closed.append((pad(c.cell).astype(np.int32), pad(c.rows).astype(np.int32),
+                       pad(c.n_cell).astype(np.float64), pad(c.n_row).astype(np.float64), hmap))
+        ks.append(c.k)
+    valid_p = pad(np.asarray(valid).reshape(g, t), False).astype(bool)
+    parts = []
+    with jax.enable_x64(True):
+        concs_j = tuple(jnp.asarray(a) for a in concs)
+        for s0 in range(0, gp, gb):
+            sl = slice(s0, s0 + gb)
+            parts.append(np.asarray(_exact_sum(
+                jnp.asarray(prior[:, :, sl]), concs_j,
+                tuple((cl[:, sl], rw[:, sl], nc[:, sl], nr[:, sl], hm) for cl, rw, nc, nr, hm in closed),
+                jnp.asarray(valid_p[sl]), tuple(ks))))
+    log_joint = np.concatenate(parts, axis=1)[:, :g, :t]                      # (H, G, T)
+    if not np.all(np.isfinite(log_joint).any(axis=0)):
+        gi, ti = (int(i) for i in np.argwhere(~np.isfinite(log_joint).any(axis=0))[0])
+        idx = tuple(int(i) for i in np.unravel_index(gi, batch)) + (ti,)
+        raise ValueError(f"evidence has probability zero under every table draw at (*batch, time) index {idx}; "
+                         f"the posterior is undefined there")
+    top = log_joint.max(axis=0, keepdims=True)
+    post = np.exp(log_joint - top)
+    post = post / post.sum(axis=0, keepdims=True)
+    post = np.moveaxis(post, 0, -1).reshape(tuple(batch) + (t,) + cards)
+    other = tuple(len(batch) + 1 + j for j, h in enumerate(hyp) if h not in query)
+    if other:
+        post = post.sum(axis=other)
+    kept = [h for h in hyp if h in query]
+    post = np.moveaxis(post, [len(batch) + 1 + kept.index(q) for q in query],
+                       list(range(len(batch) + 1, len(batch) + 1 + len(query))))
+    return post.astype(np.float32)
+
+
+@functools.partial(jax.jit, static_argnames=("ks",))
+def _exact_sum(prior, concs, closed, valid, ks):
+    """``log sum_d exp(log P_d(h, data_1..t))`` for every sample t, ``(H, grasps, samples)``.
+
+    ``prior``: ``(D, H, G)``; per closed table its flat concentrations ``(D, rows * k)`` in
+    ``concs``, its number of states in ``ks`` and in ``closed`` ``(cell, row, n_cell, n_row,
+    hmap)``: the cell and row of every sample under each configuration of the table's hypothesis
+    parents ``(C, G, T)``, the counts of the same cell and row before it, and each hypothesis'
+    configuration ``(H,)``. One step per sample carries each table's running log terms
+    ``(D, C, G)``: the Dirichlet-multinomial factor of sample t is
+    ``(a_cell + n_cell) / (a_row + n_row)``."""
+    a_rows = tuple(a.reshape(a.shape[0], -1, k).sum(-1) for a, k in zip(concs, ks))
+
+    def step(cums, xs):
+        per_table, ok = xs
+        j, out = prior, []
+        for (cell, row, n_cell, n_row), a, a_row, cum, (*_, hmap) in zip(per_table, concs, a_rows, cums, closed):
+            term = jnp.log((a[:, cell] + n_cell) / (a_row[:, row] + n_row))       # (D, C, G)
+            cum = cum + jnp.where(ok, term, 0.0)
+            out.append(cum)
+            j = j + cum[:, hmap]
+        return tuple(out), jax.nn.logsumexp(j, axis=0)
+
+    d, _, g = prior.shape
+    init = tuple(jnp.zeros((d, c[0].shape[0], g), prior.dtype) for c in closed)
+    xs = (tuple(tuple(jnp.moveaxis(x, -1, 0) for x in c[:4]) for c in closed), jnp.moveaxis(valid, -1, 0))
+    _, out = jax.lax.scan(step, init, xs)                                        # (T, H, G)
+    return jnp.moveaxis(out, 0, -1)
 
 
 #: Proposal of the open rows for a grasp: ``Dirichlet(a + TEMPER * expected counts)``, the
