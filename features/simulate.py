@@ -105,6 +105,8 @@ def subject_tables(network, population, key: jax.Array, subjects, kappa: float) 
 
     ``kappa = inf`` gives every subject the population tables.
     """
+    from hbm.tables import dirichlet_rows
+
     out = {}
     keys = jax.random.split(key, len(subjects))
     for s, k in zip(subjects, keys):
@@ -115,8 +117,7 @@ def subject_tables(network, population, key: jax.Array, subjects, kappa: float) 
         tab = {}
         for kk, n in zip(ks, network.names):
             a = np.maximum(kappa * np.asarray(population[n], dtype=np.float64), CONCENTRATION_FLOOR)
-            g = jax.random.loggamma(kk, jnp.asarray(a, jnp.float32), dtype=jnp.float32)
-            tab[n] = np.asarray(jax.nn.softmax(g, axis=-1), dtype=np.float32)
+            tab[n] = np.asarray(dirichlet_rows(kk, a), dtype=np.float32)
         out[s] = tab
     return out
 

@@ -51,6 +51,7 @@ import numpy as np
 
 from hbm import infer
 from hbm.networks import Network
+from hbm.tables import dirichlet_rows
 
 
 @dataclass(frozen=True)
@@ -110,8 +111,7 @@ def _draw(conc: Mapping, names, comp: np.ndarray, key, dtype=jnp.float32) -> dic
     space (log-gamma then softmax), so tiny concentrations cannot give 0/0."""
     out = {}
     for k, n in zip(jax.random.split(key, max(len(names), 1)), names):
-        a = jnp.asarray(conc[n][comp], dtype)
-        out[n] = jax.nn.softmax(jax.random.loggamma(k, a, dtype=dtype), axis=-1)
+        out[n] = dirichlet_rows(k, conc[n][comp], dtype=dtype)
     return out
 
 
@@ -500,7 +500,8 @@ def _log_dirichlet(theta: np.ndarray, a: np.ndarray) -> np.ndarray:
 
 def _evaluate(network, p, conc, mean, comps, inner, batches, width, query, t, ev, valid, mask, batch, key,
               proposal):
-    """Running sums of the weighted answers over every batch of evaluations (see _accumulate)."""
+    """Running sums of the weighted answers over every batch of evaluations (see _accumulate),
+    the open rows drawn from each grasp's ``proposal`` (the exact path is :func:`_exact`)."""
     closed = [_Closed(network, n, p.hyp, ev, batch, t, valid) for n in p.closed]
     nh = len(p.hyp)
     q_axes = [p.hyp.index(q) for q in query]
@@ -518,29 +519,25 @@ def _evaluate(network, p, conc, mean, comps, inner, batches, width, query, t, ev
             elif n not in p.open:
                 draw[n] = mean[n][comp].astype(np.float32)
         rng = _generator(kb)
-        if proposal is None:
-            draw.update({n: _dirichlet(rng, conc[n][comp]) for n in p.open})
-        else:
-            # defensive mixture: with probability DEFENSIVE an evaluation's open rows come from
-            # their prior, else from the grasp's proposal -- the weights stay below 1 / DEFENSIVE
-            prop = {n: conc[n] + proposal[n][None] for n in p.open}
-            pick = rng.random(len(comp)) < DEFENSIVE
-            for n in p.open:
-                a = prop[n][comp]
-                a[pick] = conc[n][comp[pick]]
-                draw[n] = _dirichlet(rng, a)
+        # defensive mixture: with probability DEFENSIVE an evaluation's open rows come from
+        # their prior, else from the grasp's proposal -- the weights stay below 1 / DEFENSIVE
+        prop = {n: conc[n] + proposal[n][None] for n in p.open}
+        pick = rng.random(len(comp)) < DEFENSIVE
+        for n in p.open:
+            a = prop[n][comp]
+            a[pick] = conc[n][comp[pick]]
+            draw[n] = _dirichlet(rng, a)
         post, log_ev = infer.filter(network, draw, {n: ev[n] for n in p.evidence}, p.hyp, semantics="trial", mask=mask,
                                     log_evidence=True, on_impossible="nan")
         with np.errstate(divide="ignore", invalid="ignore"):
             joint = np.log(np.asarray(post, np.float64)) + log_ev.reshape(log_ev.shape + (1,) * nh)
         joint = np.where(np.isnan(joint), -np.inf, joint)
-        if proposal is not None:  # importance weights, over the rows each hypothesis uses
-            lp = lq = 0.0
-            for n in p.open:
-                th = np.asarray(draw[n], np.float64)
-                lp = lp + _rows_of_hypotheses(network, n, _log_dirichlet(th, conc[n][comp]), p.hyp, nb)
-                lq = lq + _rows_of_hypotheses(network, n, _log_dirichlet(th, prop[n][comp]), p.hyp, nb)
-            joint = joint + lp - np.logaddexp(np.log1p(-DEFENSIVE) + lq, np.log(DEFENSIVE) + lp)
+        lp = lq = 0.0  # importance weights, over the rows each hypothesis uses
+        for n in p.open:
+            th = np.asarray(draw[n], np.float64)
+            lp = lp + _rows_of_hypotheses(network, n, _log_dirichlet(th, conc[n][comp]), p.hyp, nb)
+            lq = lq + _rows_of_hypotheses(network, n, _log_dirichlet(th, prop[n][comp]), p.hyp, nb)
+        joint = joint + lp - np.logaddexp(np.log1p(-DEFENSIVE) + lq, np.log(DEFENSIVE) + lp)
         joint = joint.reshape(width + joint.shape[1:])            # (comp, inner, *batch, time, *hyp)
         for c in closed:
             joint = joint + _align_closed(c, c.log_terms(conc[c.name][cu]), p.hyp, network, nb)[:, None]

@@ -25,6 +25,7 @@ import numpy as np
 from hbm import model as _model
 from hbm import priors as _priors
 from hbm.networks import Network, from_spec, to_spec
+from hbm.tables import dirichlet_rows
 
 RHAT_MAX = 1.01
 ESS_MIN = 400
@@ -128,8 +129,7 @@ class MCMCPosterior:
         for k, n in zip(jax.random.split(key, len(net)), net.names):
             mu = self._stack(f"mu_{n}")
             kappa = self._stack(f"kappa_{n}").reshape((-1,) + (1,) * (mu.ndim - 1))
-            g = jax.random.loggamma(k, jnp.asarray(kappa * mu + _model.CONCENTRATION_FLOOR, dtype=jnp.float32), dtype=jnp.float32)
-            out[n] = jax.nn.softmax(g, axis=-1)
+            out[n] = dirichlet_rows(k, kappa * mu + _model.CONCENTRATION_FLOOR)
         return out
 
     def population(self) -> dict:
@@ -346,8 +346,7 @@ def mcmc_folds(network: Network, parts: Sequence, key: jax.Array, prior: _priors
             kap = raw["kappa"][..., packing.table_index[kc]][..., None]  # (chain, draw, part, rows, 1)
             a = kap * raw[f"mu_card{kc}"] + _model.CONCENTRATION_FLOOR
             a = a[:, :, :, None] + counts[kc][None, None]                 # (chain, draw, part, group, rows, k)
-            g = jax.random.loggamma(kk, jnp.asarray(a, jnp.float32), dtype=jnp.float32)
-            theta_packed[kc] = np.asarray(jax.nn.softmax(g, axis=-1))
+            theta_packed[kc] = np.asarray(dirichlet_rows(kk, a))
         thetas = packing.unpack(theta_packed, network)
         out = []
         for i, st in enumerate(stats):

@@ -26,7 +26,7 @@ from scipy.special import gammaln
 
 from hbm import priors as _priors
 from hbm.networks import Network
-from hbm.tables import Tables
+from hbm.tables import Tables, dirichlet_rows
 
 Counts = dict[str, np.ndarray]
 
@@ -211,9 +211,8 @@ class DirichletPosterior:
         keys = jax.random.split(key, len(self.network))
         out = {}
         for k, name in zip(keys, self.network.names):
-            a = jnp.asarray(self.concentration[name], dtype=dtype)
-            g = jax.random.loggamma(k, a, shape=(int(n),) + a.shape, dtype=dtype)
-            out[name] = jax.nn.softmax(g, axis=-1)
+            a = np.asarray(self.concentration[name])
+            out[name] = dirichlet_rows(k, np.broadcast_to(a, (int(n),) + a.shape), dtype=dtype)
         return out
 
     def log_marginal_likelihood(self) -> float:

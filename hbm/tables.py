@@ -29,6 +29,30 @@ def uniform(network: Network, dtype=jnp.float32) -> Tables:
     }
 
 
+def dirichlet_rows(key: jax.Array, concentration, dtype=jnp.float32) -> jax.Array:
+    """A Dirichlet draw of every row (last axis) of ``concentration``: the very numbers of
+    ``softmax(jax.random.loggamma(key, concentration))``, in log space so tiny concentrations
+    cannot give 0/0.
+
+    ``jax.random.loggamma`` compiles a gamma sampler for every new shape (~2 s each on 2 cores;
+    a tiny demo compiled 24 of them, 47 s). Here the rows are flattened and padded to a power of
+    two, so one program serves every table with the same number of states; the key's stream is a
+    prefix of the padded one's, so the draws are unchanged (``tests/test_tables.py``)."""
+    a = np.asarray(concentration, dtype=np.dtype(dtype))
+    if a.ndim == 0:
+        raise ValueError("concentration needs a last axis of states")
+    k, rows = a.shape[-1], int(np.prod(a.shape[:-1], dtype=int))
+    padded = 1 << max(rows - 1, 0).bit_length()
+    flat = np.ones((padded, k), a.dtype)
+    flat[:rows] = a.reshape(rows, k)
+    return _dirichlet_rows(key, flat)[:rows].reshape(a.shape)
+
+
+@jax.jit
+def _dirichlet_rows(key, a):
+    return jax.nn.softmax(jax.random.loggamma(key, a, dtype=a.dtype), axis=-1)
+
+
 def random(network: Network, key: jax.Array, concentration: float = 1.0, n_draws: int | None = None,
            dtype=jnp.float32) -> Tables:
     """Tables with rows drawn from a symmetric Dirichlet(``concentration``).
@@ -47,8 +71,7 @@ def random(network: Network, key: jax.Array, concentration: float = 1.0, n_draws
     out = {}
     for k, v in zip(keys, network.variables):
         shape = lead + network.table_shape(v.name)
-        log_gamma = jax.random.loggamma(k, jnp.full(shape, concentration, dtype=dtype), dtype=dtype)
-        out[v.name] = jax.nn.softmax(log_gamma, axis=-1)
+        out[v.name] = dirichlet_rows(k, np.full(shape, concentration), dtype=dtype)
     return out
 
 
