@@ -92,3 +92,11 @@ def test_cli_startup_benchmark(tmp_path):
     rows = json.loads((tmp_path / "s.json").read_text())["rows"]
     assert set(rows) == set(cli_startup.CASES)
     assert all(r["median_s"] > 0 for r in rows.values())
+
+
+def test_predictive_throughput_benchmark_tiny():
+    from benchmarks import predictive_throughput
+
+    r = predictive_throughput.main(["--draws", "8", "--grasps", "3", "--samples", "5", "--repeats", "1"])
+    assert set(r["rows"]) == {"filter, draw axis", "infer.predictive", "collapsed.predictive"}
+    assert all(x["draw_samples_per_s"] > 0 for x in r["rows"].values())
