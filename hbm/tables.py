@@ -29,28 +29,32 @@ def uniform(network: Network, dtype=jnp.float32) -> Tables:
     }
 
 
+#: the smallest padded length of a gamma draw: one compiled sampler serves every small table
+MIN_GAMMA_DRAWS = 16384
+
+
 def dirichlet_rows(key: jax.Array, concentration, dtype=jnp.float32) -> jax.Array:
     """A Dirichlet draw of every row (last axis) of ``concentration``: the very numbers of
     ``softmax(jax.random.loggamma(key, concentration))``, in log space so tiny concentrations
     cannot give 0/0.
 
-    ``jax.random.loggamma`` compiles a gamma sampler for every new shape (~2 s each on 2 cores;
-    a tiny demo compiled 24 of them, 47 s). Here the rows are flattened and padded to a power of
-    two, so one program serves every table with the same number of states; the key's stream is a
-    prefix of the padded one's, so the draws are unchanged (``tests/test_tables.py``)."""
+    ``jax.random.loggamma`` compiles a gamma sampler for every new shape (1-2 s each on 2 cores;
+    a tiny demo compiled 24 of them, 47 s). Here the concentrations are flattened and padded to
+    a power of two of at least :data:`MIN_GAMMA_DRAWS`, so a handful of compiled samplers serve
+    every table of a run; the key's stream is a prefix of the padded one's, so the draws are
+    unchanged (``tests/test_tables.py``)."""
     a = np.asarray(concentration, dtype=np.dtype(dtype))
     if a.ndim == 0:
         raise ValueError("concentration needs a last axis of states")
-    k, rows = a.shape[-1], int(np.prod(a.shape[:-1], dtype=int))
-    padded = 1 << max(rows - 1, 0).bit_length()
-    flat = np.ones((padded, k), a.dtype)
-    flat[:rows] = a.reshape(rows, k)
-    return _dirichlet_rows(key, flat)[:rows].reshape(a.shape)
+    n = a.size
+    flat = np.ones(max(MIN_GAMMA_DRAWS, 1 << max(n - 1, 0).bit_length()), a.dtype)
+    flat[:n] = a.reshape(-1)
+    return jax.nn.softmax(np.asarray(_loggamma(key, flat))[:n].reshape(a.shape), axis=-1)
 
 
 @jax.jit
-def _dirichlet_rows(key, a):
-    return jax.nn.softmax(jax.random.loggamma(key, a, dtype=a.dtype), axis=-1)
+def _loggamma(key, a):
+    return jax.random.loggamma(key, a, dtype=a.dtype)
 
 
 def random(network: Network, key: jax.Array, concentration: float = 1.0, n_draws: int | None = None,

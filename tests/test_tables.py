@@ -57,17 +57,20 @@ def test_from_arrays_validates():
         tbl.from_arrays(EQ1, arrays)
 
 
-def test_dirichlet_rows_are_jax_s_own_draws_compiled_once_per_state_count():
-    """Padding the rows to a power of two changes no number: the key's stream is a prefix."""
-    from hbm.tables import _dirichlet_rows, dirichlet_rows
+def test_dirichlet_rows_are_jax_s_own_draws_from_one_compiled_sampler():
+    """Padding the draws to a power of two changes no number: the key's stream is a prefix."""
+    from hbm.tables import _loggamma, dirichlet_rows
 
     key = jax.random.key(7)
     a = np.random.default_rng(3).gamma(1.0, 1.0, (5, 2, 3)) + 0.01
     want = jax.nn.softmax(jax.random.loggamma(key, jnp.asarray(a, jnp.float32), dtype=jnp.float32), axis=-1)
     np.testing.assert_array_equal(dirichlet_rows(key, a), want)
-    before = _dirichlet_rows._cache_size()
-    for shape in [(9, 3), (3, 4, 3), (16, 3)]:  # 9, 12 and 16 rows: one padded program of 16
+    big = np.random.default_rng(4).gamma(1.0, 1.0, (7000, 3)) + 0.01   # past the smallest padded length
+    want = jax.nn.softmax(jax.random.loggamma(key, jnp.asarray(big, jnp.float32), dtype=jnp.float32), axis=-1)
+    np.testing.assert_array_equal(dirichlet_rows(key, big), want)
+    before = _loggamma._cache_size()
+    for shape in [(9, 3), (3, 4, 2), (16, 5), (100, 4, 2)]:  # every small table: the one padded program
         dirichlet_rows(key, np.ones(shape))
-    assert _dirichlet_rows._cache_size() - before <= 1
+    assert _loggamma._cache_size() == before
     with pytest.raises(ValueError, match="last axis"):
         dirichlet_rows(key, 1.0)
