@@ -139,7 +139,10 @@ class MCMCPosterior:
         return {n: jnp.asarray(self._stack(f"mu_{n}")) for n in self.network.names}
 
     def diagnostics(self) -> dict:
-        return diagnostics(self.idata)
+        """:func:`diagnostics` of the draws, computed once (ArviZ takes ~2 s on a small model)."""
+        if "_diagnostics" not in self.__dict__:  # the draws never change: cache past the frozen fields
+            self.__dict__["_diagnostics"] = diagnostics(self.idata)
+        return dict(self.__dict__["_diagnostics"])
 
     def save(self, path) -> None:
         """Write as NetCDF (ArviZ); the network spec and model kind are in the posterior's attrs."""
