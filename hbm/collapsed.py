@@ -262,13 +262,15 @@ def predictive(tables: DirichletTables, evidence: Mapping[str, object], query=("
         valid = np.broadcast_to(m, full)
     else:
         valid = np.ones(full, bool)
+    if not p.open:  # exact: no Monte Carlo error, infinitely many effective draws
+        mean_ = _exact(network, p, tables, ev, valid, batch, t, query)
+        return infer.Predictive(mean_, np.full(mean_.shape[:len(batch) + 1], np.inf, np.float32),
+                                se=np.zeros_like(mean_))
     conc = tables.concentration
     mean = tables.mean()
     n_comp = tables.n_components
     n_draws = int(n_draws)
-    if not p.open:  # exact: one evaluation per component
-        comps, inner = np.arange(n_comp), 1
-    elif n_comp == 1:
+    if n_comp == 1:
         comps, inner = np.zeros(1, int), n_draws
     else:  # at least two inner draws per component, for its within-component variance
         inner = max(2, -(-n_draws // n_comp))
@@ -285,10 +287,6 @@ def predictive(tables: DirichletTables, evidence: Mapping[str, object], query=("
         width = (step, inner)
     run = dict(network=network, p=p, conc=conc, mean=mean, comps=comps, inner=inner, batches=batches,
                width=width, query=query, t=t)
-    if not p.open:  # exact: no Monte Carlo error, infinitely many effective draws
-        mean_ = _exact(network, p, tables, ev, valid, batch, t, query)
-        return infer.Predictive(mean_, np.full(mean_.shape[:len(batch) + 1], np.inf, np.float32),
-                                se=np.zeros_like(mean_))
     # open rows: each grasp gets its own proposal, so grasps are evaluated one at a time
     flat = int(np.prod(batch, dtype=int))
     if flat == 0:
@@ -395,13 +393,18 @@ def _exact(network: Network, p: _Plan, tables: DirichletTables, ev: Mapping, val
     post = np.exp(log_joint - top)
     post = post / post.sum(axis=0, keepdims=True)
     post = np.moveaxis(post, 0, -1).reshape(tuple(batch) + (t,) + cards)
-    other = tuple(len(batch) + 1 + j for j, h in enumerate(hyp) if h not in query)
+    return _to_query(post, hyp, query).astype(np.float32)
+
+
+def _to_query(x: np.ndarray, hyp: Sequence[str], query: Sequence[str]) -> np.ndarray:
+    """``(..., *hypothesis cards)`` -> ``(..., *query cards)``: the hypothesis variables that are
+    not queried summed out, the rest in the query's order."""
+    lead = x.ndim - len(hyp)
+    other = tuple(lead + j for j, h in enumerate(hyp) if h not in query)
     if other:
-        post = post.sum(axis=other)
+        x = x.sum(axis=other)
     kept = [h for h in hyp if h in query]
-    post = np.moveaxis(post, [len(batch) + 1 + kept.index(q) for q in query],
-                       list(range(len(batch) + 1, len(batch) + 1 + len(query))))
-    return post.astype(np.float32)
+    return np.moveaxis(x, [lead + kept.index(q) for q in query], list(range(lead, lead + len(query))))
 
 
 @functools.partial(jax.jit, static_argnames=("ks",))
@@ -504,8 +507,6 @@ def _evaluate(network, p, conc, mean, comps, inner, batches, width, query, t, ev
     the open rows drawn from each grasp's ``proposal`` (the exact path is :func:`_exact`)."""
     closed = [_Closed(network, n, p.hyp, ev, batch, t, valid) for n in p.closed]
     nh = len(p.hyp)
-    q_axes = [p.hyp.index(q) for q in query]
-    other = tuple(i for i in range(nh) if i not in q_axes)
     nb = len(batch)
     acc, top = None, None
     for bi, (kb, (cs, m)) in enumerate(zip(jax.random.split(key, len(batches)), batches)):
@@ -547,11 +548,7 @@ def _evaluate(network, p, conc, mean, comps, inner, batches, width, query, t, ev
         with np.errstate(invalid="ignore", over="ignore"):
             share = np.exp(joint - log_w.reshape(log_w.shape + (1,) * nh))
         share = np.where(np.isfinite(log_w).reshape(log_w.shape + (1,) * nh), share, 0.0)
-        if other:
-            share = share.sum(axis=tuple(share.ndim - nh + j for j in other))
-        kept = [j for j in range(nh) if j not in other]
-        share = np.moveaxis(share, [share.ndim - len(kept) + kept.index(j) for j in q_axes],
-                            list(range(share.ndim - len(q_axes), share.ndim)))
+        share = _to_query(share, p.hyp, query)
         flat = log_w.reshape((-1,) + log_w.shape[2:])
         if top is None:
             top = np.full(flat.shape[1:], -np.inf)

@@ -34,6 +34,7 @@ import numpyro.distributions as dist
 from hbm.infer import _eliminate, _gather
 from hbm.learn import prepare
 from hbm.networks import Network
+from hbm.tables import dirichlet_rows
 
 #: Added to ``kappa * mu`` so that no subject-level Dirichlet concentration is exactly zero.
 CONCENTRATION_FLOOR = 1e-6
@@ -312,7 +313,7 @@ def draw_subject_tables(stats: Stats, samples: Mapping[str, jax.Array], key: jax
         lead = kappa.ndim
         a = kappa.reshape(kappa.shape + (1,) * (mu.ndim - lead)) * mu + CONCENTRATION_FLOOR
         a = jnp.expand_dims(a, lead) + jnp.asarray(stats.counts[v], a.dtype)
-        out[f"theta_{v}"] = jax.nn.softmax(jax.random.loggamma(k, a.astype(jnp.float32), dtype=jnp.float32), axis=-1)
+        out[f"theta_{v}"] = dirichlet_rows(k, a)
     return out
 
 
