@@ -68,6 +68,7 @@ class DirichletTables:
     concentration: dict
 
     def __post_init__(self):
+        self.network.require_static("hbm.collapsed")
         conc, d = {}, None
         for n in self.network.names:
             if n not in self.concentration:

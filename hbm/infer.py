@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hbm.networks import Network
+from hbm.networks import Network, lag_source
 from hbm.tables import validate as _validate_tables
 
 SEMANTICS = ("paper", "trial")
@@ -261,6 +261,7 @@ def posterior(network: Network, tables, evidence: Mapping[str, object], query) -
     Returns:
         ``([n_draws,] *batch, |q1|, |q2|, ...)``: the normalised joint over the query variables.
     """
+    network.require_static("hbm.infer.posterior (one sample at a time)")
     query = _check_names(network, evidence, query)
     tables, n_draws = _check_tables(network, tables)
     ev, batch = _prepare_evidence(network, evidence)
@@ -273,7 +274,9 @@ def posterior(network: Network, tables, evidence: Mapping[str, object], query) -
 
 
 def log_likelihood(network: Network, tables, evidence: Mapping[str, object]) -> jax.Array:
-    """``log P(evidence)`` per row, all other variables summed out: ``([n_draws,] *batch)``."""
+    """``log P(evidence)`` per row, all other variables summed out: ``([n_draws,] *batch)``.
+    (A dynamic network's sequences: ``filter(..., log_evidence=True)``.)"""
+    network.require_static("hbm.infer.log_likelihood (one sample at a time)")
     _check_evidence_names(network, evidence)
     if not evidence:
         raise ValueError("log_likelihood needs at least one evidence variable")
@@ -346,6 +349,19 @@ def _sample_terms(network, lt, factor_names, observed, keep, full, lookup, trans
     return [_Terms(table=f(table), index=idx) for f in transforms]
 
 
+def _two_sum(hi, lo, m):
+    """``hi + lo + m`` as a new unevaluated pair ``(hi, lo)`` (error-free TwoSum, Fast2Sum).
+
+    A filter's running log-evidence offset grows like the grasp's log evidence (~1e6 nats at 10^6
+    samples), far past float32's resolution for the few-nat steps added to it; as a pair of floats
+    it carries ~48 bits, and the caller adds the parts in float64."""
+    s = hi + m
+    b = s - hi
+    lo = lo + ((hi - (s - b)) + (m - b))
+    hi = s + lo
+    return hi, lo - (hi - s)
+
+
 #: Trials per chunk of the time recursion: small enough that a chunk's running state and
 #: answers stay in cache, large enough to amortise the loop.
 CHUNK = 100
@@ -393,24 +409,7 @@ def _filter_fn(network: Network, query: tuple, sample_ev: tuple, trial_ev: tuple
     q_cards = tuple(cards[q] for q in query)
 
     def finish(logp, keep, shifted=False):
-        """(rows, *keep cards) unnormalised log-joint -> (rows, *query cards) posterior.
-
-        Exponentiates once after shifting the maximum to 0 (``shifted``: it already is), then
-        sums out non-query variables and normalises in probability space; all -inf gives NaN,
-        which the caller reports as impossible evidence.
-        """
-        axes = tuple(range(1, logp.ndim))
-        if not shifted:
-            logp = logp - jnp.max(logp, axis=axes, keepdims=True)
-        e = jnp.exp(logp)
-        drop = tuple(1 + i for i, k in enumerate(keep) if k not in query)
-        if drop:
-            e = jnp.sum(e, axis=drop)
-        rest = [k for k in keep if k in query]
-        perm = (0,) + tuple(1 + rest.index(q) for q in query)
-        if perm != tuple(range(len(perm))):
-            e = jnp.transpose(e, perm)
-        return e / jnp.sum(e, axis=tuple(range(1, e.ndim)), keepdims=True)
+        return _finish(logp, keep, query, shifted)
 
     def trial_semantics(lt, sev, tev, mask, full):
         nb = len(full)
@@ -434,19 +433,11 @@ def _filter_fn(network: Network, query: tuple, sample_ev: tuple, trial_ev: tuple
         prior = prior - offset
         if with_evidence:
             def add(state, term):
-                # The running offset grows like the grasp's log evidence (~1e6 nats at 10^6
-                # samples), far past float32's resolution for the few-nat steps added to it.
-                # It is kept as an unevaluated sum hi + lo of two floats (error-free TwoSum),
-                # which carries ~48 bits; the caller adds the parts in float64.
                 acc, hi, lo = state
                 acc = acc + term
                 m = _safe_max(acc, var_axes).reshape(hi.shape)
                 acc = acc - m.reshape(m.shape + (1,) * len(free))
-                s = hi + m
-                b = s - hi
-                lo = lo + ((hi - (s - b)) + (m - b))
-                hi = s + lo                      # renormalise (Fast2Sum, |s| >= |lo|)
-                lo = lo - (hi - s)
+                hi, lo = _two_sum(hi, lo, m)
                 tail = lo + jnp.log(jnp.sum(jnp.exp(acc), axis=var_axes))
                 return (acc, hi, lo), (finish(acc, free, shifted=True), hi, tail)
 
@@ -543,8 +534,194 @@ def _filter_fn(network: Network, query: tuple, sample_ev: tuple, trial_ev: tuple
     return jax.jit(fn)
 
 
+@functools.lru_cache(maxsize=256)
+def _dynamic_filter_fn(network: Network, query: tuple, sample_ev: tuple, trial_ev: tuple, with_mask: bool,
+                       with_draws: bool, lookup, with_evidence: bool):
+    """The trial semantics of a dynamic network: the forward algorithm, per hypothesis ``z`` of
+    the unobserved trial-level variables, over the *interface* -- the sample-level variables whose
+    previous value some table reads (``P`` and ``V`` in ``eq1_dynamic``).
+
+    State after sample t, per trial: ``s[z]`` = log P(z, evidence 1..t) (up to a per-trial
+    constant) and ``a[z, i]`` = P(interface at t = i | z, evidence 1..t), normalised per z. A
+    step multiplies ``a`` by the sample's matrix ``M[z, i, j]`` = P(interface j, this sample's
+    evidence | z, previous interface i) -- every other latent sample variable summed out -- and
+    moves the row sums into ``s``: the scaled forward algorithm, one scale per hypothesis, so no
+    hypothesis can underflow against another. An observed interface variable enters ``M`` as an
+    indicator of its observed state, which is what lets a masked sample leave it latent (summed
+    out) and the chain continue through it exactly. The first sample reads the ``<start>`` rows.
+    """
+    cards = network.cards
+    relevant = _relevant(network, query + sample_ev + trial_ev)
+    q_cards = tuple(cards[q] for q in query)
+    free = tuple(n for n in relevant if network.plate(n) == "trial" and n not in trial_ev)
+    sample_vars = tuple(n for n in relevant if network.plate(n) == "sample")
+    lag_refs = tuple(sorted({p for n in sample_vars for p in network.lags(n)}))
+    iface = tuple(lag_source(r) for r in lag_refs)
+    seen = tuple(n for n in iface if n in sample_ev)          # observed interface: indicators
+    gathered = tuple(n for n in sample_ev if n not in iface)  # the rest of the evidence: gathers
+    z_size = int(np.prod([cards[n] for n in free]))
+    i_size = int(np.prod([cards[n] for n in iface]))
+    keep = free + lag_refs + iface
+    n_free, n_lag = len(free), len(lag_refs)
+
+    def log_m(lt, observed, nb):
+        """log M over ``keep`` for ``nb`` batch dims of evidence codes ``observed``: (*batch,
+        Z, I+, I) with the lag axes still holding ``<start>``."""
+        ev = {n: e for n, e in observed.items() if n not in seen}
+        factors = [_gather(network, n, lt[n], ev, nb) for n in sample_vars]
+        for n in seen:
+            if n in observed:
+                hit = jnp.arange(cards[n]) == observed[n][..., None]
+                factors.append(((n,), jnp.where(hit, 0.0, -jnp.inf)))
+        out = _eliminate(factors, keep, cards, nb)
+        return out
+
+    def split(logm, nb):
+        """(*batch, *keep) -> init (*batch, Z, I) at <start> and transitions (*batch, Z, I, I)."""
+        lag_ax = tuple(range(nb + n_free, nb + n_free + n_lag))
+        init = logm
+        for ax in reversed(lag_ax):
+            init = jnp.take(init, init.shape[ax] - 1, axis=ax)
+        trans = logm
+        for ax in lag_ax:
+            trans = jax.lax.slice_in_dim(trans, 0, trans.shape[ax] - 1, axis=ax)
+        lead = logm.shape[:nb]
+        return init.reshape(lead + (z_size, i_size)), trans.reshape(lead + (z_size, i_size, i_size))
+
+    def scaled(logm, axes):
+        m = _safe_max(logm, axes)
+        return jnp.exp(logm - m), jnp.squeeze(m, axes)
+
+    def single(tables, sev, tev, mask):
+        _TRACES["count"] += 1
+        lt = {n: jnp.log(tables[n]) for n in relevant}
+        shapes = [e.shape for e in sev.values()] + [e.shape + (1,) for e in tev.values()]
+        if mask is not None:
+            shapes.append(mask.shape)
+        full = tuple(jnp.broadcast_shapes(*shapes))
+        nb = len(full)
+        n, n_t = int(np.prod(full[:-1])), full[-1]
+        flat_s = {k: jnp.broadcast_to(e, full).reshape(n, n_t) for k, e in sev.items()}
+        flat_t = {k: jnp.broadcast_to(e, full[:-1]).reshape(n) for k, e in tev.items()}
+        valid = None if mask is None else jnp.broadcast_to(mask, full).reshape(n, n_t)
+
+        prior = _eliminate([_gather(network, k, lt[k], tev, nb - 1) for k in relevant
+                            if network.plate(k) == "trial"], free, cards, nb - 1)
+        prior = jnp.broadcast_to(prior, full[:-1] + prior.shape[nb - 1:]).reshape(n, z_size)
+
+        read = tuple(sorted(set(trial_ev) | set(gathered) | set(seen)))
+        n_combos = int(np.prod([cards[k] for k in read]))
+        n_tcombos = int(np.prod([cards[k] for k in trial_ev]))
+        entries = (n_combos + (n_tcombos if with_mask else 0)) * z_size * (i_size + 1) * i_size
+        use_table = lookup is not False and entries <= LOOKUP_MAX_ENTRIES and (
+            lookup is True or n_combos < n * n_t)
+        if use_table:
+            def grid(names):
+                if not names:
+                    return {}
+                g = np.unravel_index(np.arange(int(np.prod([cards[k] for k in names]))), [cards[k] for k in names])
+                return {k: jnp.asarray(x, jnp.int32) for k, x in zip(names, g)}
+
+            def index(names, values):
+                out = jnp.zeros((), jnp.int32)
+                for k in names:
+                    out = out * cards[k] + values[k]
+                return out
+
+            logm = log_m(lt, grid(read), 1)
+            if with_mask:  # masked samples: the trial-level evidence only, after the observed combinations
+                logm = jnp.concatenate([logm, log_m(lt, grid(trial_ev), 1)], axis=0)
+            init_t, trans_t = split(logm, 1)
+            tabs = (scaled(init_t, (-1,)), scaled(trans_t, (-2, -1)))
+            both = {**flat_s, **{k: e[:, None] for k, e in flat_t.items()}}
+            idx = jnp.broadcast_to(index(read, both), (n, n_t))
+            if with_mask:
+                alone = jnp.broadcast_to(index(trial_ev, flat_t), (n,))[:, None]
+                idx = jnp.where(valid, idx, n_combos + alone)
+            xs, first, const = idx, idx[:, 0], {}
+
+            def terms(x, const, which):
+                pm, m = tabs[which]
+                return pm[x], m[x]
+        else:
+            xs = (flat_s, valid) if with_mask else (flat_s,)
+            first = jax.tree_util.tree_map(lambda a: a[:, 0], xs)
+            const = flat_t
+
+            def terms(x, const, which):
+                obs = {**x[0], **const}
+                logm = split(log_m(lt, obs, 1), 1)[which]
+                if with_mask:
+                    alone = split(log_m(lt, const, 1), 1)[which]
+                    v = x[1].reshape((-1,) + (1,) * (logm.ndim - 1))
+                    logm = jnp.where(v, logm, alone)
+                return scaled(logm, (-1,) if which == 0 else (-2, -1))
+
+        def advance(s, a_new, m, hi, lo):
+            c = jnp.sum(a_new, axis=-1)
+            ok = c > 0
+            a = jnp.where(ok[..., None], a_new / jnp.where(ok, c, 1.0)[..., None], 0.0)
+            s = s + m + jnp.log(c)
+            shift = _safe_max(s, (-1,))
+            s = s - shift
+            answer = _finish(s.reshape((-1,) + tuple(cards[k] for k in free)), free, query, shifted=True)
+            if not with_evidence:
+                return (s, a), answer
+            hi, lo = _two_sum(hi, lo, shift[:, 0])
+            tail = lo + jnp.log(jnp.sum(jnp.exp(s), axis=-1))
+            return (s, a, hi, lo), (answer, hi, tail)
+
+        # the first sample, all trials at once: a[z, j] from the <start> rows
+        pm0, m0 = terms(first, const, 0)
+        offset = _safe_max(prior, (-1,))
+        zeros = jnp.zeros((n,), prior.dtype)
+        state, out0 = advance(prior - offset, pm0, m0, offset[:, 0], zeros)
+        if not with_evidence:
+            out0 = (out0,)
+        if n_t > 1:
+            def step(carry, x):
+                st, cst = carry[:-1], carry[-1]
+                pm, m = terms(x, cst, 1)
+                a_new = jnp.einsum("rzi,rzij->rzj", st[1], pm)
+                new, ans = advance(st[0], a_new, m, *(st[2:] if with_evidence else (None, None)))
+                return new + (cst,), ans if with_evidence else (ans,)
+
+            rest = jax.tree_util.tree_map(lambda a: a[:, 1:], xs)
+            outs = _scan_chunks(step, state + (const,), rest, n)
+            out = tuple(jnp.concatenate([o0[:, None], o], axis=1) for o0, o in zip(out0, outs))
+        else:
+            out = tuple(o0[:, None] for o0 in out0)
+        if with_evidence:
+            return out[0].reshape(full + q_cards), out[1].reshape(full), out[2].reshape(full)
+        return out[0].reshape(full + q_cards)
+
+    fn = jax.vmap(single, in_axes=(0, None, None, None)) if with_draws else single
+    return jax.jit(fn)
+
+
+def _finish(logp, keep, query, shifted=False):
+    """(rows, *keep cards) unnormalised log-joint -> (rows, *query cards) posterior.
+
+    Exponentiates once after shifting the maximum to 0 (``shifted``: it already is), then sums
+    out non-query variables and normalises in probability space; all -inf gives NaN, which the
+    caller reports as impossible evidence.
+    """
+    axes = tuple(range(1, logp.ndim))
+    if not shifted:
+        logp = logp - jnp.max(logp, axis=axes, keepdims=True)
+    e = jnp.exp(logp)
+    drop = tuple(1 + i for i, k in enumerate(keep) if k not in query)
+    if drop:
+        e = jnp.sum(e, axis=drop)
+    rest = [k for k in keep if k in query]
+    perm = (0,) + tuple(1 + rest.index(q) for q in query)
+    if perm != tuple(range(len(perm))):
+        e = jnp.transpose(e, perm)
+    return e / jnp.sum(e, axis=tuple(range(1, e.ndim)), keepdims=True)
+
+
 def filter(network: Network, tables, evidence: Mapping[str, object], query=("B", "S"),  # noqa: A001
-           semantics: str = "paper", mask=None, carry: Sequence[str] | None = None,
+           semantics: str | None = None, mask=None, carry: Sequence[str] | None = None,
            lookup: bool | None = None, log_evidence: bool = False, on_impossible: str = "raise"):
     """The answer to ``query`` after each sample of each trial.
 
@@ -555,7 +732,9 @@ def filter(network: Network, tables, evidence: Mapping[str, object], query=("B",
             (broadcastable). Trial-level variables: ``(*batch,)`` (one value per trial) or
             ``(*batch, time)``.
         query: trial-level variable names (default ``("B", "S")``).
-        semantics:
+        semantics: ``None`` (default): ``"paper"`` for a network without lags, ``"trial"`` for a
+            dynamic one (the only semantics it has).
+
             ``"trial"`` -- the exact plate model: trial-level variables take one value per trial,
             samples are independent given them; the answer after sample ``t`` is
             ``P(query | trial-level evidence, samples 1..t)``. Trial-level evidence given per
@@ -566,6 +745,12 @@ def filter(network: Network, tables, evidence: Mapping[str, object], query=("B",
             trial-level roots, B for Eq. 1) after sample ``t`` is their prior at sample ``t+1``;
             other query variables (S) are read off each sample's joint. Trial-level evidence is
             counted again at every sample, as in the paper.
+
+            A dynamic network (lagged parents, :attr:`~hbm.networks.Network.dynamic`): the
+            samples form a Markov chain given the trial-level variables, and the answer after
+            sample ``t`` is ``P(query | trial-level evidence, samples 1..t)`` by the forward
+            algorithm over the latent sample-level variables that the next sample reads; a masked
+            sample is unobserved (its variables summed out, the chain going on through it).
         mask: optional boolean ``(*batch, time)``; a False sample is skipped -- it changes no
             belief, and the answer after it is the answer after the last valid sample (before any,
             the answer given the trial-level evidence alone).
@@ -585,8 +770,14 @@ def filter(network: Network, tables, evidence: Mapping[str, object], query=("B",
         ``([n_draws,] *batch, time, |q1|, |q2|, ...)``: the normalised joint of the query after
         each sample (with ``log_evidence``: the pair ``(answers, log evidence)``).
     """
+    if semantics is None:
+        semantics = "trial" if network.dynamic else "paper"
     if semantics not in SEMANTICS:
         raise ValueError(f"semantics must be one of {SEMANTICS}, got {semantics!r}")
+    if network.dynamic and semantics != "trial":
+        raise ValueError(f"filter: network {network.name!r} is dynamic (lagged parents {network.lagged}); its "
+                         f"samples are not independent instances, so the paper's recursion does not apply: "
+                         f"use semantics='trial'")
     if log_evidence and semantics != "trial":
         raise ValueError("log_evidence is defined for semantics='trial' only (the paper's recursion "
                          "is not a likelihood of the trial)")
@@ -663,8 +854,12 @@ def filter(network: Network, tables, evidence: Mapping[str, object], query=("B",
         raise ValueError("evidence and mask shapes do not broadcast to (*batch, time): "
                          + ", ".join(f"{n}{tuple(ev[n].shape)}" for n in ev)
                          + (f", mask{tuple(mask.shape)}" if mask is not None else "")) from None
-    fn = _filter_fn(network, query, sample_names, trial_names, semantics, carry,
-                    mask is not None, n_draws is not None, lookup, bool(log_evidence))
+    if network.dynamic:
+        fn = _dynamic_filter_fn(network, query, sample_names, trial_names, mask is not None,
+                                n_draws is not None, lookup, bool(log_evidence))
+    else:
+        fn = _filter_fn(network, query, sample_names, trial_names, semantics, carry,
+                        mask is not None, n_draws is not None, lookup, bool(log_evidence))
     if on_impossible not in ("raise", "nan"):
         raise ValueError(f"on_impossible must be 'raise' or 'nan', got {on_impossible!r}")
     out = fn(tables, {n: ev[n] for n in sample_names}, tev, mask)

@@ -25,7 +25,7 @@ import numpy as np
 from scipy.special import gammaln
 
 from hbm import priors as _priors
-from hbm.networks import Network
+from hbm.networks import Network, lag_source
 from hbm.tables import Tables, dirichlet_rows
 
 Counts = dict[str, np.ndarray]
@@ -137,9 +137,23 @@ def counts(network: Network, data: Mapping[str, object], mask=None, trial_axes: 
     parents ``pa`` with ``name = x``, trial-level tables counted per trial, sample-level per sample.
 
     ``weights`` (optional, sample-level shape) scale each sample's contribution.
+
+    A dynamic network's table with a lagged parent ``X[t-1]`` counts transitions along the last
+    (time) axis: the first sample of a trial at ``X[t-1] = <start>``, later ones at the previous
+    sample's X. With a mask, a sample whose previous sample is masked is left out of those tables
+    (its previous state is unknown; every other table still counts it): with padding at the ends
+    of trials nothing is lost, with gaps inside them the conjugate posterior ignores the
+    transitions across each gap.
     """
     codes, mask, trial_shape, sample_shape = prepare(network, data, mask, trial_axes)
     full = trial_shape + sample_shape
+    if network.dynamic and not sample_shape:
+        raise ValueError(f"counts: network {network.name!r} is dynamic (lagged parents {network.lagged}); its "
+                         f"sample-level data needs a time axis (*trials, time) to read the previous sample")
+    previous_valid = None
+    if network.dynamic and mask is not None:
+        # a transition counts only if the previous sample was seen too (the first reads <start>)
+        previous_valid = np.concatenate([np.ones(full[:-1] + (1,), bool), mask[..., :-1]], axis=-1)
     w_sample = None
     if mask is not None or weights is not None:
         w_sample = np.ones(full)
@@ -155,14 +169,22 @@ def counts(network: Network, data: Mapping[str, object], mask=None, trial_axes: 
             arrays = [codes[n] for n in names]
             w = None
         else:
-            arrays = [codes[n] if network.plate(n) == "sample"
+            arrays = [_lagged(codes[lag_source(n)], network[n].card - 1) if lag_source(n) is not None
+                      else codes[n] if network.plate(n) == "sample"
                       else np.broadcast_to(codes[n].reshape(trial_shape + (1,) * len(sample_shape)), full)
                       for n in names]
             w = w_sample
+            if previous_valid is not None and network.lags(v.name):
+                w = w * previous_valid
         flat = np.ravel_multi_index(tuple(a.ravel() for a in arrays), shape) if arrays[0].size else np.zeros(0, int)
         c = np.bincount(flat, weights=None if w is None else w.ravel(), minlength=int(np.prod(shape)))
         out[v.name] = c.astype(np.float64).reshape(shape)
     return out
+
+
+def _lagged(a: np.ndarray, start: int) -> np.ndarray:
+    """The previous sample's codes along the last axis, ``start`` at the first."""
+    return np.concatenate([np.full(a.shape[:-1] + (1,), start, a.dtype), a[..., :-1]], axis=-1)
 
 
 @dataclass(frozen=True)

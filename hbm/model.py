@@ -87,6 +87,7 @@ def sufficient_stats(network: Network, data: Mapping[str, object], latent: Seque
         latent: sample-level variables that are not observed (e.g. ``("P",)``).
         subjects: optional ``(n_trials,)`` labels; one group of counts per distinct label (sorted).
     """
+    network.require_static("the NumPyro model (hbm.model, hbm.fit)")
     latent = tuple(latent)
     for n in latent:
         if n not in network:

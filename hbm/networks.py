@@ -16,6 +16,19 @@ Conditional tables
 ``network.table_shape(name)`` is ``(*parent cards in declared order, own card)``: the table of
 ``P`` in Eq. 1 has shape ``(|B|, |S|, |O|, |T|, |P|)`` and ``table[b, s, o, t]`` is the
 distribution of ``P`` given those parent states.
+
+Time: lagged parents (a two-slice dynamic network)
+--------------------------------------------------
+A sample-level variable may also depend on the *previous sample's* value of itself or of another
+sample-level variable, written ``"X[t-1]"`` among its parents: ``V | V[t-1], S, O, T`` makes the
+velocity level persist. Such a network is *dynamic* (:attr:`Network.dynamic`); its samples are a
+first-order Markov chain given the trial-level variables.
+
+The first sample of a grasp has no previous sample. Its lagged parent takes the extra state
+``"<start>"`` (:data:`START`, the last code), so the axis of ``X[t-1]`` in a table has
+``|X| + 1`` entries and the rows at ``<start>`` are the initial distribution: one table per
+variable still holds everything, and the same priors, counts and draws apply to it. Edges to
+lagged parents cross time, so they never make a cycle.
 """
 
 from __future__ import annotations
@@ -24,6 +37,15 @@ from dataclasses import dataclass, field
 from typing import Iterable, Mapping, Sequence
 
 PLATES = ("trial", "sample")
+#: Suffix of a lagged-parent reference: ``"V[t-1]"`` is V at the previous sample.
+LAG = "[t-1]"
+#: The state a lagged parent takes at the first sample of a grasp (its last code).
+START = "<start>"
+
+
+def lag_source(ref: str) -> str | None:
+    """The variable a lagged reference ``"X[t-1]"`` points at (``"X"``), or None for a plain name."""
+    return ref[:-len(LAG)] if isinstance(ref, str) and ref.endswith(LAG) else None
 
 BEHAVIOURS = ("strong_sudden", "light_sudden", "strong_sustained", "light_sustained")
 LEVELS = ("low", "medium", "high")
@@ -84,6 +106,7 @@ class Network:
     name: str = "network"
     _index: dict = field(init=False, repr=False, compare=False, hash=False)
     _order: tuple = field(init=False, repr=False, compare=False, hash=False)
+    _lags: dict = field(init=False, repr=False, compare=False, hash=False)
 
     def __post_init__(self):
         variables = tuple(self.variables)
@@ -107,8 +130,24 @@ class Network:
             if v.name in v.parents:
                 raise ValueError(f"variable {v.name!r}: is its own parent (cycle)")
             index[v.name] = v
+        lags: dict[str, Variable] = {}
         for v in variables:
             for p in v.parents:
+                src = lag_source(p)
+                if src is not None:
+                    if src not in index:
+                        raise ValueError(f"variable {v.name!r}: lagged parent {p!r} of unknown variable {src!r}")
+                    if v.plate != "sample" or index[src].plate != "sample":
+                        raise ValueError(
+                            f"variable {v.name!r}: lagged parent {p!r} links two sample-level variables "
+                            f"only (a trial-level variable has one value per trial, no previous sample)")
+                    s = index[src]
+                    lags[p] = Variable(p, s.states + (START,), "sample", (),
+                                       f"{src} at the previous sample ({START} at a grasp's first)")
+                    continue
+                if "[" in str(p):
+                    raise ValueError(f"variable {v.name!r}: parent {p!r} is not a variable; a lag is written "
+                                     f"'X{LAG}' (first order only)")
                 if p not in index:
                     raise ValueError(f"variable {v.name!r}: unknown parent {p!r}")
                 if v.plate == "trial" and index[p].plate == "sample":
@@ -117,12 +156,19 @@ class Network:
                         f"sample-level parent {p!r}"
                     )
         object.__setattr__(self, "_index", index)
+        object.__setattr__(self, "_lags", lags)
         object.__setattr__(self, "_order", _topological_order(variables))
 
     # -- lookup -------------------------------------------------------------------------------
     def __getitem__(self, name: str) -> Variable:
+        """A variable by name; a lagged reference ``"X[t-1]"`` gives X's previous-sample copy (X's
+        states then :data:`START`, no parents)."""
         try:
             return self._index[name]
+        except KeyError:
+            pass
+        try:
+            return self._lags[name]
         except KeyError:
             raise KeyError(f"unknown variable {name!r}; network {self.name!r} has {self.names}") from None
 
@@ -147,14 +193,72 @@ class Network:
 
     @property
     def cards(self) -> dict[str, int]:
-        return {v.name: v.card for v in self.variables}
+        """Number of states of every variable (and of every lagged reference, ``<start>`` included)."""
+        out = {v.name: v.card for v in self.variables}
+        out.update((r, v.card) for r, v in self._lags.items())
+        return out
+
+    # -- time -----------------------------------------------------------------------------------
+    @property
+    def dynamic(self) -> bool:
+        """Whether some variable has a lagged parent (the samples of a grasp form a Markov chain)."""
+        return bool(self._lags)
+
+    @property
+    def lagged(self) -> tuple[str, ...]:
+        """The lagged references in use (``"V[t-1]"``, ...), sorted."""
+        return tuple(sorted(self._lags))
+
+    def lags(self, name: str) -> tuple[str, ...]:
+        """The lagged parents of ``name``, in declared order."""
+        return tuple(p for p in self[name].parents if lag_source(p) is not None)
+
+    def require_static(self, what: str) -> None:
+        """Raise a ValueError saying that ``what`` does not take a dynamic network (yet)."""
+        if self.dynamic:
+            links = ", ".join(f"{p} of {v.name}" for v in self.variables for p in self.lags(v.name))
+            raise ValueError(f"{what}: network {self.name!r} is dynamic (lagged parents: {links}); "
+                             f"{what} handles networks without lags only -- exact filtering "
+                             f"(hbm.infer.filter, semantics='trial'), hbm.infer.predictive, counting and "
+                             f"conjugate learning take dynamic networks")
+
+    def unroll(self, n_samples: int) -> "Network":
+        """The static network of one grasp of ``n_samples`` samples: trial-level variables once,
+        each sample-level variable ``X`` as ``X_0 .. X_{n-1}``, a lagged parent ``X[t-1]`` of
+        sample ``k`` becoming ``X_{k-1}`` (dropped at sample 0, whose tables are the ``<start>``
+        rows; :func:`hbm.tables.unroll` slices the tables to match). For d-separation over time and
+        for brute-force checks; it grows with ``n_samples``."""
+        n_samples = int(n_samples)
+        if n_samples < 1:
+            raise ValueError(f"unroll: n_samples must be >= 1, got {n_samples}")
+        trial = set(self.in_plate("trial"))
+        names = {f"{v.name}_{k}" for v in self.variables if v.plate == "sample" for k in range(n_samples)}
+        clash = sorted(names & trial)
+        if clash:
+            raise ValueError(f"unroll: unrolled name {clash[0]!r} is already a trial-level variable")
+
+        def at(p, k):
+            src = lag_source(p)
+            if src is not None:
+                return None if k == 0 else f"{src}_{k - 1}"
+            return p if p in trial else f"{p}_{k}"
+
+        out = [v for v in self.variables if v.plate == "trial"]
+        for k in range(n_samples):
+            for v in self.variables:
+                if v.plate == "sample":
+                    parents = tuple(q for q in (at(p, k) for p in v.parents) if q is not None)
+                    out.append(Variable(f"{v.name}_{k}", v.states, "sample", parents, v.doc))
+        return Network(tuple(out), name=f"{self.name}_unrolled_{n_samples}")
 
     def parents(self, name: str) -> tuple[str, ...]:
         return self[name].parents
 
     def children(self, name: str) -> tuple[str, ...]:
+        """Variables with ``name`` as a parent, at the same sample or (a lag) at the next."""
         self[name]
-        return tuple(v.name for v in self.variables if name in v.parents)
+        lagged = name + LAG
+        return tuple(v.name for v in self.variables if name in v.parents or lagged in v.parents)
 
     def plate(self, name: str) -> str:
         return self[name].plate
@@ -190,6 +294,10 @@ class Network:
             n = stack.pop()
             if n in out:
                 continue
+            src = lag_source(n)
+            if src is not None:  # the previous sample's X has the same ancestors as X
+                stack.append(src)
+                continue
             out.add(self[n].name)
             stack.extend(self[n].parents)
         return frozenset(out)
@@ -204,7 +312,8 @@ class Network:
 
     # -- d-separation ---------------------------------------------------------------------------
     def d_separated(self, x: str, y: str, given: Iterable[str] = ()) -> bool:
-        """Whether ``x`` and ``y`` are d-separated given ``given`` in this DAG.
+        """Whether ``x`` and ``y`` are d-separated given ``given`` in this DAG (one sample of it;
+        for a dynamic network see :meth:`unroll`).
 
         Reachability ("Bayes ball", Koller & Friedman Alg. 3.1): a trail is active when every
         collider on it is in, or has a descendant in, ``given`` and no other node on it is.
@@ -221,7 +330,8 @@ class Network:
         children = {v.name: [] for v in self.variables}
         for v in self.variables:
             for p in v.parents:
-                children[p].append(v.name)
+                if lag_source(p) is None:
+                    children[p].append(v.name)
         reached: set[str] = set()
         visited: set[tuple[str, str]] = set()
         stack = [(source, "up")]  # "up": arrived from a child; "down": arrived from a parent
@@ -232,14 +342,15 @@ class Network:
             visited.add((node, direction))
             if node not in given:
                 reached.add(node)
+            parents = [p for p in self[node].parents if lag_source(p) is None]
             if direction == "up" and node not in given:
-                stack.extend((p, "up") for p in self[node].parents)
+                stack.extend((p, "up") for p in parents)
                 stack.extend((c, "down") for c in children[node])
             elif direction == "down":
                 if node not in given:
                     stack.extend((c, "down") for c in children[node])
                 if node in observed_or_ancestor:
-                    stack.extend((p, "up") for p in self[node].parents)
+                    stack.extend((p, "up") for p in parents)
         reached.discard(source)
         return reached
 
@@ -259,6 +370,8 @@ class Network:
             v = self[n]
             cond = f"{n} | {', '.join(v.parents)}" if v.parents else n
             lines.append(f"  P({cond})   [{v.plate}; {', '.join(v.states)}]")
+        if self.dynamic:
+            lines.append(f"  (a lagged parent X{LAG} is X at the previous sample; {START} at a grasp's first)")
         return "\n".join(lines)
 
 
@@ -275,7 +388,8 @@ def _topological_order(variables: Sequence[Variable]) -> tuple[str, ...]:
             raise ValueError(f"variable {n!r}: cycle {cycle}")
         state[n] = 1
         for p in parents[n]:
-            visit(p, path + (n,))
+            if lag_source(p) is None:  # a lag crosses time: never a cycle
+                visit(p, path + (n,))
         state[n] = 2
         order.append(n)
 
@@ -295,6 +409,7 @@ def grasp_network(
     fingers: Sequence[str] = ("index",),
     force_velocity: bool = False,
     flexure_on_power: bool = False,
+    persistent: Sequence[str] = (),
     name: str | None = None,
 ) -> Network:
     """The grasp-behaviour network of Eq. 1 and its variants.
@@ -308,6 +423,8 @@ def grasp_network(
         force_velocity: add the paper's force-velocity dependency (section 4.3): V also depends
             on the power level P (a strong grasp is slower to move with).
         flexure_on_power: flexure also depends on the power level P.
+        persistent: sample-level variables whose previous value is their first parent
+            (``P | P[t-1], B, S, O, T``): a dynamic network whose levels last over samples.
     """
     objects, tasks = tuple(objects), tuple(tasks)
     unknown = [f for f in fingers if f not in FINGER_REGIONS]
@@ -335,6 +452,13 @@ def grasp_network(
                                   f"flexure level, {finger}"))
     v_parents = ("S", "O", "T", "P") if force_velocity else ("S", "O", "T")
     variables.append(Variable("V", ("slow", "fast"), "sample", v_parents, "hand velocity"))
+    persistent = tuple(persistent)
+    sample_names = [v.name for v in variables if v.plate == "sample"]
+    unknown = [p for p in persistent if p not in sample_names]
+    if unknown:
+        raise ValueError(f"persistent: {unknown} are not sample-level variables of this network ({sample_names})")
+    variables = [Variable(v.name, v.states, v.plate, (v.name + LAG,) + v.parents, v.doc)
+                 if v.name in persistent else v for v in variables]
     if name is None:
         name = "eq1"
         if tuple(fingers) != ("index",):
@@ -343,6 +467,8 @@ def grasp_network(
             name += "_force_velocity"
         if flexure_on_power:
             name += "_flexure_on_power"
+        if persistent:
+            name += "_dynamic" if set(persistent) == {"P", "V"} else "_persistent_" + "_".join(persistent)
     return Network(tuple(variables), name=name)
 
 
@@ -353,6 +479,14 @@ def eq1(objects: Sequence[str] = ("mug", "rubik_cube"),
     P(B) P(S|B) P(O|B) P(T|B,O) P(P|B,S,O,T) P(F1|P) P(F2|P) P(F3|P) P(X|O,T) P(V|S,O,T).
     """
     return grasp_network(objects, tasks)
+
+
+def eq1_dynamic(objects: Sequence[str] = ("mug", "rubik_cube"),
+                tasks: Sequence[str] = ("pickup_place", "pickup_pour")) -> Network:
+    """Eq. 1 with persistent power and velocity levels, a two-slice dynamic network:
+    ``P | P[t-1], B, S, O, T`` and ``V | V[t-1], S, O, T``; the rest as in :func:`eq1`. The first
+    sample's rows are those at ``P[t-1] = <start>`` and ``V[t-1] = <start>``."""
+    return grasp_network(objects, tasks, persistent=("P", "V"))
 
 
 def force_velocity(objects: Sequence[str] = ("mug", "rubik_cube"),

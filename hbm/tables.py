@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hbm.networks import Network
+from hbm.networks import Network, lag_source
 
 Tables = dict[str, jax.Array]
 
@@ -161,6 +161,27 @@ def _row_label(network: Network, name: str, a: np.ndarray, bad: np.ndarray, n_dr
     elif not v.parents and n_draws is None:
         parts.append("root")
     return "[" + ", ".join(parts) + "]"
+
+
+def unroll(network: Network, tables: Mapping[str, jax.Array], n_samples: int) -> Tables:
+    """Tables of :meth:`Network.unroll` ``(n_samples)``: sample 0 reads every lagged parent's
+    ``<start>`` row (the lag axis dropped), later samples the rows of the real previous states.
+    A leading draw axis is kept."""
+    lead = 0 if draw_axis(network, tables) is None else 1
+    out = {}
+    for v in network.variables:
+        t = jnp.asarray(tables[v.name])
+        if v.plate == "trial":
+            out[v.name] = t
+            continue
+        lag_axes = [lead + i for i, p in enumerate(v.parents) if lag_source(p) is not None]
+        first, later = t, t
+        for ax in reversed(lag_axes):  # right to left, so the remaining axes keep their positions
+            first = jnp.take(first, t.shape[ax] - 1, axis=ax)
+            later = jax.lax.slice_in_dim(later, 0, t.shape[ax] - 1, axis=ax)
+        for k in range(int(n_samples)):
+            out[f"{v.name}_{k}"] = first if k == 0 else later
+    return out
 
 
 def to_xarray(network: Network, tables: Mapping[str, jax.Array]) -> dict:

@@ -189,3 +189,48 @@ def dirichlet_trial(network, components, trial_ev, sample_ev, query, mask=None):
                 num[tuple(h.get(q, trial_ev.get(q)) for q in query)] += total
         out[t] = num / num.sum()
     return out
+
+
+def filter_dynamic(network, tables, trial_ev, sample_ev, query, mask=None, evidence=False):
+    """A dynamic network's answers for one trial by enumerating whole sequences (float64).
+
+    After sample ``t``: sum over every trial-level configuration and every value of every
+    sample-level variable at samples ``0..t`` of the product of all tables (a lagged parent read
+    at the previous sample, ``<start>`` -- code ``card`` -- at the first), restricted to the
+    evidence at valid samples. Exponential in ``t``: for a few samples of tiny networks only.
+    """
+    from hbm.networks import lag_source
+
+    trial_vars = network.in_plate("trial")
+    sample_vars = network.in_plate("sample")
+    n_t = len(next(iter(sample_ev.values())))
+    mask = np.ones(n_t, bool) if mask is None else np.asarray(mask)
+    t64 = {n: np.asarray(tables[n], dtype=np.float64) for n in network.names}
+    answers, marginal = [], []
+    for t in range(n_t):
+        out = np.zeros([network[q].card for q in query])
+        for z in configurations(network, trial_vars):
+            if any(z[n] != v for n, v in trial_ev.items()):
+                continue
+            pz = np.prod([t64[n][tuple(z[x] for x in network[n].parents + (n,))] for n in trial_vars])
+            for seq in itertools.product(*(range(network[n].card) for n in sample_vars for _ in range(t + 1))):
+                at = {(n, k): seq[i * (t + 1) + k] for i, n in enumerate(sample_vars) for k in range(t + 1)}
+                if any(mask[k] and at[(n, k)] != int(sample_ev[n][k]) for n in sample_ev for k in range(t + 1)):
+                    continue
+                p = pz
+                for k in range(t + 1):
+                    for n in sample_vars:
+                        idx = []
+                        for x in network[n].parents:
+                            src = lag_source(x)
+                            if src is not None:
+                                idx.append(network[src].card if k == 0 else at[(src, k - 1)])
+                            else:
+                                idx.append(z[x] if x in z else at[(x, k)])
+                        p *= t64[n][tuple(idx) + (at[(n, k)],)]
+                out[tuple(z[q] for q in query)] += p
+        marginal.append(out.sum())
+        answers.append(out / out.sum())
+    if evidence:
+        return np.stack(answers), np.array(marginal)
+    return np.stack(answers)
