@@ -556,9 +556,14 @@ def _dynamic_filter_fn(network: Network, query: tuple, sample_ev: tuple, trial_e
     free = tuple(n for n in relevant if network.plate(n) == "trial" and n not in trial_ev)
     sample_vars = tuple(n for n in relevant if network.plate(n) == "sample")
     lag_refs = tuple(sorted({p for n in sample_vars for p in network.lags(n)}))
+    # Without a mask an observed variable's previous value is evidence too (its lag is read from
+    # the shifted codes), so only latent variables are carried; with a mask an observed one may
+    # be missing at a sample, so it is carried as well and enters as an indicator where seen.
+    read_lags = () if with_mask else tuple(r for r in lag_refs if lag_source(r) in sample_ev)
+    lag_refs = tuple(r for r in lag_refs if r not in read_lags)
     iface = tuple(lag_source(r) for r in lag_refs)
-    seen = tuple(n for n in iface if n in sample_ev)          # observed interface: indicators
-    gathered = tuple(n for n in sample_ev if n not in iface)  # the rest of the evidence: gathers
+    seen = tuple(n for n in iface if n in sample_ev)          # observed but carried: indicators
+    gathered = tuple(n for n in sample_ev if n not in iface) + read_lags  # the rest: gathers
     z_size = int(np.prod([cards[n] for n in free]))
     i_size = int(np.prod([cards[n] for n in iface]))
     keep = free + lag_refs + iface
@@ -602,6 +607,9 @@ def _dynamic_filter_fn(network: Network, query: tuple, sample_ev: tuple, trial_e
         nb = len(full)
         n, n_t = int(np.prod(full[:-1])), full[-1]
         flat_s = {k: jnp.broadcast_to(e, full).reshape(n, n_t) for k, e in sev.items()}
+        for r in read_lags:  # the previous sample's code, <start> at the first
+            prev = flat_s[lag_source(r)]
+            flat_s[r] = jnp.concatenate([jnp.full((n, 1), cards[r] - 1, prev.dtype), prev[:, :-1]], axis=1)
         flat_t = {k: jnp.broadcast_to(e, full[:-1]).reshape(n) for k, e in tev.items()}
         valid = None if mask is None else jnp.broadcast_to(mask, full).reshape(n, n_t)
 

@@ -107,14 +107,16 @@ def test_filter_matches_sequence_enumeration_on_random_dynamic_networks(net, dat
     t = random_tables(net, rng, dtype=np.float64)
     ev = {n: random_codes(net, n, rng, (2, n_t)) for n in observed}
     ev.update({n: random_codes(net, n, rng, (2,)) for n in trial_obs})
-    mask = rng.random((2, n_t)) < 0.75
+    # with a mask observed chains are carried and may be missing; without, their lags are read
+    mask = rng.random((2, n_t)) < 0.75 if data.draw(st.booleans()) else None
     lookup = data.draw(st.sampled_from([None, True, False]))
     with x64():
         got, log_ev = infer.filter(net, {k: jnp.asarray(v) for k, v in t.items()}, ev, query, mask=mask,
                                    lookup=lookup, log_evidence=True)
     for r in range(2):
         ref, marg = oracle.filter_dynamic(net, t, {n: int(ev[n][r]) for n in trial_obs},
-                                          {n: ev[n][r] for n in observed}, query, mask=mask[r], evidence=True)
+                                          {n: ev[n][r] for n in observed}, query,
+                                          mask=None if mask is None else mask[r], evidence=True)
         np.testing.assert_allclose(np.asarray(got)[r], ref, atol=1e-10, rtol=0)
         np.testing.assert_allclose(log_ev[r], np.log(marg), atol=1e-9, rtol=0)
 

@@ -94,6 +94,15 @@ def test_cli_startup_benchmark(tmp_path):
     assert all(r["median_s"] > 0 for r in rows.values())
 
 
+def test_dynamic_filter_benchmark_tiny():
+    from benchmarks import dynamic_filter
+
+    r = dynamic_filter.main(["--trials", "6", "--samples", "5", "--repeats", "1"])
+    assert r["eq1_dynamic"]["samples_per_s"] > 0
+    # the associative-scan alternative computes the same answers
+    assert r["eq1_dynamic, associative scan"]["max_abs_difference"] < 1e-4
+
+
 def test_predictive_throughput_benchmark_tiny():
     from benchmarks import predictive_throughput
 
