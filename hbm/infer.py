@@ -320,6 +320,12 @@ class _Terms:
         """The terms of one time step, from that step's slice of :meth:`source`."""
         return self.table[x] if self.table is not None else x
 
+    def scaled(self, tau):
+        """The terms times ``tau`` (a tempered likelihood)."""
+        if self.table is not None:
+            return _Terms(table=self.table * tau, index=self.index)
+        return _Terms(values=self.values * tau)
+
 
 def _sample_terms(network, lt, factor_names, observed, keep, full, lookup, transforms):
     """log sum over the unobserved variables of ``factor_names``' tables, per sample, over the
@@ -401,7 +407,8 @@ def _scan_chunks(step, init, xs, n: int, chunk: int = CHUNK):
 
 @functools.lru_cache(maxsize=256)
 def _filter_fn(network: Network, query: tuple, sample_ev: tuple, trial_ev: tuple, semantics: str,
-               carry: tuple, with_mask: bool, with_draws: bool, lookup, with_evidence: bool = False):
+               carry: tuple, with_mask: bool, with_draws: bool, lookup, with_evidence: bool = False,
+               tempered: bool = False):
     cards = network.cards
     ev_names = sample_ev + trial_ev
     relevant = _relevant(network, query + ev_names)
@@ -411,7 +418,7 @@ def _filter_fn(network: Network, query: tuple, sample_ev: tuple, trial_ev: tuple
     def finish(logp, keep, shifted=False):
         return _finish(logp, keep, query, shifted)
 
-    def trial_semantics(lt, sev, tev, mask, full):
+    def trial_semantics(lt, sev, tev, mask, full, tau):
         nb = len(full)
         n = int(np.prod(full[:-1]))
         free = tuple(n_ for n_ in relevant if network.plate(n_) == "trial" and n_ not in tev)
@@ -424,6 +431,8 @@ def _filter_fn(network: Network, query: tuple, sample_ev: tuple, trial_ev: tuple
         # With the evidence wanted, the shifts are kept in a running offset instead.
         (ell,) = _sample_terms(network, lt, sample_vars, observed, free, full, lookup,
                                [(lambda a: a) if with_evidence else (lambda a: a - _safe_max(a, var_axes))])
+        if tempered:
+            ell = ell.scaled(tau)
         prior_factors = [_gather(network, n_, lt[n_], tev, nb - 1)
                          for n_ in relevant if network.plate(n_) == "trial"]
         prior = _eliminate(prior_factors, free, cards, nb - 1)
@@ -463,7 +472,7 @@ def _filter_fn(network: Network, query: tuple, sample_ev: tuple, trial_ev: tuple
         xs = ell.source() if mask is None else (ell.source(), mask.reshape(n, full[-1]))
         return _scan_chunks(step, prior, xs, n)
 
-    def paper_semantics(lt, sev, tev, mask, full):
+    def paper_semantics(lt, sev, tev, mask, full, tau):
         n = int(np.prod(full[:-1]))
         observed = dict(sev)
         observed.update(tev)
@@ -515,7 +524,7 @@ def _filter_fn(network: Network, query: tuple, sample_ev: tuple, trial_ev: tuple
 
     body = trial_semantics if semantics == "trial" else paper_semantics
 
-    def single(tables, sev, tev, mask):
+    def single(tables, sev, tev, mask, tau):
         _TRACES["count"] += 1
         lt = {n_: jnp.log(tables[n_]) for n_ in relevant}
         shapes = [e.shape for e in sev.values()]
@@ -525,18 +534,18 @@ def _filter_fn(network: Network, query: tuple, sample_ev: tuple, trial_ev: tuple
         full = tuple(jnp.broadcast_shapes(*shapes))
         if mask is not None:
             mask = jnp.broadcast_to(mask, full)
-        out = body(lt, sev, tev, mask, full)
+        out = body(lt, sev, tev, mask, full, tau)
         if with_evidence:
             return out[0].reshape(full + q_cards), out[1].reshape(full), out[2].reshape(full)
         return out.reshape(full + q_cards)
 
-    fn = jax.vmap(single, in_axes=(0, None, None, None)) if with_draws else single
+    fn = jax.vmap(single, in_axes=(0, None, None, None, None)) if with_draws else single
     return jax.jit(fn)
 
 
 @functools.lru_cache(maxsize=256)
 def _dynamic_filter_fn(network: Network, query: tuple, sample_ev: tuple, trial_ev: tuple, with_mask: bool,
-                       with_draws: bool, lookup, with_evidence: bool):
+                       with_draws: bool, lookup, with_evidence: bool, tempered: bool = False):
     """The trial semantics of a dynamic network: the forward algorithm, per hypothesis ``z`` of
     the unobserved trial-level variables, over the *interface* -- the sample-level variables whose
     previous value some table reads (``P`` and ``V`` in ``eq1_dynamic``).
@@ -597,7 +606,7 @@ def _dynamic_filter_fn(network: Network, query: tuple, sample_ev: tuple, trial_e
         m = _safe_max(logm, axes)
         return jnp.exp(logm - m), jnp.squeeze(m, axes)
 
-    def single(tables, sev, tev, mask):
+    def single(tables, sev, tev, mask, tau):
         _TRACES["count"] += 1
         lt = {n: jnp.log(tables[n]) for n in relevant}
         shapes = [e.shape for e in sev.values()] + [e.shape + (1,) for e in tev.values()]
@@ -669,7 +678,7 @@ def _dynamic_filter_fn(network: Network, query: tuple, sample_ev: tuple, trial_e
             c = jnp.sum(a_new, axis=-1)
             ok = c > 0
             a = jnp.where(ok[..., None], a_new / jnp.where(ok, c, 1.0)[..., None], 0.0)
-            s = s + m + jnp.log(c)
+            s = s + (tau * (m + jnp.log(c)) if tempered else m + jnp.log(c))
             shift = _safe_max(s, (-1,))
             s = s - shift
             answer = _finish(s.reshape((-1,) + tuple(cards[k] for k in free)), free, query, shifted=True)
@@ -703,7 +712,7 @@ def _dynamic_filter_fn(network: Network, query: tuple, sample_ev: tuple, trial_e
             return out[0].reshape(full + q_cards), out[1].reshape(full), out[2].reshape(full)
         return out[0].reshape(full + q_cards)
 
-    fn = jax.vmap(single, in_axes=(0, None, None, None)) if with_draws else single
+    fn = jax.vmap(single, in_axes=(0, None, None, None, None)) if with_draws else single
     return jax.jit(fn)
 
 
@@ -730,7 +739,8 @@ def _finish(logp, keep, query, shifted=False):
 
 def filter(network: Network, tables, evidence: Mapping[str, object], query=("B", "S"),  # noqa: A001
            semantics: str | None = None, mask=None, carry: Sequence[str] | None = None,
-           lookup: bool | None = None, log_evidence: bool = False, on_impossible: str = "raise"):
+           lookup: bool | None = None, log_evidence: bool = False, on_impossible: str = "raise",
+           temper: float | None = None):
     """The answer to ``query`` after each sample of each trial.
 
     Args:
@@ -773,6 +783,12 @@ def filter(network: Network, tables, evidence: Mapping[str, object], query=("B",
         on_impossible: ``"raise"`` (default): evidence of probability zero is a ``ValueError``
             naming the index; ``"nan"``: its answers are NaN (for callers that weigh table
             draws, where such a draw simply gets weight zero).
+        temper: trial semantics only: a likelihood exponent ``tau`` in (0, inf) per sample,
+            ``P_tau(z | e_1..t) ~ P(z) prod_k P(e_k | e_1..k-1, z)^tau`` -- ``tau`` is the number of
+            independent samples one correlated sample is worth (an "effective samples per
+            sample"; ``tau = 1`` is the model itself). ``log_evidence`` is then the tempered
+            normaliser. For a model that counts correlated samples as independent, a ``tau``
+            chosen on held-out data corrects its overconfidence.
 
     Returns:
         ``([n_draws,] *batch, time, |q1|, |q2|, ...)``: the normalised joint of the query after
@@ -786,6 +802,13 @@ def filter(network: Network, tables, evidence: Mapping[str, object], query=("B",
         raise ValueError(f"filter: network {network.name!r} is dynamic (lagged parents {network.lagged}); its "
                          f"samples are not independent instances, so the paper's recursion does not apply: "
                          f"use semantics='trial'")
+    if temper is not None:
+        if semantics != "trial":
+            raise ValueError("temper applies to semantics='trial' (the paper's recursion has no likelihood "
+                             "to temper)")
+        tau = float(temper)
+        if not (np.isfinite(tau) and tau > 0):
+            raise ValueError(f"temper must be a finite number > 0, got {temper!r}")
     if log_evidence and semantics != "trial":
         raise ValueError("log_evidence is defined for semantics='trial' only (the paper's recursion "
                          "is not a likelihood of the trial)")
@@ -864,13 +887,14 @@ def filter(network: Network, tables, evidence: Mapping[str, object], query=("B",
                          + (f", mask{tuple(mask.shape)}" if mask is not None else "")) from None
     if network.dynamic:
         fn = _dynamic_filter_fn(network, query, sample_names, trial_names, mask is not None,
-                                n_draws is not None, lookup, bool(log_evidence))
+                                n_draws is not None, lookup, bool(log_evidence), temper is not None)
     else:
         fn = _filter_fn(network, query, sample_names, trial_names, semantics, carry,
-                        mask is not None, n_draws is not None, lookup, bool(log_evidence))
+                        mask is not None, n_draws is not None, lookup, bool(log_evidence), temper is not None)
     if on_impossible not in ("raise", "nan"):
         raise ValueError(f"on_impossible must be 'raise' or 'nan', got {on_impossible!r}")
-    out = fn(tables, {n: ev[n] for n in sample_names}, tev, mask)
+    tau = jnp.asarray(1.0 if temper is None else temper, next(iter(tables.values())).dtype)
+    out = fn(tables, {n: ev[n] for n in sample_names}, tev, mask, tau)
     if log_evidence:  # the two parts of the compensated sum, added in float64
         out = (out[0], np.asarray(out[1], np.float64) + np.asarray(out[2], np.float64))
     if on_impossible == "nan":
@@ -958,7 +982,7 @@ def _reference(top: np.ndarray, log_ev: np.ndarray):
 
 def predictive(network: Network, draws, evidence: Mapping[str, object], query=("B", "S"),
                semantics: str | Sequence[str] = "trial", mask=None, chunk: int = 512,
-               keep_draws: bool = False):
+               keep_draws: bool = False, temper: float | None = None):
     """Answers along a grasp with the uncertainty of the tables integrated out.
 
     ``draws`` are table draws ``{name: (n_draws, ...)}`` -- from a posterior, or a new subject's
@@ -979,6 +1003,9 @@ def predictive(network: Network, draws, evidence: Mapping[str, object], query=("
     Draws are processed ``chunk`` at a time (padding the last chunk with zero weight), so
     memory does not grow with the number of draws unless ``keep_draws``.
 
+    ``temper`` (trial semantics): every draw's likelihood raised to ``tau`` per sample, in its
+    answers and its weights alike (:func:`filter`).
+
     Returns:
         a :class:`Predictive`; with a sequence of semantics, ``{semantics: Predictive}`` (the
         weights are computed once for all of them).
@@ -992,6 +1019,8 @@ def predictive(network: Network, draws, evidence: Mapping[str, object], query=("
     for sem in wanted:
         if sem not in SEMANTICS:
             raise ValueError(f"semantics must be one of {SEMANTICS}, got {sem!r}")
+    if temper is not None and "paper" in wanted:
+        raise ValueError("temper applies to semantics='trial' (the paper's recursion has no likelihood to temper)")
     chunk = max(1, min(int(chunk), n_draws))
     state = {sem: None for sem in wanted}
     kept_a = {sem: [] for sem in wanted}
@@ -1005,7 +1034,7 @@ def predictive(network: Network, draws, evidence: Mapping[str, object], query=("
         # the trial pass gives the weights of every semantics, and the trial answers
         # a draw under which the evidence is impossible gets weight zero (its answers are NaN)
         answers["trial"], log_ev = filter(network, sub, evidence, query, semantics="trial", mask=mask,
-                                          log_evidence=True, on_impossible="nan")
+                                          log_evidence=True, on_impossible="nan", temper=temper)
         log_ev = np.where(np.isnan(log_ev), -np.inf, log_ev)  # float64: see filter's log_evidence
         if "paper" in wanted:
             answers["paper"] = filter(network, sub, evidence, query, semantics="paper", mask=mask,

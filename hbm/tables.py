@@ -163,6 +163,38 @@ def _row_label(network: Network, name: str, a: np.ndarray, bad: np.ndarray, n_dr
     return "[" + ", ".join(parts) + "]"
 
 
+def with_persistence(network: Network, tables: Mapping[str, jax.Array], persistence) -> Tables:
+    """Tables whose levels last: every variable ``X`` with its own lag ``X[t-1]`` as a parent
+    keeps its previous state with probability ``rho`` more, ``(1 - rho) * row + rho * [x' = x]``
+    at ``X[t-1] = x`` (the ``<start>`` rows unchanged). ``rho`` in [0, 1): 0 leaves the tables as
+    they are; a level then lasts ``1 / (1 - rho)`` samples or more on average. ``persistence`` is
+    one ``rho`` for all such variables or ``{name: rho}``."""
+    own = [v.name for v in network.variables if v.name + "[t-1]" in v.parents]
+    rhos = persistence if isinstance(persistence, Mapping) else {n: persistence for n in own}
+    bad = [n for n in rhos if n not in own]
+    if bad:
+        raise ValueError(f"with_persistence: {bad} have no lag of themselves in network {network.name!r} "
+                         f"(those that do: {own})")
+    out = dict(tables)
+    for n, rho in rhos.items():
+        rho = float(rho)
+        if not 0 <= rho < 1:
+            raise ValueError(f"with_persistence: persistence of {n!r} must be in [0, 1), got {rho}")
+        t = np.asarray(tables[n], np.float64)
+        ax = network.parents(n).index(n + "[t-1]") + t.ndim - len(network.table_shape(n))
+        card = network[n].card
+        stay = np.zeros((card + 1, card))
+        stay[np.arange(card), np.arange(card)] = 1.0
+        shape = [1] * t.ndim
+        shape[ax], shape[-1] = card + 1, card
+        start = np.zeros(card + 1, bool)
+        start[-1] = True
+        keep = start.reshape(shape[:-1] + [1])
+        mixed = (1 - rho) * t + rho * stay.reshape(shape)
+        out[n] = jnp.asarray(np.where(keep, t, mixed), dtype=jnp.asarray(tables[n]).dtype)
+    return out
+
+
 def unroll(network: Network, tables: Mapping[str, jax.Array], n_samples: int) -> Tables:
     """Tables of :meth:`Network.unroll` ``(n_samples)``: sample 0 reads every lagged parent's
     ``<start>`` row (the lag axis dropped), later samples the rows of the real previous states.

@@ -259,6 +259,65 @@ def test_predictive_takes_a_dynamic_network(rng, key):
     np.testing.assert_allclose(pred.mean, ref, atol=1e-5)
 
 
+# -- tempering ------------------------------------------------------------------------------------
+
+def _tempered_reference(net, t, ev, n_t, mask, tau):
+    """P(z, trial evidence) * P(samples 1..t | z, trial evidence)^tau from two elimination
+    answers on the unrolled network: with the samples (prop. to prior x likelihood) and without."""
+    u, ut = net.unroll(n_t), tbl.unroll(net, t, n_t)
+    base = {"O": ev["O"], "T": ev["T"]}
+    prior = np.asarray(infer.posterior(u, ut, base, ("B", "S")), np.float64)
+    out = np.zeros((len(ev["O"]), n_t, 4, 2))
+    sample_names = [k for k in ev if net.plate(k) == "sample"]
+    for time in range(n_t):
+        for r in range(len(ev["O"])):
+            e_r = {k: v[r:r + 1] for k, v in base.items()}
+            e_r.update({f"{f}_{k}": ev[f][r:r + 1, k] for k in range(time + 1) if mask[r, k] for f in sample_names})
+            full = np.asarray(infer.posterior(u, ut, e_r, ("B", "S")), np.float64)[0]
+            w = prior[r] * (full / prior[r]) ** tau
+            out[r, time] = w / w.sum()
+    return out
+
+
+@pytest.mark.parametrize("net", [networks.eq1(), DYN], ids=["eq1", "eq1_dynamic"])
+def test_tempered_filter_is_prior_times_likelihood_to_the_tau(rng, net):
+    t = random_tables(net, rng, dtype=np.float64)
+    d = sample.ancestral(net, t, jax.random.key(8), 3, 4)
+    ev = {k: d[k] for k in FEATURES + ("O", "T")}
+    mask = np.ones((3, 4), bool)
+    mask[1, 2] = False
+    with x64():
+        tj = {k: jnp.asarray(v) for k, v in t.items()}
+        for tau in (0.3, 1.7):
+            got = np.asarray(infer.filter(net, tj, ev, ("B", "S"), semantics="trial", mask=mask, temper=tau))
+            np.testing.assert_allclose(got, _tempered_reference(net, tj, ev, 4, mask, tau), atol=1e-10)
+        one = infer.filter(net, tj, ev, ("B", "S"), semantics="trial", mask=mask, temper=1.0)
+        np.testing.assert_allclose(one, infer.filter(net, tj, ev, ("B", "S"), semantics="trial", mask=mask),
+                                   atol=1e-12)
+
+
+def test_temper_two_is_every_sample_seen_twice(rng):
+    """In a static network (samples independent given the trial) tau = 2 counts each sample twice."""
+    net = networks.eq1()
+    t = random_tables(net, rng)
+    d = sample.ancestral(net, t, jax.random.key(9), 4, 5)
+    ev = {k: d[k] for k in FEATURES + ("O", "T")}
+    twice = {k: np.repeat(v, 2, axis=1) if v.ndim == 2 else v for k, v in ev.items()}
+    got = np.asarray(infer.filter(net, t, ev, "B", semantics="trial", temper=2.0))
+    ref = np.asarray(infer.filter(net, t, twice, "B", semantics="trial"))[:, 1::2]
+    np.testing.assert_allclose(got, ref, atol=2e-6)
+
+
+def test_temper_errors_name_the_setting(rng):
+    t = random_tables(networks.eq1(), rng)
+    ev = {"F1": np.zeros((2, 3), int)}
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="temper must be a finite number > 0"):
+            infer.filter(networks.eq1(), t, ev, "B", semantics="trial", temper=bad)
+    with pytest.raises(ValueError, match="temper applies to semantics='trial'"):
+        infer.filter(networks.eq1(), t, ev, "B", semantics="paper", temper=0.5)
+
+
 # -- learning and sampling -----------------------------------------------------------------------
 
 def test_counts_read_the_previous_sample_and_start_rows():
@@ -300,3 +359,16 @@ def test_ancestral_sampling_follows_the_transition_tables(rng):
     se = np.sqrt(t["Y"] * (1 - t["Y"]) / np.maximum(c.sum(-1, keepdims=True), 1))
     assert np.all(np.abs(freq - t["Y"]) <= 5 * se + 1e-9)
     assert c[:, 3].sum() == 400  # one <start> transition per trial
+
+
+def test_with_persistence_keeps_levels_and_start_rows(rng):
+    t = random_tables(DYN, rng)
+    p = tbl.with_persistence(DYN, t, {"V": 0.9})
+    tbl.validate(DYN, p)
+    np.testing.assert_allclose(p["V"][2], t["V"][2])                   # <start> rows unchanged
+    np.testing.assert_allclose(p["V"][0, ..., 0], 0.1 * t["V"][0, ..., 0] + 0.9)  # slow stays slow
+    np.testing.assert_array_equal(p["P"], t["P"])
+    with pytest.raises(ValueError, match=r"\['F1'\] have no lag of themselves"):
+        tbl.with_persistence(DYN, t, {"F1": 0.5})
+    with pytest.raises(ValueError, match="persistence of 'P' must be in"):
+        tbl.with_persistence(DYN, t, 1.0)

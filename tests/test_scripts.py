@@ -109,3 +109,15 @@ def test_predictive_throughput_benchmark_tiny():
     r = predictive_throughput.main(["--draws", "8", "--grasps", "3", "--samples", "5", "--repeats", "1"])
     assert set(r["rows"]) == {"filter, draw axis", "infer.predictive", "collapsed.predictive"}
     assert all(x["draw_samples_per_s"] > 0 for x in r["rows"].values())
+
+
+def test_structure_experiment_generator_wins_tiny(tmp_path):
+    """BDeu evidence picks the structure that generated the data, dynamic ones included."""
+    from experiments import structure
+
+    r = structure.main(["--trials", "16", "--samples", "30", "--seeds", "2", "--out", str(tmp_path / "s")])
+    assert set(r["generators"]) == set(structure.candidates())
+    for gen, row in r["generators"].items():
+        assert row["wins"] == 2, gen
+    saved = json.loads((tmp_path / "s" / "structure.json").read_text())
+    assert saved["all_won"] is True
