@@ -1106,7 +1106,8 @@ def informative(network: Network, query, evidence_names: Iterable[str]) -> dict[
 
     Evidence ``e`` is informative about ``q`` unless ``q`` and ``e`` are d-separated given the
     other evidence variables (in the one-sample network; for Eq. 1 with O and T observed, X is
-    d-separated from B and S, so flexure cannot inform behaviour or success).
+    d-separated from B and S, so flexure cannot inform behaviour or success). A dynamic network
+    is unrolled over time first, so trails through the previous samples count.
 
     Returns:
         ``{q: (informative evidence names, in the order given)}``.
@@ -1114,12 +1115,38 @@ def informative(network: Network, query, evidence_names: Iterable[str]) -> dict[
     query = (query,) if isinstance(query, str) else tuple(query)
     evidence_names = tuple(evidence_names)
     _check_names(network, {n: None for n in evidence_names}, query)
+    if network.dynamic:
+        return _informative_unrolled(network, query, evidence_names)
     out = {}
     for q in query:
         out[q] = tuple(
             e for e in evidence_names
             if not network.d_separated(q, e, [x for x in evidence_names if x != e])
         )
+    return out
+
+
+def _informative_unrolled(network: Network, query, evidence_names):
+    """:func:`informative` for a dynamic network: d-separation in the network unrolled over
+    ``k`` samples (k = sample-level variables + 2, long enough for any trail through the chains
+    to show), every sample-level evidence variable observed at every sample; a sample-level
+    query is asked at the last sample. Evidence is informative if any of its copies is not
+    d-separated from the query given the other variables' copies."""
+    k = len(network.in_plate("sample")) + 2
+    u = network.unroll(k)
+
+    def copies(n):
+        return [n] if network.plate(n) == "trial" else [f"{n}_{j}" for j in range(k)]
+
+    out = {}
+    for q in query:
+        uq = q if network.plate(q) == "trial" else f"{q}_{k - 1}"
+        found = []
+        for e in evidence_names:
+            given = [c for x in evidence_names if x != e for c in copies(x)]
+            if any(not u.d_separated(uq, c, given) for c in copies(e)):
+                found.append(e)
+        out[q] = tuple(found)
     return out
 
 

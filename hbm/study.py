@@ -322,6 +322,9 @@ class Study:
                 net = from_spec(nd["variables"], name=str(nd.get("name", d.get("name", "network"))))
             else:
                 fail("network", "expected the name of a shipped network or a table with 'variables'")
+            if net.dynamic:
+                fail("network", f"{net.name!r} is dynamic (lagged parents {', '.join(net.lagged)}); studies do not "
+                                f"run dynamic networks yet -- use hbm.learn.conjugate and hbm.infer.filter directly")
         except (ValueError, TypeError, KeyError, AttributeError) as e:
             if isinstance(e, StudyError):
                 raise

@@ -372,3 +372,17 @@ def test_with_persistence_keeps_levels_and_start_rows(rng):
         tbl.with_persistence(DYN, t, {"F1": 0.5})
     with pytest.raises(ValueError, match="persistence of 'P' must be in"):
         tbl.with_persistence(DYN, t, 1.0)
+
+
+def test_informative_follows_trails_through_time():
+    """Y reads only the previous hidden state: in one slice it looks cut off from C, unrolled it
+    is not. In eq1_dynamic, X still cannot inform B or S given O and T."""
+    net = Network((
+        Variable("C", ("c0", "c1"), "trial"),
+        Variable("H", ("h0", "h1"), "sample", ("H[t-1]", "C")),
+        Variable("Y", ("y0", "y1"), "sample", ("H[t-1]",)),
+        Variable("W", ("w0", "w1"), "sample", ("C",)),
+    ))
+    assert infer.informative(net, "C", ["Y", "W"]) == {"C": ("Y", "W")}
+    got = infer.informative(DYN, ("B", "S"), ["F1", "X", "V", "O", "T"])
+    assert got == {"B": ("F1", "V", "O", "T"), "S": ("F1", "V", "O", "T")}

@@ -228,6 +228,8 @@ def _flex_dict():
     (lambda d: d["features"]["thumb"].update(levels=2, states=["lo", "hi"]),
      "\\[features\\] feature 'thumb' has states \\('lo', 'hi'\\), the network's variable \\('low', 'medium', 'high'\\)"),
     (lambda d: d.update(targets=["thumb"]), "\\[targets\\] 'thumb' is per sample"),
+    (lambda d: d["network"]["variables"]["thumb"]["parents"].insert(0, "thumb[t-1]"),
+     "\\[network\\] 'flex_chain' is dynamic \\(lagged parents thumb\\[t-1\\]\\); studies do not run"),
     (lambda d: d.update(priors=["flat"]), "\\[priors\\] unknown prior 'flat'"),
     (lambda d: d.update(priors=["informative"]), "\\[priors\\] 'informative' does not apply to network 'flex_chain'"),
     (lambda d: d["features"]["thumb"].update(source="glove"), "\\[features\\] feature 'thumb': source stream 'glove' is not in the rig"),
