@@ -431,17 +431,19 @@ def em(network: Network, data: Mapping[str, object], key: jax.Array, prior: _pri
     ``alpha + expected counts``. The start is the prior mean perturbed by a draw from ``key``.
     The log posterior (up to a constant; ``log_posterior`` holds it before each update) never
     decreases for the mode update.
+
+    A dynamic network (lagged parents): the E-step is forward-backward over the latent chains,
+    computed as the gradient of the exact forward algorithm (:func:`hbm.learn.expected_counts`,
+    float64), per trial rather than per distinct combination.
     """
     prior = _priors.get(prior)
     alpha = prior.concentration(network)
+    if network.dynamic:
+        return _em_dynamic(network, data, alpha, _em_start(network, alpha, key), tuple(latent), n_iter, tol,
+                           mask, trial_axes)
     stats = _model.sufficient_stats(network, data, latent, None, mask, trial_axes)
     _warn_empty_rows(network, stats)
-    keys = jax.random.split(key, len(network))
-    tables = {}
-    for k, n in zip(keys, network.names):
-        noise = np.asarray(jax.random.uniform(k, alpha[n].shape, jnp.float32, minval=0.9, maxval=1.1))
-        t = alpha[n] / alpha[n].sum(-1, keepdims=True) * noise
-        tables[n] = t / t.sum(-1, keepdims=True)
+    tables = _em_start(network, alpha, key)
     latent = tuple(latent)
     lat_configs = list(itertools.product(*(range(network[v].card) for v in latent)))
     combos = {v: stats.combos[:, j] for j, v in enumerate(stats.combo_vars)}
@@ -473,15 +475,52 @@ def em(network: Network, data: Mapping[str, object], key: jax.Array, prior: _pri
         for j, fi in enumerate(family_index):
             for n in stats.latent_tables:
                 np.add.at(expected[n], fi[n], weights * q[:, j])
-        # M-step: posterior mode row by row (mean where some alpha < 1)
-        new = {}
-        for n in network.names:
-            a = alpha[n] + expected[n]
-            mode_ok = np.all(alpha[n] >= 1, axis=-1, keepdims=True)
-            m = np.where(mode_ok, a - 1, a)
-            sm = m.sum(-1, keepdims=True)
-            new[n] = np.where(sm > 0, m / np.where(sm > 0, sm, 1), 1.0 / a.shape[-1])
-        tables = new
+        tables = _m_step(network, alpha, expected)
+    return EMResult({n: jnp.asarray(t, dtype=jnp.float32) for n, t in tables.items()}, tuple(trace), converged)
+
+
+def _em_start(network: Network, alpha, key) -> dict:
+    """The prior mean, each entry perturbed by a factor in [0.9, 1.1] drawn from ``key``."""
+    tables = {}
+    for k, n in zip(jax.random.split(key, len(network)), network.names):
+        noise = np.asarray(jax.random.uniform(k, alpha[n].shape, jnp.float32, minval=0.9, maxval=1.1))
+        t = alpha[n] / alpha[n].sum(-1, keepdims=True) * noise
+        tables[n] = t / t.sum(-1, keepdims=True)
+    return tables
+
+
+def _m_step(network: Network, alpha, expected) -> dict:
+    """Posterior mode row by row (the mean where some alpha < 1)."""
+    new = {}
+    for n in network.names:
+        a = alpha[n] + expected[n]
+        mode_ok = np.all(alpha[n] >= 1, axis=-1, keepdims=True)
+        m = np.where(mode_ok, a - 1, a)
+        sm = m.sum(-1, keepdims=True)
+        new[n] = np.where(sm > 0, m / np.where(sm > 0, sm, 1), 1.0 / a.shape[-1])
+    return new
+
+
+def _em_dynamic(network, data, alpha, tables, latent, n_iter, tol, mask, trial_axes) -> EMResult:
+    """EM for a dynamic network: the E-step is forward-backward, as the gradient of the exact
+    forward algorithm's log likelihood (:func:`hbm.learn.expected_counts`)."""
+    from hbm import learn
+
+    present = [n for n in latent if n in data]
+    if present:
+        raise ValueError(f"em: latent variables {present} are in the data; leave them out")
+    missing = [n for n in network.names if n not in data and n not in latent]
+    if missing:
+        raise ValueError(f"em: data lack {missing}, which are not declared latent")
+    trace, converged = [], False
+    for _ in range(n_iter):
+        expected, loglik = learn.expected_counts(network, tables, data, mask=mask, trial_axes=trial_axes)
+        logs = {n: np.log(np.maximum(np.asarray(tables[n], np.float64), 1e-300)) for n in network.names}
+        trace.append(loglik + sum(float(np.sum((alpha[n] - 1) * logs[n])) for n in network.names))
+        if len(trace) > 1 and abs(trace[-1] - trace[-2]) < tol * max(1.0, abs(trace[-1])):
+            converged = True
+            break
+        tables = _m_step(network, alpha, expected)
     return EMResult({n: jnp.asarray(t, dtype=jnp.float32) for n, t in tables.items()}, tuple(trace), converged)
 
 

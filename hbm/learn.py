@@ -16,6 +16,7 @@ with one row per observation (as pgmpy takes it) is the special case ``sample_sh
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Mapping
 
@@ -180,6 +181,63 @@ def counts(network: Network, data: Mapping[str, object], mask=None, trial_axes: 
         c = np.bincount(flat, weights=None if w is None else w.ravel(), minlength=int(np.prod(shape)))
         out[v.name] = c.astype(np.float64).reshape(shape)
     return out
+
+
+def expected_counts(network: Network, tables, data: Mapping[str, object], mask=None,
+                    trial_axes: int | None = None) -> tuple[Counts, float]:
+    """Expected sufficient statistics of a dynamic network's tables given data with latent
+    variables (those absent from ``data``), and the log likelihood ``log P(data | tables)``.
+
+    ``E[n(x, pa) | data] = theta(x | pa) * d log P(data) / d theta(x | pa)`` -- the log likelihood
+    is linear in the counts of every table entry, so its gradient with respect to the tables
+    (by automatic differentiation of the exact forward algorithm of
+    :func:`hbm.infer.filter`, in float64) gives the posterior expected counts: forward-backward
+    without writing the backward pass. The E-step of :func:`hbm.fit.em` for dynamic networks.
+    """
+    if not network.dynamic:
+        raise ValueError(f"expected_counts: network {network.name!r} has no lags; hbm.fit.em takes it directly")
+    codes, mask, trial_shape, sample_shape = prepare(network, data, mask, trial_axes, require=())
+    if len(sample_shape) != 1:
+        raise ValueError(f"expected_counts: sample-level data needs exactly one time axis after the trial axes, "
+                         f"got sample shape {sample_shape}")
+    sample_names = tuple(sorted(n for n in codes if network.plate(n) == "sample"))
+    trial_names = tuple(sorted(n for n in codes if network.plate(n) == "trial"))
+    if not sample_names:
+        raise ValueError("expected_counts: the data have no sample-level variable")
+    n = int(np.prod(trial_shape))
+    sev = {k: jnp.asarray(codes[k].reshape(n, -1), jnp.int32) for k in sample_names}
+    tev = {k: jnp.asarray(codes[k].reshape(n), jnp.int32) for k in trial_names}
+    m = None if mask is None else jnp.asarray(mask.reshape(n, -1))
+    with _x64():
+        # zero entries (an EM mode can have them) floored at 1e-300: log 0 would make the gradient
+        # 0 * inf; the floor changes the likelihood by a relative 1e-300 per use
+        t64 = {k: jnp.asarray(np.maximum(np.asarray(tables[k], np.float64), 1e-300)) for k in network.names}
+        loglik, grad = _loglik_and_grad(network, sample_names, trial_names, m is not None)(t64, sev, tev, m)
+        loglik = float(loglik)
+        out = {k: np.asarray(t64[k]) * np.asarray(grad[k]) for k in network.names}
+    if not np.isfinite(loglik):
+        raise ValueError("expected_counts: the data have probability zero under the tables")
+    return out, loglik
+
+
+def _x64():
+    enable = getattr(jax, "enable_x64", None)
+    if enable is None:  # jax < 0.5
+        from jax.experimental import enable_x64 as enable
+    return enable(True)
+
+
+@functools.lru_cache(maxsize=64)
+def _loglik_and_grad(network: Network, sample_names: tuple, trial_names: tuple, with_mask: bool):
+    from hbm import infer
+
+    fn = infer._dynamic_filter_fn(network, (), sample_names, trial_names, with_mask, False, None, True)
+
+    def loglik(tables, sev, tev, mask):
+        _, hi, tail = fn(tables, sev, tev, mask, jnp.asarray(1.0, jnp.float64))
+        return jnp.sum(hi[:, -1] + tail[:, -1])
+
+    return jax.jit(jax.value_and_grad(loglik))
 
 
 def _lagged(a: np.ndarray, start: int) -> np.ndarray:

@@ -234,3 +234,40 @@ def filter_dynamic(network, tables, trial_ev, sample_ev, query, mask=None, evide
     if evidence:
         return np.stack(answers), np.array(marginal)
     return np.stack(answers)
+
+
+def expected_counts_dynamic(network, tables, trial_values, sample_values, latent):
+    """Posterior expected counts of every table for one trial of a dynamic network, by
+    enumerating every sequence of the (sample-level) ``latent`` variables (float64).
+
+    ``trial_values``: name -> int for every trial-level variable; ``sample_values``: name -> 1-D
+    int array over time for every observed sample-level variable. Returns ``(counts, P(data))``.
+    """
+    from hbm.networks import lag_source
+
+    t64 = {n: np.asarray(tables[n], dtype=np.float64) for n in network.names}
+    n_t = len(next(iter(sample_values.values())))
+    sample_vars = network.in_plate("sample")
+    total = {n: np.zeros(network.table_shape(n)) for n in network.names}
+    evidence = 0.0
+    for seq in itertools.product(*(range(network[n].card) for n in latent for _ in range(n_t))):
+        at = {(n, k): int(sample_values[n][k]) for n in sample_values for k in range(n_t)}
+        at.update({(n, k): seq[i * n_t + k] for i, n in enumerate(latent) for k in range(n_t)})
+        entries = []
+        for n in network.in_plate("trial"):
+            entries.append((n, tuple(trial_values[x] for x in network[n].parents + (n,))))
+        for k in range(n_t):
+            for n in sample_vars:
+                idx = []
+                for x in network[n].parents:
+                    src = lag_source(x)
+                    if src is not None:
+                        idx.append(network[src].card if k == 0 else at[(src, k - 1)])
+                    else:
+                        idx.append(trial_values[x] if network.plate(x) == "trial" else at[(x, k)])
+                entries.append((n, tuple(idx) + (at[(n, k)],)))
+        p = float(np.prod([t64[n][i] for n, i in entries]))
+        evidence += p
+        for n, i in entries:
+            total[n][i] += p
+    return {n: c / evidence for n, c in total.items()}, evidence

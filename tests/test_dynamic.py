@@ -386,3 +386,57 @@ def test_informative_follows_trails_through_time():
     assert infer.informative(net, "C", ["Y", "W"]) == {"C": ("Y", "W")}
     got = infer.informative(DYN, ("B", "S"), ["F1", "X", "V", "O", "T"])
     assert got == {"B": ("F1", "V", "O", "T"), "S": ("F1", "V", "O", "T")}
+
+
+# -- EM with latent chains -------------------------------------------------------------------------
+
+def test_expected_counts_match_enumeration_of_latent_sequences(rng):
+    """The gradient of the forward algorithm's log likelihood gives forward-backward's counts."""
+    net = Network((
+        Variable("C", ("c0", "c1"), "trial"),
+        Variable("H", ("h0", "h1"), "sample", ("H[t-1]", "C")),
+        Variable("G", ("g0", "g1"), "sample", ("H", "G[t-1]")),
+        Variable("Y", ("y0", "y1", "y2"), "sample", ("H", "G")),
+    ))
+    t = random_tables(net, rng, dtype=np.float64)
+    data = {"C": np.array([0, 1]), "Y": rng.integers(0, 3, size=(2, 4))}
+    got, loglik = learn.expected_counts(net, t, data)
+    ref = {n: np.zeros(net.table_shape(n)) for n in net.names}
+    log_ref = 0.0
+    for r in range(2):
+        c, p = oracle.expected_counts_dynamic(net, t, {"C": int(data["C"][r])}, {"Y": data["Y"][r]}, ("H", "G"))
+        log_ref += np.log(p)
+        for n in net.names:
+            ref[n] += c[n]
+    np.testing.assert_allclose(loglik, log_ref, atol=1e-10)
+    for n in net.names:
+        np.testing.assert_allclose(got[n], ref[n], atol=1e-10, err_msg=n)
+
+
+def test_em_without_latent_variables_is_the_conjugate_mode(rng):
+    t = random_tables(DYN, rng)
+    d = sample.ancestral(DYN, t, jax.random.key(10), 30, 20)
+    from hbm import fit
+
+    res = fit.em(DYN, d, jax.random.key(11), "uniform", latent=())
+    mode = learn.conjugate(DYN, d, prior="uniform").mode()
+    assert res.converged
+    for n in DYN.names:
+        np.testing.assert_allclose(res.tables[n], mode[n], atol=1e-6, err_msg=n)
+
+
+def test_em_with_the_power_chain_latent_never_decreases_and_names_bad_data(rng):
+    from hbm import fit
+
+    truth = tbl.with_persistence(DYN, tbl.random(DYN, jax.random.key(12)), 0.8)
+    d = sample.ancestral(DYN, truth, jax.random.key(13), 40, 30)
+    data = {k: v for k, v in d.items() if k != "P"}
+    res = fit.em(DYN, data, jax.random.key(14), "informative", latent=("P",), n_iter=30)
+    trace = np.asarray(res.log_posterior)
+    assert np.all(np.diff(trace) >= -1e-9 * np.abs(trace[1:]))
+    assert trace[-1] > trace[0]
+    tbl.validate(DYN, res.tables)
+    with pytest.raises(ValueError, match=r"latent variables \['P'\] are in the data"):
+        fit.em(DYN, d, jax.random.key(14), latent=("P",), n_iter=2)
+    with pytest.raises(ValueError, match=r"data lack \['P'\], which are not declared latent"):
+        fit.em(DYN, data, jax.random.key(14), latent=(), n_iter=2)
