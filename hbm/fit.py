@@ -212,6 +212,11 @@ def mcmc(network: Network, data: Mapping[str, object], key: jax.Array, prior: _p
 
     s = (nuts or NutsSettings()).replace(**settings)
     prior, hierarchical = _population_prior(prior, hierarchical)
+    if network.dynamic:
+        if hierarchical:
+            raise ValueError(f"mcmc: the hierarchical model of a dynamic network ({network.name!r}) is not built "
+                             f"yet; use a pooled prior (uniform, jeffreys, bdeu, k2, informative)")
+        return _mcmc_dynamic(network, data, key, prior, tuple(latent), s, mask, trial_axes, progress, init)
     if hierarchical and subjects is None:
         raise ValueError("hierarchical model needs subjects: one label per trial")
     if hierarchical and not latent and trial_axes is None:
@@ -265,6 +270,46 @@ def mcmc(network: Network, data: Mapping[str, object], key: jax.Array, prior: _p
             idata.posterior[site] = xr.DataArray(a, dims=d,
                                                  coords={x: coords[x] for x in dims[site]})
     return _posterior(network, idata, hierarchical, stats.groups if hierarchical else (), prior.name, num_chains)
+
+
+def _mcmc_dynamic(network, data, key, prior, latent, s, mask, trial_axes, progress, init) -> MCMCPosterior:
+    """Pooled NUTS for a dynamic network: the forward algorithm's exact log likelihood, latent
+    chains summed out (:func:`hbm.model.dynamic_pooled_model`); started at the EM estimate when
+    something is latent (``init="auto"``), as for static networks."""
+    import arviz as az
+    from numpyro.infer import MCMC, NUTS, init_to_value
+
+    from hbm import learn
+
+    _check_latent(network, data, latent)
+    alpha = prior.concentration(network)
+    evidence = learn.dynamic_evidence(network, data, mask, trial_axes)
+    if init == "auto":
+        init = em(network, data, key, prior, latent=latent, mask=mask, trial_axes=trial_axes).tables if latent else None
+    kwargs = {"target_accept_prob": s.target_accept}
+    if isinstance(init, Mapping):
+        values = {}
+        for n in network.names:
+            t = np.clip(np.asarray(init[n], np.float64), 1e-4, None)
+            values[f"theta_{n}"] = t / t.sum(-1, keepdims=True)
+        kwargs["init_strategy"] = init_to_value(values=values)
+    chain_method = s.chain_method or ("parallel" if jax.local_device_count() >= s.num_chains else "vectorized")
+    run = MCMC(NUTS(_model.dynamic_pooled_model, **kwargs), num_warmup=s.num_warmup, num_samples=s.num_samples,
+               num_chains=s.num_chains, chain_method=chain_method, progress_bar=progress)
+    with _double_precision():
+        run.run(key, evidence, alpha)
+        dims, coords = _model.dims_and_coords(network, False)
+        idata = az.from_numpyro(run, dims=dims, coords=coords, log_likelihood=False)
+    return _posterior(network, idata, False, (), prior.name, s.num_chains)
+
+
+def _check_latent(network: Network, data: Mapping, latent: Sequence[str]) -> None:
+    present = [n for n in latent if n in data]
+    if present:
+        raise ValueError(f"latent variables {present} are in the data; leave them out")
+    missing = [n for n in network.names if n not in data and n not in latent]
+    if missing:
+        raise ValueError(f"data lack {missing}, which are not declared latent")
 
 
 def _posterior(network, idata, hierarchical, subjects, prior_name, num_chains, label="", stacklevel=3):
@@ -506,12 +551,7 @@ def _em_dynamic(network, data, alpha, tables, latent, n_iter, tol, mask, trial_a
     forward algorithm's log likelihood (:func:`hbm.learn.expected_counts`)."""
     from hbm import learn
 
-    present = [n for n in latent if n in data]
-    if present:
-        raise ValueError(f"em: latent variables {present} are in the data; leave them out")
-    missing = [n for n in network.names if n not in data and n not in latent]
-    if missing:
-        raise ValueError(f"em: data lack {missing}, which are not declared latent")
+    _check_latent(network, data, latent)
     trace, converged = [], False
     for _ in range(n_iter):
         expected, loglik = learn.expected_counts(network, tables, data, mask=mask, trial_axes=trial_axes)

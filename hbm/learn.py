@@ -194,30 +194,65 @@ def expected_counts(network: Network, tables, data: Mapping[str, object], mask=N
     :func:`hbm.infer.filter`, in float64) gives the posterior expected counts: forward-backward
     without writing the backward pass. The E-step of :func:`hbm.fit.em` for dynamic networks.
     """
-    if not network.dynamic:
-        raise ValueError(f"expected_counts: network {network.name!r} has no lags; hbm.fit.em takes it directly")
-    codes, mask, trial_shape, sample_shape = prepare(network, data, mask, trial_axes, require=())
-    if len(sample_shape) != 1:
-        raise ValueError(f"expected_counts: sample-level data needs exactly one time axis after the trial axes, "
-                         f"got sample shape {sample_shape}")
-    sample_names = tuple(sorted(n for n in codes if network.plate(n) == "sample"))
-    trial_names = tuple(sorted(n for n in codes if network.plate(n) == "trial"))
-    if not sample_names:
-        raise ValueError("expected_counts: the data have no sample-level variable")
-    n = int(np.prod(trial_shape))
-    sev = {k: jnp.asarray(codes[k].reshape(n, -1), jnp.int32) for k in sample_names}
-    tev = {k: jnp.asarray(codes[k].reshape(n), jnp.int32) for k in trial_names}
-    m = None if mask is None else jnp.asarray(mask.reshape(n, -1))
+    ev = dynamic_evidence(network, data, mask, trial_axes)
     with _x64():
         # zero entries (an EM mode can have them) floored at 1e-300: log 0 would make the gradient
         # 0 * inf; the floor changes the likelihood by a relative 1e-300 per use
         t64 = {k: jnp.asarray(np.maximum(np.asarray(tables[k], np.float64), 1e-300)) for k in network.names}
-        loglik, grad = _loglik_and_grad(network, sample_names, trial_names, m is not None)(t64, sev, tev, m)
+        loglik, grad = _loglik_and_grad(ev.key)(t64, *ev.arrays)
         loglik = float(loglik)
         out = {k: np.asarray(t64[k]) * np.asarray(grad[k]) for k in network.names}
     if not np.isfinite(loglik):
         raise ValueError("expected_counts: the data have probability zero under the tables")
     return out, loglik
+
+
+@dataclass(frozen=True)
+class DynamicEvidence:
+    """A dynamic network's data flattened to ``(trials, time)`` for the forward algorithm:
+    ``key`` (hashable: network and variable names) and ``arrays`` (sample codes, trial codes,
+    mask or None)."""
+
+    key: tuple
+    arrays: tuple
+
+
+def dynamic_evidence(network: Network, data: Mapping[str, object], mask=None,
+                     trial_axes: int | None = None) -> DynamicEvidence:
+    """Validate a dynamic network's data (variables absent from ``data`` are latent) and lay it
+    out for :func:`dynamic_log_likelihood`."""
+    if not network.dynamic:
+        raise ValueError(f"network {network.name!r} has no lags; this path is for dynamic networks")
+    codes, mask, trial_shape, sample_shape = prepare(network, data, mask, trial_axes, require=())
+    if len(sample_shape) != 1:
+        raise ValueError(f"sample-level data needs exactly one time axis after the trial axes, "
+                         f"got sample shape {sample_shape}")
+    sample_names = tuple(sorted(n for n in codes if network.plate(n) == "sample"))
+    trial_names = tuple(sorted(n for n in codes if network.plate(n) == "trial"))
+    if not sample_names:
+        raise ValueError("the data have no sample-level variable")
+    n = int(np.prod(trial_shape))
+    sev = {k: jnp.asarray(codes[k].reshape(n, -1), jnp.int32) for k in sample_names}
+    tev = {k: jnp.asarray(codes[k].reshape(n), jnp.int32) for k in trial_names}
+    m = None if mask is None else jnp.asarray(mask.reshape(n, -1))
+    return DynamicEvidence((network, sample_names, trial_names, m is not None), (sev, tev, m))
+
+
+@functools.lru_cache(maxsize=64)
+def dynamic_log_likelihood(key: tuple):
+    """``loglik(tables, sev, tev, mask)``: the summed exact log likelihood of every trial by the
+    forward algorithm (latent chains summed out), differentiable; ``key`` from
+    :func:`dynamic_evidence`."""
+    from hbm import infer
+
+    network, sample_names, trial_names, with_mask = key
+    fn = infer._dynamic_filter_fn(network, (), sample_names, trial_names, with_mask, False, None, True)
+
+    def loglik(tables, sev, tev, mask):
+        _, hi, tail = fn(tables, sev, tev, mask, jnp.asarray(1.0, next(iter(tables.values())).dtype))
+        return jnp.sum(hi[:, -1] + tail[:, -1])
+
+    return loglik
 
 
 def _x64():
@@ -228,16 +263,8 @@ def _x64():
 
 
 @functools.lru_cache(maxsize=64)
-def _loglik_and_grad(network: Network, sample_names: tuple, trial_names: tuple, with_mask: bool):
-    from hbm import infer
-
-    fn = infer._dynamic_filter_fn(network, (), sample_names, trial_names, with_mask, False, None, True)
-
-    def loglik(tables, sev, tev, mask):
-        _, hi, tail = fn(tables, sev, tev, mask, jnp.asarray(1.0, jnp.float64))
-        return jnp.sum(hi[:, -1] + tail[:, -1])
-
-    return jax.jit(jax.value_and_grad(loglik))
+def _loglik_and_grad(key: tuple):
+    return jax.jit(jax.value_and_grad(dynamic_log_likelihood(key)))
 
 
 def _lagged(a: np.ndarray, start: int) -> np.ndarray:

@@ -186,6 +186,20 @@ def pooled_model(stats: Stats, alpha: Mapping[str, np.ndarray]):
     numpyro.factor("loglik", _group_loglik(counts_all, log_theta, 0))
 
 
+def dynamic_pooled_model(evidence, alpha: Mapping[str, np.ndarray]):
+    """NumPyro model of a dynamic network: Dirichlet(alpha) on every row, and the data's exact
+    log likelihood by the forward algorithm (latent chains summed out), per trial -- a dynamic
+    network's sufficient statistics are the sequences themselves.
+    ``evidence``: :func:`hbm.learn.dynamic_evidence`."""
+    from hbm.learn import dynamic_log_likelihood
+
+    net = evidence.key[0]
+    theta = {v.name: numpyro.sample(f"theta_{v.name}", dist.Dirichlet(jnp.asarray(alpha[v.name])))
+             for v in net.variables}
+    theta = {n: jnp.clip(t, jnp.finfo(t.dtype).tiny, 1.0) for n, t in theta.items()}
+    numpyro.factor("loglik", dynamic_log_likelihood(evidence.key)(theta, *evidence.arrays))
+
+
 def hierarchical_model(stats: Stats, alpha: Mapping[str, np.ndarray], kappa_loc: float = KAPPA_LOC,
                        kappa_scale: float = KAPPA_SCALE):
     """NumPyro model: subject tables Dirichlet(kappa * mu) around population tables mu."""
@@ -321,6 +335,7 @@ def draw_subject_tables(stats: Stats, samples: Mapping[str, jax.Array], key: jax
 def dims_and_coords(network: Network, hierarchical: bool, groups: Sequence[str] = ()):
     """ArviZ ``dims`` and ``coords`` for the model's sites (state labels as coordinates)."""
     coords = {v.name: list(v.states) for v in network.variables}
+    coords.update({r: list(network[r].states) for r in network.lagged})
     dims = {}
     for v in network.variables:
         axes = list(v.parents) + [v.name]

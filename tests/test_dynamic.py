@@ -436,7 +436,56 @@ def test_em_with_the_power_chain_latent_never_decreases_and_names_bad_data(rng):
     assert np.all(np.diff(trace) >= -1e-9 * np.abs(trace[1:]))
     assert trace[-1] > trace[0]
     tbl.validate(DYN, res.tables)
-    with pytest.raises(ValueError, match=r"latent variables \['P'\] are in the data"):
+    with pytest.raises(ValueError, match=r"latent variables \[.P.\] are in the data"):
         fit.em(DYN, d, jax.random.key(14), latent=("P",), n_iter=2)
     with pytest.raises(ValueError, match=r"data lack \['P'\], which are not declared latent"):
         fit.em(DYN, data, jax.random.key(14), latent=(), n_iter=2)
+
+
+def _completed_posterior_mean(net, data, latent_name, prior="uniform"):
+    """The exact posterior mean of every table with a latent chain, by enumerating its values at
+    every sample of every trial: a mixture of conjugate posteriors, each completion weighted by
+    its Dirichlet-multinomial evidence."""
+    import itertools
+
+    shape = data["Y"].shape
+    card = net[latent_name].card
+    logs, means = [], []
+    for seq in itertools.product(range(card), repeat=int(np.prod(shape))):
+        full = dict(data)
+        full[latent_name] = np.array(seq).reshape(shape)
+        post = learn.conjugate(net, full, prior=prior)
+        logs.append(post.log_marginal_likelihood())
+        means.append({n: post.concentration[n] / post.concentration[n].sum(-1, keepdims=True) for n in net.names})
+    w = np.exp(np.array(logs) - max(logs))
+    w /= w.sum()
+    return {n: sum(wi * m[n] for wi, m in zip(w, means)) for n in net.names}
+
+
+def test_nuts_with_a_latent_chain_matches_the_enumerated_posterior(key):
+    """Pooled NUTS with the forward algorithm in the likelihood: posterior means within 5 Monte
+    Carlo standard errors of the exact mixture over every completion of the hidden chain."""
+    import arviz as az
+
+    from hbm import fit
+
+    net = Network((
+        Variable("C", ("c0", "c1"), "trial"),
+        Variable("H", ("h0", "h1"), "sample", ("H[t-1]",)),
+        Variable("Y", ("y0", "y1"), "sample", ("H", "C")),
+    ))
+    data = {"C": np.array([0, 1]), "Y": np.array([[0, 0, 0, 1, 1], [1, 1, 1, 1, 0]])}
+    # pseudo-counts tying Y to H name the hidden states, so the transition rows are learnt (the
+    # exact posterior's h1 row is (0.36, 0.64): a likelihood that ignored the lag would miss it)
+    tie = np.ones((2, 2, 2))
+    tie[0, :, 0] = tie[1, :, 1] = 4.0
+    prior = priors.Dirichlet(alpha={"Y": tie}, name="tied")
+    exact = _completed_posterior_mean(net, data, "H", prior)
+    post = fit.mcmc(net, data, key, prior, latent=("H",), num_warmup=500, num_samples=1000, num_chains=4,
+                    progress=False, init=None)
+    mcse = az.mcse(post.idata.posterior)
+    draws = post.tables()
+    for n in net.names:
+        got = np.asarray(draws[n]).mean(0)
+        tol = 5 * np.asarray(mcse[f"theta_{n}"].values) + 1e-3
+        assert np.all(np.abs(got - exact[n]) <= tol), (n, got, exact[n], tol)
