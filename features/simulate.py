@@ -44,8 +44,12 @@ RATE = 30.0
 CONCENTRATION_FLOOR = 1e-3
 
 
-def default_population(network=None) -> dict:
+def default_population(network=None, persistence=0.0) -> dict:
     """The demo's population tables for Eq. 1: plausible, fixed (no randomness), documented.
+
+    A dynamic network with Eq. 1's variables (``eq1_dynamic()``) gets the same rows lifted along
+    its lag axes (:func:`hbm.tables.lift`) with ``persistence`` (a float or ``{variable: rho}``):
+    the same marginal levels, lasting ``1 / (1 - rho)`` samples or more.
 
     * B, O | B and T | B, O uniform (the balanced design fixes them anyway);
     * S | B: success 0.55 strong/sudden, 0.35 light/sudden, 0.85 strong/sustained,
@@ -59,6 +63,11 @@ def default_population(network=None) -> dict:
     from hbm.networks import eq1
 
     net = network or eq1()
+    if net.dynamic:
+        from hbm.tables import lift
+
+        return {n: np.asarray(t, np.float64) for n, t in
+                lift(net, default_population(net.without_lags()), persistence).items()}
     if set(net.names) != set(eq1().names):
         raise ValueError(f"default_population is defined for Eq. 1's variables, not {net.names}")
     b_states = net["B"].states

@@ -213,6 +213,13 @@ class Network:
         """The lagged parents of ``name``, in declared order."""
         return tuple(p for p in self[name].parents if lag_source(p) is not None)
 
+    def without_lags(self) -> "Network":
+        """The same network with every lagged parent dropped (a dynamic network's static
+        counterpart: ``eq1_dynamic().without_lags()`` is Eq. 1 under another name)."""
+        return Network(tuple(Variable(v.name, v.states, v.plate,
+                                      tuple(p for p in v.parents if lag_source(p) is None), v.doc)
+                             for v in self.variables), name=self.name + "_without_lags")
+
     def require_static(self, what: str) -> None:
         """Raise a ValueError saying that ``what`` does not take a dynamic network (yet)."""
         if self.dynamic:

@@ -195,6 +195,29 @@ def with_persistence(network: Network, tables: Mapping[str, jax.Array], persiste
     return out
 
 
+def lift(network: Network, static_tables: Mapping[str, jax.Array], persistence=0.0) -> Tables:
+    """A dynamic network's tables from those of its static counterpart
+    (:meth:`Network.without_lags`): each row copied along the lag axes (so the previous sample
+    does not matter), then :func:`with_persistence`. Because a row ``r`` is the stationary
+    distribution of ``(1 - rho) r + rho I``, every sample's marginal stays the static table's
+    row: the persistence changes how long levels last, not how often they occur."""
+    static = network.without_lags()
+    draw_axis(static, static_tables)
+    out = {}
+    for v in network.variables:
+        t = jnp.asarray(static_tables[v.name])
+        lead = t.ndim - len(static.table_shape(v.name))
+        for i, p in enumerate(v.parents):
+            if lag_source(p) is not None:
+                t = jnp.expand_dims(t, lead + i)
+                t = jnp.repeat(t, network[p].card, axis=lead + i)
+        out[v.name] = t
+    own = [v.name for v in network.variables if v.name + "[t-1]" in v.parents]
+    if own and (isinstance(persistence, Mapping) or persistence):
+        out = with_persistence(network, out, persistence)
+    return out
+
+
 def unroll(network: Network, tables: Mapping[str, jax.Array], n_samples: int) -> Tables:
     """Tables of :meth:`Network.unroll` ``(n_samples)``: sample 0 reads every lagged parent's
     ``<start>`` row (the lag axis dropped), later samples the rows of the real previous states.

@@ -489,3 +489,30 @@ def test_nuts_with_a_latent_chain_matches_the_enumerated_posterior(key):
         got = np.asarray(draws[n]).mean(0)
         tol = 5 * np.asarray(mcse[f"theta_{n}"].values) + 1e-3
         assert np.all(np.abs(got - exact[n]) <= tol), (n, got, exact[n], tol)
+
+
+def test_lift_keeps_the_marginals_and_the_simulator_draws_persistent_levels():
+    """Lifted tables with persistence: per-sample marginals are the static rows, levels last
+    ~1/(1 - rho) samples; features.simulate draws such level sequences for any dynamic network."""
+    from features import simulate
+
+    pop = simulate.default_population(DYN, persistence={"V": 0.9, "P": 0.8})
+    static = simulate.default_population()
+    tbl.validate(DYN, pop)
+    np.testing.assert_allclose(pop["V"][2], static["V"])   # the <start> rows are the static ones
+    sim = simulate.draw_levels(DYN, pop, jax.random.key(15), ("s1", "s2"), repetitions=20, n_samples=60,
+                               kappa=float("inf"), design=("B", "O", "T"))
+    v = sim.levels["V"].values
+    s, o, t = (sim.levels[n].values for n in ("S", "O", "T"))
+    p_fast = static["V"][s, o, t, 1][:, None]
+    # marginal: the fraction of fast samples against the table's, within 5 standard errors (the
+    # binomial variance inflated by (1 + rho) / (1 - rho) for a chain that stays with prob. rho)
+    n, inflation = v.size, (1 + 0.9) / (1 - 0.9)
+    q = p_fast.mean()
+    assert abs((v == 1).mean() - q) <= 5 * np.sqrt(q * (1 - q) / n * inflation)
+    # persistence: a level changes between samples far less often than independent draws would
+    changes = (v[:, 1:] != v[:, :-1]).mean()
+    independent = (2 * p_fast * (1 - p_fast)).mean()
+    assert changes < 0.25 * independent
+    with pytest.raises(ValueError, match="persistence of 'V' must be in"):
+        simulate.default_population(DYN, persistence={"V": 1.0})
