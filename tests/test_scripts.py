@@ -121,3 +121,22 @@ def test_structure_experiment_generator_wins_tiny(tmp_path):
         assert row["wins"] == 2, gen
     saved = json.loads((tmp_path / "s" / "structure.json").read_text())
     assert saved["all_won"] is True
+
+
+def test_temporal_experiment_tiny(tmp_path):
+    """Eq. 1 against the dynamic network on persistent levels: runs, writes, and shows Eq. 1's
+    overconfidence where levels last (its log loss far above the oracle's at rho = 0.9)."""
+    from experiments import temporal
+
+    out = tmp_path / "t"
+    r = temporal.main(["--persistence-values", "0", "0.9", "--seeds", "0", "--subjects", "3", "--reps", "1",
+                       "--samples", "40", "--bootstrap", "20", "--out", str(out)])
+    assert (out / "temporal.png").stat().st_size > 0
+    saved = json.loads((out / "temporal.json").read_text())
+    assert set(saved["persistence"]) == {"0", "0.9"}
+    high = r["persistence"]["0.9"]
+    assert set(high) == set(temporal.LEARNERS)
+    assert all(t in r["settings"]["taus"] for t in high["eq1_tempered"]["taus"])
+    assert high["eq1_trial"]["mean"]["log_loss"] > high["oracle"]["mean"]["log_loss"] + 0.5
+    lo, hi = high["eq1_trial"]["interval_first_seed"]["accuracy"]
+    assert lo <= hi

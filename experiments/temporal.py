@@ -1,0 +1,215 @@
+"""Time matters: Eq. 1 against the dynamic network on data whose levels persist.
+
+For each ``--persistence-values`` rho: level sequences simulated from ``eq1_dynamic()`` with the
+demo's population rows lifted along time (``features.simulate.default_population``; rho = 0
+gives samples independent given the trial, where Eq. 1 is exact; a power or velocity level
+lasts ~1/(1 - rho) samples otherwise), every subject x object x task x behaviour ``--reps``
+times. Leave one subject out; every learner is trained on the other subjects' labelled trials
+(P labelled, as in the demo; conjugate posterior mean under a uniform prior) and answers the
+held-out subject's grasps from F1-F3, X, V, O and T (P hidden):
+
+* ``eq1_trial``, ``eq1_paper`` -- Eq. 1, the plate model and the paper's recursion;
+* ``eq1_tempered`` -- Eq. 1 (trial) with a likelihood exponent tau per sample, chosen inside
+  the training subjects (leave one training subject out, held-out log loss of B at the grasp's
+  end, over ``--taus``);
+* ``eq1_dynamic`` -- the dynamic network (forward algorithm over P);
+* ``oracle`` -- the dynamic network with the true tables: the Bayes answer when subjects do not
+  differ (``--kappa inf``, the default; with a finite kappa it is only the population plug-in).
+
+Scores of B after the last sample (accuracy, log loss, ECE) and the accuracy at 25/50/75% of the
+grasp; each is the mean over ``--seeds`` simulations with its standard error over seeds, beside
+the first seed's 90% cluster-bootstrap interval over subjects. The answers are exact given the
+tables (plug-in), so they carry no Monte Carlo error of their own.
+
+    python experiments/temporal.py --out out/temporal                 # ~3 min on 2 cores
+    python experiments/temporal.py --persistence-values 0 0.9 --seeds 0 --subjects 4 --reps 1
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from experiments._common import staged, write_json  # noqa: E402
+
+LEARNERS = ("eq1_trial", "eq1_paper", "eq1_tempered", "eq1_dynamic", "oracle")
+EVIDENCE = ("F1", "F2", "F3", "X", "V", "O", "T")
+FRACTIONS = (0.25, 0.5, 0.75)
+
+
+def _scores(probs, truth, subjects, rng, n_boot):
+    from hbm import metrics
+
+    last = probs[:, -1]
+    out = {"accuracy": metrics.accuracy(last, truth), "log_loss": metrics.log_loss(last, truth),
+           "ece": metrics.ece(last, truth)}
+    n_t = probs.shape[1]
+    for f in FRACTIONS:
+        out[f"accuracy_at_{int(f * 100)}"] = metrics.accuracy(probs[:, max(int(round(f * n_t)) - 1, 0)], truth)
+    if n_boot:
+        out["interval"] = {k: metrics.interval(lambda i, k=k: fn(last[i], truth[i]), subjects, rng, n_boot)
+                           for k, fn in (("accuracy", metrics.accuracy), ("log_loss", metrics.log_loss),
+                                         ("ece", metrics.ece))}
+    return out
+
+
+def _answers(net, tables, ev, **options):
+    import numpy as np
+
+    from hbm import infer
+
+    return np.asarray(infer.filter(net, tables, ev, "B", **options), np.float64)
+
+
+def _choose_tau(static, data, subjects, taus):
+    """The exponent with the least held-out log loss of B, leaving one training subject out."""
+    import numpy as np
+
+    from hbm import learn, metrics
+
+    losses = np.zeros(len(taus))
+    for s in sorted(set(subjects.tolist())):
+        train, test = subjects != s, subjects == s
+        tab = learn.conjugate(static, {k: v[train] for k, v in data.items()}).mean()
+        ev = {k: data[k][test] for k in EVIDENCE}
+        for i, tau in enumerate(taus):
+            p = _answers(static, tab, ev, semantics="trial", temper=tau)
+            losses[i] += metrics.log_loss(p[:, -1], data["B"][test]) * test.sum()
+    return float(taus[int(np.argmin(losses))]), (losses / len(subjects)).tolist()
+
+
+def run_one(rho, seed, args):
+    """One simulation at persistence ``rho``: every learner's held-out answers and scores."""
+    import jax
+    import numpy as np
+
+    from features import simulate
+    from hbm import learn, networks
+
+    dyn = networks.eq1_dynamic()
+    static = networks.eq1()
+    pop = simulate.default_population(dyn, persistence=rho)
+    names = tuple(f"s{i + 1}" for i in range(args.subjects))
+    sim = simulate.draw_levels(dyn, pop, jax.random.fold_in(jax.random.key(seed), int(round(rho * 1000))), names,
+                               args.reps, args.samples, args.kappa, design=("B", "O", "T"))
+    ds = sim.levels
+    data = {n: np.asarray(ds[n].values, np.int32) for n in dyn.names}
+    subjects = np.asarray(ds["subject"].values).astype(str)
+    probs = {k: np.zeros((len(subjects), args.samples, 4)) for k in LEARNERS}
+    taus = []
+    for s in names:
+        train, test = subjects != s, subjects == s
+        d_train = {k: v[train] for k, v in data.items()}
+        ev = {k: data[k][test] for k in EVIDENCE}
+        t_static = learn.conjugate(static, d_train).mean()
+        t_dyn = learn.conjugate(dyn, d_train).mean()
+        tau, _ = _choose_tau(static, d_train, subjects[train], args.taus)
+        taus.append(tau)
+        probs["eq1_trial"][test] = _answers(static, t_static, ev, semantics="trial")
+        probs["eq1_paper"][test] = _answers(static, t_static, ev, semantics="paper")
+        probs["eq1_tempered"][test] = _answers(static, t_static, ev, semantics="trial", temper=tau)
+        probs["eq1_dynamic"][test] = _answers(dyn, t_dyn, ev)
+        probs["oracle"][test] = _answers(dyn, {k: np.asarray(v, np.float32) for k, v in pop.items()}, ev)
+    rng = np.random.default_rng(seed)
+    scores = {k: _scores(p, data["B"], subjects, rng, args.bootstrap if seed == args.seeds[0] else 0)
+              for k, p in probs.items()}
+    return scores, taus
+
+
+def main(argv=None) -> dict:
+    import numpy as np
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--persistence-values", type=float, nargs="+", default=[0.0, 0.5, 0.8, 0.9, 0.95])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--subjects", type=int, default=6)
+    ap.add_argument("--reps", type=int, default=2, help="repetitions of every object x task x behaviour")
+    ap.add_argument("--samples", type=int, default=90, help="samples per grasp (30 Hz)")
+    ap.add_argument("--kappa", type=float, default=float("inf"), help="subject concentration (inf: no subject "
+                                                                        "differences, the oracle is Bayes)")
+    ap.add_argument("--taus", type=float, nargs="+", default=[1.0, 0.5, 0.3, 0.2, 0.1, 0.05, 0.03, 0.02, 0.01])
+    ap.add_argument("--bootstrap", type=int, default=500, help="cluster-bootstrap resamples (first seed)")
+    ap.add_argument("--out", type=Path, help="directory for temporal.json and temporal.png")
+    ap.add_argument("--force", action="store_true")
+    args = ap.parse_args(argv)
+    if args.subjects < 3:
+        ap.error("--subjects must be >= 3 (tempering is chosen by leaving one training subject out)")
+    folder = staged(args.out, args.force) if args.out is not None else None
+
+    result = {"settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+              "learners": list(LEARNERS), "persistence": {}}
+    keys = ["accuracy", "log_loss", "ece"] + [f"accuracy_at_{int(f * 100)}" for f in FRACTIONS]
+    print(f"{'rho':>5s} {'learner':13s} " + " ".join(f"{k:>17s}" for k in keys) + "   tau chosen")
+    for rho in args.persistence_values:
+        runs = [run_one(rho, seed, args) for seed in args.seeds]
+        row = {}
+        for learner in LEARNERS:
+            vals = {k: np.array([r[0][learner][k] for r in runs]) for k in keys}
+            se = {k: float(v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else float("nan") for k, v in vals.items()}
+            row[learner] = {"mean": {k: float(v.mean()) for k, v in vals.items()}, "se_over_seeds": se,
+                            "per_seed": {k: v.tolist() for k, v in vals.items()},
+                            "interval_first_seed": runs[0][0][learner].get("interval")}
+        taus = [t for r in runs for t in r[1]]
+        row["eq1_tempered"]["taus"] = taus
+        result["persistence"][f"{rho:g}"] = row
+        for learner in LEARNERS:
+            m, e = row[learner]["mean"], row[learner]["se_over_seeds"]
+            extra = f"   {np.median(taus):g} (median)" if learner == "eq1_tempered" else ""
+            print(f"{rho:5.2f} {learner:13s} " + " ".join(f"{m[k]:8.3f} +-{e[k]:6.3f}" for k in keys) + extra,
+                  flush=True)
+    dyn, ora = "eq1_dynamic", "oracle"
+    goals = {}
+    for rho, row in result["persistence"].items():
+        goals[rho] = {"ece_dynamic": row[dyn]["mean"]["ece"],
+                      "log_loss_gap_to_oracle": row[dyn]["mean"]["log_loss"] - row[ora]["mean"]["log_loss"]}
+    result["goals"] = {"per_persistence": goals,
+                       "ece_dynamic_le_0.05_everywhere": all(g["ece_dynamic"] <= 0.05 for g in goals.values()),
+                       "log_loss_within_0.05_of_oracle_everywhere":
+                           all(g["log_loss_gap_to_oracle"] <= 0.05 for g in goals.values())}
+    print("goal: eq1_dynamic ECE of B <= 0.05 at every persistence:",
+          "met" if result["goals"]["ece_dynamic_le_0.05_everywhere"] else "NOT met",
+          "| log loss within 0.05 nats of the oracle:",
+          "met" if result["goals"]["log_loss_within_0.05_of_oracle_everywhere"] else "NOT met")
+    if folder is not None:
+        with folder as d:
+            write_json(d / "temporal.json", result)
+            _figure(result, d / "temporal.png")
+        print(f"wrote {args.out / 'temporal.json'} and temporal.png")
+    return result
+
+
+def _figure(result, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    rhos = [float(r) for r in result["persistence"]]
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    for ax, key, label in zip(axes, ("accuracy", "log_loss", "ece"), ("accuracy of B", "log loss of B (nats)",
+                                                                     "ECE of B")):
+        for learner in result["learners"]:
+            m = [result["persistence"][r][learner]["mean"][key] for r in result["persistence"]]
+            e = [result["persistence"][r][learner]["se_over_seeds"][key] for r in result["persistence"]]
+            ax.errorbar(rhos, m, yerr=np.nan_to_num(e), marker="o", capsize=3, label=learner)
+        ax.set_xlabel("persistence rho")
+        ax.set_title(label)
+        if key == "log_loss":
+            ax.set_yscale("log")
+    axes[0].legend(fontsize=8)
+    fig.suptitle("held-out subjects, B after the last sample; mean +- se over seeds")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    import hbm.cache
+
+    hbm.cache.enable()
+    main()
