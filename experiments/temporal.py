@@ -16,6 +16,14 @@ held-out subject's grasps from F1-F3, X, V, O and T (P hidden):
 * ``oracle`` -- the dynamic network with the true tables: the Bayes answer when subjects do not
   differ (``--kappa inf``, the default; with a finite kappa it is only the population plug-in).
 
+Baselines on the same folds and features (what the structure buys):
+
+* ``naive_bayes`` -- every feature and label a child of B alone, no P (``hbm.networks.naive_bayes``);
+* ``class_hmm`` -- one hidden Markov model per behaviour, ``--hmm-states`` hidden states, learnt by
+  EM (``hbm.networks.class_hmm``; the E-step is the dynamic network's forward-backward);
+* ``logistic`` -- multinomial logistic regression (scikit-learn, the optional extra
+  ``grasp-hbm[baselines]``) on each grasp's level histograms so far plus O and T.
+
 Scores of B after the last sample (accuracy, log loss, ECE) and the accuracy at 25/50/75% of the
 grasp; each is the mean over ``--seeds`` simulations with its standard error over seeds, beside
 the first seed's 90% cluster-bootstrap interval over subjects. The answers are exact given the
@@ -36,7 +44,8 @@ if __package__ in (None, ""):
 
 from experiments._common import staged, write_json  # noqa: E402
 
-LEARNERS = ("eq1_trial", "eq1_paper", "eq1_tempered", "eq1_dynamic", "oracle")
+LEARNERS = ("eq1_trial", "eq1_paper", "eq1_tempered", "eq1_dynamic", "oracle", "naive_bayes", "class_hmm",
+            "logistic")
 EVIDENCE = ("F1", "F2", "F3", "X", "V", "O", "T")
 FRACTIONS = (0.25, 0.5, 0.75)
 
@@ -82,16 +91,51 @@ def _choose_tau(static, data, subjects, taus):
     return float(taus[int(np.argmin(losses))]), (losses / len(subjects)).tolist()
 
 
+def _histograms(data, idx, names=("F1", "F2", "F3", "X", "V"), cards=(3, 3, 3, 3, 2)):
+    """Each grasp's level proportions over its first t samples, for every t, plus one-hot O and
+    T: ``(trials, time, features)``."""
+    import numpy as np
+
+    parts = []
+    for n, k in zip(names, cards):
+        onehot = np.eye(k)[data[n][idx]]                       # (trials, time, k)
+        parts.append(np.cumsum(onehot, axis=1) / np.arange(1, onehot.shape[1] + 1)[None, :, None])
+    n_t = data[names[0]].shape[1]
+    for n in ("O", "T"):
+        parts.append(np.repeat(np.eye(2)[data[n][idx]][:, None], n_t, axis=1))
+    return np.concatenate(parts, axis=-1)
+
+
+def _logistic(data, train, test):
+    """Multinomial logistic regression on the histograms: P(B) after every sample of the test
+    grasps; None without scikit-learn."""
+    import numpy as np
+
+    try:
+        from sklearn.linear_model import LogisticRegression
+    except ImportError:
+        return None
+    h_train, h_test = _histograms(data, train), _histograms(data, test)
+    model = LogisticRegression(max_iter=2000).fit(h_train[:, -1], data["B"][train])
+    n, n_t, f = h_test.shape
+    out = model.predict_proba(h_test.reshape(n * n_t, f)).reshape(n, n_t, -1)
+    full = np.zeros((n, n_t, 4))
+    full[..., model.classes_] = out
+    return full
+
+
 def run_one(rho, seed, args):
     """One simulation at persistence ``rho``: every learner's held-out answers and scores."""
     import jax
     import numpy as np
 
     from features import simulate
-    from hbm import learn, networks
+    from hbm import fit, learn, networks
 
     dyn = networks.eq1_dynamic()
     static = networks.eq1()
+    nb = networks.naive_bayes(static, "B", drop=("P",))
+    hmm = networks.class_hmm(static, "B", drop=("P", "S"), hidden_states=args.hmm_states)
     pop = simulate.default_population(dyn, persistence=rho)
     names = tuple(f"s{i + 1}" for i in range(args.subjects))
     sim = simulate.draw_levels(dyn, pop, jax.random.fold_in(jax.random.key(seed), int(round(rho * 1000))), names,
@@ -114,6 +158,16 @@ def run_one(rho, seed, args):
         probs["eq1_tempered"][test] = _answers(static, t_static, ev, semantics="trial", temper=tau)
         probs["eq1_dynamic"][test] = _answers(dyn, t_dyn, ev)
         probs["oracle"][test] = _answers(dyn, {k: np.asarray(v, np.float32) for k, v in pop.items()}, ev)
+        probs["naive_bayes"][test] = _answers(nb, learn.conjugate(nb, {k: d_train[k] for k in nb.names}).mean(), ev,
+                                              semantics="trial")
+        em = fit.em(hmm, {k: d_train[k] for k in hmm.names if k != "H"}, jax.random.fold_in(jax.random.key(seed), 7),
+                    "uniform", latent=("H",), n_iter=args.hmm_iterations)
+        probs["class_hmm"][test] = _answers(hmm, em.tables, ev)
+        lr = _logistic(data, train, test)
+        if lr is None:
+            probs.pop("logistic", None)
+        else:
+            probs["logistic"][test] = lr
     rng = np.random.default_rng(seed)
     scores = {k: _scores(p, data["B"], subjects, rng, args.bootstrap if seed == args.seeds[0] else 0)
               for k, p in probs.items()}
@@ -133,6 +187,8 @@ def main(argv=None) -> dict:
                                                                         "differences, the oracle is Bayes)")
     ap.add_argument("--taus", type=float, nargs="+", default=[1.0, 0.5, 0.3, 0.2, 0.1, 0.05, 0.03, 0.02, 0.01])
     ap.add_argument("--bootstrap", type=int, default=500, help="cluster-bootstrap resamples (first seed)")
+    ap.add_argument("--hmm-states", type=int, default=3, help="hidden states of each class's HMM")
+    ap.add_argument("--hmm-iterations", type=int, default=50, help="EM iterations of the class HMMs")
     ap.add_argument("--out", type=Path, help="directory for temporal.json and temporal.png")
     ap.add_argument("--force", action="store_true")
     args = ap.parse_args(argv)
@@ -147,7 +203,9 @@ def main(argv=None) -> dict:
     for rho in args.persistence_values:
         runs = [run_one(rho, seed, args) for seed in args.seeds]
         row = {}
-        for learner in LEARNERS:
+        learners = [k for k in LEARNERS if k in runs[0][0]]
+        result["learners"] = learners
+        for learner in learners:
             vals = {k: np.array([r[0][learner][k] for r in runs]) for k in keys}
             se = {k: float(v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else float("nan") for k, v in vals.items()}
             row[learner] = {"mean": {k: float(v.mean()) for k, v in vals.items()}, "se_over_seeds": se,
@@ -156,7 +214,7 @@ def main(argv=None) -> dict:
         taus = [t for r in runs for t in r[1]]
         row["eq1_tempered"]["taus"] = taus
         result["persistence"][f"{rho:g}"] = row
-        for learner in LEARNERS:
+        for learner in learners:
             m, e = row[learner]["mean"], row[learner]["se_over_seeds"]
             extra = f"   {np.median(taus):g} (median)" if learner == "eq1_tempered" else ""
             print(f"{rho:5.2f} {learner:13s} " + " ".join(f"{m[k]:8.3f} +-{e[k]:6.3f}" for k in keys) + extra,

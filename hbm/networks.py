@@ -508,6 +508,48 @@ def five_fingers(objects: Sequence[str] = ("mug", "rubik_cube"),
     return grasp_network(objects, tasks, fingers=tuple(FINGER_REGIONS))
 
 
+# ------------------------------------------------------------------------------------------------
+# Baseline structures derived from any network (the comparisons of issue 11).
+
+
+def naive_bayes(network: Network, target: str, drop: Sequence[str] = ()) -> Network:
+    """Naive Bayes over ``network``'s variables: ``target`` (trial-level) the only parent of
+    every other variable not in ``drop`` (e.g. a latent one), plates and states kept."""
+    _check_target(network, target, drop)
+    keep = [v for v in network.variables if v.name not in drop]
+    out = [Variable(v.name, v.states, v.plate, () if v.name == target else (target,), v.doc) for v in keep]
+    return Network(tuple(out), name=f"{network.name}_naive_bayes")
+
+
+def class_hmm(network: Network, target: str, drop: Sequence[str] = (), hidden_states: int = 3,
+              hidden: str = "H") -> Network:
+    """One hidden Markov model per class of ``target``: a latent sample-level chain ``hidden``
+    (``hidden | hidden[t-1], target``) and every observed sample-level variable (not in
+    ``drop``) depending on ``hidden`` and ``target``; other trial-level variables depend on
+    ``target`` alone. Learn it with :func:`hbm.fit.em` (``latent=(hidden,)``)."""
+    _check_target(network, target, drop)
+    if hidden in network and hidden not in drop:
+        raise ValueError(f"class_hmm: hidden variable name {hidden!r} is taken in network {network.name!r}")
+    if hidden_states < 2:
+        raise ValueError(f"class_hmm: needs at least 2 hidden states, got {hidden_states}")
+    out = [Variable(target, network[target].states, "trial", (), network[target].doc)]
+    out += [Variable(v.name, v.states, "trial", (target,), v.doc) for v in network.variables
+            if v.plate == "trial" and v.name != target and v.name not in drop]
+    out.append(Variable(hidden, tuple(f"h{k}" for k in range(hidden_states)), "sample", (hidden + LAG, target),
+                        "hidden state of the class's Markov chain"))
+    out += [Variable(v.name, v.states, "sample", (hidden, target), v.doc) for v in network.variables
+            if v.plate == "sample" and v.name not in drop]
+    return Network(tuple(out), name=f"{network.name}_class_hmm")
+
+
+def _check_target(network: Network, target: str, drop: Sequence[str]) -> None:
+    if target not in network or network.plate(target) != "trial":
+        raise ValueError(f"target {target!r} is not a trial-level variable of network {network.name!r}")
+    unknown = [d for d in drop if d not in network]
+    if unknown or target in drop:
+        raise ValueError(f"drop: {unknown or [target]} cannot be dropped from network {network.name!r}")
+
+
 def from_spec(spec: Mapping[str, Mapping], name: str = "network") -> Network:
     """Build a network from plain data, e.g. parsed JSON.
 
