@@ -315,6 +315,77 @@ print(md_path.read_text()[:800])
 '''),
         md("From the command line the same is two commands: `grasp-hbm simulate --study flex_glove --csv --out DATA` (or your own CSV folder) and `grasp-hbm run my_study.toml --data DATA --out RUN`."),
     ],
+    "06-time-and-calibration": [
+        md("""
+# 06 - Time and calibration: a dynamic network for correlated samples
+
+Eq. 1 treats the ~30 samples a second of a grasp as independent given B, S, O and T. Real levels
+last: a velocity or force level holds for hundreds of milliseconds. Counted as fresh evidence,
+each correlated sample makes the answer more certain than the data warrant. Here: the dynamic
+network `eq1_dynamic()` (P and V persistent), data simulated from it, and the same held-out
+question answered by Eq. 1, by Eq. 1 tempered, and by the dynamic network. Small settings.
+"""),
+        SETUP,
+        code(PLOTS + """
+from hbm import networks, tables, sample, learn, infer, metrics
+from features.simulate import default_population
+
+dyn = networks.eq1_dynamic()
+print(dyn.describe())
+print("P's table:", dyn.table_shape("P"), "-- its first axis is P at the previous sample, with <start> last")
+"""),
+        md("True tables: the demo's rows lifted along time with persistence 0.9 (every sample's marginal is unchanged; a level now lasts ~10 samples or more)."),
+        code("""
+truth = {n: np.asarray(t, np.float32) for n, t in default_population(dyn, persistence=0.9).items()}
+k_train, k_test = jax.random.split(jax.random.key(0))
+train = sample.ancestral(dyn, truth, k_train, 320, 60, fixed={"B": np.arange(320) % 4})
+test = sample.ancestral(dyn, truth, k_test, 200, 60)
+print("V changes level in", round(float((test["V"][:, 1:] != test["V"][:, :-1]).mean()), 3), "of consecutive samples")
+"""),
+        md("Learn both structures from the same labelled data (conjugate, exact), and compare their evidence: the BDeu marginal likelihood prefers the structure that generated the data."),
+        code("""
+eq1 = networks.eq1()
+post_dyn = learn.conjugate(dyn, train, "bdeu")
+post_eq1 = learn.conjugate(eq1, train, "bdeu")
+print("log evidence: eq1_dynamic", round(post_dyn.log_marginal_likelihood()), " eq1", round(post_eq1.log_marginal_likelihood()))
+"""),
+        md("Answers for the test grasps with P hidden. Eq. 1 tempered: each sample's likelihood raised to tau -- chosen here on the training data's own log loss over a grid (the experiment script `experiments/temporal.py` chooses it on held-out training subjects instead)."),
+        code("""
+evidence = {n: test[n] for n in ("F1", "F2", "F3", "X", "V", "O", "T")}
+train_ev = {n: train[n] for n in evidence}
+taus = [1.0, 0.3, 0.1, 0.05, 0.02]
+loss = [metrics.log_loss(np.asarray(infer.filter(eq1, post_eq1.mean(), train_ev, "B", semantics="trial", temper=t))[:, -1],
+                         train["B"]) for t in taus]
+tau = taus[int(np.argmin(loss))]
+answers = {
+    "eq1 (trial)": infer.filter(eq1, post_eq1.mean(), evidence, "B", semantics="trial"),
+    f"eq1 tempered (tau={tau:g})": infer.filter(eq1, post_eq1.mean(), evidence, "B", semantics="trial", temper=tau),
+    "eq1_dynamic": infer.filter(dyn, post_dyn.mean(), evidence, "B"),
+    "true tables": infer.filter(dyn, truth, evidence, "B"),
+}
+for name, p in answers.items():
+    last = np.asarray(p)[:, -1]
+    print(f"{name:24s} accuracy {metrics.accuracy(last, test['B']):.3f}  log loss {metrics.log_loss(last, test['B']):.3f}"
+          f"  ECE {metrics.ece(last, test['B']):.3f}")
+"""),
+        md("Reliability of the answer after the last sample: Eq. 1's confidence runs far ahead of its accuracy; the dynamic network's does not."),
+        code("""
+fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+for name, p in answers.items():
+    r = metrics.reliability(np.asarray(p)[:, -1], test["B"])
+    ok = np.asarray(r["count"]) > 0
+    axes[0].plot(np.asarray(r["confidence"])[ok], np.asarray(r["accuracy"])[ok], "o-", label=name)
+axes[0].plot([0.25, 1], [0.25, 1], "k--", lw=0.8)
+axes[0].set(xlabel="confidence", ylabel="accuracy", title="reliability, B after the last sample")
+axes[0].legend(fontsize=7)
+t = np.arange(60) / 30
+for name, p in answers.items():
+    axes[1].plot(t, np.asarray(p)[0, :, test["B"][0]], label=name)
+axes[1].set(xlabel="time (s)", ylabel="P(true B | samples so far)", title="one test grasp")
+fig.tight_layout();
+"""),
+        md("The full comparison (persistence 0 to 0.95, held-out subjects, seeds, baselines) is `python experiments/temporal.py --out DIR`; its measured results are in `docs/results.md`."),
+    ],
 }
 
 

@@ -11,7 +11,8 @@ NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.i
 
 def test_the_notebooks_exist():
     assert [p.stem for p in NOTEBOOKS] == ["01-quickstart", "02-features", "03-priors-and-pooling",
-                                          "04-uncertainty-on-held-out-subjects", "05-your-own-recordings"]
+                                          "04-uncertainty-on-held-out-subjects", "05-your-own-recordings",
+                                          "06-time-and-calibration"]
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
