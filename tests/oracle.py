@@ -199,8 +199,6 @@ def filter_dynamic(network, tables, trial_ev, sample_ev, query, mask=None, evide
     at the previous sample, ``<start>`` -- code ``card`` -- at the first), restricted to the
     evidence at valid samples. Exponential in ``t``: for a few samples of tiny networks only.
     """
-    from hbm.networks import lag_source
-
     trial_vars = network.in_plate("trial")
     sample_vars = network.in_plate("sample")
     n_t = len(next(iter(sample_ev.values())))
@@ -220,20 +218,29 @@ def filter_dynamic(network, tables, trial_ev, sample_ev, query, mask=None, evide
                 p = pz
                 for k in range(t + 1):
                     for n in sample_vars:
-                        idx = []
-                        for x in network[n].parents:
-                            src = lag_source(x)
-                            if src is not None:
-                                idx.append(network[src].card if k == 0 else at[(src, k - 1)])
-                            else:
-                                idx.append(z[x] if x in z else at[(x, k)])
-                        p *= t64[n][tuple(idx) + (at[(n, k)],)]
+                        p *= t64[n][_parents_at(network, n, k, z, at) + (at[(n, k)],)]
                 out[tuple(z[q] for q in query)] += p
         marginal.append(out.sum())
         answers.append(out / out.sum())
     if evidence:
         return np.stack(answers), np.array(marginal)
     return np.stack(answers)
+
+
+def _parents_at(network, name, k, trial, at):
+    """The parent states of ``name`` at sample ``k``: trial-level ones from ``trial``, the
+    others from ``at[(variable, sample)]``, a lagged parent at sample ``k - 1`` (``<start>``,
+    code ``card``, at the first)."""
+    from hbm.networks import lag_source
+
+    idx = []
+    for x in network[name].parents:
+        src = lag_source(x)
+        if src is not None:
+            idx.append(network[src].card if k == 0 else at[(src, k - 1)])
+        else:
+            idx.append(trial[x] if x in trial else at[(x, k)])
+    return tuple(idx)
 
 
 def expected_counts_dynamic(network, tables, trial_values, sample_values, latent):
@@ -243,8 +250,6 @@ def expected_counts_dynamic(network, tables, trial_values, sample_values, latent
     ``trial_values``: name -> int for every trial-level variable; ``sample_values``: name -> 1-D
     int array over time for every observed sample-level variable. Returns ``(counts, P(data))``.
     """
-    from hbm.networks import lag_source
-
     t64 = {n: np.asarray(tables[n], dtype=np.float64) for n in network.names}
     n_t = len(next(iter(sample_values.values())))
     sample_vars = network.in_plate("sample")
@@ -258,14 +263,7 @@ def expected_counts_dynamic(network, tables, trial_values, sample_values, latent
             entries.append((n, tuple(trial_values[x] for x in network[n].parents + (n,))))
         for k in range(n_t):
             for n in sample_vars:
-                idx = []
-                for x in network[n].parents:
-                    src = lag_source(x)
-                    if src is not None:
-                        idx.append(network[src].card if k == 0 else at[(src, k - 1)])
-                    else:
-                        idx.append(trial_values[x] if network.plate(x) == "trial" else at[(x, k)])
-                entries.append((n, tuple(idx) + (at[(n, k)],)))
+                entries.append((n, _parents_at(network, n, k, trial_values, at) + (at[(n, k)],)))
         p = float(np.prod([t64[n][i] for n, i in entries]))
         evidence += p
         for n, i in entries:
