@@ -9,6 +9,10 @@ then the variable; optionally a leading draw axis) and evidence (``{name: int ar
   (``semantics="paper"``) or the exact plate model (``semantics="trial"``).
 * :func:`informative` -- which evidence variables can change which query variable (d-separation).
 
+A dynamic network (lagged parents ``X[t-1]``) is filtered exactly by the forward algorithm over
+its latent chains, per hypothesis of the trial-level variables (:func:`filter`, trial
+semantics); ``temper`` raises each sample's likelihood to a power for any network.
+
 How it is computed
 ------------------
 Each conditional table is indexed at the observed states (a gather), leaving one log-factor per
