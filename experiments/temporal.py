@@ -12,7 +12,10 @@ held-out subject's grasps from F1-F3, X, V, O and T (P hidden):
 * ``eq1_tempered`` -- Eq. 1 (trial) with a likelihood exponent tau per sample, chosen inside
   the training subjects (leave one training subject out, held-out log loss of B at the grasp's
   end, over ``--taus``);
-* ``eq1_dynamic`` -- the dynamic network (forward algorithm over P);
+* ``eq1_dynamic`` -- the dynamic network (forward algorithm over P), posterior mean tables;
+* ``eq1_dynamic_predictive`` -- the same with the table uncertainty integrated out:
+  ``--draws`` conjugate posterior draws weighted by each grasp's own likelihood
+  (``hbm.infer.predictive``); its Monte Carlo standard error of P(true B) is reported;
 * ``oracle`` -- the dynamic network with the true tables: the Bayes answer when subjects do not
   differ (``--kappa inf``, the default; with a finite kappa it is only the population plug-in).
 
@@ -29,7 +32,7 @@ grasp; each is the mean over ``--seeds`` simulations with its standard error ove
 the first seed's 90% cluster-bootstrap interval over subjects. The answers are exact given the
 tables (plug-in), so they carry no Monte Carlo error of their own.
 
-    python experiments/temporal.py --out out/temporal                 # ~3 min on 2 cores
+    python experiments/temporal.py --out out/temporal                 # ~3 min on 2 cores (193 s)
     python experiments/temporal.py --persistence-values 0 0.9 --seeds 0 --subjects 4 --reps 1
 """
 
@@ -44,8 +47,8 @@ if __package__ in (None, ""):
 
 from experiments._common import staged, write_json  # noqa: E402
 
-LEARNERS = ("eq1_trial", "eq1_paper", "eq1_tempered", "eq1_dynamic", "oracle", "naive_bayes", "class_hmm",
-            "logistic")
+LEARNERS = ("eq1_trial", "eq1_paper", "eq1_tempered", "eq1_dynamic", "eq1_dynamic_predictive", "oracle",
+            "naive_bayes", "class_hmm", "logistic")
 EVIDENCE = ("F1", "F2", "F3", "X", "V", "O", "T")
 FRACTIONS = (0.25, 0.5, 0.75)
 
@@ -130,7 +133,7 @@ def run_one(rho, seed, args):
     import numpy as np
 
     from features import simulate
-    from hbm import fit, learn, networks
+    from hbm import fit, infer, learn, networks
 
     dyn = networks.eq1_dynamic()
     static = networks.eq1()
@@ -144,7 +147,7 @@ def run_one(rho, seed, args):
     data = {n: np.asarray(ds[n].values, np.int32) for n in dyn.names}
     subjects = np.asarray(ds["subject"].values).astype(str)
     probs = {k: np.zeros((len(subjects), args.samples, 4)) for k in LEARNERS}
-    taus = []
+    taus, hmm_converged, mc_se = [], [], []
     for s in names:
         train, test = subjects != s, subjects == s
         d_train = {k: v[train] for k, v in data.items()}
@@ -157,12 +160,21 @@ def run_one(rho, seed, args):
         probs["eq1_paper"][test] = _answers(static, t_static, ev, semantics="paper")
         probs["eq1_tempered"][test] = _answers(static, t_static, ev, semantics="trial", temper=tau)
         probs["eq1_dynamic"][test] = _answers(dyn, t_dyn, ev)
+        if args.draws:
+            draws = learn.conjugate(dyn, d_train).sample(jax.random.fold_in(jax.random.key(seed), 11), args.draws)
+            pred = infer.predictive(dyn, draws, ev, "B")
+            probs["eq1_dynamic_predictive"][test] = np.asarray(pred.mean, np.float64)
+            truth_b = data["B"][test]
+            mc_se.extend(np.asarray(pred.se)[np.arange(len(truth_b)), -1, truth_b].tolist())
+        else:
+            probs.pop("eq1_dynamic_predictive", None)
         probs["oracle"][test] = _answers(dyn, {k: np.asarray(v, np.float32) for k, v in pop.items()}, ev)
         probs["naive_bayes"][test] = _answers(nb, learn.conjugate(nb, {k: d_train[k] for k in nb.names}).mean(), ev,
                                               semantics="trial")
         em = fit.em(hmm, {k: d_train[k] for k in hmm.names if k != "H"}, jax.random.fold_in(jax.random.key(seed), 7),
                     "uniform", latent=("H",), n_iter=args.hmm_iterations)
         probs["class_hmm"][test] = _answers(hmm, em.tables, ev)
+        hmm_converged.append(bool(em.converged))
         lr = _logistic(data, train, test)
         if lr is None:
             probs.pop("logistic", None)
@@ -171,7 +183,7 @@ def run_one(rho, seed, args):
     rng = np.random.default_rng(seed)
     scores = {k: _scores(p, data["B"], subjects, rng, args.bootstrap if seed == args.seeds[0] else 0)
               for k, p in probs.items()}
-    return scores, taus
+    return scores, {"taus": taus, "hmm_converged": hmm_converged, "mc_se_true_b": mc_se}
 
 
 def main(argv=None) -> dict:
@@ -188,6 +200,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--taus", type=float, nargs="+", default=[1.0, 0.5, 0.3, 0.2, 0.1, 0.05, 0.03, 0.02, 0.01])
     ap.add_argument("--bootstrap", type=int, default=500, help="cluster-bootstrap resamples (first seed)")
     ap.add_argument("--hmm-states", type=int, default=3, help="hidden states of each class's HMM")
+    ap.add_argument("--draws", type=int, default=400, help="posterior table draws of eq1_dynamic_predictive "
+                                                           "(0: leave it out)")
     ap.add_argument("--hmm-iterations", type=int, default=50, help="EM iterations of the class HMMs")
     ap.add_argument("--out", type=Path, help="directory for temporal.json and temporal.png")
     ap.add_argument("--force", action="store_true")
@@ -199,7 +213,7 @@ def main(argv=None) -> dict:
     result = {"settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
               "learners": list(LEARNERS), "persistence": {}}
     keys = ["accuracy", "log_loss", "ece"] + [f"accuracy_at_{int(f * 100)}" for f in FRACTIONS]
-    print(f"{'rho':>5s} {'learner':13s} " + " ".join(f"{k:>17s}" for k in keys) + "   tau chosen")
+    print(f"{'rho':>5s} {'learner':22s} " + " ".join(f"{k:>17s}" for k in keys) + "   tau chosen")
     for rho in args.persistence_values:
         runs = [run_one(rho, seed, args) for seed in args.seeds]
         row = {}
@@ -211,13 +225,25 @@ def main(argv=None) -> dict:
             row[learner] = {"mean": {k: float(v.mean()) for k, v in vals.items()}, "se_over_seeds": se,
                             "per_seed": {k: v.tolist() for k, v in vals.items()},
                             "interval_first_seed": runs[0][0][learner].get("interval")}
-        taus = [t for r in runs for t in r[1]]
+        taus = [t for r in runs for t in r[1]["taus"]]
         row["eq1_tempered"]["taus"] = taus
+        conv = [c for r in runs for c in r[1]["hmm_converged"]]
+        row["class_hmm"]["em_converged"] = f"{sum(conv)}/{len(conv)}"
+        se = np.array([x for r in runs for x in r[1]["mc_se_true_b"]])
+        if "eq1_dynamic_predictive" in row and se.size:
+            row["eq1_dynamic_predictive"]["mc_se_true_b"] = {"median": float(np.median(se)),
+                                                             "q95": float(np.quantile(se, 0.95)),
+                                                             "max": float(se.max())}
         result["persistence"][f"{rho:g}"] = row
         for learner in learners:
             m, e = row[learner]["mean"], row[learner]["se_over_seeds"]
             extra = f"   {np.median(taus):g} (median)" if learner == "eq1_tempered" else ""
-            print(f"{rho:5.2f} {learner:13s} " + " ".join(f"{m[k]:8.3f} +-{e[k]:6.3f}" for k in keys) + extra,
+            if learner == "class_hmm":
+                extra = f"   EM converged {row[learner]['em_converged']}"
+            if "mc_se_true_b" in row[learner]:
+                extra = f"   MC se of P(true B): median {row[learner]['mc_se_true_b']['median']:.4f}, " \
+                        f"95% {row[learner]['mc_se_true_b']['q95']:.4f}"
+            print(f"{rho:5.2f} {learner:22s} " + " ".join(f"{m[k]:8.3f} +-{e[k]:6.3f}" for k in keys) + extra,
                   flush=True)
     dyn, ora = "eq1_dynamic", "oracle"
     goals = {}

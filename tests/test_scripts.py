@@ -130,13 +130,14 @@ def test_temporal_experiment_tiny(tmp_path):
 
     out = tmp_path / "t"
     r = temporal.main(["--persistence-values", "0", "0.9", "--seeds", "0", "--subjects", "3", "--reps", "1",
-                       "--samples", "40", "--bootstrap", "20", "--out", str(out)])
+                       "--samples", "40", "--bootstrap", "20", "--draws", "20", "--out", str(out)])
     assert (out / "temporal.png").stat().st_size > 0
     saved = json.loads((out / "temporal.json").read_text())
     assert set(saved["persistence"]) == {"0", "0.9"}
     high = r["persistence"]["0.9"]
     assert set(high) == set(temporal.LEARNERS)
     assert all(t in r["settings"]["taus"] for t in high["eq1_tempered"]["taus"])
+    assert 0 <= high["eq1_dynamic_predictive"]["mc_se_true_b"]["median"] < 0.5
     assert high["eq1_trial"]["mean"]["log_loss"] > high["oracle"]["mean"]["log_loss"] + 0.5
     lo, hi = high["eq1_trial"]["interval_first_seed"]["accuracy"]
     assert lo <= hi
