@@ -19,22 +19,20 @@ import argparse
 import json
 import os
 import platform
+import sys
 import time
+from pathlib import Path
 
 import jax
 import numpy as np
 
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.query_throughput import _time as _best  # noqa: E402  (best and median of repeats)
+
 #: the issue's target for eq1_dynamic on 10,000 x 300 (filtered samples per second)
 GOAL = 5e6
-
-
-def _best(fn, repeats):
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times), float(np.median(times))
 
 
 def main(argv=None) -> dict:

@@ -24,6 +24,7 @@ import numpy as np
 
 from hbm import model as _model
 from hbm import priors as _priors
+from hbm.learn import double_precision as _double_precision
 from hbm.networks import Network, from_spec, to_spec
 from hbm.tables import dirichlet_rows
 
@@ -69,12 +70,6 @@ def _population_prior(prior, hierarchical):
     return prior, bool(hierarchical)
 
 
-def _double_precision():
-    """A context in which JAX computes in float64 (restored on exit)."""
-    enable = getattr(jax, "enable_x64", None)
-    if enable is None:  # jax < 0.5
-        from jax.experimental import enable_x64 as enable
-    return enable(True)
 
 
 class ConvergenceWarning(UserWarning):
@@ -239,13 +234,7 @@ def mcmc(network: Network, data: Mapping[str, object], key: jax.Array, prior: _p
     if init == "auto" and stats.latent_tables and not hierarchical:
         init = em(network, data, key, prior, latent=latent, mask=mask, trial_axes=trial_axes).tables
     if isinstance(init, Mapping):
-        from numpyro.infer import init_to_value
-
-        values = {}
-        for n in network.names:
-            t = np.clip(np.asarray(init[n], np.float64), 1e-4, None)
-            values[f"theta_{n}"] = t / t.sum(-1, keepdims=True)
-        init_strategy = init_to_value(values=values)
+        init_strategy = _start_at(network, init)
     kernel = NUTS(fn, target_accept_prob=s.target_accept) if init_strategy is None else \
         NUTS(fn, target_accept_prob=s.target_accept, init_strategy=init_strategy)
     run = MCMC(kernel, num_warmup=s.num_warmup, num_samples=s.num_samples,
@@ -277,7 +266,7 @@ def _mcmc_dynamic(network, data, key, prior, latent, s, mask, trial_axes, progre
     chains summed out (:func:`hbm.model.dynamic_pooled_model`); started at the EM estimate when
     something is latent (``init="auto"``), as for static networks."""
     import arviz as az
-    from numpyro.infer import MCMC, NUTS, init_to_value
+    from numpyro.infer import MCMC, NUTS
 
     from hbm import learn
 
@@ -288,11 +277,7 @@ def _mcmc_dynamic(network, data, key, prior, latent, s, mask, trial_axes, progre
         init = em(network, data, key, prior, latent=latent, mask=mask, trial_axes=trial_axes).tables if latent else None
     kwargs = {"target_accept_prob": s.target_accept}
     if isinstance(init, Mapping):
-        values = {}
-        for n in network.names:
-            t = np.clip(np.asarray(init[n], np.float64), 1e-4, None)
-            values[f"theta_{n}"] = t / t.sum(-1, keepdims=True)
-        kwargs["init_strategy"] = init_to_value(values=values)
+        kwargs["init_strategy"] = _start_at(network, init)
     chain_method = s.chain_method or ("parallel" if jax.local_device_count() >= s.num_chains else "vectorized")
     run = MCMC(NUTS(_model.dynamic_pooled_model, **kwargs), num_warmup=s.num_warmup, num_samples=s.num_samples,
                num_chains=s.num_chains, chain_method=chain_method, progress_bar=progress)
@@ -301,6 +286,17 @@ def _mcmc_dynamic(network, data, key, prior, latent, s, mask, trial_axes, progre
         dims, coords = _model.dims_and_coords(network, False)
         idata = az.from_numpyro(run, dims=dims, coords=coords, log_likelihood=False)
     return _posterior(network, idata, False, (), prior.name, s.num_chains)
+
+
+def _start_at(network: Network, init: Mapping):
+    """NumPyro's start at the given tables (entries floored at 1e-4, rows renormalised)."""
+    from numpyro.infer import init_to_value
+
+    values = {}
+    for n in network.names:
+        t = np.clip(np.asarray(init[n], np.float64), 1e-4, None)
+        values[f"theta_{n}"] = t / t.sum(-1, keepdims=True)
+    return init_to_value(values=values)
 
 
 def _check_latent(network: Network, data: Mapping, latent: Sequence[str]) -> None:

@@ -195,7 +195,7 @@ def expected_counts(network: Network, tables, data: Mapping[str, object], mask=N
     without writing the backward pass. The E-step of :func:`hbm.fit.em` for dynamic networks.
     """
     ev = dynamic_evidence(network, data, mask, trial_axes)
-    with _x64():
+    with double_precision():
         # zero entries (an EM mode can have them) floored at 1e-300: log 0 would make the gradient
         # 0 * inf; the floor changes the likelihood by a relative 1e-300 per use
         t64 = {k: jnp.asarray(np.maximum(np.asarray(tables[k], np.float64), 1e-300)) for k in network.names}
@@ -255,7 +255,8 @@ def dynamic_log_likelihood(key: tuple):
     return loglik
 
 
-def _x64():
+def double_precision():
+    """A context in which JAX computes in float64 (restored on exit)."""
     enable = getattr(jax, "enable_x64", None)
     if enable is None:  # jax < 0.5
         from jax.experimental import enable_x64 as enable
