@@ -467,12 +467,20 @@ def simulate_study(study, key: jax.Array, subjects: int = 3, repetitions: int = 
     """Simulated recordings of any study: population tables (given, or drawn with
     :func:`hbm.tables.random` at ``concentration``), subject tables around them, level codes of
     a balanced design over the study's labelled trial-level root variables (whose tables are
-    then uniform, as the design makes them), and raw streams of its rig (:func:`render_study`). The truth (population and subject tables) comes back with
-    them."""
+    then uniform, as the design makes them), and raw streams of its rig (:func:`render_study`).
+    The truth (population and subject tables) comes back with them.
+
+    ``persistence`` (rho in [0, 1)): of a static network, each sample repeats the previous one's
+    levels with probability rho (:func:`draw_levels`); of a dynamic network, the variables with
+    their own lag keep their level with probability rho more (:func:`hbm.tables.lift`), so the
+    network's own tables are the truth."""
     from hbm import tables as _tables
 
     net = study.network
     k_pop, k_lev, k_render = jax.random.split(key, 3)
+    if population is None and net.dynamic:  # the static rows drawn, then made to last (tables.lift)
+        static = net.without_lags()
+        population = _tables.lift(net, _tables.random(static, k_pop, concentration=concentration), persistence)
     pop = population or {n: np.asarray(t, np.float64) for n, t in
                          _tables.random(net, k_pop, concentration=concentration).items()}
     labelled = {lab.variable: lab.column for lab in study.labels}
@@ -481,7 +489,8 @@ def simulate_study(study, key: jax.Array, subjects: int = 3, repetitions: int = 
     pop = {n: (np.full(net.table_shape(n), 1.0 / net[n].card) if n in design else np.asarray(pop[n], np.float64))
            for n in net.names}
     names = tuple(f"s{i + 1}" for i in range(subjects))
-    sim = draw_levels(net, pop, k_lev, names, repetitions, n_samples, kappa, persistence, design, labelled,
-                      study.features.rate)
+    # a dynamic network's persistence is in its tables; a static one's levels are copied forward
+    sim = draw_levels(net, pop, k_lev, names, repetitions, n_samples, kappa, 0.0 if net.dynamic else persistence,
+                      design, labelled, study.features.rate)
     rng = np.random.default_rng(np.asarray(jax.random.key_data(k_render)).ravel().tolist())
     return StudySimulation(sim.levels, render_study(sim.levels, study, rng, render), pop, sim.subject_tables)

@@ -458,19 +458,23 @@ def cmd_run(a) -> int:
     priors = _check_priors(a.priors) if a.priors else study.priors
     over = {k: getattr(a, k) for k in ("num_warmup", "num_samples", "num_chains", "n_draws", "new_subject_draws",
                                        "bootstrap") if getattr(a, k) is not None}
-    if over:
+    if over or a.priors:  # the study's own checks see the options too
         import dataclasses
 
         from hbm.study import StudyError
 
+        named = sorted(over) + (["priors"] if a.priors else [])
         try:
-            study = dataclasses.replace(study, inference={**dict(study.inference), **over},
-                                        source=f"{study.source} (with options {sorted(over)})")
+            study = dataclasses.replace(study, inference={**dict(study.inference), **over}, priors=tuple(priors),
+                                        source=f"{study.source} (with options {named})")
         except StudyError as e:
             _fail(str(e).replace("[inference] ", "option: "))
     data = Path(a.data)
     staging = _staged(out, a.force)
-    truth_path = Path(a.truth) if a.truth else (data / "truth.json" if (data / "truth.json").is_file() else None)
+    if a.truth == "none":  # no references, even where DATA/truth.json exists
+        truth_path = None
+    else:
+        truth_path = Path(a.truth) if a.truth else (data / "truth.json" if (data / "truth.json").is_file() else None)
     import jax
     import numpy as np
 
@@ -646,7 +650,8 @@ def _sim_args(p, reps=3):
     p.add_argument("--reps", type=int, default=reps, help="repetitions of every condition (default %(default)s)")
     p.add_argument("--samples", type=int, default=90, help="samples per trial at 30 Hz (default 90: 3 s)")
     p.add_argument("--kappa", type=float, default=50.0, help="subject concentration around the population tables")
-    p.add_argument("--persistence", type=float, default=0.0, help="probability a sample repeats the last (0..1)")
+    p.add_argument("--persistence", type=float, default=0.0, help="persistence rho in [0, 1): a sample repeats the last levels with probability rho (a "
+                        "dynamic study's network: each level with its own lag stays with probability rho more)")
     p.add_argument("--seed", type=int, default=0, help="seed of everything random (default 0)")
 
 
@@ -705,7 +710,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="run directory to write (must be empty unless --force)")
     p.add_argument("--priors", nargs="+", help="override the study's priors")
     p.add_argument("--truth", help="true tables (truth.json of a simulation) for the reference answers; "
-                                   "default DATA/truth.json where it exists")
+                                   "default DATA/truth.json where it exists; 'none': no references")
     p.add_argument("--bootstrap", type=int, default=None, help="bootstrap resamples (default: the study's)")
     for flag, key in (("--warmup", "num_warmup"), ("--draws", "num_samples"), ("--chains", "num_chains"),
                       ("--table-draws", "n_draws"), ("--new-subject-draws", "new_subject_draws")):

@@ -50,14 +50,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from hbm import infer
-from hbm.networks import Network
+from hbm.networks import Network, Variable, lag_source
 from hbm.tables import dirichlet_rows
 
 
 @dataclass(frozen=True)
 class DirichletTables:
     """Random tables: an equal-weight mixture of ``D`` components; in component ``d`` every row
-    of table ``name`` is independently ``Dirichlet(concentration[name][d, *parents])``.
+    of table ``name`` is independently ``Dirichlet(concentration[name][d, *parents])``. Any
+    network, dynamic ones included (:meth:`sample`, :meth:`mean`); :func:`predictive` integrates
+    rows of static networks only.
 
     Raises:
         ValueError: a table missing or of the wrong shape, components that disagree in number,
@@ -68,7 +70,6 @@ class DirichletTables:
     concentration: dict
 
     def __post_init__(self):
-        self.network.require_static("hbm.collapsed")
         conc, d = {}, None
         for n in self.network.names:
             if n not in self.concentration:
@@ -243,6 +244,8 @@ def predictive(tables: DirichletTables, evidence: Mapping[str, object], query=("
     if not isinstance(tables, DirichletTables):
         raise TypeError(f"tables must be DirichletTables, got {type(tables).__name__}")
     network = tables.network
+    if network.dynamic:
+        return _dynamic(tables, evidence, query, key=key, n_draws=n_draws, mask=mask, chunk=chunk)
     query = infer._check_names(network, evidence, query)
     for q in query:
         if network.plate(q) != "trial":
@@ -306,6 +309,43 @@ def predictive(tables: DirichletTables, evidence: Mapping[str, object], query=("
     out = _finish(acc, inner)
     return infer.Predictive(*(x.reshape(batch + x.shape[1:]) for x in (out.mean, out.ess)),
                             se=out.se.reshape(batch + out.se.shape[1:]))
+
+
+def _dynamic(tables: DirichletTables, evidence: Mapping, query, *, key, n_draws, mask, chunk) -> infer.Predictive:
+    """:func:`predictive` of a dynamic network. When every lagged parent's variable is in the
+    evidence and the mask only cuts a grasp's end, the lagged parent ``X[t-1]`` is an observed
+    variable like any other -- ``X`` shifted by one sample, ``<start>`` first -- and the grasp is
+    a static network's (each lagged reference a root of its own, whose identical rows in every
+    component and hypothesis cancel from the answer): the rows are integrated as there, exactly
+    where nothing is latent. Otherwise (a latent chain such as ``P[t-1]``, or a gap inside a
+    grasp) ``n_draws`` Dirichlet draws weighted by each grasp's likelihood
+    (:func:`hbm.infer.predictive`)."""
+    network = tables.network
+    query = infer._check_names(network, evidence, query)
+    ev = {n: np.asarray(infer._check_codes(network, n, e)) for n, e in evidence.items()}
+    lags = list(network.lagged)
+    m = None if mask is None else np.asarray(mask)
+    suffix = m is None or (m.dtype == bool and bool(np.all(m[..., 1:] <= m[..., :-1])))
+    if not suffix or any(lag_source(p) not in ev for p in lags):
+        return infer.predictive(network, tables.sample(key, n_draws), evidence, query, mask=mask, chunk=chunk)
+    names = set(network.names)
+    alias = {}
+    for p in lags:  # an identifier for each lagged reference
+        a = f"{lag_source(p)}_prev"
+        while a in names or a in alias.values():
+            a += "_"
+        alias[p] = a
+    roots = [Variable(alias[p], network[p].states, "sample", (), network[p].doc) for p in lags]
+    static = Network(tuple(roots) + tuple(Variable(v.name, v.states, v.plate, tuple(alias.get(q, q) for q in v.parents),
+                                                   v.doc) for v in network.variables), name=network.name + "_shifted")
+    conc = dict(tables.concentration)
+    for p in lags:
+        conc[alias[p]] = np.ones((tables.n_components, network[p].card))
+    for p in lags:
+        x = ev[lag_source(p)]
+        start = np.full(x.shape[:-1] + (1,), network[p].card - 1, x.dtype)
+        ev[alias[p]] = np.concatenate([start, x[..., :-1]], axis=-1)
+    return predictive(DirichletTables(static, conc), ev, query, key=key, n_draws=n_draws, mask=mask, chunk=chunk)
 
 
 #: grasps per call of the compiled exact sum (memory: components x hypotheses x grasps, float64)

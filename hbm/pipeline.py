@@ -239,7 +239,8 @@ def answers(network, tables, evidence, targets, semantics, mask, key: jax.Array,
     """``({semantics: Predictive}, draws)``: the answers of one table distribution.
 
     :class:`hbm.collapsed.DirichletTables` answer the trial semantics with the collapsed
-    predictive (rows integrated where they can be, ``n_draws`` evaluations); the paper semantics
+    predictive (rows integrated where they can be, ``n_draws`` evaluations; of a dynamic network
+    also the rows read by observed lags, else ``n_draws`` weighted draws); the paper semantics
     and table draws go through :func:`hbm.infer.predictive` (``n_draws`` Dirichlet draws). The
     draws used (or drawn for the caller with ``want_draws``; else None) are returned too."""
     from hbm import collapsed, infer
@@ -286,6 +287,9 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
         if p not in fit.PRIORS:
             raise ValueError(f"unknown prior {p!r}; known: {fit.PRIORS}")
     prior_of = {p: _priors.get(p) for p in priors}
+    if study.network.dynamic and any(prior_of[p].hierarchical for p in priors):
+        raise ValueError(f"the hierarchical prior on the dynamic network {study.network.name!r} is not built yet; "
+                         f"use a pooled prior")
     pooled_over_folds = [p for p in priors if prior_of[p].hierarchical and not study.latent]
     check_dataset(study, dataset)
     net, targets = study.network, study.targets

@@ -10,8 +10,9 @@ has these parts; ``docs/studies.md`` has complete examples and :func:`paper` /
 ``features``   ``rate`` (Hz) and one table per measured variable (:class:`features.spec.Feature`),
                or ``"paper"``
 ``network``    the network (``name`` and a ``variables`` table as :func:`hbm.networks.from_spec`
-               takes), or the name of a shipped one (``"eq1"``, ``"force_velocity"``,
-               ``"five_fingers"``)
+               takes), or the name of a shipped one (``"eq1"``, ``"eq1_dynamic"``,
+               ``"force_velocity"``, ``"five_fingers"``). A dynamic network (a lagged parent
+               ``X[t-1]``) runs with the trial semantics and pooled priors only
 ``labels``     network variable -> metadata column: ``grasp = "grasp"``, or
                ``S = {column = "success", map = {"1" = "success", "0" = "failure"}}``
 ``latent``     variables the data do not have (learnt with them summed out)
@@ -47,9 +48,10 @@ from typing import Mapping
 
 from features.rig import Rig, paper_rig
 from features.spec import FeatureSpec, paper_features
-from hbm.networks import Network, eq1, five_fingers, force_velocity, from_spec, to_spec
+from hbm.networks import Network, eq1, eq1_dynamic, five_fingers, force_velocity, from_spec, to_spec
 
-SHIPPED_NETWORKS = {"eq1": eq1, "force_velocity": force_velocity, "five_fingers": five_fingers}
+SHIPPED_NETWORKS = {"eq1": eq1, "eq1_dynamic": eq1_dynamic, "force_velocity": force_velocity,
+                    "five_fingers": five_fingers}
 FOLD_KINDS = ("loso", "leave_label_out", "kfold", "given")
 SEMANTICS = ("trial", "paper")
 INFERENCE_DEFAULTS = {"n_draws": 400, "new_subject_draws": 4000, "oracle_draws": 4000, "num_warmup": 300, "num_samples": 250,
@@ -236,6 +238,19 @@ class Study:
                 self._fail("priors", f"'informative' does not apply to network {net.name!r}: {e}")
         if not self.semantics or any(s not in SEMANTICS for s in self.semantics):
             self._fail("semantics", f"each must be one of {SEMANTICS}, got {self.semantics}")
+        if net.dynamic:
+            lags = ", ".join(f"{p} of {v.name}" for v in net.variables for p in net.lags(v.name))
+            if "paper" in self.semantics:
+                self._fail("semantics", f"network {net.name!r} is dynamic ({lags}): the paper's recursion treats "
+                                        f"every sample as a fresh instance and has no previous sample; use "
+                                        f"semantics = [\"trial\"]")
+            from hbm import priors as _priors
+
+            hier = [p for p in self.priors if _priors.get(p).hierarchical]
+            if hier:
+                pooled = ", ".join(p for p in PRIORS if not _priors.get(p).hierarchical)
+                self._fail("priors", f"{hier} on network {net.name!r}: the hierarchical model of a dynamic network "
+                                     f"({lags}) is not built yet; use a pooled prior ({pooled})")
         unknown = sorted(set(self.inference) - set(INFERENCE_DEFAULTS))
         if unknown:
             self._fail("inference", f"unknown setting(s) {unknown}; known: {sorted(INFERENCE_DEFAULTS)}")
@@ -322,9 +337,6 @@ class Study:
                 net = from_spec(nd["variables"], name=str(nd.get("name", d.get("name", "network"))))
             else:
                 fail("network", "expected the name of a shipped network or a table with 'variables'")
-            if net.dynamic:
-                fail("network", f"{net.name!r} is dynamic (lagged parents {', '.join(net.lagged)}); studies do not "
-                                f"run dynamic networks yet -- use hbm.learn.conjugate and hbm.infer.filter directly")
         except (ValueError, TypeError, KeyError, AttributeError) as e:
             if isinstance(e, StudyError):
                 raise

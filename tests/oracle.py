@@ -141,9 +141,12 @@ def dirichlet_trial(network, components, trial_ev, sample_ev, query, mask=None):
     of ``sample_ev``'s variables' network is enumerated; each table row's counts give its
     Dirichlet-multinomial factor ``B(a + n) / B(a)``. Variables in neither ``trial_ev`` nor
     ``sample_ev`` are latent (barren ones too: their factors integrate to one anyway). Returns
-    ``(time, |q1|, ...)``.
+    ``(time, |q1|, ...)``. Of a dynamic network, a lagged parent is read at the previous valid
+    sample (``<start>`` at the first): exact when the mask only cuts the grasp's end.
     """
     from math import lgamma
+
+    from hbm.networks import lag_source
 
     trial_vars = network.in_plate("trial")
     sample_vars = network.in_plate("sample")
@@ -168,14 +171,13 @@ def dirichlet_trial(network, components, trial_ev, sample_ev, query, mask=None):
                     per_sample.append({z: next(it) for z in latent})
                 # counts of every table cell over this trial
                 counts = {v.name: {} for v in network.variables}
+                at = [dict(a_t, **{n: int(sample_ev[n][s]) for n in sample_ev}, **per_sample[i])
+                      for i, s in enumerate(valid)]
                 for v in network.variables:
-                    if v.plate == "trial":
-                        rows = [a_t]
-                    else:
-                        rows = [dict(a_t, **{n: int(sample_ev[n][s]) for n in sample_ev}, **per_sample[i])
-                                for i, s in enumerate(valid)]
-                    for r in rows:
-                        pa = tuple(r[p] for p in v.parents)
+                    for i, r in enumerate([a_t] if v.plate == "trial" else at):
+                        # a lagged parent: its variable at the previous valid sample, <start> first
+                        pa = tuple((network[lag_source(p)].card if i == 0 else at[i - 1][lag_source(p)])
+                                   if lag_source(p) else r[p] for p in v.parents)
                         c = counts[v.name].setdefault(pa, np.zeros(v.card))
                         c[r[v.name]] += 1
                 total = 0.0

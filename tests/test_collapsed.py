@@ -9,7 +9,7 @@ from hypothesis import given, strategies as st
 from hbm import collapsed, networks
 from hbm.networks import Network, Variable
 from tests import oracle
-from tests.helpers import small_networks
+from tests.helpers import small_dynamic_networks, small_networks
 
 
 def _conc(net, rng, n_comp, scale=3.0, shared=()):
@@ -121,6 +121,43 @@ def test_exact_on_random_networks_with_every_sample_observed(net, seed):
     pred = collapsed.predictive(collapsed.DirichletTables(net, conc), ev, query, key=jax.random.key(seed), n_draws=4)
     for i in range(2):
         np.testing.assert_allclose(pred.mean[i], _reference(net, conc, ev, query, i), atol=3e-6)
+
+
+@given(small_dynamic_networks(max_trial=2, max_sample=3, max_card=3), st.integers(0, 2 ** 31 - 1),
+       st.booleans())
+def test_dynamic_networks_with_every_sample_observed_are_exact(net, seed, cut):
+    """A lagged parent of an observed variable is observed too (the variable one sample back):
+    the rows are integrated exactly, also when the mask cuts grasps short."""
+    rng = np.random.default_rng(seed)
+    trial = net.in_plate("trial")
+    query = (trial[int(rng.integers(len(trial)))],)
+    ev = {n: rng.integers(0, net[n].card, (2, 4)) for n in net.in_plate("sample")}
+    ev.update({n: rng.integers(0, net[n].card, 2) for n in trial if n not in query and rng.random() < 0.5})
+    mask = np.arange(4)[None] < rng.integers(1, 5, (2, 1)) if cut else None
+    conc = _conc(net, rng, 2, shared=tuple(net.in_plate("sample")))
+    pred = collapsed.predictive(collapsed.DirichletTables(net, conc), ev, query, key=jax.random.key(seed), n_draws=4,
+                                mask=mask)
+    np.testing.assert_array_equal(pred.se, 0.0)
+    for i in range(2):
+        want = _reference(net, conc, ev, query, i, mask)
+        valid = slice(None) if mask is None else mask[i]
+        np.testing.assert_allclose(pred.mean[i][valid], want[valid], atol=3e-6)
+
+
+def test_dynamic_latent_chain_is_sampled_and_converges(rng, key):
+    """P latent in eq1_dynamic: P[t-1] is not observed, so the tables are drawn and weighted
+    (hbm.infer.predictive); within a few standard errors of the enumeration of every P sequence
+    with exact Dirichlet integrals."""
+    net = networks.eq1_dynamic()
+    conc = _conc(net, rng, 1)
+    ev = _eq1_evidence(net, rng, 2, 3)
+    pred = collapsed.predictive(collapsed.DirichletTables(net, conc), ev, ("B", "S"), key=key, n_draws=20000,
+                                chunk=4000)
+    assert np.all(pred.se[..., -1, :, :] > 0)
+    for i in range(2):
+        want = _reference(net, conc, ev, ("B", "S"), i)
+        err = np.abs(pred.mean[i] - want)
+        assert np.all(err <= 4.5 * pred.se[i] + 2e-4), (err.max(), pred.se[i].max())
 
 
 def test_bad_tables_are_named(rng, key):

@@ -229,7 +229,11 @@ def _flex_dict():
      "\\[features\\] feature 'thumb' has states \\('lo', 'hi'\\), the network's variable \\('low', 'medium', 'high'\\)"),
     (lambda d: d.update(targets=["thumb"]), "\\[targets\\] 'thumb' is per sample"),
     (lambda d: d["network"]["variables"]["thumb"]["parents"].insert(0, "thumb[t-1]"),
-     "\\[network\\] 'flex_chain' is dynamic \\(lagged parents thumb\\[t-1\\]\\); studies do not run"),
+     "\\[priors\\] \\['hierarchical'\\] on network 'flex_chain': the hierarchical model of a dynamic network "
+     "\\(thumb\\[t-1\\] of thumb\\) is not built yet"),
+    (lambda d: d["network"]["variables"]["thumb"]["parents"].insert(0, "thumb[t-1]") or
+     d.update(priors=["uniform"], semantics=["paper"]),
+     "\\[semantics\\] network 'flex_chain' is dynamic \\(thumb\\[t-1\\] of thumb\\): the paper's recursion"),
     (lambda d: d.update(priors=["flat"]), "\\[priors\\] unknown prior 'flat'"),
     (lambda d: d.update(priors=["informative"]), "\\[priors\\] 'informative' does not apply to network 'flex_chain'"),
     (lambda d: d["features"]["thumb"].update(source="glove"), "\\[features\\] feature 'thumb': source stream 'glove' is not in the rig"),

@@ -1,0 +1,86 @@
+"""A dynamic network through the study layer, on the second study's rig: the flex glove with each
+finger's level depending on its previous level (``hbm/studies/flex_glove_dynamic.toml``),
+simulated with lasting levels, written to CSV and run through the command line -- next to the
+static flex-glove study on the same files."""
+
+import json
+
+import numpy as np
+import pytest
+
+from hbm import cli
+
+SIM = ["--subjects", "3", "--reps", "2", "--samples", "40", "--persistence", "0.9", "--seed", "0"]
+FAST = ["--priors", "uniform", "--bootstrap", "30", "--no-progress"]
+
+
+@pytest.fixture(scope="module")
+def persistent_csv(tmp_path_factory):
+    data = tmp_path_factory.mktemp("dyn") / "data"
+    assert cli.main(["simulate", "--study", "flex_glove_dynamic", "--csv", *SIM, "--out", str(data)]) == 0
+    return data
+
+
+@pytest.fixture(scope="module")
+def runs(persistent_csv, tmp_path_factory):
+    """Both studies on the same CSV files (the static study without the truth file, whose
+    tables have lag axes that its network does not have)."""
+    out = {}
+    for study, truth in (("flex_glove_dynamic", []), ("flex_glove", ["--truth", "none"])):
+        out[study] = tmp_path_factory.mktemp(study) / "run"
+        assert cli.main(["run", study, "--data", str(persistent_csv), "--out", str(out[study]), *FAST, *truth]) == 0
+    return {k: json.loads((v / "metrics.json").read_text()) | {"_dir": v} for k, v in out.items()}
+
+
+def test_the_truth_of_a_dynamic_study_has_lag_axes(persistent_csv):
+    truth = json.loads((persistent_csv / "truth.json").read_text())
+    thumb = np.asarray(truth["population"]["thumb"])
+    assert thumb.shape == (5, 4, 3)  # grasp x thumb[t-1] (3 levels + <start>) x thumb
+    # persistence 0.9: a level stays with probability >= 0.9 (the <start> rows do not persist)
+    stay = thumb[:, np.arange(3), np.arange(3)]
+    assert np.all(stay >= 0.9 - 1e-6) and np.all(thumb[:, 3].max(-1) < 0.99)
+
+
+def test_a_dynamic_study_runs_from_csv_with_exact_answers(runs):
+    m = runs["flex_glove_dynamic"]
+    for name in ("report.html", "report.md", "predictions.nc", "posteriors/uniform.nc", "belief.png", "tables.png"):
+        assert (m["_dir"] / name).stat().st_size > 0, name
+    g = m["priors"]["uniform"]["trial"]["grasp"]
+    assert np.isfinite(g["log_loss"]) and 0 <= g["accuracy"] <= 1
+    # every lagged parent is observed (the finger one sample back): exact, like the static study
+    assert g["mc_se"]["accuracy"] < 1e-9 and g["mc_se"]["log_loss"] < 1e-9
+    assert set(m["references"]) == {"population_plugin", "own_tables", "oracle_new_subject"}
+    assert m["references"]["oracle_new_subject"]["grasp"]["mc_se"]["log_loss"] < 1e-9
+    assert not any("effective table draws" in w for w in m.get("warnings", []))
+
+
+def test_on_lasting_levels_the_static_network_is_overconfident(runs):
+    """The same CSV files, the same features and folds: counting 40 correlated samples as
+    independent, the static chain's held-out log loss is far worse than the dynamic network's
+    (measured on three simulation seeds: 8.9 / 10.4 / 3.5 nats against 3.2 / 2.5 / 1.4). With 20
+    training grasps and a uniform prior on four times as many rows, the dynamic network is not
+    more accurate (0.27 / 0.57 / 0.67 against 0.53 / 0.50 / 0.67; the oracle 0.80 / 0.80 / 1.00),
+    so only the log loss is asserted."""
+    dyn = runs["flex_glove_dynamic"]["priors"]["uniform"]["trial"]["grasp"]
+    static = runs["flex_glove"]["priors"]["uniform"]["trial"]["grasp"]
+    assert not runs["flex_glove"].get("references")  # --truth none
+    assert dyn["log_loss"] < static["log_loss"] - 1.0
+
+
+def test_what_a_dynamic_study_cannot_do_is_one_line(persistent_csv, tmp_path, capsys):
+    from hbm.study import STUDY_DIR
+
+    assert cli.main(["run", "flex_glove", "--data", str(persistent_csv), "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert "table 'thumb' has shape (5, 4, 3)" in err and len(err.strip().splitlines()) == 1
+    assert cli.main(["run", "flex_glove_dynamic", "--data", str(persistent_csv), "--out", str(tmp_path / "r"),
+                     "--priors", "hierarchical"]) == 2
+    err = capsys.readouterr().err
+    assert "hierarchical" in err and "dynamic" in err and len(err.strip().splitlines()) == 1
+    text = (STUDY_DIR / "flex_glove_dynamic.toml").read_text()
+    bad = tmp_path / "paper_semantics.toml"
+    bad.write_text(text.replace('semantics = ["trial"]', 'semantics = ["paper", "trial"]'))
+    assert cli.main(["run", str(bad), "--data", str(persistent_csv), "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert "[semantics]" in err and "dynamic" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "r").exists()
