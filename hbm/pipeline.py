@@ -200,17 +200,19 @@ def example_trials(study: Study, trials) -> dict:
 
 
 def bands(network, draws, evidence, mask, rows: Mapping[str, int], targets: Sequence[str],
-          semantics: Sequence[str], prob: float = 0.9) -> dict:
+          semantics: Sequence[str], prob: float = 0.9, temper: float | None = None) -> dict:
     """``{name: {semantics: {target: (lower, upper)}}}``: the central ``prob`` interval, after
     every sample, of the answer about each target over the table draws (weighted by the grasp's
-    own likelihood), for the trials at ``rows`` of ``evidence``."""
+    own likelihood, tempered by ``temper`` in the trial semantics), for the trials at ``rows`` of
+    ``evidence``."""
     from hbm import infer
 
     targets = list(targets)
+    temper = None if temper is None or float(temper) == 1.0 else float(temper)
     out = {}
     for name, r in rows.items():
-        ones = infer.predictive(network, draws, {k: v[r:r + 1] for k, v in evidence.items()}, tuple(targets),
-                                semantics=tuple(semantics), mask=mask[r:r + 1], keep_draws=True)
+        ones = _weighted(network, draws, {k: v[r:r + 1] for k, v in evidence.items()}, tuple(targets),
+                         tuple(semantics), mask[r:r + 1], temper, keep_draws=True)
         out[name] = {sem: {t: infer.weighted_interval(marginal(one.draws[:, 0], targets, t), one.weights[:, 0], prob)
                            for t in targets} for sem, one in ones.items()}
     return out
@@ -235,28 +237,87 @@ def _learn(study: Study, prior: str, data, mask, subjects, key, say):
 
 
 def answers(network, tables, evidence, targets, semantics, mask, key: jax.Array, n_draws: int,
-            want_draws: bool = False) -> tuple[dict, object]:
+            want_draws: bool = False, temper: float | None = None) -> tuple[dict, object]:
     """``({semantics: Predictive}, draws)``: the answers of one table distribution.
 
     :class:`hbm.collapsed.DirichletTables` answer the trial semantics with the collapsed
     predictive (rows integrated where they can be, ``n_draws`` evaluations; of a dynamic network
-    also the rows read by observed lags, else ``n_draws`` weighted draws); the paper semantics
-    and table draws go through :func:`hbm.infer.predictive` (``n_draws`` Dirichlet draws). The
-    draws used (or drawn for the caller with ``want_draws``; else None) are returned too."""
-    from hbm import collapsed, infer
+    also the rows read by observed lags, else ``n_draws`` weighted draws); the paper semantics,
+    tempered trial answers (``temper`` < 1, ``n_draws`` Dirichlet draws) and table draws go
+    through :func:`hbm.infer.predictive`. The draws used (or drawn for the caller with
+    ``want_draws``; else None) are returned too."""
+    from hbm import collapsed
 
     k_c, k_d = jax.random.split(key)
     semantics = tuple(semantics)
+    temper = None if temper is None or float(temper) == 1.0 else float(temper)
     if not isinstance(tables, collapsed.DirichletTables):
-        return infer.predictive(network, tables, evidence, targets, semantics=semantics, mask=mask), tables
+        return _weighted(network, tables, evidence, targets, semantics, mask, temper), tables
     out = {}
-    rest = tuple(s for s in semantics if s != "trial")
+    collapse = "trial" in semantics and temper is None
+    rest = tuple(s for s in semantics if not (collapse and s == "trial"))
     draws = tables.sample(k_d, n_draws) if rest or want_draws else None
-    if "trial" in semantics:
+    if collapse:
         out["trial"] = collapsed.predictive(tables, evidence, targets, key=k_c, n_draws=n_draws, mask=mask)
     if rest:
-        out.update(infer.predictive(network, draws, evidence, targets, semantics=rest, mask=mask))
+        out.update(_weighted(network, draws, evidence, targets, rest, mask, temper))
     return {s: out[s] for s in semantics}, draws
+
+
+def _weighted(network, draws, evidence, targets, semantics, mask, temper, **options) -> dict:
+    """``{semantics: Predictive}`` of table draws (:func:`hbm.infer.predictive`); the trial
+    answers tempered by ``temper`` (None: not), the paper's recursion never."""
+    from hbm import infer
+
+    if temper is None:
+        return infer.predictive(network, draws, evidence, targets, semantics=tuple(semantics), mask=mask, **options)
+    return {s: infer.predictive(network, draws, evidence, targets, semantics=s, mask=mask,
+                                temper=temper if s == "trial" else None, **options) for s in semantics}
+
+
+def choose_temper(study: Study, prior: str, data, mask, subjects, key: jax.Array) -> tuple[float, dict]:
+    """The likelihood exponent of ``study``'s ``temper_grid`` with the least held-out log loss
+    of the targets' joint answer after each grasp's last sample, leaving one training subject
+    out in turn: each inner fold's tables are a point estimate of ``prior`` (the conjugate
+    posterior mean -- the base prior's for ``hierarchical`` -- or EM's tables with latent
+    variables), answered plugged in with the trial semantics. Uses only the training data given.
+
+    Returns ``(tau, {tau: mean held-out log loss})``.
+
+    Raises:
+        DataError: fewer than 2 training subjects.
+    """
+    from hbm import fit, infer, learn
+    from hbm import priors as _priors
+
+    net, targets = study.network, study.targets
+    names = sorted(set(np.asarray(subjects).tolist()))
+    if len(names) < 2:
+        raise DataError(f"temper = \"auto\" leaves one training subject out in turn; the training data have "
+                        f"only {names}: give temper a number")
+    pr = _priors.get(prior)
+    pr = pr.base if pr.hierarchical else pr
+    grid = [float(x) for x in study.setting("temper_grid")]
+    loss = np.zeros(len(grid))
+    subjects = np.asarray(subjects)
+    for s, k in zip(names, jax.random.split(key, len(names))):
+        tr, te = subjects != s, subjects == s
+        d_tr = {n: np.asarray(v)[tr] for n, v in data.items()}
+        if study.latent:
+            tables = fit.em(net, d_tr, k, pr, latent=study.latent, n_iter=study.setting("em_iterations"),
+                            mask=mask[tr]).tables
+        else:
+            tables = learn.conjugate(net, d_tr, pr, mask=mask[tr]).mean()
+        ev = {n: np.asarray(data[n])[te] for n in study.evidence}
+        truth = tuple(np.asarray(data[t])[te] for t in targets)
+        last = np.array([np.flatnonzero(m)[-1] if m.any() else mask.shape[1] - 1 for m in mask[te]])
+        for i, tau in enumerate(grid):
+            p = np.asarray(infer.filter(net, tables, ev, targets, semantics="trial", mask=mask[te],
+                                        temper=None if tau == 1.0 else tau), np.float64)
+            p_true = p[(np.arange(te.sum()), last) + truth]
+            loss[i] -= np.sum(np.log(np.clip(p_true, 1e-300, None)))
+    loss /= len(subjects)
+    return grid[int(np.argmin(loss))], {f"{tau:g}": float(v) for tau, v in zip(grid, loss)}
 
 
 def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None = None,
@@ -382,6 +443,7 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
             diagnostics["all" if name is None else name] = post.diagnostics()
         timings["hierarchical_mcmc_s"] = time.perf_counter() - t1
     t2 = time.perf_counter()
+    tempering = {}  # prior -> fold -> the exponent chosen and the inner held-out log losses
     for i, ((name, test, train, disc, fs), (data, s_train, mask), kf) in enumerate(
             zip(per_fold, train_sets, jax.random.split(k_rest, len(per_fold)))):
         fold_of[test] = name
@@ -398,17 +460,21 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
                     warnings.simplefilter("ignore", UserWarning)
                     dist = _learn(study, p, data, mask, s_train, k_learn, say)
             n_ans = study.setting(prior_of[p].draws_setting)
+            tau = study.setting("temper")
+            if tau == "auto":  # chosen on this fold's training subjects only
+                tau, losses = choose_temper(study, p, data, mask, s_train, jax.random.fold_in(k_learn, 1))
+                tempering.setdefault(p, {})[name] = {"tau": tau, "inner_log_loss": losses}
             preds, draws = answers(net, dist, ev, targets, study.semantics, qmask, k_answer, n_ans,
-                                   want_draws=on_fold is not None or bool(rows))
+                                   want_draws=on_fold is not None or bool(rows), temper=tau)
             for sem, pr in preds.items():
                 probs[(p, sem)][test] = pr.mean
                 mc_se[(p, sem)][test] = pr.se
-            for e, b in bands(net, draws, ev, qmask, rows, targets, study.semantics).items():
+            for e, b in bands(net, draws, ev, qmask, rows, targets, study.semantics, temper=tau).items():
                 band[e].update({(p, sem): v for sem, v in b.items()})
             if on_fold is not None:
                 on_fold(name, p, draws, ev, qmask, test)
             ess[p][test] = preds["trial"].ess[:, -1] if "trial" in preds else next(iter(preds.values())).ess[:, -1]
-            spent.append(f"{p} {time.perf_counter() - tp:.1f} s")
+            spent.append(f"{p} {time.perf_counter() - tp:.1f} s" + (f" (temper {tau:g})" if tau != 1.0 else ""))
         if oracle is not None:
             o = collapsed.predictive(oracle, ev, targets, key=jax.random.fold_in(kf, 7919),
                                      n_draws=study.setting("oracle_draws"), mask=qmask)
@@ -445,7 +511,9 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
             raise FloatingPointError(f"answers of {k} are not finite; this is a bug, please report it")
     settings = {"priors": list(priors), "folds": study.folds.to_dict(),
                 **{k: study.setting(k) for k in ("n_draws", "new_subject_draws", "oracle_draws", "num_warmup",
-                                                 "num_samples", "num_chains")}}
+                                                 "num_samples", "num_chains", "temper", "temper_grid")}}
+    if tempering:
+        settings["tempering"] = tempering
     return StudyResult(study, [t.trial_id for t in trials], subj, fold_of, codes_for(codes, targets), times,
                        mask_all, probs, refs, ess, {name: disc for name, _, _, disc, _ in per_fold}, diagnostics,
                        caught, timings, settings, fits, mc_se, ref_se, examples, band)
@@ -994,7 +1062,12 @@ def classify(study: Study, posterior, fs, key: jax.Array, n_draws: int | None = 
     dist = collapsed.from_posterior(posterior)
     if dist is None:
         dist = fit.table_draws(posterior, key, n)
-    preds, _ = answers(study.network, dist, ev, study.targets, study.semantics, mask, key, n)
+    tau = study.setting("temper")
+    if tau == "auto":
+        raise DataError("the study's temper = \"auto\" is chosen by leaving training subjects out, and classify has "
+                        "only the posterior: set temper to a number in the study file (a run's metrics.json has the "
+                        "exponents its folds chose under settings.tempering)")
+    preds, _ = answers(study.network, dist, ev, study.targets, study.semantics, mask, key, n, temper=tau)
     probs = {(name, sem): np.asarray(p.mean) for sem, p in preds.items()}
     first = next(iter(preds.values()))
     import dataclasses
@@ -1006,10 +1079,11 @@ def classify(study: Study, posterior, fs, key: jax.Array, n_draws: int | None = 
     return StudyResult(study, [str(t) for t in fs["trial"].values], np.asarray(fs["subject"].values).astype(str),
                        np.array(["classified"] * len(idx), dtype=object), codes_for(codes, study.targets),
                        np.asarray(fs["t"].values), mask, probs, {}, {name: first.ess[:, -1]}, {}, {}, [], {},
-                       {"priors": [name], "n_draws": n, "folds": study.folds.to_dict(), "one_posterior": True},
+                       {"priors": [name], "n_draws": n, "folds": study.folds.to_dict(), "one_posterior": True,
+                        "temper": tau},
                        fits={name: posterior},
                        mc_se={(name, sem): np.asarray(p.se) for sem, p in preds.items()})
 
 
-__all__ = ["feature_codes", "check_features", "fit_features", "classify", "run", "scores", "save", "load_run", "StudyResult", "check_dataset", "folds", "trial_codes",
+__all__ = ["feature_codes", "check_features", "fit_features", "classify", "run", "scores", "choose_temper", "save", "load_run", "StudyResult", "check_dataset", "folds", "trial_codes",
            "training_data", "query_evidence", "marginal", "at_fraction", "FRACTIONS"]

@@ -473,6 +473,17 @@ def blocks(metrics: dict, figures: dict) -> list:
                          f"{eff['semantics'].capitalize()} minus {eff['versus']}, on {eff['target']}, per prior: "
                     + "; ".join(lines) + f". The {eff['semantics']} semantics has the lower log loss for "
                                          f"{len(better)} of {len(lines)} priors."))
+    st = m.get("settings", {})
+    if st.get("tempering"):
+        out.append(("h", 2, "Tempering"))
+        per = "; ".join(f"{p}: " + ", ".join(f"{fold} {v['tau']:g}" for fold, v in folds.items())
+                        for p, folds in st["tempering"].items())
+        out.append(("p", "Every trial-semantics answer raises each sample's likelihood to an exponent tau (fewer "
+                         "effective samples than recorded, for samples that are not independent), chosen in each fold "
+                         "by the least held-out log loss on its training subjects (leave one out, plugged-in tables) "
+                         f"from {st.get('temper_grid', 'the study grid')}. Chosen per prior and fold: {per}."))
+    elif st.get("temper") not in (None, 1.0, 1):
+        out.append(("p", f"Trial-semantics answers are tempered: each sample's likelihood raised to {st['temper']:g}."))
     dg = m.get("mcmc_diagnostics", {})
     if dg:
         r_hats = [v["r_hat_max"] for v in dg.values() if v.get("r_hat_max") is not None and np.isfinite(v["r_hat_max"])]

@@ -25,7 +25,9 @@ has these parts; ``docs/studies.md`` has complete examples and :func:`paper` /
 ``priors``     names from :data:`hbm.fit.PRIORS`
 ``semantics``  ``["trial"]`` and/or ``"paper"`` (:func:`hbm.infer.filter`)
 ``inference``  ``n_draws``, ``new_subject_draws``, ``num_warmup``, ``num_samples``, ``num_chains``,
-               ``bootstrap``, ``bins``, ``threshold``
+               ``bootstrap``, ``bins``, ``threshold``, ``temper`` (a likelihood exponent per sample
+               in (0, 1] for the trial semantics, or ``"auto"``: chosen in each fold from
+               ``temper_grid`` by leaving one training subject out)
 ``report``     ``examples``: named grasps whose belief the report draws, each picked by metadata
                (``mug_pour = {object = "mug", task = "pickup_pour"}``: the first trial matching)
 ``goals``      targets the scores are read against, on the first target and the best prior:
@@ -56,10 +58,15 @@ FOLD_KINDS = ("loso", "leave_label_out", "kfold", "given")
 SEMANTICS = ("trial", "paper")
 INFERENCE_DEFAULTS = {"n_draws": 400, "new_subject_draws": 4000, "oracle_draws": 4000, "num_warmup": 300, "num_samples": 250,
                       "num_chains": 4, "bootstrap": 1000, "bins": 10, "threshold": 0.9, "em_iterations": 300,
-                      "latent_method": "em"}
+                      "latent_method": "em", "temper": 1.0,
+                      "temper_grid": [1.0, 0.5, 0.3, 0.2, 0.1, 0.05, 0.03, 0.02, 0.01]}
 STUDY_DIR = Path(__file__).parent / "studies"
 #: the goals a study may declare (docs/studies.md)
 GOALS = ("accuracy_gap", "log_loss_gap", "ece", "ece_prior")
+
+
+def _exponent(v) -> bool:
+    return not isinstance(v, bool) and isinstance(v, (int, float)) and 0 < v <= 1
 
 
 class StudyError(ValueError):
@@ -266,6 +273,14 @@ class Study:
                 self._fail("inference", f"threshold must be in (0, 1), got {v!r}")
             elif k == "latent_method" and v not in ("em", "nuts"):
                 self._fail("inference", f"latent_method must be 'em' or 'nuts', got {v!r}")
+            elif k == "temper" and v != "auto" and not _exponent(v):
+                self._fail("inference", f"temper must be a number in (0, 1] (the likelihood exponent per sample) or "
+                                        f"\"auto\" (chosen in each fold by leaving one training subject out), got {v!r}")
+            elif k == "temper_grid" and (not isinstance(v, (list, tuple)) or not v or not all(map(_exponent, v))):
+                self._fail("inference", f"temper_grid must be a non-empty list of numbers in (0, 1], got {v!r}")
+        if self.setting("temper") != 1.0 and "trial" not in self.semantics:
+            self._fail("inference", "temper applies to the trial semantics (the paper's recursion has no likelihood "
+                                    "to temper); add \"trial\" to semantics")
         names = [n for n, _ in self.examples]
         if len(set(names)) != len(names):
             self._fail("report", f"repeated example name in {names}")

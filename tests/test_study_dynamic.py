@@ -84,3 +84,26 @@ def test_what_a_dynamic_study_cannot_do_is_one_line(persistent_csv, tmp_path, ca
     err = capsys.readouterr().err
     assert "[semantics]" in err and "dynamic" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "r").exists()
+
+
+def test_tempering_chosen_in_each_fold_corrects_the_static_network(persistent_csv, runs, tmp_path):
+    """``temper = "auto"``: in each fold the exponent is chosen on the training subjects alone
+    (leave one out), reported per fold, and the tempered static network is far less
+    overconfident than the untempered one on the same files."""
+    from hbm.study import STUDY_DIR
+
+    text = (STUDY_DIR / "flex_glove.toml").read_text()
+    mine = tmp_path / "tempered.toml"
+    mine.write_text(text.replace("[inference]\n", "[inference]\ntemper = \"auto\"\n"))
+    out = tmp_path / "run"
+    assert cli.main(["run", str(mine), "--data", str(persistent_csv), "--out", str(out), *FAST, "--truth", "none"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    chosen = m["settings"]["tempering"]["uniform"]
+    assert sorted(chosen) == ["s1", "s2", "s3"]
+    for fold in chosen.values():
+        grid = fold["inner_log_loss"]
+        assert set(grid) == {f"{t:g}" for t in m["settings"]["temper_grid"]}
+        assert fold["tau"] < 1 and grid[f"{fold['tau']:g}"] == min(grid.values())
+    tempered = m["priors"]["uniform"]["trial"]["grasp"]["log_loss"]
+    assert tempered < runs["flex_glove"]["priors"]["uniform"]["trial"]["grasp"]["log_loss"] - 1.0
+    assert "Tempering" in (out / "report.md").read_text()
