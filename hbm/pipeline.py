@@ -181,6 +181,7 @@ class StudyResult:
     reference_se: dict = field(default_factory=dict)  # reference -> Monte Carlo se of its answers
     examples: dict = field(default_factory=dict)  # example name -> trial index (the study's [report.examples])
     bands: dict = field(default_factory=dict)  # example -> (prior, semantics) -> target -> (lower, upper)
+    baselines: dict = field(default_factory=dict)  # baseline -> joint answers like probs (hbm.baselines)
 
     @property
     def priors(self) -> tuple:
@@ -340,7 +341,7 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
             prior's answers in each fold (for extra answers from the same draws).
     """
     from features import spec as fspec
-    from hbm import collapsed, fit, infer
+    from hbm import baselines, collapsed, fit, infer
     from hbm import priors as _priors
 
     priors = tuple(priors or study.priors)
@@ -408,6 +409,8 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
             ref_se["oracle_new_subject"] = np.full(shape, np.nan, np.float32)
         if truth.get("subjects") is not None:
             refs["own_tables"] = np.full(shape, np.nan, np.float32)
+    base = {b: np.full(shape, np.nan, np.float32) for b in study.baselines}
+    base_notes = {}
     fold_of = np.empty(n, dtype=object)
     examples = example_trials(study, trials)
     band = {name: {} for name in examples}
@@ -475,6 +478,13 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
                 on_fold(name, p, draws, ev, qmask, test)
             ess[p][test] = preds["trial"].ess[:, -1] if "trial" in preds else next(iter(preds.values())).ess[:, -1]
             spent.append(f"{p} {time.perf_counter() - tp:.1f} s" + (f" (temper {tau:g})" if tau != 1.0 else ""))
+        for b in study.baselines:  # the same training trials, discretiser and evidence
+            tb = time.perf_counter()
+            base[b][test], notes = baselines.answers(b, study, data, mask, ev, qmask,
+                                                     jax.random.fold_in(kf, 104729 + study.baselines.index(b)))
+            if notes:
+                base_notes.setdefault(b, {})[name] = notes
+            spent.append(f"baseline {b} {time.perf_counter() - tb:.1f} s")
         if oracle is not None:
             o = collapsed.predictive(oracle, ev, targets, key=jax.random.fold_in(kf, 7919),
                                      n_draws=study.setting("oracle_draws"), mask=qmask)
@@ -506,7 +516,7 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
                    f"{'new_subject_draws (--new-subject-draws)' if prior_of[p].hierarchical else 'n_draws (--table-draws)'}")
             caught.append(msg)
             say(f"  warning: {msg}")
-    for k, a in list(probs.items()) + list(refs.items()):
+    for k, a in list(probs.items()) + list(refs.items()) + list(base.items()):
         if not np.all(np.isfinite(a[mask_all.any(axis=1)])):
             raise FloatingPointError(f"answers of {k} are not finite; this is a bug, please report it")
     settings = {"priors": list(priors), "folds": study.folds.to_dict(),
@@ -514,9 +524,11 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
                                                  "num_samples", "num_chains", "temper", "temper_grid")}}
     if tempering:
         settings["tempering"] = tempering
+    if base_notes:
+        settings["baseline_notes"] = base_notes
     return StudyResult(study, [t.trial_id for t in trials], subj, fold_of, codes_for(codes, targets), times,
                        mask_all, probs, refs, ess, {name: disc for name, _, _, disc, _ in per_fold}, diagnostics,
-                       caught, timings, settings, fits, mc_se, ref_se, examples, band)
+                       caught, timings, settings, fits, mc_se, ref_se, examples, band, base)
 
 
 def _fit_all(study: Study, prior: str, data, mask, subjects, key):
@@ -672,6 +684,8 @@ def scores(result: StudyResult, rng: np.random.Generator, n_boot: int | None = N
                                                                np.flatnonzero(r.ess[p] < ESS_WARN)]
     for name, a in r.references.items():
         out["references"][name] = one(a, with_intervals=False, se=r.reference_se.get(name))
+    if r.baselines:  # held-out learners like the priors: intervals over subjects, no Monte Carlo error
+        out["baselines"] = {name: one(a) for name, a in r.baselines.items()}
     sem = "trial" if "trial" in st.semantics else st.semantics[0]
     first = targets[0]
     ll = {p: out["priors"][p][sem][first]["log_loss"] for p in out["priors"]}
@@ -807,6 +821,8 @@ def save(result: StudyResult, directory) -> list:
         data[f"reference_{name}"] = (("trial", "time") + tdims, a)
     for name, a in r.reference_se.items():
         data[f"reference_mc_se_{name}"] = (("trial", "time") + tdims, a)
+    for name, a in r.baselines.items():
+        data[f"baseline_{name}"] = (("trial", "time") + tdims, a)
     examples = [e for e in r.examples if r.bands.get(e)]
     if examples:
         coords["example"] = examples
@@ -885,6 +901,7 @@ def load_run(directory) -> StudyResult:
     refs = {v[len("reference_"):]: ds[v].values for v in ds.data_vars
             if v.startswith("reference_") and not v.startswith("reference_mc_se_")}
     ref_se = {v[len("reference_mc_se_"):]: ds[v].values for v in ds.data_vars if v.startswith("reference_mc_se_")}
+    base = {v[len("baseline_"):]: ds[v].values for v in ds.data_vars if v.startswith("baseline_")}
     examples, band = {}, {}
     if "example" in ds.coords:
         for ie, e in enumerate(str(x) for x in ds["example"].values):
@@ -900,7 +917,7 @@ def load_run(directory) -> StudyResult:
                        json.loads(ds.attrs.get("timings", "{}")), json.loads(ds.attrs.get("settings", "{}")),
                        mc_se={(p, s): ds["probs_mc_se"].values[i, j] for i, p in enumerate(priors)
                               for j, s in enumerate(sems)} if "probs_mc_se" in ds else {}, reference_se=ref_se,
-                       examples=examples, bands=band, fits=_load_fits(d, priors))
+                       examples=examples, bands=band, fits=_load_fits(d, priors), baselines=base)
 
 
 def _from_paper_run(ds, f):

@@ -406,6 +406,24 @@ def blocks(metrics: dict, figures: dict) -> list:
                    f"other subjects; on a small sample it can come out behind): accuracy {_f(u['accuracy'])}, "
                    f"log loss {_f(u['log_loss'])}.")
         out.append(("p", t2.strip()))
+    if m.get("baselines"):
+        out.append(("h", 2, "Baselines"))
+        out.append(("p", f"Learners without the network's structure, on the same folds, discretisers and evidence "
+                         f"(hbm.baselines; plug-in point estimates), against the best prior ({best}); {first} after "
+                         f"the last sample, 90% intervals over subjects."))
+        rows = []
+        for name, d in [(f"{best} (best prior)", m["priors"][best][sem0])] + list(m["baselines"].items()):
+            x = d[first]
+            rows.append([name, f"{_f(x['accuracy'])} {_ci(x['intervals']['accuracy'])}",
+                         f"{_f(x['log_loss'])} {_ci(x['intervals']['log_loss'])}",
+                         f"{_f(x['ece'])} {_ci(x['intervals']['ece'])}",
+                         _f(x["along_grasp"]["50%"]["accuracy"])])
+        out.append(("table", ["learner", "accuracy", "log loss", "ECE", "accuracy at 50%"], rows))
+        notes = m.get("settings", {}).get("baseline_notes", {})
+        for name, folds in notes.items():
+            conv = [c for f in folds.values() for c in f.get("em_converged", {}).values()]
+            if conv:
+                out.append(("p", f"{name}: EM converged in {sum(conv)} of {len(conv)} fits."))
     goals = m.get("goals", {})
     if goals:
         rows = []

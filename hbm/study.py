@@ -30,6 +30,8 @@ has these parts; ``docs/studies.md`` has complete examples and :func:`paper` /
                ``temper_grid`` by leaving one training subject out)
 ``report``     ``examples``: named grasps whose belief the report draws, each picked by metadata
                (``mug_pour = {object = "mug", task = "pickup_pour"}``: the first trial matching)
+``baselines``  learners the network is compared with on the same folds and features:
+               ``"naive_bayes"``, ``"class_hmm"``, ``"logistic"`` (:mod:`hbm.baselines`)
 ``goals``      targets the scores are read against, on the first target and the best prior:
                ``accuracy_gap`` and ``log_loss_gap`` (at most this far from the reference, the
                new-subject oracle where there is one), ``ece`` (at most this, for prior
@@ -123,6 +125,7 @@ class Study:
     source: str = "<study>"
     examples: tuple[tuple[str, tuple[tuple[str, str], ...]], ...] = ()
     goals: Mapping = field(default_factory=dict)
+    baselines: tuple[str, ...] = ()
 
     def __post_init__(self):
         self.validate()
@@ -287,6 +290,14 @@ class Study:
         for n, match in self.examples:
             if not match:
                 self._fail("report", f"example {n!r}: give at least one metadata column = value to pick it by")
+        from hbm import baselines as _baselines
+
+        try:
+            _baselines.check(self.baselines)
+        except ValueError as e:
+            self._fail("baselines", str(e))
+        if len(set(self.baselines)) != len(self.baselines):
+            self._fail("baselines", f"repeated baseline in {list(self.baselines)}")
         unknown = sorted(set(self.goals) - set(GOALS))
         if unknown:
             self._fail("goals", f"unknown goal(s) {unknown}; known: {list(GOALS)}")
@@ -307,7 +318,8 @@ class Study:
                 "latent": list(self.latent), "targets": list(self.targets), "hidden": list(self.hidden),
                 "folds": self.folds.to_dict(), "priors": list(self.priors), "semantics": list(self.semantics),
                 "inference": dict(self.inference),
-                "report": {"examples": {n: dict(m) for n, m in self.examples}}, "goals": dict(self.goals)}
+                "report": {"examples": {n: dict(m) for n, m in self.examples}}, "goals": dict(self.goals),
+                "baselines": list(self.baselines)}
 
     @classmethod
     def from_dict(cls, d: Mapping, source: str = "<study>") -> "Study":
@@ -317,7 +329,7 @@ class Study:
         if not isinstance(d, Mapping):
             fail("study", "expected a table")
         known = {"name", "description", "rig", "features", "network", "labels", "latent", "targets", "hidden",
-                 "folds", "priors", "semantics", "inference", "report", "goals"}
+                 "folds", "priors", "semantics", "inference", "report", "goals", "baselines"}
         unknown = sorted(set(d) - known)
         if unknown:
             fail("study", f"unknown part(s) {unknown}; known: {sorted(known)}")
@@ -407,7 +419,8 @@ class Study:
             fail("goals", "expected a table of goals")
         return cls(str(d.get("name", Path(source).stem)), rig, spec, net, tuple(labels), names("latent"),
                    names("targets"), names("hidden"), folds, names("priors", ("uniform",)),
-                   names("semantics", ("trial",)), dict(inference), source, examples, dict(goals))
+                   names("semantics", ("trial",)), dict(inference), source, examples, dict(goals),
+                   names("baselines"))
 
     def save(self, path) -> Path:
         """As JSON (the same structure a TOML study file has)."""

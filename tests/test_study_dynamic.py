@@ -1,4 +1,4 @@
-"""A dynamic network through the study layer, on the second study's rig: the flex glove with each
+"""Time and comparison through the study layer, on the second study's rig: the flex glove with each
 finger's level depending on its previous level (``hbm/studies/flex_glove_dynamic.toml``),
 simulated with lasting levels, written to CSV and run through the command line -- next to the
 static flex-glove study on the same files."""
@@ -107,3 +107,61 @@ def test_tempering_chosen_in_each_fold_corrects_the_static_network(persistent_cs
     tempered = m["priors"]["uniform"]["trial"]["grasp"]["log_loss"]
     assert tempered < runs["flex_glove"]["priors"]["uniform"]["trial"]["grasp"]["log_loss"] - 1.0
     assert "Tempering" in (out / "report.md").read_text()
+
+
+def test_baselines_stand_next_to_the_network_and_survive_rescoring(persistent_csv, tmp_path, capsys):
+    from hbm.study import STUDY_DIR
+
+    text = (STUDY_DIR / "flex_glove.toml").read_text()
+    mine = tmp_path / "baselines.toml"
+    mine.write_text(text.replace('semantics = ["trial"]',
+                                 'semantics = ["trial"]\nbaselines = ["naive_bayes", "class_hmm", "logistic"]'))
+    out = tmp_path / "run"
+    assert cli.main(["run", str(mine), "--data", str(persistent_csv), "--out", str(out), *FAST, "--truth", "none"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert sorted(m["baselines"]) == ["class_hmm", "logistic", "naive_bayes"]
+    for b in m["baselines"].values():
+        g = b["grasp"]
+        assert 0 <= g["accuracy"] <= 1 and np.isfinite(g["log_loss"]) and g["intervals"]["log_loss"][0] <= g["log_loss"]
+        assert set(g["along_grasp"]) == {"25%", "50%", "75%", "100%"}
+    conv = m["settings"]["baseline_notes"]["class_hmm"]
+    assert sorted(conv) == ["s1", "s2", "s3"] and all(isinstance(f["em_converged"]["grasp"], bool) for f in conv.values())
+    assert "## Baselines" in (out / "report.md").read_text()
+    import xarray as xr
+
+    with xr.open_dataset(out / "predictions.nc", engine="h5netcdf") as ds:
+        p = ds["baseline_logistic"].values
+    valid = np.isfinite(p).all(axis=-1)
+    np.testing.assert_allclose(p[valid].sum(-1), 1.0, atol=1e-5)
+    (out / "metrics.json").unlink()
+    assert cli.main(["evaluate", "--run", str(out), "--bootstrap", "20"]) == 0
+    again = json.loads((out / "metrics.json").read_text())
+    for b in m["baselines"]:
+        assert again["baselines"][b]["grasp"]["accuracy"] == m["baselines"][b]["grasp"]["accuracy"]
+    capsys.readouterr()
+    mine.write_text(text.replace('semantics = ["trial"]', 'semantics = ["trial"]\nbaselines = ["svm"]'))
+    assert cli.main(["run", str(mine), "--data", str(persistent_csv), "--out", str(tmp_path / "r2")]) == 2
+    assert "[baselines] unknown baseline(s) ['svm']" in capsys.readouterr().err
+
+
+def test_baseline_answers_of_several_targets_are_the_product_of_their_own(rng, key):
+    """With two targets a baseline's joint answer is the product of its per-target answers:
+    each target's marginal is that baseline's answer about it alone."""
+    import dataclasses
+
+    from hbm import baselines, study as hs
+
+    st = hs.paper()
+    st = dataclasses.replace(st, priors=("uniform",), semantics=("trial",), examples=(), goals={})
+    net = st.network
+    n, t = 12, 6
+    data = {v: rng.integers(0, net[v].card, (n, t) if net.plate(v) == "sample" else n) for v in net.names}
+    mask = np.ones((n, t), bool)
+    ev = {v: data[v][:4] for v in st.evidence}
+    joint, _ = baselines.answers("naive_bayes", st, data, mask, ev, mask[:4], key)
+    assert joint.shape == (4, t, 4, 2)
+    np.testing.assert_allclose(joint.sum((-1, -2)), 1.0, atol=1e-5)
+    for target, axis in (("B", -1), ("S", -2)):
+        alone = dataclasses.replace(st, targets=(target,), goals={})
+        one, _ = baselines.answers("naive_bayes", alone, data, mask, ev, mask[:4], key)
+        np.testing.assert_allclose(joint.sum(axis), one, atol=1e-5)
