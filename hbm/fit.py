@@ -207,10 +207,7 @@ def mcmc(network: Network, data: Mapping[str, object], key: jax.Array, prior: _p
 
     s = (nuts or NutsSettings()).replace(**settings)
     prior, hierarchical = _population_prior(prior, hierarchical)
-    if network.dynamic:
-        if hierarchical:
-            raise ValueError(f"mcmc: the hierarchical model of a dynamic network ({network.name!r}) is not built "
-                             f"yet; use a pooled prior (uniform, jeffreys, bdeu, k2, informative)")
+    if network.dynamic and not hierarchical:
         return _mcmc_dynamic(network, data, key, prior, tuple(latent), s, mask, trial_axes, progress, init)
     if hierarchical and subjects is None:
         raise ValueError("hierarchical model needs subjects: one label per trial")

@@ -87,8 +87,9 @@ def sufficient_stats(network: Network, data: Mapping[str, object], latent: Seque
         latent: sample-level variables that are not observed (e.g. ``("P",)``).
         subjects: optional ``(n_trials,)`` labels; one group of counts per distinct label (sorted).
     """
-    network.require_static("the NumPyro model (hbm.model, hbm.fit)")
     latent = tuple(latent)
+    if network.dynamic:
+        return _dynamic_stats(network, data, latent, subjects, mask, trial_axes)
     for n in latent:
         if n not in network:
             raise ValueError(f"latent: unknown variable {n!r}")
@@ -145,6 +146,35 @@ def sufficient_stats(network: Network, data: Mapping[str, object], latent: Seque
     else:
         combos, cc = np.zeros((0, 0), int), np.zeros((n_groups, 0))
     return Stats(network, groups, latent, counts, latent_tables, combo_vars, combos.astype(np.int32), cc)
+
+
+def _dynamic_stats(network, data, latent, subjects, mask, trial_axes) -> Stats:
+    """A dynamic network's counts per subject (:func:`hbm.learn.counts`: transitions along time),
+    which are sufficient statistics when nothing is latent."""
+    from hbm.learn import counts
+
+    if latent:
+        links = ", ".join(f"{p} of {v.name}" for v in network.variables for p in network.lags(v.name))
+        raise ValueError(f"the NumPyro model of the dynamic network {network.name!r} ({links}) with latent "
+                         f"{list(latent)}: a latent chain has no sufficient statistics smaller than the sequences; "
+                         f"the pooled model sums it out by the forward algorithm (hbm.fit.mcmc without subjects), "
+                         f"the hierarchical one is not built yet")
+    if trial_axes not in (None, 1):
+        raise ValueError(f"a dynamic network's counts per subject take one trial axis, got trial_axes={trial_axes}")
+    n_trials = len(np.asarray(data[network.in_plate("trial")[0]] if network.in_plate("trial")
+                              else data[network.names[0]]))
+    if subjects is None:
+        groups, gidx = ("all",), np.zeros(n_trials, int)
+    else:
+        s = np.asarray(subjects)
+        if s.shape != (n_trials,):
+            raise ValueError(f"subjects has shape {s.shape}, expected one label per trial ({n_trials},)")
+        groups, gidx = np.unique(s, return_inverse=True)
+        groups = tuple(str(g) for g in groups)
+    per = [counts(network, {n: np.asarray(a)[gidx == g] for n, a in data.items()},
+                  mask=None if mask is None else np.asarray(mask)[gidx == g]) for g in range(len(groups))]
+    stacked = {n: np.stack([c[n] for c in per]) for n in network.names}
+    return Stats(network, groups, (), stacked, (), (), np.zeros((0, 0), np.int32), np.zeros((len(groups), 0)))
 
 
 def log_likelihood(stats: Stats, log_theta: Mapping[str, jax.Array], group: int | None = None) -> jax.Array:

@@ -349,9 +349,9 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
         if p not in fit.PRIORS:
             raise ValueError(f"unknown prior {p!r}; known: {fit.PRIORS}")
     prior_of = {p: _priors.get(p) for p in priors}
-    if study.network.dynamic and any(prior_of[p].hierarchical for p in priors):
-        raise ValueError(f"the hierarchical prior on the dynamic network {study.network.name!r} is not built yet; "
-                         f"use a pooled prior")
+    if study.network.dynamic and study.latent and any(prior_of[p].hierarchical for p in priors):
+        raise ValueError(f"the hierarchical prior on the dynamic network {study.network.name!r} with latent "
+                         f"{list(study.latent)} is not built yet; use a pooled prior")
     pooled_over_folds = [p for p in priors if prior_of[p].hierarchical and not study.latent]
     check_dataset(study, dataset)
     net, targets = study.network, study.targets

@@ -12,7 +12,8 @@ has these parts; ``docs/studies.md`` has complete examples and :func:`paper` /
 ``network``    the network (``name`` and a ``variables`` table as :func:`hbm.networks.from_spec`
                takes), or the name of a shipped one (``"eq1"``, ``"eq1_dynamic"``,
                ``"force_velocity"``, ``"five_fingers"``). A dynamic network (a lagged parent
-               ``X[t-1]``) runs with the trial semantics and pooled priors only
+               ``X[t-1]``) runs with the trial semantics (and the hierarchical prior only when nothing is
+               latent)
 ``labels``     network variable -> metadata column: ``grasp = "grasp"``, or
                ``S = {column = "success", map = {"1" = "success", "0" = "failure"}}``
 ``latent``     variables the data do not have (learnt with them summed out)
@@ -257,10 +258,11 @@ class Study:
             from hbm import priors as _priors
 
             hier = [p for p in self.priors if _priors.get(p).hierarchical]
-            if hier:
+            if hier and self.latent:
                 pooled = ", ".join(p for p in PRIORS if not _priors.get(p).hierarchical)
-                self._fail("priors", f"{hier} on network {net.name!r}: the hierarchical model of a dynamic network "
-                                     f"({lags}) is not built yet; use a pooled prior ({pooled})")
+                self._fail("priors", f"{hier} on network {net.name!r} with latent {list(self.latent)}: the "
+                                     f"hierarchical model of a dynamic network ({lags}) with a latent chain is not "
+                                     f"built yet; use a pooled prior ({pooled}), or label the latent variables")
         unknown = sorted(set(self.inference) - set(INFERENCE_DEFAULTS))
         if unknown:
             self._fail("inference", f"unknown setting(s) {unknown}; known: {sorted(INFERENCE_DEFAULTS)}")

@@ -17,7 +17,8 @@ TINY_MCMC = ["--warmup", "40", "--draws", "30", "--chains", "2"]
 def demo_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo") / "run"
     rc = cli.main(["demo", "--out", str(out), *TINY_SIM, *TINY_MCMC, "--priors", "uniform", "hierarchical",
-                   "--table-draws", "40", "--new-subject-draws", "80", "--bootstrap", "30", "--no-progress"])
+                   "--table-draws", "40", "--new-subject-draws", "80", "--oracle-draws", "200", "--bootstrap", "30",
+                   "--no-progress"])
     assert rc == 0
     return out
 
@@ -164,7 +165,7 @@ def test_pipeline_of_subcommands_and_bad_input(tmp_path, capsys):
 
 
 def test_experiment_scripts_tiny(tmp_path, demo_dir, capsys):
-    common = [*TINY_SIM, "--table-draws", "20", "--bootstrap", "20"]
+    common = [*TINY_SIM, "--table-draws", "20", "--oracle-draws", "200", "--bootstrap", "20"]
     m = loso.main([*common, "--priors", "uniform", "k2", "--out", str(tmp_path / "loso")])
     assert set(m["priors"]) == {"uniform", "k2"} and (tmp_path / "loso" / "report.html").exists()
     c = compare_priors.main([*common, "--seeds", "0", "1", "--priors", "uniform", "bdeu", "--out", str(tmp_path / "cp")])

@@ -72,8 +72,35 @@ def test_static_only_functions_refuse_a_dynamic_network_by_name(rng):
     with pytest.raises(ValueError, match="semantics='trial'"):
         infer.filter(DYN, t, ev, "B", semantics="paper")
     from hbm import model
-    with pytest.raises(ValueError, match="NumPyro model.*is dynamic"):
-        model.sufficient_stats(DYN, {n: np.zeros((2, 3), int) for n in DYN.names}, latent=())
+    with pytest.raises(ValueError, match="NumPyro model of the dynamic network 'eq1_dynamic'.*latent \\['P'\\]"):
+        model.sufficient_stats(DYN, {n: np.zeros((2, 3), int) for n in DYN.names if n != "P"}, latent=("P",))
+
+
+@given(net=small_dynamic_networks(), seed=st.integers(0, 2 ** 31 - 1))
+def test_subject_counts_of_a_dynamic_network_are_the_shifted_static_networks(net, seed):
+    """The hierarchical model's statistics of a labelled dynamic network (counts per subject):
+    each lagged parent is its variable one sample back (<start> first), so they equal the static
+    counting code's on a network where every lag is an observed root of shifted codes."""
+    from hbm import model
+    from hbm.networks import lag_source
+
+    rng = np.random.default_rng(seed)
+    n, t = 7, 5
+    data = {v.name: random_codes(net, v.name, rng, (n, t) if v.plate == "sample" else (n,)) for v in net.variables}
+    subjects = rng.choice(["a", "b", "c"], n)
+    dyn = model.sufficient_stats(net, data, subjects=subjects)
+    alias = {p: lag_source(p) + "_prev" for p in net.lagged}
+    static = Network(tuple(Variable(alias[p], net[p].states, "sample") for p in net.lagged)
+                     + tuple(Variable(v.name, v.states, v.plate, tuple(alias.get(q, q) for q in v.parents))
+                             for v in net.variables))
+    shifted = dict(data)
+    for p, a in alias.items():
+        x = np.asarray(data[lag_source(p)])
+        shifted[a] = np.concatenate([np.full((n, 1), net[p].card - 1), x[:, :-1]], axis=1)
+    ref = model.sufficient_stats(static, shifted, subjects=subjects)
+    assert dyn.groups == ref.groups == tuple(sorted(set(subjects.tolist())))
+    for name in net.names:
+        np.testing.assert_array_equal(dyn.counts[name], ref.counts[name])
 
 
 def test_unroll_names_and_tables(rng):

@@ -228,9 +228,10 @@ def _flex_dict():
     (lambda d: d["features"]["thumb"].update(levels=2, states=["lo", "hi"]),
      "\\[features\\] feature 'thumb' has states \\('lo', 'hi'\\), the network's variable \\('low', 'medium', 'high'\\)"),
     (lambda d: d.update(targets=["thumb"]), "\\[targets\\] 'thumb' is per sample"),
-    (lambda d: d["network"]["variables"]["thumb"]["parents"].insert(0, "thumb[t-1]"),
-     "\\[priors\\] \\['hierarchical'\\] on network 'flex_chain': the hierarchical model of a dynamic network "
-     "\\(thumb\\[t-1\\] of thumb\\) is not built yet"),
+    (lambda d: d["network"]["variables"]["thumb"]["parents"].insert(0, "thumb[t-1]") or d["features"].pop("little")
+     and d.update(latent=["little"]),
+     "\\[priors\\] \\['hierarchical'\\] on network 'flex_chain' with latent \\['little'\\]: the hierarchical "
+     "model of a dynamic network \\(thumb\\[t-1\\] of thumb\\) with a latent chain is not built yet"),
     (lambda d: d["network"]["variables"]["thumb"]["parents"].insert(0, "thumb[t-1]") or
      d.update(priors=["uniform"], semantics=["paper"]),
      "\\[semantics\\] network 'flex_chain' is dynamic \\(thumb\\[t-1\\] of thumb\\): the paper's recursion"),

@@ -73,11 +73,14 @@ def test_what_a_dynamic_study_cannot_do_is_one_line(persistent_csv, tmp_path, ca
     assert cli.main(["run", "flex_glove", "--data", str(persistent_csv), "--out", str(tmp_path / "r")]) == 2
     err = capsys.readouterr().err
     assert "table 'thumb' has shape (5, 4, 3)" in err and len(err.strip().splitlines()) == 1
-    assert cli.main(["run", "flex_glove_dynamic", "--data", str(persistent_csv), "--out", str(tmp_path / "r"),
+    text = (STUDY_DIR / "flex_glove_dynamic.toml").read_text()
+    latent = tmp_path / "latent_little.toml"
+    lines = [x for x in text.splitlines() if not x.startswith("little = {")]
+    latent.write_text("\n".join(lines).replace('targets = ["grasp"]', 'targets = ["grasp"]\nlatent = ["little"]'))
+    assert cli.main(["run", str(latent), "--data", str(persistent_csv), "--out", str(tmp_path / "r"),
                      "--priors", "hierarchical"]) == 2
     err = capsys.readouterr().err
-    assert "hierarchical" in err and "dynamic" in err and len(err.strip().splitlines()) == 1
-    text = (STUDY_DIR / "flex_glove_dynamic.toml").read_text()
+    assert "with a latent chain is not built yet" in err and len(err.strip().splitlines()) == 1
     bad = tmp_path / "paper_semantics.toml"
     bad.write_text(text.replace('semantics = ["trial"]', 'semantics = ["paper", "trial"]'))
     assert cli.main(["run", str(bad), "--data", str(persistent_csv), "--out", str(tmp_path / "r")]) == 2
@@ -165,3 +168,18 @@ def test_baseline_answers_of_several_targets_are_the_product_of_their_own(rng, k
         alone = dataclasses.replace(st, targets=(target,), goals={})
         one, _ = baselines.answers("naive_bayes", alone, data, mask, ev, mask[:4], key)
         np.testing.assert_allclose(joint.sum(axis), one, atol=1e-5)
+
+
+def test_the_hierarchical_prior_on_a_labelled_dynamic_network(persistent_csv, tmp_path):
+    """Nothing latent: the subjects' transition counts are sufficient statistics, so the
+    hierarchical model (all folds in one NUTS run) and its new-subject answers are the static
+    code's -- exact given each posterior draw (every lag observed)."""
+    out = tmp_path / "run"
+    assert cli.main(["run", "flex_glove_dynamic", "--data", str(persistent_csv), "--out", str(out), "--priors",
+                     "hierarchical", "--warmup", "40", "--draws", "30", "--chains", "2", "--new-subject-draws", "120",
+                     "--bootstrap", "20", "--no-progress"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    g = m["priors"]["hierarchical"]["trial"]["grasp"]
+    assert np.isfinite(g["log_loss"]) and 0 <= g["accuracy"] <= 1
+    assert sorted(m["mcmc_diagnostics"]) == ["all", "s1", "s2", "s3"]
+    assert (out / "posteriors" / "hierarchical.nc").stat().st_size > 0
