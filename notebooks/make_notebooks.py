@@ -384,7 +384,42 @@ for name, p in answers.items():
 axes[1].set(xlabel="time (s)", ylabel="P(true B | samples so far)", title="one test grasp")
 fig.tight_layout();
 """),
-        md("The full comparison (persistence 0 to 0.95, held-out subjects, seeds, baselines) is `python experiments/temporal.py --out DIR`; its measured results are in `docs/results.md`."),
+        md("""
+## The same question as a study: your network, tempering and baselines, held out
+
+A study file carries all of it without code: `hbm/studies/flex_glove_dynamic.toml` is the flex-glove
+study (8 flex channels, 5 grasp types, no Eq. 1 variable) with each finger's level depending on its
+previous level. Below: data simulated from it with lasting levels, then three studies on the same
+trials, leave one subject out -- the static network, the static network tempered (`temper = "auto"`:
+the exponent chosen in each fold on its training subjects), with the baselines beside it, and the
+dynamic network. From a shell: `grasp-hbm run flex_glove_dynamic --data DIR --out RUN`.
+"""),
+        code("""
+import dataclasses
+from hbm import study as hstudy, pipeline
+from features.simulate import simulate_study
+
+dynamic = hstudy.load("flex_glove_dynamic")
+static = hstudy.load("flex_glove")
+small = {"bootstrap": 50}
+sim = simulate_study(dynamic, jax.random.key(1), subjects=3, repetitions=1, n_samples=40, persistence=0.9)
+runs = {
+    "static": dataclasses.replace(static, priors=("uniform",), inference=small),
+    "static, temper auto": dataclasses.replace(static, priors=("uniform",), inference={**small, "temper": "auto"},
+                                               baselines=("naive_bayes", "logistic")),
+    "dynamic": dataclasses.replace(dynamic, priors=("uniform",), inference=small),
+}
+scored = {}
+for name, st in runs.items():
+    res = pipeline.run(st, sim.dataset, jax.random.key(2), progress=False, say=lambda msg: None)
+    scored[name] = (res, pipeline.scores(res, np.random.default_rng(0)))
+for name, (res, m) in scored.items():
+    rows = [(name, m["priors"]["uniform"]["trial"]["grasp"])] + [(f"  baseline {b}", v["grasp"]) for b, v in m.get("baselines", {}).items()]
+    for label, g in rows:
+        print(f"{label:28s} accuracy {g['accuracy']:.2f} {np.round(g['intervals']['accuracy'], 2)}  log loss {g['log_loss']:.2f}  ECE {g['ece']:.2f}")
+print("tempering chosen per fold:", {f: v["tau"] for f, v in scored["static, temper auto"][0].settings["tempering"]["uniform"].items()})
+"""),
+        md("Small data (3 subjects, 15 grasps): the intervals are wide, so read the log loss and ECE, where counting correlated samples as independent shows most. The measured comparison over seeds is in `docs/studies.md`; the full level-code comparison (persistence 0 to 0.95, seeds, baselines) is `python experiments/temporal.py --out DIR`, with results in `docs/results.md`."),
     ],
 }
 
