@@ -165,10 +165,15 @@ def diagnostics(idata) -> dict:
     rhat = az.rhat(idata)
     ess_b = az.ess(idata, method="bulk")
     ess_t = az.ess(idata, method="tail")
-    worst = lambda ds, f: float(f([float(f(ds[v].values)) for v in ds.data_vars]))  # noqa: E731
+
+    def worst(ds, f) -> float:  # over the defined entries; NaN (R-hat of one chain) if none, without a warning
+        a = np.concatenate([np.ravel(ds[v].values) for v in ds.data_vars]) if ds.data_vars else np.zeros(0)
+        a = a[np.isfinite(a)]
+        return float(f(a)) if a.size else float("nan")
+
     div = int(idata.sample_stats["diverging"].values.sum()) if "diverging" in idata.sample_stats else 0
-    return {"r_hat_max": worst(rhat, np.nanmax), "ess_bulk_min": worst(ess_b, np.nanmin),
-            "ess_tail_min": worst(ess_t, np.nanmin), "divergences": div}
+    return {"r_hat_max": worst(rhat, np.max), "ess_bulk_min": worst(ess_b, np.min),
+            "ess_tail_min": worst(ess_t, np.min), "divergences": div}
 
 
 def mcmc(network: Network, data: Mapping[str, object], key: jax.Array, prior: _priors.Prior | str = "uniform", *,

@@ -176,10 +176,11 @@ def test_the_hierarchical_prior_on_a_labelled_dynamic_network(persistent_csv, tm
     code's -- exact given each posterior draw (every lag observed)."""
     out = tmp_path / "run"
     assert cli.main(["run", "flex_glove_dynamic", "--data", str(persistent_csv), "--out", str(out), "--priors",
-                     "hierarchical", "--warmup", "40", "--draws", "30", "--chains", "2", "--new-subject-draws", "120",
+                     "hierarchical", "--warmup", "20", "--draws", "20", "--chains", "1", "--new-subject-draws", "60",
                      "--bootstrap", "20", "--no-progress"]) == 0
     m = json.loads((out / "metrics.json").read_text())
     g = m["priors"]["hierarchical"]["trial"]["grasp"]
     assert np.isfinite(g["log_loss"]) and 0 <= g["accuracy"] <= 1
     assert sorted(m["mcmc_diagnostics"]) == ["all", "s1", "s2", "s3"]
+    assert m["mcmc_diagnostics"]["s1"]["r_hat_max"] is None  # one chain: undefined, not NaN (and no warning)
     assert (out / "posteriors" / "hierarchical.nc").stat().st_size > 0
