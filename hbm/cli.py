@@ -500,7 +500,7 @@ def cmd_run(a) -> int:
                 want = study.network.table_shape(n)
                 if n in tabs and tabs[n].shape != want:
                     _fail(f"{truth_path}: {part} table {n!r} has shape {tabs[n].shape}; the study's network "
-                          f"needs {want}")
+                          f"needs {want} (the truth of another network? --truth none runs without references)")
         _say(f"true tables from {truth_path}: the references population_plugin, own_tables"
              f"{' and oracle_new_subject' if truth.get('kappa') else ''} are computed")
     if truth is not None:
@@ -648,7 +648,8 @@ def cmd_report(a) -> int:
 def _sim_args(p, reps=3):
     p.add_argument("--subjects", type=int, default=6, help="number of subjects (default 6)")
     p.add_argument("--reps", type=int, default=reps, help="repetitions of every condition (default %(default)s)")
-    p.add_argument("--samples", type=int, default=90, help="samples per trial at 30 Hz (default 90: 3 s)")
+    p.add_argument("--samples", type=int, default=90, help="samples per trial (default 90: 3 s at the paper's 30 Hz; a study's "
+                                                                 "at its own features rate)")
     p.add_argument("--kappa", type=float, default=50.0, help="subject concentration around the population tables")
     p.add_argument("--persistence", type=float, default=0.0, help="persistence rho in [0, 1): a sample repeats the last levels with probability rho (a "
                         "dynamic study's network: each level with its own lag stays with probability rho more)")

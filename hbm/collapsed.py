@@ -110,10 +110,13 @@ class DirichletTables:
 
 def _draw(conc: Mapping, names, comp: np.ndarray, key, dtype=jnp.float32) -> dict:
     """Dirichlet draws of the named tables, one per entry of ``comp`` (its component), in log
-    space (log-gamma then softmax), so tiny concentrations cannot give 0/0."""
+    space (log-gamma then softmax), so tiny concentrations cannot give 0/0. A Dirichlet draw is
+    positive; an entry that underflows to zero in ``dtype`` (concentrations like BDeu's 0.006)
+    is set to the smallest normal number, so no grasp becomes impossible under every draw."""
     out = {}
     for k, n in zip(jax.random.split(key, max(len(names), 1)), names):
-        out[n] = dirichlet_rows(k, conc[n][comp], dtype=dtype)
+        d = dirichlet_rows(k, conc[n][comp], dtype=dtype)
+        out[n] = jnp.where(d > 0, d, jnp.finfo(d.dtype).tiny)
     return out
 
 
@@ -324,10 +327,16 @@ def _dynamic(tables: DirichletTables, evidence: Mapping, query, *, key, n_draws,
     query = infer._check_names(network, evidence, query)
     ev = {n: np.asarray(infer._check_codes(network, n, e)) for n, e in evidence.items()}
     lags = list(network.lagged)
-    m = None if mask is None else np.asarray(mask)
-    suffix = m is None or (m.dtype == bool and bool(np.all(m[..., 1:] <= m[..., :-1])))
-    if not suffix or any(lag_source(p) not in ev for p in lags):
+    if any(lag_source(p) not in ev for p in lags):
         return infer.predictive(network, tables.sample(key, n_draws), evidence, query, mask=mask, chunk=chunk)
+    if mask is not None:
+        m = np.asarray(mask)
+        sample_ev = [n for n in ev if network.plate(n) == "sample"]
+        full = np.broadcast_shapes(m.shape, *(ev[n].shape for n in sample_ev))
+        m = np.broadcast_to(m, full)
+        cut = np.all(m[..., 1:] <= m[..., :-1], axis=-1) if m.dtype == bool else np.ones(full[:-1], bool)
+        if not cut.all():  # each grasp on its own path: exact unless its mask has a gap
+            return _split(tables, ev, query, cut, m, full, key=key, n_draws=n_draws, chunk=chunk)
     names = set(network.names)
     alias = {}
     for p in lags:  # an identifier for each lagged reference
@@ -346,6 +355,31 @@ def _dynamic(tables: DirichletTables, evidence: Mapping, query, *, key, n_draws,
         start = np.full(x.shape[:-1] + (1,), network[p].card - 1, x.dtype)
         ev[alias[p]] = np.concatenate([start, x[..., :-1]], axis=-1)
     return predictive(DirichletTables(static, conc), ev, query, key=key, n_draws=n_draws, mask=mask, chunk=chunk)
+
+
+def _split(tables, ev, query, cut, mask, full, *, key, n_draws, chunk) -> infer.Predictive:
+    """:func:`_dynamic` for a batch in which some grasps' masks have gaps: those grasps get
+    weighted draws, the others the exact path; the answers put back in batch order."""
+    network = tables.network
+    batch, t = full[:-1], full[-1]
+    flat = int(np.prod(batch, dtype=int))
+    ev_flat = {n: (np.broadcast_to(e, full).reshape(flat, t) if network.plate(n) == "sample"
+                   else np.broadcast_to(e, batch).reshape(flat)) for n, e in ev.items()}
+    m_flat, ok = mask.reshape(flat, t), cut.reshape(flat)
+    q = tuple(network[n].card for n in query)
+    mean, se = np.zeros((flat, t) + q, np.float32), np.zeros((flat, t) + q, np.float32)
+    ess = np.zeros((flat, t), np.float32)
+    k_exact, k_draws = jax.random.split(key)
+    for rows, k in ((np.flatnonzero(ok), k_exact), (np.flatnonzero(~ok), k_draws)):
+        sub = {n: e[rows] for n, e in ev_flat.items()}
+        if ok[rows[0]]:
+            pr = _dynamic(tables, sub, query, key=k, n_draws=n_draws, mask=m_flat[rows], chunk=chunk)
+        else:
+            pr = infer.predictive(network, tables.sample(k, n_draws), sub, query, mask=m_flat[rows], chunk=chunk)
+        mean[rows], ess[rows] = np.asarray(pr.mean), np.asarray(pr.ess)
+        se[rows] = np.asarray(pr.se)
+    return infer.Predictive(mean.reshape(batch + mean.shape[1:]), ess.reshape(batch + (t,)),
+                            se=se.reshape(batch + se.shape[1:]))
 
 
 #: grasps per call of the compiled exact sum (memory: components x hypotheses x grasps, float64)

@@ -233,8 +233,19 @@ def _learn(study: Study, prior: str, data, mask, subjects, key, say):
     if isinstance(post, fit.EMResult):
         if not post.converged:
             say(f"    warning: EM ({prior}) did not converge in {study.setting('em_iterations')} iterations")
-        return {n: np.asarray(t)[None] for n, t in post.tables.items()}
+        # a zero of the point estimate (a cell the training data never showed, at alpha = 1) would
+        # make a held-out grasp that shows it impossible: floored at EM_FLOOR for answering
+        return {n: _floored(np.asarray(t, np.float64))[None] for n, t in post.tables.items()}
     return fit.table_draws(post, key, study.setting(_priors.get(prior).draws_setting))
+
+
+#: the smallest entry of an EM point estimate when it answers held-out grasps (then renormalised)
+EM_FLOOR = 1e-9
+
+
+def _floored(t: np.ndarray) -> np.ndarray:
+    t = np.maximum(t, EM_FLOOR)
+    return (t / t.sum(-1, keepdims=True)).astype(np.float32)
 
 
 def answers(network, tables, evidence, targets, semantics, mask, key: jax.Array, n_draws: int,
@@ -313,10 +324,12 @@ def choose_temper(study: Study, prior: str, data, mask, subjects, key: jax.Array
         truth = tuple(np.asarray(data[t])[te] for t in targets)
         last = np.array([np.flatnonzero(m)[-1] if m.any() else mask.shape[1] - 1 for m in mask[te]])
         for i, tau in enumerate(grid):
+            # a grasp impossible under a point estimate (an EM table entry of zero) is so at every
+            # exponent: it is left out of every exponent's loss alike
             p = np.asarray(infer.filter(net, tables, ev, targets, semantics="trial", mask=mask[te],
-                                        temper=None if tau == 1.0 else tau), np.float64)
+                                        temper=None if tau == 1.0 else tau, on_impossible="nan"), np.float64)
             p_true = p[(np.arange(te.sum()), last) + truth]
-            loss[i] -= np.sum(np.log(np.clip(p_true, 1e-300, None)))
+            loss[i] -= np.sum(np.log(np.clip(p_true[np.isfinite(p_true)], 1e-300, None)))
     loss /= len(subjects)
     return grid[int(np.argmin(loss))], {f"{tau:g}": float(v) for tau, v in zip(grid, loss)}
 
@@ -477,6 +490,8 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
             if on_fold is not None:
                 on_fold(name, p, draws, ev, qmask, test)
             ess[p][test] = preds["trial"].ess[:, -1] if "trial" in preds else next(iter(preds.values())).ess[:, -1]
+            if isinstance(dist, dict) and next(iter(dist.values())).shape[0] == 1:
+                ess[p][test] = np.inf  # a point estimate (EM): exact given it, no draws to count
             spent.append(f"{p} {time.perf_counter() - tp:.1f} s" + (f" (temper {tau:g})" if tau != 1.0 else ""))
         for b in study.baselines:  # the same training trials, discretiser and evidence
             tb = time.perf_counter()
@@ -516,6 +531,16 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
                    f"{'new_subject_draws (--new-subject-draws)' if prior_of[p].hierarchical else 'n_draws (--table-draws)'}")
             caught.append(msg)
             say(f"  warning: {msg}")
+    tested = np.array([f is not None for f in fold_of], bool)
+    if not tested.all():  # folds "given": only the named subjects' trials are answered and scored
+        keep = np.flatnonzero(tested)
+        new_index = {int(j): i for i, j in enumerate(keep)}
+        trials, subj, fold_of, times, mask_all = [trials[j] for j in keep], subj[keep], fold_of[keep], times[keep], \
+            mask_all[keep]
+        codes = {k: np.asarray(v)[keep] for k, v in codes.items()}
+        probs, mc_se, refs, ref_se, base = ({k: v[keep] for k, v in d.items()} for d in (probs, mc_se, refs, ref_se, base))
+        ess = {k: v[keep] for k, v in ess.items()}
+        examples = {e: new_index[j] for e, j in examples.items() if j in new_index}
     for k, a in list(probs.items()) + list(refs.items()) + list(base.items()):
         if not np.all(np.isfinite(a[mask_all.any(axis=1)])):
             raise FloatingPointError(f"answers of {k} are not finite; this is a bug, please report it")
@@ -854,6 +879,8 @@ def save(result: StudyResult, directory) -> list:
 
         (d / "posteriors").mkdir(exist_ok=True)
         for p, post in r.fits.items():
+            if not hasattr(post, "save"):  # an EM point estimate is not a posterior (grasp-hbm fit: NUTS)
+                continue
             path = d / "posteriors" / f"{safe_name(p, 'prior')}.nc"
             post.save(path)
             paths.append(path)

@@ -233,6 +233,8 @@ def _table_draws(post, n_draws: int, seed: int) -> dict:
 
     if isinstance(post, learn.DirichletPosterior):
         return {n: np.asarray(a) for n, a in post.sample(jax.random.key(seed), n_draws).items()}
+    if not hasattr(post, "hierarchical"):  # a point estimate (EM): its interval has width zero
+        return {n: np.repeat(np.asarray(a)[None], 2, axis=0) for n, a in post.tables.items()}
     if post.hierarchical:
         return {n: np.asarray(a) for n, a in post.population().items()}
     return {n: np.asarray(a) for n, a in post.tables().items()}

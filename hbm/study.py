@@ -68,6 +68,17 @@ STUDY_DIR = Path(__file__).parent / "studies"
 GOALS = ("accuracy_gap", "log_loss_gap", "ece", "ece_prior")
 
 
+def _applies(prior: str, net) -> bool:
+    """Whether a named prior gives pseudo-counts for ``net`` (``informative`` needs the paper's P)."""
+    from hbm import priors as _priors
+
+    try:
+        _priors.get(prior).concentration(net)
+    except ValueError:
+        return False
+    return True
+
+
 def _exponent(v) -> bool:
     return not isinstance(v, bool) and isinstance(v, (int, float)) and 0 < v <= 1
 
@@ -259,7 +270,7 @@ class Study:
 
             hier = [p for p in self.priors if _priors.get(p).hierarchical]
             if hier and self.latent:
-                pooled = ", ".join(p for p in PRIORS if not _priors.get(p).hierarchical)
+                pooled = ", ".join(p for p in PRIORS if not _priors.get(p).hierarchical and _applies(p, net))
                 self._fail("priors", f"{hier} on network {net.name!r} with latent {list(self.latent)}: the "
                                      f"hierarchical model of a dynamic network ({lags}) with a latent chain is not "
                                      f"built yet; use a pooled prior ({pooled}), or label the latent variables")

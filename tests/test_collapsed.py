@@ -144,6 +144,28 @@ def test_dynamic_networks_with_every_sample_observed_are_exact(net, seed, cut):
         np.testing.assert_allclose(pred.mean[i][valid], want[valid], atol=3e-6)
 
 
+def test_a_gap_in_one_grasp_leaves_the_others_exact(rng, key):
+    """A mask with a gap inside a grasp leaves that grasp's lag unobserved there: it alone gets
+    weighted draws; the other grasps of the batch stay exact. Tiny concentrations (BDeu-like)
+    whose draws underflow in float32 do not make a grasp impossible under every draw."""
+    net = networks.eq1_dynamic()
+    ev = _eq1_evidence(net, rng, 3, 5, with_power=True)
+    mask = np.ones((3, 5), bool)
+    mask[1, 2] = False  # a gap in grasp 1
+    mask[2, 4] = False  # grasp 2 cut short: still exact
+    conc = _conc(net, rng, 1)
+    pred = collapsed.predictive(collapsed.DirichletTables(net, conc), ev, ("B", "S"), key=key, n_draws=50, mask=mask)
+    assert pred.mean.shape == (3, 5, 4, 2)
+    for i in (0, 2):
+        np.testing.assert_array_equal(pred.se[i], 0.0)
+        want = _reference(net, conc, ev, ("B", "S"), i, mask)
+        np.testing.assert_allclose(pred.mean[i][mask[i]], want[mask[i]], atol=3e-6)
+    assert pred.se[1, -1].max() > 0 and np.isfinite(pred.mean).all()
+    tiny = {n: np.full_like(a, 0.006) for n, a in conc.items()}
+    pred = collapsed.predictive(collapsed.DirichletTables(net, tiny), ev, ("B", "S"), key=key, n_draws=50, mask=mask)
+    assert np.isfinite(pred.mean).all()
+
+
 def test_dynamic_latent_chain_is_sampled_and_converges(rng, key):
     """P latent in eq1_dynamic: P[t-1] is not observed, so the tables are drawn and weighted
     (hbm.infer.predictive); within a few standard errors of the enumeration of every P sequence

@@ -184,3 +184,28 @@ def test_the_hierarchical_prior_on_a_labelled_dynamic_network(persistent_csv, tm
     assert sorted(m["mcmc_diagnostics"]) == ["all", "s1", "s2", "s3"]
     assert m["mcmc_diagnostics"]["s1"]["r_hat_max"] is None  # one chain: undefined, not NaN (and no warning)
     assert (out / "posteriors" / "hierarchical.nc").stat().st_size > 0
+
+
+def test_given_folds_and_latent_pooled_priors_write_a_run(persistent_csv, tmp_path):
+    """Two paths an outside review found broken: folds "given" (the untested trials' answers were
+    left NaN and failed the finiteness check) and a latent variable with pooled priors (the EM
+    point estimate had no file to save; at alpha = 1 its zeros made held-out grasps impossible)."""
+    from hbm.study import STUDY_DIR
+
+    static = (STUDY_DIR / "flex_glove.toml").read_text()
+    given = tmp_path / "given.toml"
+    given.write_text(static.replace('[folds]\nkind = "loso"', '[folds]\nkind = "given"\ntest_subjects = ["s3"]'))
+    out = tmp_path / "given"
+    assert cli.main(["run", str(given), "--data", str(persistent_csv), "--out", str(out), *FAST, "--truth", "none"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["subjects"] == ["s3"] and m["trials"] == 10
+    lines = [x for x in static.splitlines() if not x.startswith("little = {")]
+    latent = tmp_path / "latent.toml"
+    latent.write_text("\n".join(lines).replace('targets = ["grasp"]', 'targets = ["grasp"]\nlatent = ["little"]'))
+    out = tmp_path / "latent"
+    assert cli.main(["run", str(latent), "--data", str(persistent_csv), "--out", str(out), "--priors", "uniform",
+                     "bdeu", "--bootstrap", "20", "--no-progress", "--truth", "none"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    for p in ("uniform", "bdeu"):
+        assert np.isfinite(m["priors"][p]["trial"]["grasp"]["log_loss"])
+    assert not (out / "posteriors" / "bdeu.nc").exists()  # EM point estimates are not posteriors
