@@ -434,6 +434,13 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
             say(f"  note: {msg}")
     say(f"[2/3] {len(fold_list)} folds ({study.folds.kind}) x priors {', '.join(priors)}; targets "
         f"{', '.join(targets)}; {'latent ' + ', '.join(study.latent) if study.latent else 'nothing latent'}")
+    left_out = [lab.variable for lab in study.labels if study.folds.kind == "leave_label_out"
+                and lab.column == study.folds.label and lab.variable in targets]
+    if left_out:
+        msg = (f"folds leave out label {study.folds.label!r}, which is target {left_out[0]!r}: every held-out trial's "
+               f"class is absent from its training trials, so its scores say nothing about recognising it")
+        caught.append(msg)
+        say(f"  warning: {msg}")
     k_h, k_rest = jax.random.split(key)
     train_sets = []
     for name, test, train, disc, fs in per_fold + ([full] if full_fit else []):

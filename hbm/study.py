@@ -294,6 +294,9 @@ class Study:
                                         f"\"auto\" (chosen in each fold by leaving one training subject out), got {v!r}")
             elif k == "temper_grid" and (not isinstance(v, (list, tuple)) or not v or not all(map(_exponent, v))):
                 self._fail("inference", f"temper_grid must be a non-empty list of numbers in (0, 1], got {v!r}")
+        if "temper_grid" in self.inference and self.setting("temper") != "auto":
+            self._fail("inference", "temper_grid is the exponents temper = \"auto\" chooses from; set temper = "
+                                    "\"auto\" or drop temper_grid")
         if self.setting("temper") != 1.0 and "trial" not in self.semantics:
             self._fail("inference", "temper applies to the trial semantics (the paper's recursion has no likelihood "
                                     "to temper); add \"trial\" to semantics")

@@ -246,6 +246,8 @@ def _flex_dict():
      "\\[inference\\] temper_grid must be a non-empty list of numbers in \\(0, 1\\]"),
     (lambda d: d.update(inference={"temper": 0.5}, semantics=["paper"]),
      "\\[inference\\] temper applies to the trial semantics"),
+    (lambda d: d.update(inference={"temper_grid": [0.5, 0.1]}),
+     "\\[inference\\] temper_grid is the exponents temper = \"auto\" chooses from"),
     (lambda d: d.update(goals={"accuracy": 0.02}), "\\[goals\\] unknown goal\\(s\\) \\['accuracy'\\]"),
     (lambda d: d.update(goals={"ece": -1}), "\\[goals\\] ece must be a finite number >= 0"),
     (lambda d: d.update(goals={"accuracy_gap": float("inf")}), "\\[goals\\] accuracy_gap must be a finite number"),

@@ -209,3 +209,15 @@ def test_given_folds_and_latent_pooled_priors_write_a_run(persistent_csv, tmp_pa
     for p in ("uniform", "bdeu"):
         assert np.isfinite(m["priors"][p]["trial"]["grasp"]["log_loss"])
     assert not (out / "posteriors" / "bdeu.nc").exists()  # EM point estimates are not posteriors
+
+
+def test_leaving_out_the_targets_own_label_is_named(persistent_csv, tmp_path):
+    from hbm.study import STUDY_DIR
+
+    text = (STUDY_DIR / "flex_glove.toml").read_text()
+    mine = tmp_path / "by_grasp.toml"
+    mine.write_text(text.replace('[folds]\nkind = "loso"', '[folds]\nkind = "leave_label_out"\nlabel = "grasp"'))
+    out = tmp_path / "run"
+    assert cli.main(["run", str(mine), "--data", str(persistent_csv), "--out", str(out), *FAST, "--truth", "none"]) == 0
+    warned = [w for w in json.loads((out / "metrics.json").read_text())["warnings"] if "which is target 'grasp'" in w]
+    assert len(warned) == 1 and "absent from its training trials" in warned[0]
