@@ -114,9 +114,11 @@ def _histograms(study, codes: Mapping, mask: np.ndarray) -> np.ndarray:
 def _logistic(study, target, data, mask, evidence, query_mask):
     from sklearn.linear_model import LogisticRegression
 
+    from hbm.pipeline import last_valid
+
     k = study.network[target].card
     h_train = _histograms(study, data, mask)
-    last = np.array([np.flatnonzero(r)[-1] if r.any() else r.size - 1 for r in np.asarray(mask)])
+    last = last_valid(mask)
     x = h_train[np.arange(len(last)), last]
     y = np.asarray(data[target])
     h = _histograms(study, evidence, query_mask)

@@ -154,8 +154,7 @@ def _dynamic_stats(network, data, latent, subjects, mask, trial_axes) -> Stats:
     from hbm.learn import counts
 
     if latent:
-        links = ", ".join(f"{p} of {v.name}" for v in network.variables for p in network.lags(v.name))
-        raise ValueError(f"the NumPyro model of the dynamic network {network.name!r} ({links}) with latent "
+        raise ValueError(f"the NumPyro model of the dynamic network {network.name!r} ({network.lag_links}) with latent "
                          f"{list(latent)}: a latent chain has no sufficient statistics smaller than the sequences; "
                          f"the pooled model sums it out by the forward algorithm (hbm.fit.mcmc without subjects), "
                          f"the hierarchical one is not built yet")

@@ -220,10 +220,15 @@ class Network:
                                       tuple(p for p in v.parents if lag_source(p) is None), v.doc)
                              for v in self.variables), name=self.name + "_without_lags")
 
+    @property
+    def lag_links(self) -> str:
+        """The lagged parents for messages: ``"P[t-1] of P, V[t-1] of V"``."""
+        return ", ".join(f"{p} of {v.name}" for v in self.variables for p in self.lags(v.name))
+
     def require_static(self, what: str) -> None:
         """Raise a ValueError saying that ``what`` does not take a dynamic network (yet)."""
         if self.dynamic:
-            links = ", ".join(f"{p} of {v.name}" for v in self.variables for p in self.lags(v.name))
+            links = self.lag_links
             raise ValueError(f"{what}: network {self.name!r} is dynamic (lagged parents: {links}); "
                              f"{what} handles networks without lags only -- exact filtering "
                              f"(hbm.infer.filter, semantics='trial'), hbm.infer.predictive, counting and "

@@ -209,7 +209,7 @@ def bands(network, draws, evidence, mask, rows: Mapping[str, int], targets: Sequ
     from hbm import infer
 
     targets = list(targets)
-    temper = None if temper is None or float(temper) == 1.0 else float(temper)
+    temper = _tempered(temper)
     out = {}
     for name, r in rows.items():
         ones = _weighted(network, draws, {k: v[r:r + 1] for k, v in evidence.items()}, tuple(targets),
@@ -262,7 +262,7 @@ def answers(network, tables, evidence, targets, semantics, mask, key: jax.Array,
 
     k_c, k_d = jax.random.split(key)
     semantics = tuple(semantics)
-    temper = None if temper is None or float(temper) == 1.0 else float(temper)
+    temper = _tempered(temper)
     if not isinstance(tables, collapsed.DirichletTables):
         return _weighted(network, tables, evidence, targets, semantics, mask, temper), tables
     out = {}
@@ -274,6 +274,17 @@ def answers(network, tables, evidence, targets, semantics, mask, key: jax.Array,
     if rest:
         out.update(_weighted(network, draws, evidence, targets, rest, mask, temper))
     return {s: out[s] for s in semantics}, draws
+
+
+def _tempered(temper) -> float | None:
+    """A likelihood exponent, or None for none (1 is none)."""
+    return None if temper is None or float(temper) == 1.0 else float(temper)
+
+
+def last_valid(mask) -> np.ndarray:
+    """``(trials,)`` index of each trial's last valid sample (the last sample if none is)."""
+    mask = np.asarray(mask, bool)
+    return np.array([np.flatnonzero(m)[-1] if m.any() else mask.shape[1] - 1 for m in mask])
 
 
 def _weighted(network, draws, evidence, targets, semantics, mask, temper, **options) -> dict:
@@ -322,7 +333,7 @@ def choose_temper(study: Study, prior: str, data, mask, subjects, key: jax.Array
             tables = learn.conjugate(net, d_tr, pr, mask=mask[tr]).mean()
         ev = {n: np.asarray(data[n])[te] for n in study.evidence}
         truth = tuple(np.asarray(data[t])[te] for t in targets)
-        last = np.array([np.flatnonzero(m)[-1] if m.any() else mask.shape[1] - 1 for m in mask[te]])
+        last = last_valid(mask[te])
         for i, tau in enumerate(grid):
             # a grasp impossible under a point estimate (an EM table entry of zero) is so at every
             # exponent: it is left out of every exponent's loss alike

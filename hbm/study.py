@@ -261,7 +261,7 @@ class Study:
         if not self.semantics or any(s not in SEMANTICS for s in self.semantics):
             self._fail("semantics", f"each must be one of {SEMANTICS}, got {self.semantics}")
         if net.dynamic:
-            lags = ", ".join(f"{p} of {v.name}" for v in net.variables for p in net.lags(v.name))
+            lags = net.lag_links
             if "paper" in self.semantics:
                 self._fail("semantics", f"network {net.name!r} is dynamic ({lags}): the paper's recursion treats "
                                         f"every sample as a fresh instance and has no previous sample; use "

@@ -14,6 +14,34 @@ SIM = ["--subjects", "3", "--reps", "2", "--samples", "40", "--persistence", "0.
 FAST = ["--priors", "uniform", "--bootstrap", "30", "--no-progress"]
 
 
+def _variant(tmp_path, study: str, name: str, old: str, new: str):
+    """A user's own study file: a shipped one with one piece of its text replaced."""
+    from hbm.study import STUDY_DIR
+
+    text = (STUDY_DIR / f"{study}.toml").read_text()
+    assert old in text
+    path = tmp_path / f"{name}.toml"
+    path.write_text(text.replace(old, new))
+    return path
+
+
+def _little_latent(tmp_path, study: str):
+    """``study`` with the little finger not measured: its variable declared latent."""
+    from hbm.study import STUDY_DIR
+
+    lines = [x for x in (STUDY_DIR / f"{study}.toml").read_text().splitlines() if not x.startswith("little = {")]
+    path = tmp_path / f"{study}_latent.toml"
+    path.write_text("\n".join(lines).replace('targets = ["grasp"]', 'targets = ["grasp"]\nlatent = ["little"]'))
+    return path
+
+
+def _run(path, data, out, *options) -> dict:
+    """``grasp-hbm run`` without references (FAST unless options are given); its metrics."""
+    assert cli.main(["run", str(path), "--data", str(data), "--out", str(out), *(options or FAST), "--truth",
+                     "none"]) == 0
+    return json.loads((out / "metrics.json").read_text())
+
+
 @pytest.fixture(scope="module")
 def persistent_csv(tmp_path_factory):
     data = tmp_path_factory.mktemp("dyn") / "data"
@@ -68,21 +96,16 @@ def test_on_lasting_levels_the_static_network_is_overconfident(runs):
 
 
 def test_what_a_dynamic_study_cannot_do_is_one_line(persistent_csv, tmp_path, capsys):
-    from hbm.study import STUDY_DIR
-
     assert cli.main(["run", "flex_glove", "--data", str(persistent_csv), "--out", str(tmp_path / "r")]) == 2
     err = capsys.readouterr().err
     assert "table 'thumb' has shape (5, 4, 3)" in err and len(err.strip().splitlines()) == 1
-    text = (STUDY_DIR / "flex_glove_dynamic.toml").read_text()
-    latent = tmp_path / "latent_little.toml"
-    lines = [x for x in text.splitlines() if not x.startswith("little = {")]
-    latent.write_text("\n".join(lines).replace('targets = ["grasp"]', 'targets = ["grasp"]\nlatent = ["little"]'))
+    latent = _little_latent(tmp_path, "flex_glove_dynamic")
     assert cli.main(["run", str(latent), "--data", str(persistent_csv), "--out", str(tmp_path / "r"),
                      "--priors", "hierarchical"]) == 2
     err = capsys.readouterr().err
     assert "with a latent chain is not built yet" in err and len(err.strip().splitlines()) == 1
-    bad = tmp_path / "paper_semantics.toml"
-    bad.write_text(text.replace('semantics = ["trial"]', 'semantics = ["paper", "trial"]'))
+    bad = _variant(tmp_path, "flex_glove_dynamic", "paper_semantics", 'semantics = ["trial"]',
+                   'semantics = ["paper", "trial"]')
     assert cli.main(["run", str(bad), "--data", str(persistent_csv), "--out", str(tmp_path / "r")]) == 2
     err = capsys.readouterr().err
     assert "[semantics]" in err and "dynamic" in err and len(err.strip().splitlines()) == 1
@@ -93,14 +116,9 @@ def test_tempering_chosen_in_each_fold_corrects_the_static_network(persistent_cs
     """``temper = "auto"``: in each fold the exponent is chosen on the training subjects alone
     (leave one out), reported per fold, and the tempered static network is far less
     overconfident than the untempered one on the same files."""
-    from hbm.study import STUDY_DIR
-
-    text = (STUDY_DIR / "flex_glove.toml").read_text()
-    mine = tmp_path / "tempered.toml"
-    mine.write_text(text.replace("[inference]\n", "[inference]\ntemper = \"auto\"\n"))
+    mine = _variant(tmp_path, "flex_glove", "tempered", "[inference]\n", "[inference]\ntemper = \"auto\"\n")
     out = tmp_path / "run"
-    assert cli.main(["run", str(mine), "--data", str(persistent_csv), "--out", str(out), *FAST, "--truth", "none"]) == 0
-    m = json.loads((out / "metrics.json").read_text())
+    m = _run(mine, persistent_csv, out)
     chosen = m["settings"]["tempering"]["uniform"]
     assert sorted(chosen) == ["s1", "s2", "s3"]
     for fold in chosen.values():
@@ -113,15 +131,10 @@ def test_tempering_chosen_in_each_fold_corrects_the_static_network(persistent_cs
 
 
 def test_baselines_stand_next_to_the_network_and_survive_rescoring(persistent_csv, tmp_path, capsys):
-    from hbm.study import STUDY_DIR
-
-    text = (STUDY_DIR / "flex_glove.toml").read_text()
-    mine = tmp_path / "baselines.toml"
-    mine.write_text(text.replace('semantics = ["trial"]',
-                                 'semantics = ["trial"]\nbaselines = ["naive_bayes", "class_hmm", "logistic"]'))
+    mine = _variant(tmp_path, "flex_glove", "baselines", 'semantics = ["trial"]',
+                    'semantics = ["trial"]\nbaselines = ["naive_bayes", "class_hmm", "logistic"]')
     out = tmp_path / "run"
-    assert cli.main(["run", str(mine), "--data", str(persistent_csv), "--out", str(out), *FAST, "--truth", "none"]) == 0
-    m = json.loads((out / "metrics.json").read_text())
+    m = _run(mine, persistent_csv, out)
     assert sorted(m["baselines"]) == ["class_hmm", "logistic", "naive_bayes"]
     for b in m["baselines"].values():
         g = b["grasp"]
@@ -142,7 +155,7 @@ def test_baselines_stand_next_to_the_network_and_survive_rescoring(persistent_cs
     for b in m["baselines"]:
         assert again["baselines"][b]["grasp"]["accuracy"] == m["baselines"][b]["grasp"]["accuracy"]
     capsys.readouterr()
-    mine.write_text(text.replace('semantics = ["trial"]', 'semantics = ["trial"]\nbaselines = ["svm"]'))
+    mine = _variant(tmp_path, "flex_glove", "svm", 'semantics = ["trial"]', 'semantics = ["trial"]\nbaselines = ["svm"]')
     assert cli.main(["run", str(mine), "--data", str(persistent_csv), "--out", str(tmp_path / "r2")]) == 2
     assert "[baselines] unknown baseline(s) ['svm']" in capsys.readouterr().err
 
@@ -190,34 +203,20 @@ def test_given_folds_and_latent_pooled_priors_write_a_run(persistent_csv, tmp_pa
     """Two paths an outside review found broken: folds "given" (the untested trials' answers were
     left NaN and failed the finiteness check) and a latent variable with pooled priors (the EM
     point estimate had no file to save; at alpha = 1 its zeros made held-out grasps impossible)."""
-    from hbm.study import STUDY_DIR
-
-    static = (STUDY_DIR / "flex_glove.toml").read_text()
-    given = tmp_path / "given.toml"
-    given.write_text(static.replace('[folds]\nkind = "loso"', '[folds]\nkind = "given"\ntest_subjects = ["s3"]'))
-    out = tmp_path / "given"
-    assert cli.main(["run", str(given), "--data", str(persistent_csv), "--out", str(out), *FAST, "--truth", "none"]) == 0
-    m = json.loads((out / "metrics.json").read_text())
+    given = _variant(tmp_path, "flex_glove", "given", '[folds]\nkind = "loso"',
+                     '[folds]\nkind = "given"\ntest_subjects = ["s3"]')
+    m = _run(given, persistent_csv, tmp_path / "given")
     assert m["subjects"] == ["s3"] and m["trials"] == 10
-    lines = [x for x in static.splitlines() if not x.startswith("little = {")]
-    latent = tmp_path / "latent.toml"
-    latent.write_text("\n".join(lines).replace('targets = ["grasp"]', 'targets = ["grasp"]\nlatent = ["little"]'))
     out = tmp_path / "latent"
-    assert cli.main(["run", str(latent), "--data", str(persistent_csv), "--out", str(out), "--priors", "uniform",
-                     "bdeu", "--bootstrap", "20", "--no-progress", "--truth", "none"]) == 0
-    m = json.loads((out / "metrics.json").read_text())
+    m = _run(_little_latent(tmp_path, "flex_glove"), persistent_csv, out, "--priors", "uniform", "bdeu", "--bootstrap",
+             "20", "--no-progress")
     for p in ("uniform", "bdeu"):
         assert np.isfinite(m["priors"][p]["trial"]["grasp"]["log_loss"])
     assert not (out / "posteriors" / "bdeu.nc").exists()  # EM point estimates are not posteriors
 
 
 def test_leaving_out_the_targets_own_label_is_named(persistent_csv, tmp_path):
-    from hbm.study import STUDY_DIR
-
-    text = (STUDY_DIR / "flex_glove.toml").read_text()
-    mine = tmp_path / "by_grasp.toml"
-    mine.write_text(text.replace('[folds]\nkind = "loso"', '[folds]\nkind = "leave_label_out"\nlabel = "grasp"'))
-    out = tmp_path / "run"
-    assert cli.main(["run", str(mine), "--data", str(persistent_csv), "--out", str(out), *FAST, "--truth", "none"]) == 0
-    warned = [w for w in json.loads((out / "metrics.json").read_text())["warnings"] if "which is target 'grasp'" in w]
+    mine = _variant(tmp_path, "flex_glove", "by_grasp", '[folds]\nkind = "loso"',
+                    '[folds]\nkind = "leave_label_out"\nlabel = "grasp"')
+    warned = [w for w in _run(mine, persistent_csv, tmp_path / "run")["warnings"] if "which is target 'grasp'" in w]
     assert len(warned) == 1 and "absent from its training trials" in warned[0]
