@@ -9,7 +9,10 @@ untimed call) for:
   weighting (the reference the issue's ">= 70%" is measured against);
 * ``infer.predictive`` -- every table drawn, each draw weighted by its likelihood;
 * ``collapsed.predictive`` -- the same tables' rows integrated (the held-out path of every
-  Dirichlet posterior), one component per draw, exact.
+  Dirichlet posterior), one component per draw, exact;
+* ``collapsed, P latent`` -- the same without P in the evidence (the paper demo's held-out
+  case): P's and F1..F3's rows are open, so each of the draws is an importance-sampled
+  evaluation of the filter (its draw-samples count filter evaluations x samples).
 
 and the cold time (first call, compilation included) of each.
 
@@ -64,6 +67,7 @@ def main(argv=None) -> dict:
     ev = {v: rng.integers(0, net[v].card, (a.grasps, a.samples)) for v in ("F1", "F2", "F3", "X", "V", "P")}
     ev["O"] = rng.integers(0, net["O"].card, a.grasps)
     ev["T"] = rng.integers(0, net["T"].card, a.grasps)
+    hidden = {n: e for n, e in ev.items() if n != "P"}
     work = a.draws * a.grasps * a.samples
 
     cases = {
@@ -71,6 +75,8 @@ def main(argv=None) -> dict:
         "infer.predictive": lambda: infer.predictive(net, draws, ev, ("B", "S")).mean,
         "collapsed.predictive": lambda: collapsed.predictive(dirichlet, ev, ("B", "S"), key=jax.random.key(1),
                                                              n_draws=a.draws).mean,
+        "collapsed, P latent": lambda: collapsed.predictive(dirichlet, hidden, ("B", "S"), key=jax.random.key(1),
+                                                            n_draws=a.draws).mean,
     }
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores; jax {jax.__version__}; "
           f"{a.draws} draws x {a.grasps} grasps x {a.samples} samples (Eq. 1, P observed)")

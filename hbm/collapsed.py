@@ -25,7 +25,8 @@ the query and any hidden ones). Under a fixed ``h`` the table rows split into th
   through the unobserved sequence, they are the only part sampled -- by importance sampling from
   a proposal fitted to each grasp (:func:`_proposals`: the prior plus half the grasp's expected
   counts, with a share ``DEFENSIVE`` of draws from the prior itself) -- and given them the latent
-  sequence is summed out exactly by :func:`hbm.infer.filter`.
+  variables are summed out of each sample exactly (the filter's per-sample terms). Every grasp,
+  component and draw is evaluated in one compiled program (:func:`_open_kernel`).
 
 So the only Monte Carlo error left is that of the open rows; with no latent sample variable the
 answer is exact (one evaluation per component). Compared with drawing every table
@@ -125,17 +126,18 @@ def _generator(key: jax.Array) -> np.random.Generator:
     return np.random.default_rng(np.asarray(jax.random.key_data(key)).astype(np.uint64).tolist())
 
 
-def _dirichlet(rng: np.random.Generator, a: np.ndarray) -> np.ndarray:
-    """Dirichlet draws of every row of ``a`` (float64, last axis), in log space: a gamma variate
-    of shape a < 1 is drawn as Gamma(a + 1) * U^(1/a), so tiny concentrations neither underflow
-    to 0/0 nor lose their shape."""
+def _log_dirichlet_draw(rng: np.random.Generator, a: np.ndarray) -> np.ndarray:
+    """log of a Dirichlet draw of every row of ``a`` (float64, last axis). A gamma variate of
+    shape a < 1 is drawn as Gamma(a + 1) * U^(1/a) in log space, so tiny concentrations neither
+    underflow nor lose their shape. numpy's sampler, not ``jax.random.loggamma``: on the CPU the
+    latter's rejection loop costs ~0.5 us a variate, 20 times numpy's, and these draws are most
+    of the open-row kernel's work."""
     a = np.asarray(a, np.float64)
     small = a < 1
     g = np.log(rng.standard_gamma(np.where(small, a + 1, a)))
     g = np.where(small, g + np.log(rng.random(a.shape)) / a, g)
-    g = g - g.max(-1, keepdims=True)
-    e = np.exp(g)
-    return e / e.sum(-1, keepdims=True)
+    m = g.max(-1, keepdims=True)
+    return g - (m + np.log(np.exp(g - m).sum(-1, keepdims=True)))
 
 
 def _earlier(c: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -273,8 +275,6 @@ def predictive(tables: DirichletTables, evidence: Mapping[str, object], query=("
         mean_ = _exact(network, p, tables, ev, valid, batch, t, query)
         return infer.Predictive(mean_, np.full(mean_.shape[:len(batch) + 1], np.inf, np.float32),
                                 se=np.zeros_like(mean_))
-    conc = tables.concentration
-    mean = tables.mean()
     n_comp = tables.n_components
     n_draws = int(n_draws)
     if n_comp == 1:
@@ -283,33 +283,12 @@ def predictive(tables: DirichletTables, evidence: Mapping[str, object], query=("
         inner = max(2, -(-n_draws // n_comp))
         keep = min(n_comp, max(1, n_draws // inner))
         comps = np.unique(np.linspace(0, n_comp - 1, keep).round().astype(int))
-    # a batch holds whole components (or, with one component, a share of its inner draws)
-    if len(comps) == 1:
-        per = max(1, min(inner, int(chunk)))
-        batches = [(comps, min(per, inner - s)) for s in range(0, inner, per)]
-        width = (1, per)
-    else:
-        step = max(1, min(len(comps), int(chunk) // inner))
-        batches = [(comps[s:s + step], inner) for s in range(0, len(comps), step)]
-        width = (step, inner)
-    run = dict(network=network, p=p, conc=conc, mean=mean, comps=comps, inner=inner, batches=batches,
-               width=width, query=query, t=t)
-    # open rows: each grasp gets its own proposal, so grasps are evaluated one at a time
     flat = int(np.prod(batch, dtype=int))
     if flat == 0:
         raise ValueError(f"no grasps to answer: the evidence's batch shape is {batch}")
     ev_flat = {n: np.broadcast_to(e if network.plate(n) == "sample" or e.ndim == len(full) else e[..., None],
                                   full).reshape((flat, t)) for n, e in ev.items()}
-    valid_flat = valid.reshape(flat, t)
-    props = _proposals(network, p, tables, ev_flat, valid_flat)
-    parts = []
-    for i, k in zip(range(flat), jax.random.split(key, max(flat, 1))):
-        ev_i = {n: e[i:i + 1] for n, e in ev_flat.items()}
-        acc = _evaluate(ev=ev_i, valid=valid_flat[i:i + 1], mask=valid_flat[i:i + 1] if mask is not None else None,
-                        batch=(1,), key=k, proposal={n: c[i] for n, c in props.items()}, **run)
-        parts.append(acc)
-    acc = [np.concatenate([pt[j] for pt in parts]) for j in range(len(parts[0]))]
-    out = _finish(acc, inner)
+    out = _open(network, p, tables, ev_flat, valid.reshape(flat, t), query, key, comps, inner)
     return infer.Predictive(*(x.reshape(batch + x.shape[1:]) for x in (out.mean, out.ess)),
                             se=out.se.reshape(batch + out.se.shape[1:]))
 
@@ -395,6 +374,28 @@ def _bucket(n: int) -> int:
     return b
 
 
+def _trial_prior(network: Network, p: _Plan, mean: Mapping, ev: Mapping, hcfg: np.ndarray, batch) -> np.ndarray:
+    """``log P_d(h, trial evidence)`` with the trial tables at each component's mean,
+    ``(D, H, grasps)``; ``hcfg`` ``(H, len(p.hyp))`` lists the hypotheses."""
+    hyp = p.hyp
+    n_h = len(hcfg)
+    g = int(np.prod(batch, dtype=int))
+    d = next(iter(mean.values())).shape[0]
+    prior = np.zeros((d, n_h, g))
+    for n in p.trial:
+        idx = []
+        for v in network.parents(n) + (n,):
+            if v in hyp:
+                idx.append(np.broadcast_to(hcfg[:, hyp.index(v)][:, None], (n_h, g)))
+            else:
+                e = np.asarray(ev[v])
+                e = e if e.ndim == len(batch) else e[..., 0]
+                idx.append(np.broadcast_to(np.broadcast_to(e, batch).reshape(1, g), (n_h, g)))
+        flat = np.ravel_multi_index(idx, network.table_shape(n))
+        prior += np.log(mean[n].reshape(d, -1)[:, flat])
+    return prior
+
+
 def _exact(network: Network, p: _Plan, tables: DirichletTables, ev: Mapping, valid: np.ndarray, batch, t: int,
            query) -> np.ndarray:
     """The answers when every relevant sample row is closed: for each hypothesis h,
@@ -413,20 +414,7 @@ def _exact(network: Network, p: _Plan, tables: DirichletTables, ev: Mapping, val
     if g == 0:
         raise ValueError(f"no grasps to answer: the evidence's batch shape is {batch}")
     d = tables.n_components
-    mean = tables.mean()
-    # log P_d(h, trial evidence): the trial tables at their means, (D, H, G)
-    prior = np.zeros((d, n_h, g))
-    for n in p.trial:
-        idx = []
-        for v in network.parents(n) + (n,):
-            if v in hyp:
-                idx.append(np.broadcast_to(hcfg[:, hyp.index(v)][:, None], (n_h, g)))
-            else:
-                e = np.asarray(ev[v])
-                e = e if e.ndim == len(batch) else e[..., 0]
-                idx.append(np.broadcast_to(np.broadcast_to(e, batch).reshape(1, g), (n_h, g)))
-        flat = np.ravel_multi_index(idx, network.table_shape(n))
-        prior += np.log(mean[n].reshape(d, -1)[:, flat])
+    prior = _trial_prior(network, p, tables.mean(), ev, hcfg, batch)
     # shapes padded to buckets: components (weight zero), grasps (copies of the first) and
     # samples (not valid) -- the compiled sum is reused across folds, priors and studies
     dp, tp = _bucket(d), _bucket(t)
@@ -569,116 +557,197 @@ def _proposals(network: Network, p: _Plan, tables: DirichletTables, ev: Mapping,
     return out
 
 
-def _log_dirichlet(theta: np.ndarray, a: np.ndarray) -> np.ndarray:
-    """log Dirichlet density of every row (last axis), float64."""
-    from scipy.special import gammaln
-
-    return gammaln(a.sum(-1)) - gammaln(a).sum(-1) + ((a - 1) * np.log(np.maximum(theta, 1e-300))).sum(-1)
+#: Evaluations x grasps x samples x hypotheses in one call of the compiled open-row kernel
+#: (:func:`_open`); bounds its memory (a few tens of bytes per element).
+OPEN_BUDGET = 1 << 22
 
 
-def _evaluate(network, p, conc, mean, comps, inner, batches, width, query, t, ev, valid, mask, batch, key,
-              proposal):
-    """Running sums of the weighted answers over every batch of evaluations (see _accumulate),
-    the open rows drawn from each grasp's ``proposal`` (the exact path is :func:`_exact`)."""
-    closed = [_Closed(network, n, p.hyp, ev, batch, t, valid) for n in p.closed]
-    nh = len(p.hyp)
-    nb = len(batch)
-    acc, top = None, None
-    for bi, (kb, (cs, m)) in enumerate(zip(jax.random.split(key, len(batches)), batches)):
-        # pad to a fixed width so the filter compiles once; padding gets weight zero
-        cu = np.concatenate([cs, np.full(width[0] - len(cs), cs[0])])
-        comp = np.repeat(cu, width[1])
-        draw = {}
-        for n in network.names:
-            if n in p.closed:  # integrated below; a uniform table is a constant factor
-                draw[n] = np.full((len(comp),) + network.table_shape(n), 1.0 / network[n].card, np.float32)
-            elif n not in p.open:
-                draw[n] = mean[n][comp].astype(np.float32)
-        rng = _generator(kb)
-        # defensive mixture: with probability DEFENSIVE an evaluation's open rows come from
-        # their prior, else from the grasp's proposal -- the weights stay below 1 / DEFENSIVE
-        prop = {n: conc[n] + proposal[n][None] for n in p.open}
-        pick = rng.random(len(comp)) < DEFENSIVE
-        for n in p.open:
-            a = prop[n][comp]
-            a[pick] = conc[n][comp[pick]]
-            draw[n] = _dirichlet(rng, a)
-        post, log_ev = infer.filter(network, draw, {n: ev[n] for n in p.evidence}, p.hyp, semantics="trial", mask=mask,
-                                    log_evidence=True, on_impossible="nan")
-        with np.errstate(divide="ignore", invalid="ignore"):
-            joint = np.log(np.asarray(post, np.float64)) + log_ev.reshape(log_ev.shape + (1,) * nh)
-        joint = np.where(np.isnan(joint), -np.inf, joint)
-        lp = lq = 0.0  # importance weights, over the rows each hypothesis uses
-        for n in p.open:
-            th = np.asarray(draw[n], np.float64)
-            lp = lp + _rows_of_hypotheses(network, n, _log_dirichlet(th, conc[n][comp]), p.hyp, nb)
-            lq = lq + _rows_of_hypotheses(network, n, _log_dirichlet(th, prop[n][comp]), p.hyp, nb)
-        joint = joint + lp - np.logaddexp(np.log1p(-DEFENSIVE) + lq, np.log(DEFENSIVE) + lp)
-        joint = joint.reshape(width + joint.shape[1:])            # (comp, inner, *batch, time, *hyp)
-        for c in closed:
-            joint = joint + _align_closed(c, c.log_terms(conc[c.name][cu]), p.hyp, network, nb)[:, None]
-        joint[len(cs):] = -np.inf
-        joint[:, m:] = -np.inf
-        log_w = _logsumexp(joint, axis=tuple(range(joint.ndim - nh, joint.ndim)))   # (comp, inner, *batch, time)
-        with np.errstate(invalid="ignore", over="ignore"):
-            share = np.exp(joint - log_w.reshape(log_w.shape + (1,) * nh))
-        share = np.where(np.isfinite(log_w).reshape(log_w.shape + (1,) * nh), share, 0.0)
-        share = _to_query(share, p.hyp, query)
-        flat = log_w.reshape((-1,) + log_w.shape[2:])
-        if top is None:
-            top = np.full(flat.shape[1:], -np.inf)
-        top, scale, w = infer._reference(top, flat)
-        w = w.reshape(log_w.shape)
-        acc = _accumulate(acc, scale, w, share, grouped=len(comps) > 1)
-    return acc
+def _open(network: Network, p: _Plan, tables: DirichletTables, ev: Mapping, valid: np.ndarray, query, key,
+          comps: np.ndarray, inner: int) -> infer.Predictive:
+    """The importance-sampled answers when some rows are open, every grasp at once.
+
+    ``ev``: ``{name: (grasps, T)}`` codes; ``valid``: ``(grasps, T)``. Each grasp's open rows
+    are drawn from its own proposal (:func:`_proposals`) -- ``inner`` evaluations per component
+    of ``comps``, a share :data:`DEFENSIVE` from the prior -- and weighted; the closed rows
+    are integrated per component and the latent sequence summed out by the filter, all in one
+    compiled program over padded shapes (grasps in chunks of a power of two, samples
+    bucketed), so folds and studies reuse it. Grasp ``i``'s draws come from
+    ``split(key, grasps)[i]`` whatever the chunking (drawn on the host: see
+    :func:`_log_dirichlet_draw`)."""
+    flat, t = valid.shape
+    props = _proposals(network, p, tables, ev, valid)
+    hyp = p.hyp
+    cards = tuple(network[h].card for h in hyp)
+    n_h = int(np.prod(cards, dtype=int))
+    hcfg = np.array(list(itertools.product(*(range(c) for c in cards))), np.int64).reshape(n_h, len(hyp))
+    conc, mean = tables.concentration, tables.mean()
+    n_c = len(comps)
+    comp = np.repeat(comps, inner)
+    n_e = len(comp)
+    tp = _bucket(t)
+    gb = 1 << max(0, int(OPEN_BUDGET // (n_e * tp * n_h)).bit_length() - 1)
+    gb = min(gb, 1 << max(0, flat - 1).bit_length())
+    gp = -(-flat // gb) * gb
+    props = {n: _pad_rows(c, gp) for n, c in props.items()}
+
+    def pad(x, fill=0):  # (..., grasps, T) -> (..., gp, tp); padded grasps copy grasp 0
+        x = np.concatenate([x, np.repeat(x[..., :1, :], gp - flat, axis=-2)], axis=-2) if gp > flat else x
+        return np.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, tp - t)], constant_values=fill)
+
+    # the grasp's observations as the per-sample terms read them: sample codes (gp, 1, tp), trial (gp, 1, 1)
+    obs = {n: (pad(ev[n]).astype(np.int32)[:, None] if network.plate(n) == "sample"
+               else pad(ev[n])[:, None, :1].astype(np.int32)) for n in p.evidence}
+    ok = pad(valid, False).astype(bool)
+    prior = _trial_prior(network, p, {n: m[comps] for n, m in mean.items()}, ev, hcfg, (flat,))   # (C, H, G)
+    prior = _pad_rows(np.moveaxis(prior, 2, 0), gp)                                              # (gp, C, H)
+    open_maps, closed_in, closed_maps, ks = [], [], [], []
+    for n in p.open:
+        parents = network.parents(n)
+        hp = tuple(q for q in parents if q in hyp)
+        hmap = np.zeros(n_h, np.int32)
+        if hp:
+            hmap = np.ravel_multi_index(tuple(hcfg[:, hyp.index(q)] for q in hp),
+                                        tuple(network[q].card for q in hp)).astype(np.int32)
+        open_maps.append((tuple(j for j, q in enumerate(parents) if q not in hyp), tuple(hmap.tolist())))
+    for n in p.closed:
+        c = _Closed(network, n, hyp, ev, (flat,), t, valid)
+        hmap = np.zeros(n_h, np.int32)
+        if c.hp:
+            hmap = np.ravel_multi_index(tuple(hcfg[:, hyp.index(q)] for q in c.hp), c.cfg_shape).astype(np.int32)
+        closed_in.append((pad(c.cell).astype(np.int32), pad(c.rows).astype(np.int32),
+                          pad(c.n_cell).astype(np.float64), pad(c.n_row).astype(np.float64)))
+        closed_maps.append(tuple(hmap.tolist()))
+        ks.append(c.k)
+    keys = jax.random.split(key, flat)
+    conc_e = {n: conc[n][comp] for n in p.open}
+
+    def draws(rows):
+        """Each grasp's open rows from its own stream, a defensive mixture of prior and proposal.
+        Only the rows the grasp reads are drawn -- those with expected counts, since every use
+        of a row adds to them -- the others (other objects' rows, say) are uniform placeholders
+        that neither the likelihood nor the weights read (their proposal is their prior)."""
+        out = {n: np.full((len(rows), n_e) + network.table_shape(n), -np.log(network[n].card), np.float32)
+               for n in p.open}
+        for j, i in enumerate(rows):
+            rng = _generator(keys[min(i, flat - 1)])
+            pick = rng.random(n_e) < DEFENSIVE
+            for n in p.open:
+                k = network[n].card
+                used = props[n][i].reshape(-1, k).sum(-1) > 0
+                a = conc_e[n].reshape(n_e, -1, k)[:, used]
+                a_q = a + props[n][i].reshape(-1, k)[used]
+                a_q[pick] = a[pick]
+                o = out[n][j].reshape(n_e, -1, k)
+                o[:, used] = _log_dirichlet_draw(rng, a_q)
+        return out
+
+    run = _open_kernel(network, hyp, tuple(query), p.open, tuple(sorted(obs)), int(inner), n_c > 1,
+                       tuple(ks), tuple(closed_maps), tuple(open_maps))
+    parts = []
+    with jax.enable_x64(True):
+        shared = ({n: jnp.asarray(conc[n][comps]) for n in p.open},
+                  tuple(jnp.asarray(conc[n][comps].reshape(n_c, -1)) for n in p.closed))
+        for s0 in range(0, gp, gb):
+            sl = slice(s0, s0 + gb)
+            parts.append([np.asarray(x) for x in run(
+                *shared, draws(range(s0, s0 + gb)), {n: jnp.asarray(props[n][sl]) for n in p.open},
+                jnp.asarray(prior[sl]), {n: jnp.asarray(e[sl]) for n, e in obs.items()}, jnp.asarray(ok[sl]),
+                tuple(tuple(jnp.asarray(x[:, sl]) for x in c) for c in closed_in))])
+    acc = [np.concatenate([pt[j] for pt in parts])[:flat, :t] for j in range(len(parts[0]))]
+    return _finish(acc, inner)
 
 
-def _rows_of_hypotheses(network, name, lr, hyp, nb):
-    """Per-row log ratios ``(evals, *parent cards)`` summed over the rows a hypothesis uses --
-    every row but those fixed by a hypothesis variable (other rows' ratios are 0 or cancel:
-    see :func:`_proposals`) -- as ``(evals, *[1]*nb, 1, *[card or 1 per hypothesis var])``."""
-    parents = network.parents(name)
-    hp = [j for j, q in enumerate(parents) if q in hyp]
-    rest = tuple(1 + j for j in range(len(parents)) if j not in hp)
-    x = lr.sum(axis=rest) if rest else lr
-    order = sorted(range(len(hp)), key=lambda k: hyp.index(parents[hp[k]]))
-    x = np.transpose(x, (0,) + tuple(1 + k for k in order))
-    shape = (x.shape[0],) + (1,) * (nb + 1) + tuple(network[h].card if h in [parents[j] for j in hp] else 1
-                                                     for h in hyp)
-    return x.reshape(shape)
+def _pad_rows(x: np.ndarray, n: int) -> np.ndarray:
+    """``x`` with its leading axis padded to ``n`` by copies of its first row."""
+    return np.concatenate([x, np.repeat(x[:1], n - len(x), axis=0)]) if n > len(x) else x
 
 
-def _align_closed(c: "_Closed", lt: np.ndarray, hyp, network, nb: int) -> np.ndarray:
-    """``(comp, *cfg, *batch, time)`` -> ``(comp, *batch, time, *[card or 1 per hypothesis var])``."""
-    k = len(c.hp)
-    lt = np.moveaxis(lt, list(range(1, 1 + k)), list(range(lt.ndim - k, lt.ndim)))
-    order = sorted(range(k), key=lambda j: hyp.index(c.hp[j]))   # parent order -> hypothesis order
-    lt = np.transpose(lt, tuple(range(2 + nb)) + tuple(2 + nb + j for j in order))
-    return lt.reshape(lt.shape[:2 + nb] + tuple(network[h].card if h in c.hp else 1 for h in hyp))
+@functools.lru_cache(maxsize=64)
+def _open_kernel(network: Network, hyp: tuple, query: tuple, open_: tuple, observed: tuple, inner: int,
+                 grouped: bool, ks: tuple, closed_maps: tuple, open_maps: tuple):
+    """The compiled evaluation of a chunk of grasps (see :func:`_open`): per grasp, the running
+    sums of the weighted answers over its evaluations (see :func:`_finish`), float64.
 
+    Under a hypothesis h and one draw of the open rows, the samples are independent (trial
+    semantics of a static network), so the log joint after sample t is the prior plus the
+    running sum of per-sample terms -- the open tables' factor with the latent sample
+    variables summed out (``infer._sample_terms``, the filter's own), and each closed table's
+    Dirichlet-multinomial term -- with no filter recursion to run."""
+    from jax.scipy.special import gammaln
 
-def _accumulate(acc, scale, w, share, grouped: bool):
-    """Running float64 sums over evaluations, rescaled to the new reference maximum by ``scale``:
-    ``b = w`` (an evaluation's weight) and ``a = w * share`` (its weight on each answer);
-    sums of a, b, a^2, ab, b^2 and -- grouped by component -- of the component means' squares
-    times the group size (for the within-component variance)."""
-    extra = (1,) * (share.ndim - w.ndim)
-    b = w
-    a = w.reshape(w.shape + extra) * share
-    m = w.shape[1]
-    bm, am = b.mean(1), a.mean(1)
-    bx = b.reshape(b.shape + extra)
-    parts = [a.sum((0, 1)), b.sum((0, 1)), (a * a).sum((0, 1)), (a * bx).sum((0, 1)), (b * b).sum((0, 1))]
-    if grouped:
-        bmx = bm.reshape(bm.shape + extra)
-        parts += [m * (am * am).sum(0), m * (am * bmx).sum(0), m * (bm * bm).sum(0)]
-    else:
-        parts += [np.zeros_like(parts[0]), np.zeros_like(parts[0]), np.zeros_like(parts[1])]
-    if acc is None:
-        return parts
-    s1 = scale.reshape(scale.shape + extra)
-    factors = [s1, scale, s1**2, s1**2, scale**2, s1**2, s1**2, scale**2]
-    return [old * f + new for old, f, new in zip(acc, factors, parts)]
+    cards = tuple(network[h].card for h in hyp)
+    n_h = int(np.prod(cards, dtype=int))
+    log_mix = (float(np.log1p(-DEFENSIVE)), float(np.log(DEFENSIVE)))
+    q_cards = tuple(network[q].card for q in query)
+    other = tuple(j for j, h in enumerate(hyp) if h not in query)
+    kept = [h for h in hyp if h in query]
+    q_order = [kept.index(q) for q in query]
+
+    def to_query(x):  # (..., H) -> (..., *query cards)
+        x = x.reshape(x.shape[:-1] + cards)
+        lead = x.ndim - len(hyp)
+        if other:
+            x = x.sum(axis=tuple(lead + j for j in other))
+        return jnp.moveaxis(x, [lead + j for j in q_order], list(range(lead, lead + len(query))))
+
+    def log_lik(lt, obs, t):  # one draw's per-sample log P(open evidence | h), (T, H)
+        (terms,) = infer._sample_terms(network, lt, open_, obs, hyp, (1, t), None, [lambda a: a])
+        x = terms.table[terms.index] if terms.table is not None else terms.values
+        return x.reshape(t, n_h)
+
+    def one(log_th, prop, prior, obs, ok, closed, conc_open, closed_conc):
+        n_c = prior.shape[0]
+        n_e = n_c * inner
+        t = ok.shape[-1]
+        ratio = jnp.zeros((n_e, n_h), jnp.float64)
+        for n, (free, hmap) in zip(open_, open_maps):
+            a = conc_open[n]                                     # (C, *shape) prior concentration
+            q = a + prop[n]                                      # the grasp's proposal
+            lb = lambda x: gammaln(x.sum(-1)) - gammaln(x).sum(-1)   # noqa: E731 -- log 1 / B(x)
+            const = jnp.repeat(lb(q) - lb(a), inner, axis=0)     # (E, *parents)
+            # log q(theta) - log p(theta) per row, summed over the rows a hypothesis uses
+            r = const + (prop[n] * log_th[n].astype(jnp.float64)).sum(-1)   # (E, *parents)
+            if free:
+                r = r.sum(axis=tuple(1 + j for j in free))
+            ratio = ratio + r.reshape(n_e, -1)[:, jnp.asarray(hmap)]
+        ell = jax.vmap(log_lik, in_axes=(0, None, None))(log_th, obs, t)     # (E, T, H) float32
+        ell = jnp.where(ok[0][:, None], ell.astype(jnp.float64), 0.0)
+        closed_sum = jnp.zeros((n_c, t, n_h), jnp.float64)
+        for (cell, row, n_cell, n_row), a, k, hmap in zip(closed, closed_conc, ks, closed_maps):
+            a_row = a.reshape(n_c, -1, k).sum(-1)
+            term = jnp.log((a[:, cell] + n_cell) / (a_row[:, row] + n_row))   # (C, cfg, T)
+            term = jnp.where(ok, term, 0.0)
+            closed_sum = closed_sum + jnp.swapaxes(term[:, jnp.asarray(hmap)], 1, 2)
+        step = ell.reshape((n_c, inner, t, n_h)) + closed_sum[:, None]         # (C, inner, T, H)
+        joint = prior[:, None, None, :] + jax.lax.associative_scan(jnp.add, step, axis=2)
+        joint = joint.reshape(n_e, t, n_h) - jnp.logaddexp(log_mix[0] + ratio, log_mix[1])[:, None, :]
+        joint = jnp.where(jnp.isnan(joint), -jnp.inf, joint)
+        log_w = jax.nn.logsumexp(joint, axis=-1)                                  # (E, T)
+        fin = jnp.isfinite(log_w)
+        share = jnp.where(fin[..., None], jnp.exp(joint - jnp.where(fin, log_w, 0.0)[..., None]), 0.0)
+        share = to_query(share)                                                   # (E, T, *q)
+        top = jnp.max(log_w, axis=0)
+        w = jnp.where(fin, jnp.exp(log_w - jnp.where(jnp.isfinite(top), top, 0.0)), 0.0)
+        extra = (1,) * len(q_cards)
+        b = w
+        a_ = w.reshape(w.shape + extra) * share
+        bx = b.reshape(b.shape + extra)
+        sums = [a_.sum(0), b.sum(0), (a_ * a_).sum(0), (a_ * bx).sum(0), (b * b).sum(0)]
+        if grouped:
+            am = a_.reshape((n_c, inner) + a_.shape[1:]).mean(1)
+            bm = b.reshape((n_c, inner) + b.shape[1:]).mean(1)
+            bmx = bm.reshape(bm.shape + extra)
+            sums += [inner * (am * am).sum(0), inner * (am * bmx).sum(0), inner * (bm * bm).sum(0)]
+        else:
+            sums += [jnp.zeros_like(sums[0]), jnp.zeros_like(sums[0]), jnp.zeros_like(sums[1])]
+        return sums
+
+    def run(conc_open, closed_conc, log_th, prop, prior, obs, ok, closed):
+        closed = tuple(tuple(jnp.moveaxis(x, 1, 0) for x in c) for c in closed)   # grasp axis first
+        return jax.vmap(one, in_axes=(0, 0, 0, 0, 0, 0, None, None))(
+            log_th, prop, prior, obs, ok[:, None], closed, conc_open, closed_conc)
+
+    return jax.jit(run)
 
 
 def _finish(acc, inner: int) -> infer.Predictive:
@@ -697,13 +766,6 @@ def _finish(acc, inner: int) -> infer.Predictive:
     f = inner / (inner - 1) if inner > 1 else 0.0
     var = np.maximum(within, 0.0) * f / z**2
     return infer.Predictive(p.astype(np.float32), (sb**2 / sbb).astype(np.float32), se=np.sqrt(var).astype(np.float32))
-
-
-def _logsumexp(x: np.ndarray, axis) -> np.ndarray:
-    m = np.max(x, axis=axis, keepdims=True)
-    m = np.where(np.isfinite(m), m, 0.0)
-    with np.errstate(divide="ignore"):
-        return np.squeeze(np.log(np.sum(np.exp(x - m), axis=axis, keepdims=True)) + m, axis=axis)
 
 
 def from_posterior(posterior) -> DirichletTables | None:

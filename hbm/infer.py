@@ -1026,6 +1026,9 @@ def predictive(network: Network, draws, evidence: Mapping[str, object], query=("
     if temper is not None and "paper" in wanted:
         raise ValueError("temper applies to semantics='trial' (the paper's recursion has no likelihood to temper)")
     chunk = max(1, min(int(chunk), n_draws))
+    # sliced on the host: indexing a device array by a host index is one dispatched, per-shape
+    # compiled gather per table and chunk (79 s of a demo's 760 s when it was done so)
+    draws = {n: np.asarray(t) for n, t in draws.items()}
     state = {sem: None for sem in wanted}
     kept_a = {sem: [] for sem in wanted}
     kept_w = []
@@ -1033,7 +1036,7 @@ def predictive(network: Network, draws, evidence: Mapping[str, object], query=("
     for start in range(0, n_draws, chunk):
         stop = min(start + chunk, n_draws)
         idx = np.concatenate([np.arange(start, stop), np.full(chunk - (stop - start), start)])
-        sub = {n: jnp.asarray(t)[idx] for n, t in draws.items()}
+        sub = {n: t[idx] for n, t in draws.items()}
         answers = {}
         # the trial pass gives the weights of every semantics, and the trial answers
         # a draw under which the evidence is impossible gets weight zero (its answers are NaN)

@@ -107,7 +107,8 @@ def test_predictive_throughput_benchmark_tiny():
     from benchmarks import predictive_throughput
 
     r = predictive_throughput.main(["--draws", "8", "--grasps", "3", "--samples", "5", "--repeats", "1"])
-    assert set(r["rows"]) == {"filter, draw axis", "infer.predictive", "collapsed.predictive"}
+    assert set(r["rows"]) == {"filter, draw axis", "infer.predictive", "collapsed.predictive",
+                                 "collapsed, P latent"}
     assert all(x["draw_samples_per_s"] > 0 for x in r["rows"].values())
 
 
