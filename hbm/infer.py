@@ -493,10 +493,19 @@ def _filter_fn(network: Network, query: tuple, sample_ev: tuple, trial_ev: tuple
             u = jax.nn.logsumexp(a, axis=q_axes) if n_q else a
             return u - _safe_max(u, c_axes) if carried else u
 
+        def raw_update(a):
+            """log P(this sample's evidence | carried)."""
+            return jax.nn.logsumexp(a, axis=q_axes) if n_q else a
+
         L, U = _sample_terms(network, lt, per_sample, observed, keep, full, lookup,
-                             [lambda a: a, carried_update])
+                             [lambda a: a, raw_update if with_evidence else carried_update])
         prior0 = _eliminate([_gather(network, c, lt[c], {}, 0) for c in carried], carried, cards, 0)
         prior0 = jnp.broadcast_to(prior0, (n,) + prior0.shape)
+        if with_evidence:
+            l0 = None
+            if mask is not None:
+                (l0,) = _sample_terms(network, lt, per_sample, dict(tev), keep, full, False, [lambda a: a])
+            return paper_evidence(L, U, l0, prior0, mask, full, n, keep, carried, c_axes, expand_q)
         if mask is None:
             def step(log_prior, x):
                 src, usrc = x
@@ -525,6 +534,37 @@ def _filter_fn(network: Network, query: tuple, sample_ev: tuple, trial_ev: tuple
 
         xs = (L.source(), U.source(), L0.values, mask.reshape(n, full[-1]))
         return _scan_chunks(step_masked, start, xs, n)
+
+    def paper_evidence(L, U, L0, prior0, mask, full, n, keep, carried, c_axes, expand_q):
+        """The paper's answers and its model's log evidence: every sample a full instance of the
+        network sharing only the carried variables, so ``log P(e_1..t) = sum_s log sum_c
+        prior_s(c) P(e_s | c)`` with ``prior_s`` the normalised carried posterior -- the same
+        recursion, its per-sample normaliser kept (a compensated sum, as in the trial semantics).
+        ``U`` here is each sample's raw ``log P(e_s | c)``; a masked sample adds nothing and its
+        answer is the last valid one (before any, given the trial-level evidence alone: ``L0``)."""
+        lp0 = prior0 - jax.nn.logsumexp(prior0, axis=c_axes, keepdims=True) if carried else prior0
+        zero = jnp.zeros((n,), L.source().dtype if L.table is None else L.table.dtype)
+
+        def step(state, x):
+            log_prior, hi, lo, last, seen = state
+            src, usrc, l0, valid = x
+            lp = log_prior.reshape(log_prior.shape + expand_q)
+            answer = finish(lp + L.at(src), keep)
+            before = answer if L0 is None else finish(lp + l0, keep)
+            joint = log_prior + U.at(usrc)
+            inc = jax.nn.logsumexp(joint, axis=c_axes) if carried else joint
+            inc = jnp.where(valid, inc, 0.0)
+            new = joint - (inc.reshape(inc.shape + (1,) * len(carried)) if carried else inc)
+            log_prior = jnp.where(valid.reshape((-1,) + (1,) * len(carried)), new, log_prior)
+            hi, lo = _two_sum(hi, lo, inc)
+            held = jnp.where(seen.reshape((-1,) + (1,) * nq), last, before)
+            answer = jnp.where(valid.reshape((-1,) + (1,) * nq), answer, held)
+            return (log_prior, hi, lo, answer, seen | valid), (answer, hi, lo)
+
+        valid = jnp.ones((n, full[-1]), bool) if mask is None else mask.reshape(n, full[-1])
+        start = (lp0, zero, zero, jnp.zeros((n,) + q_cards, zero.dtype), jnp.zeros((n,), bool))
+        l0s = jnp.zeros((n, full[-1]), zero.dtype) if L0 is None else L0.values
+        return _scan_chunks(step, start, (L.source(), U.source(), l0s, valid), n)
 
     body = trial_semantics if semantics == "trial" else paper_semantics
 
@@ -781,9 +821,13 @@ def filter(network: Network, tables, evidence: Mapping[str, object], query=("B",
             states and gather them: ``None`` (default) when there are fewer combinations than
             samples, ``True`` whenever the table fits, ``False`` never. Same result either way.
 
-        log_evidence: trial semantics only: also return ``log P(trial-level evidence, samples
-            1..t)`` after each sample, ``([n_draws,] *batch, time)`` -- the marginal likelihood
-            that weighs table draws in :func:`predictive`.
+        log_evidence: also return the log marginal likelihood of the evidence so far after
+            each sample, ``([n_draws,] *batch, time)`` -- what weighs table draws in
+            :func:`predictive`. Trial semantics: ``log P(trial-level evidence, samples 1..t)``.
+            Paper semantics: the likelihood of the paper's own model, in which every sample is
+            a full instance of the network (trial-level evidence included) and only the
+            ``carry`` variables are shared, ``sum_s log sum_c P(c | e_1..s-1) P(e_s | c)`` -- the
+            model whose exact filter the paper's recursion is.
         on_impossible: ``"raise"`` (default): evidence of probability zero is a ``ValueError``
             naming the index; ``"nan"``: its answers are NaN (for callers that weigh table
             draws, where such a draw simply gets weight zero).
@@ -813,9 +857,6 @@ def filter(network: Network, tables, evidence: Mapping[str, object], query=("B",
         tau = float(temper)
         if not (np.isfinite(tau) and tau > 0):
             raise ValueError(f"temper must be a finite number > 0, got {temper!r}")
-    if log_evidence and semantics != "trial":
-        raise ValueError("log_evidence is defined for semantics='trial' only (the paper's recursion "
-                         "is not a likelihood of the trial)")
     query = _check_names(network, evidence, query)
     for q in query:
         if network.plate(q) != "trial":
@@ -1001,8 +1042,10 @@ def predictive(network: Network, draws, evidence: Mapping[str, object], query=("
     change no answer and whose likelihood involves only its own table (X in Eq. 1) is left out
     of the weights, where it would cancel exactly but add noise. ``ess`` says how
     many draws effectively carry each answer -- for a new subject's tables, drawn from their
-    prior, it falls as the grasp goes on. ``semantics`` picks the recursion of each draw's
-    answer (:func:`filter`); the weights are always the exact trial likelihood.
+    prior, it falls as the grasp goes on. ``semantics`` picks the model (:func:`filter`): each
+    draw's answer and its weight come from the same one -- under ``"paper"`` the likelihood of
+    the paper's model, every sample a full instance sharing only the carried variables, of which
+    the paper's recursion is the exact filter (``filter(..., log_evidence=True)``).
 
     Draws are processed ``chunk`` at a time (padding the last chunk with zero weight), so
     memory does not grow with the number of draws unless ``keep_draws``.
@@ -1030,31 +1073,25 @@ def predictive(network: Network, draws, evidence: Mapping[str, object], query=("
     # compiled gather per table and chunk (79 s of a demo's 760 s when it was done so)
     draws = {n: np.asarray(t) for n, t in draws.items()}
     state = {sem: None for sem in wanted}
+    top = {sem: None for sem in wanted}
     kept_a = {sem: [] for sem in wanted}
-    kept_w = []
-    top = None
+    kept_w = {sem: [] for sem in wanted}
     for start in range(0, n_draws, chunk):
         stop = min(start + chunk, n_draws)
         idx = np.concatenate([np.arange(start, stop), np.full(chunk - (stop - start), start)])
         sub = {n: t[idx] for n, t in draws.items()}
-        answers = {}
-        # the trial pass gives the weights of every semantics, and the trial answers
-        # a draw under which the evidence is impossible gets weight zero (its answers are NaN)
-        answers["trial"], log_ev = filter(network, sub, evidence, query, semantics="trial", mask=mask,
-                                          log_evidence=True, on_impossible="nan", temper=temper)
-        log_ev = np.where(np.isnan(log_ev), -np.inf, log_ev)  # float64: see filter's log_evidence
-        if "paper" in wanted:
-            answers["paper"] = filter(network, sub, evidence, query, semantics="paper", mask=mask,
-                                      on_impossible="nan")
-        answers = {k: jnp.where(jnp.isnan(a), 0.0, a) for k, a in answers.items()}
-        log_ev[stop - start:] = -np.inf
-        if top is None:
-            top = np.full(log_ev.shape[1:], -np.inf)
-        top, scale, w = _reference(top, log_ev)
-        dtype = answers["trial"].dtype
-        scale, w = jnp.asarray(scale, dtype), jnp.asarray(w, dtype)
         for sem in wanted:
-            a = answers[sem]
+            # each semantics' answers weighted by its own model's likelihood of the grasp; a draw
+            # under which the evidence is impossible gets weight zero (its answers are NaN)
+            a, log_ev = filter(network, sub, evidence, query, semantics=sem, mask=mask, log_evidence=True,
+                               on_impossible="nan", temper=temper if sem == "trial" else None)
+            log_ev = np.where(np.isnan(log_ev), -np.inf, log_ev)  # float64: see filter's log_evidence
+            a = jnp.where(jnp.isnan(a), 0.0, a)
+            log_ev[stop - start:] = -np.inf
+            if top[sem] is None:
+                top[sem] = np.full(log_ev.shape[1:], -np.inf)
+            top[sem], scale, w = _reference(top[sem], log_ev)
+            scale, w = jnp.asarray(scale, a.dtype), jnp.asarray(w, a.dtype)
             if state[sem] is None:
                 z = jnp.zeros(log_ev.shape[1:], a.dtype)
                 za = jnp.zeros(a.shape[1:], a.dtype)
@@ -1062,19 +1099,19 @@ def predictive(network: Network, draws, evidence: Mapping[str, object], query=("
             state[sem] = _mix(state[sem], scale, w, a)
             if keep_draws:
                 kept_a[sem].append(np.asarray(a[:stop - start]))
-        if keep_draws:
-            kept_w.append(log_ev[:stop - start])
-    z_any = np.asarray(state[wanted[0]][0])
-    if np.any(z_any == 0):
-        idx = tuple(int(i) for i in np.argwhere(z_any == 0)[0])
-        raise ValueError(f"evidence has probability zero under every table draw at (*batch, time) index {idx}; "
-                         f"the posterior is undefined there")
-    if keep_draws:
-        lw = np.concatenate(kept_w)
-        w = np.exp(lw - lw.max(0, keepdims=True))
-        w /= w.sum(0, keepdims=True)
+                kept_w[sem].append(log_ev[:stop - start])
+    for sem in wanted:
+        z_any = np.asarray(state[sem][0])
+        if np.any(z_any == 0):
+            idx = tuple(int(i) for i in np.argwhere(z_any == 0)[0])
+            raise ValueError(f"evidence has probability zero under every table draw at (*batch, time) index {idx}"
+                             f"{'' if len(wanted) == 1 else f' ({sem} semantics)'}; the posterior is undefined there")
     out = {}
     for sem in wanted:
+        if keep_draws:
+            lw = np.concatenate(kept_w[sem])
+            w = np.exp(lw - lw.max(0, keepdims=True))
+            w /= w.sum(0, keepdims=True)
         acc_dtype = state[sem][2].dtype
         z, z2, acc, acc_w2, acc_w2a2 = (np.asarray(x, np.float64) for x in state[sem])
         extra = (1,) * (acc.ndim - z.ndim)

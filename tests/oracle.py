@@ -78,9 +78,18 @@ def filter_trial(network, tables, trial_ev, sample_ev, query, mask=None, evidenc
     return np.stack(answers)
 
 
-def filter_paper(network, tables, trial_ev, sample_ev, query, carry, mask=None):
-    """The paper's recursion for one trial, each sample a full instance of the network."""
+def _evidence_prob(network, tables, row, replace=None):
+    """P(row) for one evidence row, every other variable summed out."""
+    return sum(joint_prob(network, tables, a, replace=replace) for a in configurations(network, network.names)
+               if all(a[n] == v for n, v in row.items()))
+
+
+def filter_paper(network, tables, trial_ev, sample_ev, query, carry, mask=None, evidence=False):
+    """The paper's recursion for one trial, each sample a full instance of the network. With
+    ``evidence``, also the paper model's ``log P(e_1..t)`` after each sample: the sum over valid
+    samples of ``log P(e_s)`` with the carried variables' prior being their posterior so far."""
     n_t = len(next(iter(sample_ev.values())))
+    log_z, evid = 0.0, []
     mask = np.ones(n_t, bool) if mask is None else np.asarray(mask)
     carry = tuple(c for c in carry if c not in trial_ev)
     prior = None
@@ -97,13 +106,19 @@ def filter_paper(network, tables, trial_ev, sample_ev, query, carry, mask=None):
             if last is None:
                 last = posterior(network, tables, dict(trial_ev), query, replace=prior)
             answers.append(last)
+            evid.append(log_z)
             continue
         row = dict(trial_ev)
         row.update({n: int(v[t]) for n, v in sample_ev.items()})
         last = posterior(network, tables, row, query, replace=prior)
         answers.append(last)
+        if evidence:
+            log_z += np.log(_evidence_prob(network, tables, row, replace=prior))
+            evid.append(log_z)
         if carry:
             prior = (carry, posterior(network, tables, row, carry, replace=prior))
+    if evidence:
+        return np.stack(answers), np.array(evid)
     return np.stack(answers)
 
 

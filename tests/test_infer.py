@@ -205,6 +205,34 @@ def _check_filter_on_random_network(net, data, dtype, atol):
         np.testing.assert_allclose(got[i], ref, atol=atol, rtol=0)
 
 
+@settings(max_examples=15)
+@given(net=small_networks(), data=st.data())
+def test_paper_log_evidence_random_networks_float64(net, data):
+    """The paper model's likelihood (every sample a full instance, the carried roots shared)
+    against brute force, masks included; the answers are those without log_evidence."""
+    rng = np.random.default_rng(data.draw(st.integers(0, 2**32 - 1)))
+    trial_vars, sample_vars = list(net.in_plate("trial")), list(net.in_plate("sample"))
+    query = (data.draw(st.sampled_from(trial_vars)),)
+    rest = [n for n in trial_vars if n not in query]
+    t_obs = data.draw(st.lists(st.sampled_from(rest), unique=True)) if rest else []
+    s_obs = data.draw(st.lists(st.sampled_from(sample_vars), min_size=1, unique=True))
+    mask = rng.random((2, 4)) < 0.6 if data.draw(st.booleans()) else None
+    with x64():
+        t = random_tables(net, rng, dtype=np.float64)
+        ev = {n: random_codes(net, n, rng, (2,)) for n in t_obs}
+        ev.update({n: random_codes(net, n, rng, (2, 4)) for n in s_obs})
+        tabs = {n: jnp.asarray(a) for n, a in t.items()}
+        got, log_ev = infer.filter(net, tabs, ev, query, semantics="paper", mask=mask, log_evidence=True)
+        plain = infer.filter(net, tabs, ev, query, semantics="paper", mask=mask)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(plain), atol=1e-12, rtol=0)
+    carry = tuple(n for n in net.roots() if net.plate(n) == "trial")
+    for i in range(2):
+        ref, ref_ev = oracle.filter_paper(net, t, {n: int(ev[n][i]) for n in t_obs}, {n: ev[n][i] for n in s_obs},
+                                          query, carry, mask=None if mask is None else mask[i], evidence=True)
+        np.testing.assert_allclose(np.asarray(got[i]), ref, atol=1e-10, rtol=0)
+        np.testing.assert_allclose(log_ev[i], ref_ev, atol=1e-9, rtol=0)
+
+
 def test_filter_trial_evidence_per_sample_equals_per_trial(rng):
     t = random_tables(EQ1, rng)
     ev = eq1_evidence(rng, (3,), time=5)

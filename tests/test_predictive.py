@@ -45,11 +45,13 @@ def test_log_evidence_matches_brute_force(rng, key):
             np.testing.assert_allclose(np.asarray(log_ev[i]), np.log(want_e), rtol=1e-10)
 
 
-def test_log_evidence_only_for_trial_semantics(rng, key):
+def test_temper_only_for_trial_semantics(rng, key):
+    """The paper's model has a likelihood (log_evidence, tests/test_infer.py) but its recursion is
+    not tempered."""
     net = networks.eq1()
     ev = _evidence(net, rng, 2, 3)
     with pytest.raises(ValueError, match="trial"):
-        infer.filter(net, tables.random(net, key), ev, ("B",), semantics="paper", log_evidence=True)
+        infer.filter(net, tables.random(net, key), ev, ("B",), semantics="paper", log_evidence=True, temper=0.5)
 
 
 def test_predictive_is_the_evidence_weighted_mixture(rng, key):
@@ -100,14 +102,19 @@ def test_predictive_paper_semantics_and_kept_draws(rng, key):
     mask[0, 1] = False
     both = infer.predictive(net, draws, ev, ("B",), semantics=("paper", "trial"), mask=mask, keep_draws=True)
     for sem, p in both.items():
-        per_draw = np.asarray(infer.filter(net, draws, ev, ("B",), semantics=sem, mask=mask))
-        np.testing.assert_allclose(p.draws, per_draw, atol=1e-6)
+        per_draw = infer.filter(net, draws, ev, ("B",), semantics=sem, mask=mask)
+        _, log_ev = infer.filter(net, draws, infer._weighting_evidence(net, ev, ("B",)), ("B",), semantics=sem,
+                                 mask=mask, log_evidence=True)
+        np.testing.assert_allclose(p.draws, np.asarray(per_draw), atol=1e-6)
         np.testing.assert_allclose(p.weights.sum(0), 1.0, atol=1e-6)
+        # each semantics' draws weighted by its own model's likelihood of the grasp
+        want = np.exp(log_ev - log_ev.max(0))
+        np.testing.assert_allclose(p.weights, want / want.sum(0), atol=1e-6)
         mix = np.sum(p.weights[..., None] * p.draws, axis=0)
         np.testing.assert_allclose(p.mean, mix, atol=1e-5)
         lo, hi = p.interval(0.9)
         assert np.all(lo <= hi + 1e-12) and np.all(lo >= 0) and np.all(hi <= 1 + 1e-6)
-    np.testing.assert_allclose(both["paper"].weights, both["trial"].weights)
+    assert not np.allclose(both["paper"].weights, both["trial"].weights)  # two models, two likelihoods
     with pytest.raises(ValueError, match="leading draw axis"):
         infer.predictive(net, tables.random(net, key), ev)
     with pytest.raises(ValueError, match="keep_draws"):
