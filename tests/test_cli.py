@@ -164,6 +164,23 @@ def test_pipeline_of_subcommands_and_bad_input(tmp_path, capsys):
         assert not (tmp_path / r).exists()
 
 
+def test_demo_seeds_reproduces_the_demo_of_its_seed(tmp_path, demo_dir):
+    """experiments/demo_seeds.py runs the very demo of each seed: seed 0 with the fixture's
+    settings gives the fixture's goals, to the last digit (randomness only from the seed)."""
+    from experiments import demo_seeds
+
+    args = [*TINY_SIM, *TINY_MCMC, "--priors", "uniform", "hierarchical", "--table-draws", "40",
+            "--new-subject-draws", "80", "--oracle-draws", "200", "--bootstrap", "30"]
+    r = demo_seeds.main(["--seeds", "0", "--out", str(tmp_path / "s"), "--demo-args", *args])
+    want = json.loads((demo_dir / "metrics.json").read_text())["goals"]
+    assert r["per_seed"][0]["goals"] == want
+    se = r["per_seed"][0]["mc_se_true_B_last"]
+    assert set(se) == {"hierarchical", "oracle_new_subject"} and 0 <= se["hierarchical"]["share_at_most_0.01"] <= 1
+    assert r["summary"]["accuracy"]["of"] == 1
+    for f in ("seeds.json", "seeds.md", "seeds.png", "seed0/metrics.json"):
+        assert (tmp_path / "s" / f).stat().st_size > 0, f
+
+
 def test_experiment_scripts_tiny(tmp_path, demo_dir, capsys):
     common = [*TINY_SIM, "--table-draws", "20", "--oracle-draws", "200", "--bootstrap", "20"]
     m = loso.main([*common, "--priors", "uniform", "k2", "--out", str(tmp_path / "loso")])
