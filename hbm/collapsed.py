@@ -240,7 +240,9 @@ def predictive(tables: DirichletTables, evidence: Mapping[str, object], query=("
             budget. With ``D`` components, each gets ``ceil(n_draws / D)`` inner draws; when
             ``D > n_draws`` an evenly spaced subset of ``n_draws`` components is used. Without
             open rows one evaluation per component suffices and the answer is exact.
-        chunk: filter evaluations per batch (memory).
+        chunk: table draws per batch where they go through :func:`hbm.infer.predictive` (a
+            dynamic network's latent chain); the static open-row path bounds its memory by
+            :data:`OPEN_BUDGET` instead.
 
     Returns:
         a :class:`hbm.infer.Predictive` with ``mean``, ``ess`` and ``se`` (see the module
@@ -620,12 +622,13 @@ def _open(network: Network, p: _Plan, tables: DirichletTables, ev: Mapping, vali
         ks.append(c.k)
     keys = jax.random.split(key, flat)
     conc_e = {n: conc[n][comp] for n in p.open}
+    read = {n: ev[n] for n in p.evidence}  # what the kernel observes; anything else is summed out
 
     def draws(rows):
         """Each grasp's open rows from its own stream, a defensive mixture of prior and proposal.
-        Only the rows the grasp reads are drawn -- those with expected counts, since every use
-        of a row adds to them -- the others (other objects' rows, say) are uniform placeholders
-        that neither the likelihood nor the weights read (their proposal is their prior)."""
+        Only the rows the grasp's likelihood can read are drawn (:func:`_read_rows`); the others
+        (another object's rows, say) are uniform placeholders that neither the likelihood nor
+        the weights read (their proposal is their prior: no counts)."""
         out = {n: np.full((len(rows), n_e) + network.table_shape(n), -np.log(network[n].card), np.float32)
                for n in p.open}
         for j, i in enumerate(rows):
@@ -633,7 +636,7 @@ def _open(network: Network, p: _Plan, tables: DirichletTables, ev: Mapping, vali
             pick = rng.random(n_e) < DEFENSIVE
             for n in p.open:
                 k = network[n].card
-                used = props[n][i].reshape(-1, k).sum(-1) > 0
+                used = _read_rows(network, n, read, valid, min(i, flat - 1))
                 a = conc_e[n].reshape(n_e, -1, k)[:, used]
                 a_q = a + props[n][i].reshape(-1, k)[used]
                 a_q[pick] = a[pick]
@@ -655,6 +658,28 @@ def _open(network: Network, p: _Plan, tables: DirichletTables, ev: Mapping, vali
                 tuple(tuple(jnp.asarray(x[:, sl]) for x in c) for c in closed_in))])
     acc = [np.concatenate([pt[j] for pt in parts])[:flat, :t] for j in range(len(parts[0]))]
     return _finish(acc, inner)
+
+
+def _read_rows(network: Network, name: str, ev: Mapping, valid: np.ndarray, i: int) -> np.ndarray:
+    """``(rows,)`` which rows of table ``name`` grasp ``i``'s likelihood can read under some
+    hypothesis and latent state: a parent observed at the trial level fixes its value, one
+    observed at the samples allows the values of its valid samples, an unobserved one allows
+    all. Decided from the evidence alone -- not from the proposal's counts, which underflow
+    to zero for a hypothesis the whole grasp rules out although its first samples read it."""
+    allowed = []
+    for q in network.parents(name):
+        m = np.zeros(network[q].card, bool)
+        if q not in ev:
+            m[:] = True
+        elif network.plate(q) == "trial":
+            m[np.unique(np.asarray(ev[q])[i])] = True
+        else:
+            m[np.unique(np.asarray(ev[q])[i][valid[i]])] = True
+        allowed.append(m)
+    out = np.ones((), bool)
+    for m in allowed:
+        out = np.logical_and.outer(out, m)
+    return out.reshape(-1)
 
 
 def _pad_rows(x: np.ndarray, n: int) -> np.ndarray:

@@ -1054,8 +1054,8 @@ def predictive(network: Network, draws, evidence: Mapping[str, object], query=("
     answers and its weights alike (:func:`filter`).
 
     Returns:
-        a :class:`Predictive`; with a sequence of semantics, ``{semantics: Predictive}`` (the
-        weights are computed once for all of them).
+        a :class:`Predictive`; with a sequence of semantics, ``{semantics: Predictive}`` (each
+        weighted by its own model's likelihood, above).
     """
     _, n_draws = _check_tables(network, draws)
     if n_draws is None:

@@ -182,6 +182,22 @@ def test_dynamic_latent_chain_is_sampled_and_converges(rng, key):
         assert np.all(err <= 4.5 * pred.se[i] + 2e-4), (err.max(), pred.se[i].max())
 
 
+def test_rows_a_hypothesis_reads_early_are_drawn_although_the_grasp_rules_it_out(key):
+    """A long grasp that rules a hypothesis out (its posterior underflows: zero proposal counts
+    for its rows) still reads that hypothesis' rows at its first samples: they are drawn, not
+    left as placeholders (found by review: P(B=b | x_1) was 0.346 against the exact 0.038)."""
+    net = Network((Variable("B", ("a", "b"), "trial"),
+                   Variable("L", ("l0", "l1"), "sample", ("B",)),
+                   Variable("X", ("x0", "x1"), "sample", ("L",))), "rules-out")
+    conc = {"B": np.array([[1.0, 1.0]]), "L": np.array([[[1.0, 50.0], [50.0, 1.0]]]),
+            "X": np.array([[[50.0, 1.0], [1.0, 50.0]]])}
+    ev = {"X": np.ones((1, 40), np.int64)}
+    pred = collapsed.predictive(collapsed.DirichletTables(net, conc), ev, ("B",), key=key, n_draws=4000)
+    want = oracle.dirichlet_trial(net, [{k: v[0] for k, v in conc.items()}], {}, {"X": ev["X"][0, :4]}, ("B",))
+    err = np.abs(pred.mean[0, :4] - want)
+    assert np.all(err <= 4.5 * pred.se[0, :4] + 2e-4), (pred.mean[0, :4], want)
+
+
 def test_bad_tables_are_named(rng, key):
     net = networks.eq1()
     conc = _conc(net, rng, 1)
