@@ -1027,7 +1027,7 @@ def _reference(top: np.ndarray, log_ev: np.ndarray):
 
 def predictive(network: Network, draws, evidence: Mapping[str, object], query=("B", "S"),
                semantics: str | Sequence[str] = "trial", mask=None, chunk: int = 512,
-               keep_draws: bool = False, temper: float | None = None):
+               keep_draws: bool = False, temper: float | None = None, paper_weights: str = "trial"):
     """Answers along a grasp with the uncertainty of the tables integrated out.
 
     ``draws`` are table draws ``{name: (n_draws, ...)}`` -- from a posterior, or a new subject's
@@ -1042,10 +1042,20 @@ def predictive(network: Network, draws, evidence: Mapping[str, object], query=("
     change no answer and whose likelihood involves only its own table (X in Eq. 1) is left out
     of the weights, where it would cancel exactly but add noise. ``ess`` says how
     many draws effectively carry each answer -- for a new subject's tables, drawn from their
-    prior, it falls as the grasp goes on. ``semantics`` picks the model (:func:`filter`): each
-    draw's answer and its weight come from the same one -- under ``"paper"`` the likelihood of
-    the paper's model, every sample a full instance sharing only the carried variables, of which
-    the paper's recursion is the exact filter (``filter(..., log_evidence=True)``).
+    prior, it falls as the grasp goes on. ``semantics`` picks the recursion of each draw's
+    answer (:func:`filter`). The weights of the trial answers are the plate model's likelihood.
+    Those of the paper answers are set by ``paper_weights``:
+
+    * ``"trial"`` (default): the plate model's too, so the paper answer is the posterior mean of
+      the paper's recursion -- a function of the tables -- under the tables' posterior given the
+      grasp in the model that generated it (trial-level variables drawn once per grasp);
+    * ``"paper"``: the likelihood of the paper's own model, every sample a full instance sharing
+      only the carried variables, of which the recursion is the exact filter
+      (``filter(..., log_evidence=True)``). That model counts the trial-level evidence and
+      redraws S at every sample, so its table posterior is far sharper than the data warrant:
+      on the demo (seed 0) the weights collapse onto a few draws (Monte Carlo se of P(true B)
+      up to 0.24 at the 95% quantile) and the answers are overconfident (log loss of B 4.3
+      against 0.72 with ``"trial"``; docs/architecture.md).
 
     Draws are processed ``chunk`` at a time (padding the last chunk with zero weight), so
     memory does not grow with the number of draws unless ``keep_draws``.
@@ -1066,6 +1076,8 @@ def predictive(network: Network, draws, evidence: Mapping[str, object], query=("
     for sem in wanted:
         if sem not in SEMANTICS:
             raise ValueError(f"semantics must be one of {SEMANTICS}, got {sem!r}")
+    if paper_weights not in ("trial", "paper"):
+        raise ValueError(f"paper_weights must be 'trial' or 'paper', got {paper_weights!r}")
     if temper is not None and "paper" in wanted:
         raise ValueError("temper applies to semantics='trial' (the paper's recursion has no likelihood to temper)")
     chunk = max(1, min(int(chunk), n_draws))
@@ -1080,11 +1092,20 @@ def predictive(network: Network, draws, evidence: Mapping[str, object], query=("
         stop = min(start + chunk, n_draws)
         idx = np.concatenate([np.arange(start, stop), np.full(chunk - (stop - start), start)])
         sub = {n: t[idx] for n, t in draws.items()}
-        for sem in wanted:
-            # each semantics' answers weighted by its own model's likelihood of the grasp; a draw
-            # under which the evidence is impossible gets weight zero (its answers are NaN)
-            a, log_ev = filter(network, sub, evidence, query, semantics=sem, mask=mask, log_evidence=True,
-                               on_impossible="nan", temper=temper if sem == "trial" else None)
+        trial_ev = None
+        for sem in sorted(wanted, reverse=True):  # "trial" first: its weights may serve "paper"
+            # a draw under which the evidence is impossible gets weight zero (its answers are NaN)
+            if sem == "paper" and paper_weights == "trial":
+                if trial_ev is None:
+                    _, trial_ev = filter(network, sub, evidence, query, semantics="trial", mask=mask,
+                                         log_evidence=True, on_impossible="nan")
+                a, log_ev = filter(network, sub, evidence, query, semantics="paper", mask=mask,
+                                   on_impossible="nan"), trial_ev
+            else:
+                a, log_ev = filter(network, sub, evidence, query, semantics=sem, mask=mask, log_evidence=True,
+                                   on_impossible="nan", temper=temper if sem == "trial" else None)
+                if sem == "trial" and temper is None:
+                    trial_ev = log_ev
             log_ev = np.where(np.isnan(log_ev), -np.inf, log_ev)  # float64: see filter's log_evidence
             a = jnp.where(jnp.isnan(a), 0.0, a)
             log_ev[stop - start:] = -np.inf

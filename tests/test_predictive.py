@@ -101,20 +101,25 @@ def test_predictive_paper_semantics_and_kept_draws(rng, key):
     mask = np.ones((3, 4), bool)
     mask[0, 1] = False
     both = infer.predictive(net, draws, ev, ("B",), semantics=("paper", "trial"), mask=mask, keep_draws=True)
-    for sem, p in both.items():
+    own = infer.predictive(net, draws, ev, ("B",), semantics="paper", mask=mask, keep_draws=True,
+                           paper_weights="paper")
+    weighting = infer._weighting_evidence(net, ev, ("B",))
+    for sem, p, by in (("paper", both["paper"], "trial"), ("trial", both["trial"], "trial"), ("paper", own, "paper")):
         per_draw = infer.filter(net, draws, ev, ("B",), semantics=sem, mask=mask)
-        _, log_ev = infer.filter(net, draws, infer._weighting_evidence(net, ev, ("B",)), ("B",), semantics=sem,
-                                 mask=mask, log_evidence=True)
+        _, log_ev = infer.filter(net, draws, weighting, ("B",), semantics=by, mask=mask, log_evidence=True)
         np.testing.assert_allclose(p.draws, np.asarray(per_draw), atol=1e-6)
         np.testing.assert_allclose(p.weights.sum(0), 1.0, atol=1e-6)
-        # each semantics' draws weighted by its own model's likelihood of the grasp
+        # the draws weighted by the chosen model's likelihood of the grasp
         want = np.exp(log_ev - log_ev.max(0))
         np.testing.assert_allclose(p.weights, want / want.sum(0), atol=1e-6)
         mix = np.sum(p.weights[..., None] * p.draws, axis=0)
         np.testing.assert_allclose(p.mean, mix, atol=1e-5)
         lo, hi = p.interval(0.9)
         assert np.all(lo <= hi + 1e-12) and np.all(lo >= 0) and np.all(hi <= 1 + 1e-6)
-    assert not np.allclose(both["paper"].weights, both["trial"].weights)  # two models, two likelihoods
+    np.testing.assert_allclose(both["paper"].weights, both["trial"].weights)
+    assert not np.allclose(own.weights, both["trial"].weights)  # the paper model's own likelihood
+    with pytest.raises(ValueError, match="paper_weights"):
+        infer.predictive(net, draws, ev, ("B",), semantics="paper", paper_weights="plate")
     with pytest.raises(ValueError, match="leading draw axis"):
         infer.predictive(net, tables.random(net, key), ev)
     with pytest.raises(ValueError, match="keep_draws"):
