@@ -398,6 +398,22 @@ def _trial_prior(network: Network, p: _Plan, mean: Mapping, ev: Mapping, hcfg: n
     return prior
 
 
+def _hypotheses(network: Network, hyp: Sequence[str]) -> tuple[tuple, np.ndarray]:
+    """The hypotheses' cards and every joint state of them, ``(H, len(hyp))``, in C order."""
+    cards = tuple(network[h].card for h in hyp)
+    n_h = int(np.prod(cards, dtype=int))
+    return cards, np.array(list(itertools.product(*(range(c) for c in cards))), np.int64).reshape(n_h, len(hyp))
+
+
+def _hypothesis_map(network: Network, hyp: Sequence[str], hcfg: np.ndarray, parents: Sequence[str]) -> np.ndarray:
+    """``(H,)`` for each hypothesis the flat index of its states of ``parents`` (hypothesis
+    variables, in the table's parent order); zeros when there are none."""
+    if not parents:
+        return np.zeros(len(hcfg), np.int32)
+    return np.ravel_multi_index(tuple(hcfg[:, hyp.index(q)] for q in parents),
+                                tuple(network[q].card for q in parents)).astype(np.int32)
+
+
 def _exact(network: Network, p: _Plan, tables: DirichletTables, ev: Mapping, valid: np.ndarray, batch, t: int,
            query) -> np.ndarray:
     """The answers when every relevant sample row is closed: for each hypothesis h,
@@ -409,9 +425,7 @@ def _exact(network: Network, p: _Plan, tables: DirichletTables, ev: Mapping, val
     The trial part is small and computed here; the closed terms and the sum over components run
     in one compiled float64 program (:func:`_exact_sum`) over padded (bucketed) shapes."""
     hyp = p.hyp
-    cards = tuple(network[h].card for h in hyp)
-    n_h = int(np.prod(cards, dtype=int))
-    hcfg = np.array(list(itertools.product(*(range(c) for c in cards))), np.int64).reshape(n_h, len(hyp))
+    cards, hcfg = _hypotheses(network, hyp)
     g = int(np.prod(batch, dtype=int))
     if g == 0:
         raise ValueError(f"no grasps to answer: the evidence's batch shape is {batch}")
@@ -431,9 +445,7 @@ def _exact(network: Network, p: _Plan, tables: DirichletTables, ev: Mapping, val
     closed, concs, ks = [], [], []
     for n in p.closed:
         c = _Closed(network, n, hyp, ev, batch, t, valid)
-        hmap = np.zeros(n_h, np.int32)
-        if c.hp:
-            hmap = np.ravel_multi_index(tuple(hcfg[:, hyp.index(q)] for q in c.hp), c.cfg_shape).astype(np.int32)
+        hmap = _hypothesis_map(network, hyp, hcfg, c.hp)
         concs.append(np.pad(tables.concentration[n].reshape(d, -1), ((0, dp - d), (0, 0)), constant_values=1.0))
         closed.append((pad(c.cell).astype(np.int32), pad(c.rows).astype(np.int32),
                        pad(c.n_cell).astype(np.float64), pad(c.n_row).astype(np.float64), hmap))
@@ -571,7 +583,7 @@ def _open(network: Network, p: _Plan, tables: DirichletTables, ev: Mapping, vali
     ``ev``: ``{name: (grasps, T)}`` codes; ``valid``: ``(grasps, T)``. Each grasp's open rows
     are drawn from its own proposal (:func:`_proposals`) -- ``inner`` evaluations per component
     of ``comps``, a share :data:`DEFENSIVE` from the prior -- and weighted; the closed rows
-    are integrated per component and the latent sequence summed out by the filter, all in one
+    are integrated per component and the latent variables summed out of each sample, all in one
     compiled program over padded shapes (grasps in chunks of a power of two, samples
     bucketed), so folds and studies reuse it. Grasp ``i``'s draws come from
     ``split(key, grasps)[i]`` whatever the chunking (drawn on the host: see
@@ -579,9 +591,8 @@ def _open(network: Network, p: _Plan, tables: DirichletTables, ev: Mapping, vali
     flat, t = valid.shape
     props = _proposals(network, p, tables, ev, valid)
     hyp = p.hyp
-    cards = tuple(network[h].card for h in hyp)
-    n_h = int(np.prod(cards, dtype=int))
-    hcfg = np.array(list(itertools.product(*(range(c) for c in cards))), np.int64).reshape(n_h, len(hyp))
+    cards, hcfg = _hypotheses(network, hyp)
+    n_h = len(hcfg)
     conc, mean = tables.concentration, tables.mean()
     n_c = len(comps)
     comp = np.repeat(comps, inner)
@@ -605,17 +616,11 @@ def _open(network: Network, p: _Plan, tables: DirichletTables, ev: Mapping, vali
     open_maps, closed_in, closed_maps, ks = [], [], [], []
     for n in p.open:
         parents = network.parents(n)
-        hp = tuple(q for q in parents if q in hyp)
-        hmap = np.zeros(n_h, np.int32)
-        if hp:
-            hmap = np.ravel_multi_index(tuple(hcfg[:, hyp.index(q)] for q in hp),
-                                        tuple(network[q].card for q in hp)).astype(np.int32)
+        hmap = _hypothesis_map(network, hyp, hcfg, tuple(q for q in parents if q in hyp))
         open_maps.append((tuple(j for j, q in enumerate(parents) if q not in hyp), tuple(hmap.tolist())))
     for n in p.closed:
         c = _Closed(network, n, hyp, ev, (flat,), t, valid)
-        hmap = np.zeros(n_h, np.int32)
-        if c.hp:
-            hmap = np.ravel_multi_index(tuple(hcfg[:, hyp.index(q)] for q in c.hp), c.cfg_shape).astype(np.int32)
+        hmap = _hypothesis_map(network, hyp, hcfg, c.hp)
         closed_in.append((pad(c.cell).astype(np.int32), pad(c.rows).astype(np.int32),
                           pad(c.n_cell).astype(np.float64), pad(c.n_row).astype(np.float64)))
         closed_maps.append(tuple(hmap.tolist()))

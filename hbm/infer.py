@@ -1065,7 +1065,7 @@ def predictive(network: Network, draws, evidence: Mapping[str, object], query=("
 
     Returns:
         a :class:`Predictive`; with a sequence of semantics, ``{semantics: Predictive}`` (each
-        weighted by its own model's likelihood, above).
+        weighted as above; the plate model's weights computed once for both by default).
     """
     _, n_draws = _check_tables(network, draws)
     if n_draws is None:
