@@ -40,6 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hbm import shard as _shard
 from hbm.networks import Network, lag_source
 from hbm.tables import validate as _validate_tables
 
@@ -784,7 +785,7 @@ def _finish(logp, keep, query, shifted=False):
 def filter(network: Network, tables, evidence: Mapping[str, object], query=("B", "S"),  # noqa: A001
            semantics: str | None = None, mask=None, carry: Sequence[str] | None = None,
            lookup: bool | None = None, log_evidence: bool = False, on_impossible: str = "raise",
-           temper: float | None = None):
+           temper: float | None = None, devices=None, split: str = "grasp"):
     """The answer to ``query`` after each sample of each trial.
 
     Args:
@@ -837,6 +838,11 @@ def filter(network: Network, tables, evidence: Mapping[str, object], query=("B",
             sample"; ``tau = 1`` is the model itself). ``log_evidence`` is then the tempered
             normaliser. For a model that counts correlated samples as independent, a ``tau``
             chosen on held-out data corrects its overconfidence.
+        devices: run on several devices (:mod:`hbm.shard`): a sequence of JAX devices or their
+            number (the first ``n`` of ``jax.devices()``); ``None`` (default) or one device: as
+            JAX places it. The answers are the same however many devices.
+        split: the axis split over ``devices``: ``"grasp"`` (default; the first batch axis) or
+            ``"draw"`` (the tables' draw axis, where draws outnumber grasps).
 
     Returns:
         ``([n_draws,] *batch, time, |q1|, |q2|, ...)``: the normalised joint of the query after
@@ -939,7 +945,15 @@ def filter(network: Network, tables, evidence: Mapping[str, object], query=("B",
     if on_impossible not in ("raise", "nan"):
         raise ValueError(f"on_impossible must be 'raise' or 'nan', got {on_impossible!r}")
     tau = jnp.asarray(1.0 if temper is None else temper, next(iter(tables.values())).dtype)
-    out = fn(tables, {n: ev[n] for n in sample_names}, tev, mask, tau)
+    sev = {n: ev[n] for n in sample_names}
+    if _shard.sharded(devices):
+        placed = _shard.place(devices, split, tables, sev, tev, mask, tuple(out_full), n_draws,
+                              trial_has_time=semantics == "paper")
+        out = _shard.cut(fn(placed.tables, placed.sample, placed.trial, placed.mask, tau), placed)
+    else:
+        if split not in _shard.AXES:
+            raise ValueError(f"split must be one of {_shard.AXES}, got {split!r}")
+        out = fn(tables, sev, tev, mask, tau)
     if log_evidence:  # the two parts of the compensated sum, added in float64
         out = (out[0], np.asarray(out[1], np.float64) + np.asarray(out[2], np.float64))
     if on_impossible == "nan":
@@ -1027,7 +1041,8 @@ def _reference(top: np.ndarray, log_ev: np.ndarray):
 
 def predictive(network: Network, draws, evidence: Mapping[str, object], query=("B", "S"),
                semantics: str | Sequence[str] = "trial", mask=None, chunk: int = 512,
-               keep_draws: bool = False, temper: float | None = None, paper_weights: str = "trial"):
+               keep_draws: bool = False, temper: float | None = None, paper_weights: str = "trial",
+               devices=None):
     """Answers along a grasp with the uncertainty of the tables integrated out.
 
     ``draws`` are table draws ``{name: (n_draws, ...)}`` -- from a posterior, or a new subject's
@@ -1063,6 +1078,9 @@ def predictive(network: Network, draws, evidence: Mapping[str, object], query=("
     ``temper`` (trial semantics): every draw's likelihood raised to ``tau`` per sample, in its
     answers and its weights alike (:func:`filter`).
 
+    ``devices``: split each chunk's draws over several devices (:func:`filter`'s
+    ``split="draw"``; :mod:`hbm.shard`); the answers are the same.
+
     Returns:
         a :class:`Predictive`; with a sequence of semantics, ``{semantics: Predictive}`` (each
         weighted as above; the plate model's weights computed once for both by default).
@@ -1081,6 +1099,7 @@ def predictive(network: Network, draws, evidence: Mapping[str, object], query=("
     if temper is not None and "paper" in wanted:
         raise ValueError("temper applies to semantics='trial' (the paper's recursion has no likelihood to temper)")
     chunk = max(1, min(int(chunk), n_draws))
+    split = {"devices": devices, "split": "draw"} if _shard.sharded(devices) else {}
     # sliced on the host: indexing a device array by a host index is one dispatched, per-shape
     # compiled gather per table and chunk (79 s of a demo's 760 s when it was done so)
     draws = {n: np.asarray(t) for n, t in draws.items()}
@@ -1098,12 +1117,12 @@ def predictive(network: Network, draws, evidence: Mapping[str, object], query=("
             if sem == "paper" and paper_weights == "trial":
                 if trial_ev is None:
                     _, trial_ev = filter(network, sub, evidence, query, semantics="trial", mask=mask,
-                                         log_evidence=True, on_impossible="nan")
+                                         log_evidence=True, on_impossible="nan", **split)
                 a, log_ev = filter(network, sub, evidence, query, semantics="paper", mask=mask,
-                                   on_impossible="nan"), trial_ev
+                                   on_impossible="nan", **split), trial_ev
             else:
                 a, log_ev = filter(network, sub, evidence, query, semantics=sem, mask=mask, log_evidence=True,
-                                   on_impossible="nan", temper=temper if sem == "trial" else None)
+                                   on_impossible="nan", temper=temper if sem == "trial" else None, **split)
                 if sem == "trial" and temper is None:
                     trial_ev = log_ev
             log_ev = np.where(np.isnan(log_ev), -np.inf, log_ev)  # float64: see filter's log_evidence

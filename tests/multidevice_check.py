@@ -1,0 +1,83 @@
+"""Run by tests/test_shard.py in a fresh interpreter with 4 host CPU devices
+(``XLA_FLAGS=--xla_force_host_platform_device_count=4`` must be set before JAX is imported, so
+it cannot run inside the test process). Prints one JSON object of measured differences between
+the answers on one device and on four; the test asserts on them."""
+
+import json
+import os
+import sys
+import warnings
+
+os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=4")
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from hbm import fit, infer, networks, shard, tables  # noqa: E402
+from hbm.learn import double_precision  # noqa: E402
+from hbm.networks import Network, Variable  # noqa: E402
+
+
+def max_diff(a, b) -> float:
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    assert a.shape == b.shape, (a.shape, b.shape)
+    both_nan = np.isnan(a) & np.isnan(b)
+    return float(np.max(np.where(both_nan, 0.0, np.abs(a - b)), initial=0.0))
+
+
+def main() -> dict:
+    out = {"devices": len(jax.devices())}
+    rng = np.random.default_rng(0)
+    net = networks.eq1()
+    grasps, samples = 10, 40  # 10 grasps: not a multiple of 4, so the split pads
+    ev = {n: rng.integers(0, net[n].card, (grasps, samples)) for n in ("F1", "F2", "F3", "X", "V", "P")}
+    ev["O"] = rng.integers(0, net["O"].card, grasps)
+    ev["T"] = rng.integers(0, net["T"].card, grasps)
+    mask = rng.random((grasps, samples)) > 0.2
+    one = tables.random(net, jax.random.key(0))
+    draws = tables.random(net, jax.random.key(1), n_draws=6)
+    for sem in ("trial", "paper"):
+        a, la = infer.filter(net, one, ev, semantics=sem, mask=mask, log_evidence=True)
+        b, lb = infer.filter(net, one, ev, semantics=sem, mask=mask, log_evidence=True, devices=4)
+        out[f"filter/{sem}/float32"] = max(max_diff(a, b), max_diff(la, lb))
+        a = infer.filter(net, draws, ev, semantics=sem, mask=mask)
+        for split in ("grasp", "draw"):
+            b = infer.filter(net, draws, ev, semantics=sem, mask=mask, devices=4, split=split)
+            out[f"draws/{sem}/{split}/float32"] = max_diff(a, b)
+    # in float64 the paper semantics' float32 differences shrink to float64 rounding: they are
+    # XLA's per-shape code generation (one device gives them too between 2 and 6 draws)
+    with double_precision():
+        draws = tables.random(net, jax.random.key(1), n_draws=6, dtype=jax.numpy.float64)
+        a = infer.filter(net, draws, ev, semantics="paper", mask=mask)
+        b = infer.filter(net, draws, ev, semantics="paper", mask=mask, devices=4, split="draw")
+        out["draws/paper/draw/float64"] = max_diff(a, b)
+    # the arguments really are laid out over the four devices
+    placed = shard.place(4, "grasp", {"F1": np.ones(3)}, {"X": jax.numpy.asarray(ev["X"])}, {}, None,
+                         (grasps, samples), None, False)
+    out["placed_on"] = len({s.device for s in placed.sample["X"].addressable_shards})
+    draws = tables.random(net, jax.random.key(2), n_draws=37)
+    p1 = infer.predictive(net, draws, ev, semantics=("trial", "paper"), mask=mask, chunk=16)
+    p4 = infer.predictive(net, draws, ev, semantics=("trial", "paper"), mask=mask, chunk=16, devices=4)
+    for sem in p1:
+        out[f"predictive/{sem}"] = max(max_diff(p1[sem].mean, p4[sem].mean), max_diff(p1[sem].se, p4[sem].se))
+    # chains across devices: NumPyro's parallel method against the vectorised one, same key
+    small = Network((Variable("Z", ("a", "b"), "trial"),
+                     Variable("Y", ("u", "v", "w"), "sample", ("Z",))), "small")
+    z = rng.integers(0, 2, 24)
+    y = np.where(z[:, None] == 0, rng.choice(3, (24, 5), p=[0.2, 0.5, 0.3]), rng.choice(3, (24, 5), p=[0.6, 0.3, 0.1]))
+    subjects = np.repeat(["s1", "s2", "s3"], 8)
+    runs = {}
+    for method in ("parallel", "vectorized"):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", fit.ConvergenceWarning)
+            runs[method] = fit.mcmc(small, {"Z": z, "Y": y}, jax.random.key(3), "hierarchical", subjects=subjects,
+                                    num_warmup=60, num_samples=60, num_chains=4, chain_method=method,
+                                    progress=False)
+    pa, ve = runs["parallel"].idata.posterior, runs["vectorized"].idata.posterior
+    out["chains/parallel_vs_vectorized"] = max(max_diff(pa[v].values, ve[v].values) for v in pa.data_vars)
+    out["chains/draws"] = int(pa.sizes["chain"] * pa.sizes["draw"])
+    return out
+
+
+if __name__ == "__main__":
+    json.dump(main(), sys.stdout)

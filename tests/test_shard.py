@@ -1,0 +1,75 @@
+"""Queries and chains over several devices (issue 12, item 6): the same answers on 1 and 4 host
+CPU devices. Four devices need XLA_FLAGS before JAX starts, so the measurements run in a fresh
+interpreter (tests/multidevice_check.py) and are asserted on here."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hbm import infer, networks, shard, tables
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def four_devices():
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4", "PYTHONPATH": str(ROOT)}
+    env.pop("JAX_ENABLE_X64", None)
+    r = subprocess.run([sys.executable, "-m", "tests.multidevice_check"], cwd=ROOT, env=env,
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def test_the_check_ran_on_four_devices(four_devices):
+    assert four_devices["devices"] == 4
+    assert four_devices["placed_on"] == 4
+
+
+def test_one_table_set_gives_identical_answers_on_four_devices(four_devices):
+    # grasps are independent and each device runs the same program on its slice: bitwise equal
+    for sem in ("trial", "paper"):
+        assert four_devices[f"filter/{sem}/float32"] == 0.0, sem
+
+
+def test_table_draws_split_over_grasps_or_draws_agree_with_one_device(four_devices):
+    for split in ("grasp", "draw"):
+        assert four_devices[f"draws/trial/{split}/float32"] == 0.0, split
+        # the paper recursion's contractions round differently per batch shape in float32 (one
+        # device does so too between 2 and 6 draws); in float64 the difference is float64 rounding
+        assert four_devices[f"draws/paper/{split}/float32"] < 4e-6, split
+    assert four_devices["draws/paper/draw/float64"] < 1e-12
+
+
+def test_the_predictive_with_its_draws_on_four_devices(four_devices):
+    # float32 weighted means and their standard errors over 37 draws in chunks of 16
+    for sem in ("trial", "paper"):
+        assert four_devices[f"predictive/{sem}"] < 2e-5, sem
+
+
+def test_chains_in_parallel_on_devices_are_the_vectorised_chains(four_devices):
+    # NumPyro's parallel method (a chain per device) against vmapped chains, same key: the same
+    # draws up to float64 rounding, so certainly the same distribution
+    assert four_devices["chains/draws"] == 4 * 60
+    assert four_devices["chains/parallel_vs_vectorized"] < 1e-8
+
+
+def test_bad_devices_are_named():
+    net = networks.eq1()
+    t = tables.random(net, __import__("jax").random.key(0))
+    ev = {"X": np.zeros((2, 3), np.int32)}
+    with pytest.raises(ValueError, match="xla_force_host_platform_device_count=64"):
+        infer.filter(net, t, ev, query=("B",), devices=64)
+    with pytest.raises(ValueError, match="empty"):
+        shard.devices_of([])
+    with pytest.raises(ValueError, match="split must be one of"):
+        infer.filter(net, t, ev, query=("B",), split="trial")
+    with pytest.raises(ValueError, match="names a device twice"):
+        import jax
+
+        shard.devices_of([jax.devices()[0]] * 2)
