@@ -22,7 +22,7 @@ import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Mapping, Sequence
+from typing import Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -320,8 +320,9 @@ def to_xarray(dataset: Dataset):
     return ds
 
 
-def from_xarray(ds, source: str = "dataset") -> Dataset:
-    """Inverse of :func:`to_xarray` (validating every trial against the stored rig)."""
+def _header(ds, source: str) -> tuple:
+    """Format, version and rig of a stored dataset, and its per-trial variables: ``(rig, ids,
+    subjects, labels, counts)`` with ``counts[stream]`` the per-trial sample counts."""
     if ds.attrs.get("format") != FORMAT:
         raise DataError(f"{source}: not a {FORMAT} file (format attribute {ds.attrs.get('format')!r})")
     if ds.attrs.get("version") != VERSION:
@@ -336,49 +337,269 @@ def from_xarray(ds, source: str = "dataset") -> Dataset:
     ids = [str(x) for x in ds["trial"].values]
     subjects = [str(x) for x in ds["subject"].values]
     labels = {v[len("label_"):]: [str(x) for x in ds[v].values] for v in ds.data_vars if v.startswith("label_")}
-    split = {}
+    counts = {}
     for sensor in rig.sensors:
         name = sensor.name
         if f"{name}_count" not in ds:
             raise DataError(f"{source}: stream {name!r} of the rig has no data ('{name}_count' missing)")
-        counts = np.asarray(ds[f"{name}_count"].values, np.int64)
-        time = np.asarray(ds[f"{name}_time"].values, np.float64)
-        vals = np.asarray(ds[name].values, np.float64)
-        if counts.min(initial=0) < 0 or counts.sum() != len(time) or len(time) != len(vals):
-            raise DataError(f"{source}: stream {name!r}: per-trial counts ({int(counts.sum())} samples) do not match "
-                            f"the {len(time)} stored samples; the file is inconsistent")
-        split[name] = (counts, np.cumsum(counts), time, vals)
-    trials = []
-    for i, tid in enumerate(ids):
+        c = np.asarray(ds[f"{name}_count"].values, np.int64)
+        n_time, n_vals = ds[f"{name}_time"].shape[0], ds[name].shape[0]
+        if len(c) != len(ids) or c.min(initial=0) < 0 or c.sum() != n_time or n_time != n_vals:
+            raise DataError(f"{source}: stream {name!r}: per-trial counts ({int(c.sum())} samples) do not match "
+                            f"the {n_time} stored samples; the file is inconsistent")
+        counts[name] = c
+    return rig, ids, subjects, labels, counts
+
+
+def _trials(ds, rig, ids, subjects, labels, counts, lo: int, hi: int) -> list:
+    """Trials ``lo .. hi - 1`` of a stored dataset, reading only their samples."""
+    out = []
+    spans = {}
+    for name, c in counts.items():
+        ends = np.cumsum(c)
+        a, b = int(ends[lo] - c[lo]) if hi > lo else 0, int(ends[hi - 1]) if hi > lo else 0
+        time = np.asarray(ds[f"{name}_time"][a:b].values, np.float64)
+        vals = np.asarray(ds[name][a:b].values, np.float64)
+        spans[name] = (ends - a, c, time, vals)
+    for i in range(lo, hi):
         streams = {}
-        for name, (counts, ends, time, vals) in split.items():
-            if counts[i]:
-                a, b = ends[i] - counts[i], ends[i]
+        for name, (ends, c, time, vals) in spans.items():
+            if c[i]:
+                a, b = ends[i] - c[i], ends[i]
                 streams[name] = Stream(time[a:b], vals[a:b])
-        trials.append(build_trial(tid, subjects[i], streams, {k: v[i] for k, v in labels.items()}, rig))
-    return Dataset(tuple(trials), rig)
+        out.append(build_trial(ids[i], subjects[i], streams, {k: v[i] for k, v in labels.items()}, rig))
+    return out
+
+
+def from_xarray(ds, source: str = "dataset") -> Dataset:
+    """Inverse of :func:`to_xarray` (validating every trial against the stored rig)."""
+    rig, ids, subjects, labels, counts = _header(ds, source)
+    return Dataset(tuple(_trials(ds, rig, ids, subjects, labels, counts, 0, len(ids))), rig)
+
+
+class Store:
+    """A dataset file opened lazily: the per-trial metadata is read at once, the samples only
+    chunk by chunk (:meth:`chunks`), so a dataset larger than memory streams through feature
+    extraction and counting (:func:`features.stream.fit`, :func:`hbm.pipeline.fit_stream`).
+
+    xarray opens the file without reading any samples and slicing a variable reads only that
+    slice, so no chunked-array library is needed (docs/architecture.md, "Datasets larger than
+    memory"). Use as a context manager, or call :meth:`close`.
+
+    Attributes:
+        path, rig, trial_ids, subjects, labels (``{name: [value per trial]}``, ``""`` = absent).
+    """
+
+    def __init__(self, path: str | os.PathLike):
+        import xarray as xr
+
+        path = Path(path)
+        if path.is_dir() and (path / DATASET_FILE).is_file():
+            path = path / DATASET_FILE
+        if not path.is_file():
+            raise DataError(f"{path}: not found" + ("; a per-trial-file directory cannot be streamed: convert it "
+                                                   "with 'grasp-hbm convert'" if path.is_dir() else ""))
+        self.path = path
+        try:
+            self._ds = xr.open_dataset(path, engine="h5netcdf", cache=False)
+        except Exception as e:
+            raise DataError(f"{path}: not a readable dataset file ({type(e).__name__}: {str(e)[:120]})") from None
+        try:
+            self.rig, self.trial_ids, self.subjects, self.labels, self._counts = _header(self._ds, str(path))
+        except Exception:
+            self._ds.close()
+            raise
+
+    def __len__(self) -> int:
+        return len(self.trial_ids)
+
+    def __enter__(self) -> "Store":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._ds.close()
+
+    def samples(self, stream: str) -> np.ndarray:
+        """``(n_trials,)`` samples per trial of ``stream`` (0 = the trial lacks it)."""
+        return self._counts[stream].copy()
+
+    def indices(self, subjects: Iterable[str] | None = None, exclude: Iterable[str] | None = None) -> np.ndarray:
+        """Trial indices of the given subjects (default all), less ``exclude``; unknown ones are
+        an error naming them."""
+        have = sorted(set(self.subjects))
+        keep = np.ones(len(self), bool)
+        subj = np.asarray(self.subjects)
+        for arg, want in ((subjects, True), (exclude, False)):
+            if arg is None:
+                continue
+            arg = [str(x) for x in ([arg] if isinstance(arg, str) else arg)]
+            unknown = sorted(set(arg) - set(have))
+            if unknown:
+                raise DataError(f"{self.path}: no subject(s) {unknown}; the file has {have}")
+            inside = np.isin(subj, arg)
+            keep &= inside if want else ~inside
+        return np.flatnonzero(keep)
+
+    def chunks(self, size: int = 256, subjects: Iterable[str] | None = None,
+               exclude: Iterable[str] | None = None) -> Iterator[Dataset]:
+        """The trials (of ``subjects``, less ``exclude``) as :class:`Dataset` chunks of at most
+        ``size`` trials, in file order; each reads only its own trials' samples."""
+        if int(size) < 1:
+            raise ValueError(f"chunk size must be >= 1, got {size}")
+        idx = self.indices(subjects, exclude)
+        for start in range(0, len(idx), int(size)):
+            part = idx[start:start + int(size)]
+            trials = []
+            # consecutive runs are read in one slice each
+            breaks = np.flatnonzero(np.diff(part) != 1) + 1
+            for run in np.split(part, breaks):
+                trials += _trials(self._ds, self.rig, self.trial_ids, self.subjects, self.labels, self._counts,
+                                  int(run[0]), int(run[-1]) + 1)
+            yield Dataset(tuple(trials), self.rig)
+
+
+def open_store(path: str | os.PathLike) -> Store:
+    """The dataset file ``path`` (or a directory holding ``dataset.nc``), opened lazily."""
+    return Store(path)
+
+
+class StoreWriter:
+    """Write a dataset file trial chunk by trial chunk, in bounded memory -- the file
+    :func:`save` writes (which uses it), readable by :func:`load` and :class:`Store`.
+
+    The file is built in a temporary sibling and moved into place by :meth:`close` only when
+    complete; an error (or leaving the ``with`` block by an exception) removes it and leaves
+    ``path`` untouched. An existing ``path`` is refused unless ``overwrite``.
+
+    Args:
+        path: the file (a directory gets ``path/dataset.nc``).
+        rig: the streams of every trial.
+        labels: the label columns; a trial with another label is an error naming it (trials
+            may lack a declared label: it is stored as ``""``).
+    """
+
+    def __init__(self, path: str | os.PathLike, rig: Rig, labels: Sequence[str] = (), overwrite: bool = False):
+        import h5netcdf
+        import h5py
+
+        from hbm.outputs import temp_sibling
+
+        path = Path(path)
+        if path.is_dir():
+            path = path / DATASET_FILE
+        if path.exists() and not overwrite:
+            raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
+        self.path, self.rig, self.labels, self._overwrite = path, rig, tuple(sorted(labels)), overwrite
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._tmp = temp_sibling(path)
+        self.n_trials = 0
+        text = h5py.string_dtype()
+        try:
+            f = self._f = h5netcdf.File(self._tmp, "w")
+            f.dimensions = {"trial": None, **{f"{s.name}_obs": None for s in rig.sensors},
+                            **{f"{s.name}_channel": s.n_channels for s in rig.sensors}}
+            f.create_variable("trial", ("trial",), dtype=text)
+            f.create_variable("subject", ("trial",), dtype=text)
+            for s in rig.sensors:
+                v = f.create_variable(f"{s.name}_channel", (f"{s.name}_channel",), dtype=text)
+                v[:] = np.array(s.channels, dtype=object)
+                c = f.create_variable(f"{s.name}_count", ("trial",), np.int64, chunks=(4096,))
+                c.attrs["sample_dimension"] = f"{s.name}_obs"
+                t = f.create_variable(f"{s.name}_time", (f"{s.name}_obs",), np.float64, chunks=(65536,))
+                t.attrs["units"] = "s"
+                rows = max(1, 65536 // max(1, s.n_channels))
+                v = f.create_variable(s.name, (f"{s.name}_obs", f"{s.name}_channel"), np.float64,
+                                      chunks=(rows, s.n_channels))
+                v.attrs["units"] = s.unit
+            for lab in self.labels:
+                f.create_variable(f"label_{lab}", ("trial",), dtype=text)
+            f.attrs.update({"format": FORMAT, "version": VERSION, "rig": json.dumps(rig.to_dict()),
+                            "featureType": "timeSeries"})
+        except BaseException:
+            self._abort()
+            raise
+
+    def __enter__(self) -> "StoreWriter":
+        return self
+
+    def __exit__(self, kind, value, tb) -> None:
+        if kind is None:
+            self.close()
+        else:
+            self._abort()
+
+    def append(self, trials: Iterable[Trial]) -> None:
+        """Add trials (each already checked against its rig by :func:`build_trial`)."""
+        trials = list(trials)
+        if not trials:
+            return
+        f = self._f
+        try:
+            for t in trials:
+                extra = sorted(set(t.labels) - set(self.labels))
+                if extra:
+                    raise DataError(f"trial {t.trial_id!r}: label(s) {extra} not declared to the writer "
+                                    f"(declared: {list(self.labels)})")
+                unknown = sorted(set(t.streams) - {s.name for s in self.rig.sensors})
+                if unknown:
+                    raise DataError(f"trial {t.trial_id!r}: stream(s) {unknown} are not in the rig {self.rig.name!r}")
+            n0, n1 = self.n_trials, self.n_trials + len(trials)
+            f.resize_dimension("trial", n1)
+            f.variables["trial"][n0:n1] = np.array([t.trial_id for t in trials], dtype=object)
+            f.variables["subject"][n0:n1] = np.array([t.subject for t in trials], dtype=object)
+            for lab in self.labels:
+                f.variables[f"label_{lab}"][n0:n1] = np.array([t.labels.get(lab, "") for t in trials], dtype=object)
+            for s in self.rig.sensors:
+                parts = [t.streams[s.name] for t in trials if s.name in t.streams]
+                counts = np.array([len(t.streams[s.name].time) if s.name in t.streams else 0 for t in trials],
+                                  np.int64)
+                f.variables[f"{s.name}_count"][n0:n1] = counts
+                if parts:
+                    m0 = f.dimensions[f"{s.name}_obs"].size
+                    m1 = m0 + int(counts.sum())
+                    f.resize_dimension(f"{s.name}_obs", m1)
+                    f.variables[f"{s.name}_time"][m0:m1] = np.concatenate([p.time for p in parts])
+                    f.variables[s.name][m0:m1] = np.concatenate([p.values for p in parts])
+            self.n_trials = n1
+        except BaseException:
+            self._abort()
+            raise
+
+    def close(self) -> Path:
+        """Finish the file and move it into place; returns its path."""
+        from hbm.outputs import claim_file
+
+        if self._f is None:
+            return self.path
+        try:
+            self._f.close()
+            self._f = None
+            claim_file(self._tmp, self.path, self._overwrite)
+        finally:
+            self._abort()
+        return self.path
+
+    def _abort(self) -> None:
+        f, self._f = getattr(self, "_f", None), None
+        if f is not None:
+            try:
+                f.close()
+            except Exception:
+                pass
+        self._tmp.unlink(missing_ok=True)
 
 
 def save(dataset: Dataset, path: str | os.PathLike, overwrite: bool = False) -> Path:
     """Write ``dataset`` to the NetCDF-4 file ``path`` (a directory ``path`` gets
     ``path/dataset.nc``), atomically: a temporary sibling that is moved into place only when
     complete. Refuses an existing file unless ``overwrite`` -- also one that another process
-    created while this one was writing."""
-    path = Path(path)
-    if path.is_dir():
-        path = path / DATASET_FILE
-    if path.exists() and not overwrite:
-        raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
-    from hbm.outputs import claim_file, temp_sibling
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = temp_sibling(path)
-    try:
-        to_xarray(dataset).to_netcdf(tmp, engine="h5netcdf")
-        claim_file(tmp, path, overwrite)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
+    created while this one was writing. (:class:`StoreWriter` writes one chunk at a time.)"""
+    with StoreWriter(path, dataset.rig, dataset.labels, overwrite=overwrite) as w:
+        w.append(dataset.trials)
+    return w.path
 
 
 def load(path: str | os.PathLike) -> Dataset:

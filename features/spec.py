@@ -381,7 +381,11 @@ def compute(resampled, spec: FeatureSpec, rig: Rig) -> Continuous:
 
 def _otsu(x: np.ndarray, bins: int = 256) -> float:
     """Threshold maximising the between-class variance of ``x`` (Otsu 1979)."""
-    hist, edges = np.histogram(x, bins=bins)
+    return otsu_of_histogram(*np.histogram(x, bins=bins))
+
+
+def otsu_of_histogram(hist: np.ndarray, edges: np.ndarray) -> float:
+    """:func:`_otsu` from the histogram counts and bin edges of the samples."""
     centres = (edges[:-1] + edges[1:]) / 2
     w0 = np.cumsum(hist)
     w1 = w0[-1] - w0
@@ -392,10 +396,19 @@ def _otsu(x: np.ndarray, bins: int = 256) -> float:
     return float(edges[1:][np.argmax(between)])
 
 
+def multi_otsu_bins(levels: int, bins: int) -> int:
+    """The histogram bins of :func:`_multi_otsu` for ``levels`` classes (an exhaustive search)."""
+    return min(bins, {3: 128, 4: 48}[levels])
+
+
 def _multi_otsu(x: np.ndarray, levels: int, bins: int) -> tuple[float, ...]:
     """Otsu's criterion for ``levels`` classes by exhaustive search over histogram bin edges."""
-    bins = min(bins, {3: 128, 4: 48}[levels])
-    hist, edges = np.histogram(x, bins=bins)
+    return multi_otsu_of_histogram(*np.histogram(x, bins=multi_otsu_bins(levels, bins)), levels)
+
+
+def multi_otsu_of_histogram(hist: np.ndarray, edges: np.ndarray, levels: int) -> tuple[float, ...]:
+    """:func:`_multi_otsu` from the histogram counts and bin edges of the samples."""
+    bins = len(hist)
     centres = (edges[:-1] + edges[1:]) / 2
     cw = np.r_[0, np.cumsum(hist)]
     cs = np.r_[0, np.cumsum(hist * centres)]
@@ -631,6 +644,12 @@ def fit(items: Sequence[Continuous], spec: FeatureSpec, rig: Rig | None = None) 
                     _warn(f.name, f"every training sample falls in level {f.states[int(used[0])]!r} "
                                   f"(edges {[round(v, 4) for v in e]})")
         edges[f.name], states[f.name] = e, f.states
+    return assemble(spec, edges)
+
+
+def assemble(spec: FeatureSpec, edges: Mapping[str, tuple]) -> Discretiser:
+    """The :class:`Discretiser` of ``spec`` with fitted ``edges`` per feature."""
+    states = {f.name: f.states for f in spec.features}
     speed = [f for f in spec.features if f.reduction == "speed"]
     window = speed[0].smoothing if speed else 9
     polyorder = speed[0].polyorder if speed else 2

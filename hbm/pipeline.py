@@ -1103,6 +1103,80 @@ def fit_features(study: Study, fs, prior: str, key: jax.Array, progress: bool = 
     return learn.conjugate(study.network, data, prior, mask=mask)
 
 
+def check_store(study: Study, store, idx) -> None:
+    """:func:`check_dataset` for trials ``idx`` of a :class:`features.data.Store`, from its
+    per-trial metadata alone (labels and sample counts): no sample is read."""
+    try:
+        study.features.check(store.rig)
+    except ValueError as e:
+        raise DataError(f"{store.path}: the rig {store.rig.name!r} does not fit the study {study.name!r}: {e}") from None
+    if len(idx) == 0:
+        raise DataError(f"{store.path}: no trials to learn from")
+    net = study.network
+    for lab in study.labels:
+        values = store.labels.get(lab.column)
+        for i in idx:
+            v = values[i] if values is not None else ""
+            if v == "":
+                raise DataError(f"{store.path}: trial {store.trial_ids[i]!r}: no label {lab.column!r} (for variable "
+                                f"{lab.variable!r})")
+            if lab.state_of(v) not in net[lab.variable].states:
+                raise DataError(f"{store.path}: trial {store.trial_ids[i]!r}: label {lab.column!r} = {v!r} is not a "
+                                f"state of {lab.variable!r} {net[lab.variable].states}")
+    for f in study.features.features:
+        if not f.label:
+            missing = idx[store.samples(f.source)[idx] == 0]
+            if missing.size:
+                raise DataError(f"{store.path}: trial {store.trial_ids[missing[0]]!r}: stream {f.source!r} is "
+                                f"missing; feature {f.name!r} reads it")
+
+
+def fit_stream(study: Study, store, prior: str = "uniform", *, subjects=None, exclude=None, chunk: int = 256,
+               discretiser=None, progress: bool = True):
+    """Learn a conjugate posterior from a dataset file larger than memory: the discretiser
+    (fitted on these trials unless given) and the counts are streamed ``chunk`` trials at a
+    time (:mod:`features.stream`), so memory is bounded by the chunk. The answer is the one
+    :func:`fit_features` gives on the same trials in memory.
+
+    Args:
+        store: a :class:`features.data.Store` (:func:`features.data.open_store`).
+        prior: a conjugate prior (``hierarchical`` and latent variables need NUTS on the
+            per-trial data: not streamed yet, an error that says so).
+        subjects, exclude: the training trials' subjects (default every trial).
+
+    Returns:
+        ``(posterior, discretiser)``: a :class:`hbm.learn.DirichletPosterior` and the
+        :class:`features.spec.Discretiser`.
+    """
+    from features import stream
+    from hbm import learn
+    from hbm import priors as _priors
+
+    p = _priors.get(prior)
+    if p.hierarchical or study.latent:
+        raise DataError(f"fit_stream learns conjugate posteriors; prior {p.name!r}"
+                        + (f" with latent {list(study.latent)}" if study.latent else "")
+                        + " needs NUTS on the trials in memory (hbm.pipeline.fit_features)")
+    idx = store.indices(subjects, exclude)
+    check_store(study, store, idx)
+    say = _say if progress else (lambda msg: None)
+    if discretiser is None:
+        discretiser = stream.fit(store, study.features, subjects=subjects, exclude=exclude, chunk=chunk,
+                                 progress=say)
+    net = study.network
+    total = {n: np.zeros(net.table_shape(n)) for n in net.names}
+    done = 0
+    for fs in stream.feature_sets(store, discretiser, subjects=subjects, exclude=exclude, chunk=chunk):
+        check_features(study, fs)
+        data, mask = training_data(study, fs, np.arange(fs.sizes["trial"]), feature_codes(study, fs))
+        for n, c in learn.counts(net, data, mask=mask).items():
+            total[n] += c
+        done += fs.sizes["trial"]
+        say(f"counts: {done}/{len(idx)} trials")
+    alpha = p.concentration(net)
+    return learn.DirichletPosterior(net, {n: alpha[n] + total[n] for n in net.names}, alpha, p.name), discretiser
+
+
 def classify(study: Study, posterior, fs, key: jax.Array, n_draws: int | None = None) -> StudyResult:
     """Answers of one posterior for every trial of a FeatureSet (a hierarchical posterior answers
     with a new subject's tables), as a one-prior :class:`StudyResult` (truth -1 where a trial has
