@@ -57,15 +57,22 @@ def mesh(devices, axis: str):
     return Mesh(np.asarray(devices_of(devices), dtype=object), (axis,))
 
 
-def _pad(a, n_to: int, axis: int):
+def _pad(a: np.ndarray, n_to: int, axis: int) -> np.ndarray:
     """``a`` padded along ``axis`` to ``n_to`` with copies of its first entry."""
-    import jax.numpy as jnp
-
     n = a.shape[axis]
     if n == n_to:
         return a
-    first = jnp.take(a, jnp.zeros(n_to - n, jnp.int32), axis=axis)
-    return jnp.concatenate([a, first], axis=axis)
+    return np.concatenate([a, np.take(a, np.zeros(n_to - n, np.intp), axis=axis)], axis=axis)
+
+
+def _global(a: np.ndarray, sharding):
+    """A ``jax.Array`` laid out by ``sharding``, each device given its own slice of the host
+    array (``jax.make_array_from_callback``: with several processes, as under
+    ``jax.distributed``, each process fills only the devices it addresses)."""
+    import jax
+
+    a = np.asarray(a)
+    return jax.make_array_from_callback(a.shape, sharding, lambda index: a[index])
 
 
 class Placed(NamedTuple):
@@ -86,8 +93,6 @@ def place(devices, split: str, tables: dict, sample: dict, trial: dict, mask, fu
     the tables; ``split="draw"`` shards the tables' leading draw axis and replicates the
     evidence. ``full`` is ``(*batch, time)``; trial-level evidence is ``(*batch,)``, or
     ``(*batch, 1 or time)`` where ``trial_has_time``."""
-    import jax
-    import jax.numpy as jnp
     from jax.sharding import NamedSharding, PartitionSpec
 
     m = mesh(devices, split)
@@ -106,19 +111,19 @@ def place(devices, split: str, tables: dict, sample: dict, trial: dict, mask, fu
         batch = full[:-1]
 
         def lay(a, shape):
-            return jax.device_put(_pad(jnp.broadcast_to(a, shape), up(n), 0), split_all)
+            return _global(_pad(np.broadcast_to(np.asarray(a), shape), up(n), 0), split_all)
 
         sample = {v: lay(e, full) for v, e in sample.items()}
         trial = {v: lay(e, batch + ((e.shape[-1],) if trial_has_time else ())) for v, e in trial.items()}
         mask = None if mask is None else lay(mask, full)
-        tables = {v: jax.device_put(t, whole) for v, t in tables.items()}
+        tables = {v: _global(t, whole) for v, t in tables.items()}
         return Placed(tables, sample, trial, mask, n, 0 if n_draws is None else 1)
     if n_draws is None:
         raise ValueError("split='draw' needs tables with a leading draw axis (n_draws, ...)")
-    tables = {v: jax.device_put(_pad(t, up(n_draws), 0), split_all) for v, t in tables.items()}
-    sample = {v: jax.device_put(e, whole) for v, e in sample.items()}
-    trial = {v: jax.device_put(e, whole) for v, e in trial.items()}
-    mask = None if mask is None else jax.device_put(mask, whole)
+    tables = {v: _global(_pad(np.asarray(t), up(n_draws), 0), split_all) for v, t in tables.items()}
+    sample = {v: _global(e, whole) for v, e in sample.items()}
+    trial = {v: _global(e, whole) for v, e in trial.items()}
+    mask = None if mask is None else _global(mask, whole)
     return Placed(tables, sample, trial, mask, n_draws, 0)
 
 

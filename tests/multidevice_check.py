@@ -52,7 +52,7 @@ def main() -> dict:
         b = infer.filter(net, draws, ev, semantics="paper", mask=mask, devices=4, split="draw")
         out["draws/paper/draw/float64"] = max_diff(a, b)
     # the arguments really are laid out over the four devices
-    placed = shard.place(4, "grasp", {"F1": np.ones(3)}, {"X": jax.numpy.asarray(ev["X"])}, {}, None,
+    placed = shard.place(4, "grasp", {"F1": np.ones(3)}, {"X": ev["X"]}, {}, None,
                          (grasps, samples), None, False)
     out["placed_on"] = len({s.device for s in placed.sample["X"].addressable_shards})
     draws = tables.random(net, jax.random.key(2), n_draws=37)

@@ -112,6 +112,16 @@ def test_predictive_throughput_benchmark_tiny():
     assert all(x["draw_samples_per_s"] > 0 for x in r["rows"].values())
 
 
+def test_scaling_benchmarks_tiny():
+    from benchmarks import out_of_core, sharding
+
+    r = sharding.main(["--grasps", "16", "--draws", "4", "--samples", "5", "--repeats", "1", "--devices", "1", "2"])
+    assert [x["devices"] for x in r["results"]] == [1, 2]
+    assert all(row["max_diff"] < 1e-5 for x in r["results"] for row in x["rows"].values())
+    r = out_of_core.main(["--trials", "40", "--seconds", "1", "--chunk", "16"])
+    assert r["write"]["trials"] == 40 and r["max_diff"] == 0.0
+
+
 def test_structure_experiment_generator_wins_tiny(tmp_path):
     """BDeu evidence picks the structure that generated the data, dynamic ones included."""
     from experiments import structure
