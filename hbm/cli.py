@@ -382,10 +382,48 @@ def _study_or_paper(a):
     return _load_study(a.study) if a.study else hs.paper()
 
 
+def _fit_stream(a, out: Path, prior: str) -> int:
+    """``fit --data``: a conjugate posterior streamed from a dataset file, chunk by chunk, and
+    the discretiser it was coded with (``OUT`` with ``.discretiser.json``)."""
+    from features import data as fd
+    from hbm import kinds, pipeline
+
+    data_path = Path(a.data)
+    disc_out = out.with_name(out.stem + ".discretiser.json")
+    _check_out_file(disc_out, a.force)
+    if a.chunk < 1:
+        _fail(f"--chunk must be >= 1, got {a.chunk}")
+    if data_path.is_dir() and (data_path / fd.DATASET_FILE).is_file():
+        data_path = data_path / fd.DATASET_FILE
+    if not data_path.is_file():
+        _fail(f"--data {a.data}: streaming needs a dataset file (.nc, from 'simulate', 'convert' or "
+              f"features.data.StoreWriter); CSV folders and per-trial directories: convert them first")
+    _require(data_path, kinds.DATASET, "--data")
+    study = _study_or_paper(a)
+    try:
+        with fd.open_store(data_path) as store:
+            if a.exclude:
+                store.indices(exclude=a.exclude)  # unknown subjects: an error before any work
+            post, disc = pipeline.fit_stream(study, store, prior, exclude=a.exclude or None, chunk=a.chunk,
+                                             progress=not a.no_progress)
+            n = len(store.indices(exclude=a.exclude or None))
+    except fd.DataError as e:
+        _fail(str(e))
+    _write_file(out, a.force, lambda tmp: post.save(tmp, overwrite=True))
+    _write_file(disc_out, a.force, lambda tmp: disc.save(tmp, overwrite=True))
+    print(f"wrote {out} and {disc_out} (study {study.name}, prior {prior}, {n} trials streamed {a.chunk} at a time)")
+    return 0
+
+
 def cmd_fit(a) -> int:
     out = Path(a.out)
     _check_out_file(out, a.force)
     (prior,) = _check_priors([a.prior])
+    if (a.features is None) == (a.data is None):
+        _fail("fit needs exactly one of --features (a features file) and --data (a dataset file, streamed)")
+    _not_an_input(out, a)
+    if a.data:
+        return _fit_stream(a, out, prior)
     fs_path = Path(a.features)
     study = _study_or_paper(a)
     fs = _select(_load_features(fs_path, study if a.study else None), fs_path, exclude=a.exclude)
@@ -738,7 +776,11 @@ def parser() -> argparse.ArgumentParser:
     p = sub.add_parser("fit", help="learn the tables of a study's network (default the paper's Eq. 1) with a prior",
                        description="Conjugate posterior for uniform, jeffreys, bdeu, k2, informative; hierarchical "
                                    "NUTS for hierarchical. Writes a NetCDF posterior.")
-    p.add_argument("--features", required=True, help="labelled features file (.nc)")
+    p.add_argument("--features", help="labelled features file (.nc)")
+    p.add_argument("--data", help="or a dataset file (.nc), streamed a chunk of trials at a time in bounded "
+                                  "memory: the study's features and counts, for a conjugate prior (writes the "
+                                  "discretiser beside --out)")
+    p.add_argument("--chunk", type=int, default=256, help="trials per chunk with --data (default 256)")
     p.add_argument("--prior", required=True, help=f"one of {', '.join(PRIORS)}")
     p.add_argument("--study", help="learn this study's network from its labels (latent variables summed out by "
                                    "NUTS); default the paper's study (Eq. 1)")

@@ -156,3 +156,43 @@ def test_features_fit_classify_evaluate_step_by_step_with_a_study(flex_csv, tmp_
     err = capsys.readouterr().err.strip()
     assert "the posterior is of network 'eq1', not the study's 'flex_chain'" in err and len(err.splitlines()) == 1
     assert not (tmp_path / "r2").exists()
+
+
+def test_fit_streams_a_dataset_file_to_the_posterior_of_the_in_memory_fit(tmp_path, capsys):
+    from hbm import fit as hfit
+
+    data = tmp_path / "data"
+    assert cli.main(["simulate", "--study", "flex_glove", "--subjects", "3", "--reps", "1", "--samples", "30",
+                     "--out", str(data)]) == 0
+    streamed, post = tmp_path / "streamed.nc", tmp_path / "memory.nc"
+    assert cli.main(["fit", "--study", "flex_glove", "--data", str(data), "--prior", "bdeu", "--exclude", "s3",
+                     "--chunk", "4", "--out", str(streamed), "--no-progress"]) == 0
+    disc = tmp_path / "streamed.discretiser.json"
+    assert disc.is_file()
+    feat = tmp_path / "f.nc"
+    assert cli.main(["features", "--study", "flex_glove", "--data", str(data), "--exclude", "s3",
+                     "--out", str(feat)]) == 0
+    assert cli.main(["fit", "--study", "flex_glove", "--features", str(feat), "--prior", "bdeu", "--exclude", "s3",
+                     "--out", str(post)]) == 0
+    a, b = hfit.load_posterior(streamed), hfit.load_posterior(post)
+    for n in a.network.names:
+        np.testing.assert_array_equal(a.concentration[n], b.concentration[n], err_msg=n)
+    # the held-out subject's features coded with the streamed discretiser, then classified
+    held = tmp_path / "held.nc"
+    assert cli.main(["features", "--study", "flex_glove", "--data", str(data), "--discretiser", str(disc),
+                     "--out", str(held)]) == 0
+    assert cli.main(["classify", "--study", "flex_glove", "--posterior", str(streamed), "--features", str(held),
+                     "--subjects", "s3", "--out", str(tmp_path / "run"), "--draws", "20"]) == 0
+    capsys.readouterr()
+    # errors: one line, exit 2, nothing written
+    for args, msg in ((["--features", str(feat)], "exactly one of --features"),
+                      (["--prior", "hierarchical"], "prior 'hierarchical'.*NUTS"),
+                      (["--exclude", "s9"], r"no subject\(s\) \['s9'\]")):
+        base = ["fit", "--study", "flex_glove", "--data", str(data), "--prior", "bdeu", "--out", str(tmp_path / "x.nc")]
+        if args[0] == "--prior":
+            base[base.index("bdeu")] = args[1]
+            args = []
+        assert cli.main(base + args) == 2
+        err = capsys.readouterr().err.strip()
+        assert re.search(msg, err) and len(err.splitlines()) == 1, err
+        assert not (tmp_path / "x.nc").exists() and not (tmp_path / "x.discretiser.json").exists()
