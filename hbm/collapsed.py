@@ -52,7 +52,9 @@ import numpy as np
 
 from hbm import infer
 from hbm.networks import Network, Variable, lag_source
-from hbm.tables import dirichlet_rows
+from hbm.tables import dirichlet_draws
+from hbm.tables import host_rng as _generator
+from hbm.tables import log_dirichlet_draws as _log_dirichlet_draw
 
 
 @dataclass(frozen=True)
@@ -111,33 +113,14 @@ class DirichletTables:
 
 def _draw(conc: Mapping, names, comp: np.ndarray, key, dtype=jnp.float32) -> dict:
     """Dirichlet draws of the named tables, one per entry of ``comp`` (its component), in log
-    space (log-gamma then softmax), so tiny concentrations cannot give 0/0. A Dirichlet draw is
+    space (:func:`hbm.tables.dirichlet_draws`), so tiny concentrations cannot give 0/0. A Dirichlet draw is
     positive; an entry that underflows to zero in ``dtype`` (concentrations like BDeu's 0.006)
     is set to the smallest normal number, so no grasp becomes impossible under every draw."""
     out = {}
     for k, n in zip(jax.random.split(key, max(len(names), 1)), names):
-        d = dirichlet_rows(k, conc[n][comp], dtype=dtype)
+        d = dirichlet_draws(k, conc[n][comp], dtype=dtype)
         out[n] = jnp.where(d > 0, d, jnp.finfo(d.dtype).tiny)
     return out
-
-
-def _generator(key: jax.Array) -> np.random.Generator:
-    """A numpy Generator seeded from a PRNG key (reproducible from the key)."""
-    return np.random.default_rng(np.asarray(jax.random.key_data(key)).astype(np.uint64).tolist())
-
-
-def _log_dirichlet_draw(rng: np.random.Generator, a: np.ndarray) -> np.ndarray:
-    """log of a Dirichlet draw of every row of ``a`` (float64, last axis). A gamma variate of
-    shape a < 1 is drawn as Gamma(a + 1) * U^(1/a) in log space, so tiny concentrations neither
-    underflow nor lose their shape. numpy's sampler, not ``jax.random.loggamma``: on the CPU the
-    latter's rejection loop costs ~0.5 us a variate, 20 times numpy's, and these draws are most
-    of the open-row kernel's work."""
-    a = np.asarray(a, np.float64)
-    small = a < 1
-    g = np.log(rng.standard_gamma(np.where(small, a + 1, a)))
-    g = np.where(small, g + np.log(rng.random(a.shape)) / a, g)
-    m = g.max(-1, keepdims=True)
-    return g - (m + np.log(np.exp(g - m).sum(-1, keepdims=True)))
 
 
 def _earlier(c: np.ndarray, valid: np.ndarray) -> np.ndarray:

@@ -26,7 +26,7 @@ from hbm import model as _model
 from hbm import priors as _priors
 from hbm.learn import double_precision as _double_precision
 from hbm.networks import Network, from_spec, to_spec
-from hbm.tables import dirichlet_rows
+from hbm.tables import dirichlet_draws
 
 RHAT_MAX = 1.01
 ESS_MIN = 400
@@ -124,7 +124,7 @@ class MCMCPosterior:
         for k, n in zip(jax.random.split(key, len(net)), net.names):
             mu = self._stack(f"mu_{n}")
             kappa = self._stack(f"kappa_{n}").reshape((-1,) + (1,) * (mu.ndim - 1))
-            out[n] = dirichlet_rows(k, kappa * mu + _model.CONCENTRATION_FLOOR)
+            out[n] = dirichlet_draws(k, kappa * mu + _model.CONCENTRATION_FLOOR)
         return out
 
     def population(self) -> dict:
@@ -159,21 +159,145 @@ class MCMCPosterior:
 
 
 def diagnostics(idata) -> dict:
-    """Worst R-hat, lowest bulk and tail ESS over all sites and entries, and the divergences."""
-    import arviz as az
+    """Worst R-hat, lowest bulk and tail ESS over all sites and entries, and the divergences.
 
-    rhat = az.rhat(idata)
-    ess_b = az.ess(idata, method="bulk")
-    ess_t = az.ess(idata, method="tail")
+    The rank-normalised split R-hat and the bulk and tail ESS of Vehtari et al. (2021), as
+    ArviZ computes them (``az.rhat``, ``az.ess(method="bulk" | "tail")``), but for every entry
+    of every site at once (:func:`rank_diagnostics`): ArviZ loops over the entries in Python,
+    22 s of a demo's 7 fits against well under a second here; ``tests/test_fit.py`` checks the
+    two agree."""
+    post = idata.posterior
+    arrays = [np.asarray(post[v].values, np.float64) for v in post.data_vars]
+    if arrays:
+        x = np.concatenate([a.reshape(a.shape[:2] + (-1,)) for a in arrays], axis=-1)
+        rhat, ess_b, ess_t = rank_diagnostics(x)
+    else:
+        rhat = ess_b = ess_t = np.zeros(0)
 
-    def worst(ds, f) -> float:  # over the defined entries; NaN (R-hat of one chain) if none, without a warning
-        a = np.concatenate([np.ravel(ds[v].values) for v in ds.data_vars]) if ds.data_vars else np.zeros(0)
+    def worst(a, f) -> float:  # over the defined entries; NaN (R-hat of one chain) if none, without a warning
         a = a[np.isfinite(a)]
         return float(f(a)) if a.size else float("nan")
 
     div = int(idata.sample_stats["diverging"].values.sum()) if "diverging" in idata.sample_stats else 0
     return {"r_hat_max": worst(rhat, np.max), "ess_bulk_min": worst(ess_b, np.min),
             "ess_tail_min": worst(ess_t, np.min), "divergences": div}
+
+
+def rank_diagnostics(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rank-normalised split R-hat, bulk ESS and tail ESS of every column of ``x``
+    ``(chain, draw, K)`` -- ArviZ 0.x's formulas (arviz.stats.diagnostics: ``_rhat_rank``,
+    ``_ess_bulk``, ``_ess_tail``), vectorised over the columns. NaN where ArviZ gives NaN (a
+    column with NaN, fewer than 4 draws; R-hat of fewer than 2 chains)."""
+    x = np.asarray(x, np.float64)
+    n_chain, n_draw, k = x.shape
+    if n_draw < 4:
+        nan = np.full(k, np.nan)
+        return nan, nan.copy(), nan.copy()
+    bad = np.isnan(x).any(axis=(0, 1))
+    x = np.where(bad, 0.0, x)
+    split = _split_chains(x)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        bulk = _rhat(_z_scale(split))
+        tail = _rhat(_z_scale(np.abs(split - np.median(split.reshape(-1, k), axis=0))))
+        rhat = np.where(np.isnan(tail), bulk, np.maximum(bulk, tail))  # Python's max(bulk, tail), as ArviZ
+        rhat = np.where(bad | (n_chain < 2), np.nan, rhat)
+        ess_bulk = np.where(bad, np.nan, _ess(_z_scale(split)))
+        flat = np.sort(x.reshape(-1, k), axis=0)
+        tails = []
+        for prob in (0.05, 0.95):
+            q = _mquantile(flat, prob)
+            tails.append(_ess(_split_chains((x <= q).astype(np.float64))))
+        ess_tail = np.where(bad, np.nan, np.minimum(*tails))
+    return rhat, ess_bulk, ess_tail
+
+
+def _split_chains(x):
+    half = x.shape[1] // 2
+    return np.concatenate([x[:, :half], x[:, x.shape[1] - half:]], axis=0)
+
+
+def _z_scale(x):
+    from scipy import special, stats
+
+    c, n, k = x.shape
+    # ranked along contiguous rows (a column per row), then back: the same ranks, faster
+    rank = stats.rankdata(np.ascontiguousarray(x.reshape(c * n, k).T), method="average", axis=1).T
+    rank = (rank - 3 / 8) / (c * n - 2 * 3 / 8 + 1)
+    return special.ndtri(rank).reshape(c, n, k)  # = scipy.stats.norm.ppf, without its checks
+
+
+def _rhat(x):
+    n = x.shape[1]
+    chain_mean = x.mean(axis=1)
+    within = np.var(x, axis=1, ddof=1).mean(axis=0)
+    between = n * np.var(chain_mean, axis=0, ddof=1)
+    return np.sqrt((between / within + n - 1) / n)
+
+
+def _mquantile(sorted_x, p: float):
+    """scipy's ``mquantiles(alphap=1, betap=1)`` (ArviZ's quantile) of each sorted column."""
+    n = sorted_x.shape[0]
+    aleph = n * p + (1 + p * (1.0 - 1 - 1))
+    j = int(np.floor(np.clip(aleph, 1, n - 1)))
+    gamma = float(np.clip(aleph - j, 0, 1))
+    return (1.0 - gamma) * sorted_x[j - 1] + gamma * sorted_x[j]
+
+
+def _ess(x):
+    """ArviZ's ``_ess`` (Geyer's initial positive and monotone sequences) of every column."""
+    from scipy.fft import next_fast_len
+
+    n_chain, n, k = x.shape
+    const = (x.max(axis=(0, 1)) - x.min(axis=(0, 1))) < np.finfo(float).resolution
+    m = next_fast_len(2 * n)
+    centred = x - x.mean(axis=1, keepdims=True)
+    f = np.fft.rfft(centred, n=m, axis=1)
+    f *= np.conjugate(f)
+    acov = np.fft.irfft(f, n=m, axis=1)[:, :n] / n
+    mean_acov = acov.mean(axis=0)                      # (n, k): the mean over chains, per lag
+    mean_var = mean_acov[0] * n / (n - 1.0)
+    var_plus = mean_var * (n - 1.0) / n
+    if n_chain > 1:
+        var_plus = var_plus + np.var(x.mean(axis=1), axis=0, ddof=1)
+    rho = np.zeros((n, k))
+    rho[0] = 1.0
+    even = np.ones(k)
+    odd = 1.0 - (mean_var - mean_acov[1]) / var_plus
+    rho[1] = odd
+    t = np.ones(k, np.int64)
+    tt = 1
+    active = np.ones(k, bool)
+    while tt < n - 3:
+        active &= (even + odd) > 0.0
+        if not active.any():
+            break
+        e = 1.0 - (mean_var - mean_acov[tt + 1]) / var_plus
+        o = 1.0 - (mean_var - mean_acov[tt + 2]) / var_plus
+        even, odd = np.where(active, e, even), np.where(active, o, odd)
+        keep = active & ((e + o) >= 0)
+        rho[tt + 1] = np.where(keep, e, rho[tt + 1])
+        rho[tt + 2] = np.where(keep, o, rho[tt + 2])
+        t = np.where(active, tt + 2, t)
+        tt += 2
+    max_t = t - 2
+    cols = np.arange(k)
+    last = np.minimum(max_t + 1, n - 1)
+    rho[last, cols] = np.where((even > 0) & (max_t + 1 < n), even, rho[last, cols])
+    tt = 1
+    while tt <= max_t.max() - 2:
+        go = (tt <= max_t - 2) & ((rho[tt + 1] + rho[tt + 2]) > (rho[tt - 1] + rho[tt]))
+        mid = (rho[tt - 1] + rho[tt]) / 2.0
+        rho[tt + 1] = np.where(go, mid, rho[tt + 1])
+        rho[tt + 2] = np.where(go, mid, rho[tt + 2])
+        tt += 2
+    lag = np.arange(n)[:, None]
+    head = np.where(lag <= max_t, rho, 0.0).sum(axis=0)
+    tail = np.where(lag == max_t + 1, rho, 0.0).sum(axis=0)
+    total = n_chain * n
+    tau = np.maximum(-1.0 + 2.0 * head + tail, 1 / np.log10(total))
+    ess = total / tau
+    ess = np.where(np.isnan(rho).any(axis=0), np.nan, ess)
+    return np.where(const, float(x[..., 0].size), ess)
 
 
 def mcmc(network: Network, data: Mapping[str, object], key: jax.Array, prior: _priors.Prior | str = "uniform", *,
@@ -392,7 +516,7 @@ def mcmc_folds(network: Network, parts: Sequence, key: jax.Array, prior: _priors
             kap = raw["kappa"][..., packing.table_index[kc]][..., None]  # (chain, draw, part, rows, 1)
             a = kap * raw[f"mu_card{kc}"] + _model.CONCENTRATION_FLOOR
             a = a[:, :, :, None] + counts[kc][None, None]                 # (chain, draw, part, group, rows, k)
-            theta_packed[kc] = np.asarray(dirichlet_rows(kk, a))
+            theta_packed[kc] = np.asarray(dirichlet_draws(kk, a))
         thetas = packing.unpack(theta_packed, network)
         out = []
         for i, st in enumerate(stats):

@@ -27,7 +27,7 @@ from scipy.special import gammaln
 
 from hbm import priors as _priors
 from hbm.networks import Network, lag_source
-from hbm.tables import Tables, dirichlet_rows
+from hbm.tables import Tables, dirichlet_draws
 
 Counts = dict[str, np.ndarray]
 
@@ -312,7 +312,7 @@ class DirichletPosterior:
     def sample(self, key: jax.Array, n: int, dtype=jnp.float32) -> Tables:
         """``n`` independent draws of every table, leading draw axis: ``(n, *table_shape)``.
 
-        Drawn in log space (log-gamma then softmax), so tiny concentrations cannot give 0/0.
+        Drawn in log space (:func:`hbm.tables.dirichlet_draws`), so tiny concentrations cannot give 0/0.
         """
         if int(n) < 1:
             raise ValueError(f"number of draws must be >= 1, got {n}")
@@ -320,7 +320,7 @@ class DirichletPosterior:
         out = {}
         for k, name in zip(keys, self.network.names):
             a = np.asarray(self.concentration[name])
-            out[name] = dirichlet_rows(k, np.broadcast_to(a, (int(n),) + a.shape), dtype=dtype)
+            out[name] = dirichlet_draws(k, np.broadcast_to(a, (int(n),) + a.shape), dtype=dtype)
         return out
 
     def log_marginal_likelihood(self) -> float:

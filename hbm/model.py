@@ -34,7 +34,7 @@ import numpyro.distributions as dist
 from hbm.infer import _eliminate, _gather
 from hbm.learn import prepare
 from hbm.networks import Network
-from hbm.tables import dirichlet_rows
+from hbm.tables import dirichlet_draws
 
 #: Added to ``kappa * mu`` so that no subject-level Dirichlet concentration is exactly zero.
 CONCENTRATION_FLOOR = 1e-6
@@ -357,7 +357,7 @@ def draw_subject_tables(stats: Stats, samples: Mapping[str, jax.Array], key: jax
         lead = kappa.ndim
         a = kappa.reshape(kappa.shape + (1,) * (mu.ndim - lead)) * mu + CONCENTRATION_FLOOR
         a = jnp.expand_dims(a, lead) + jnp.asarray(stats.counts[v], a.dtype)
-        out[f"theta_{v}"] = dirichlet_rows(k, a)
+        out[f"theta_{v}"] = dirichlet_draws(k, a, a.dtype)
     return out
 
 

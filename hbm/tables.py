@@ -57,6 +57,36 @@ def _loggamma(key, a):
     return jax.random.loggamma(key, a, dtype=a.dtype)
 
 
+def host_rng(key: jax.Array) -> np.random.Generator:
+    """A numpy Generator seeded from a PRNG key (reproducible from the key)."""
+    return np.random.default_rng(np.asarray(jax.random.key_data(key)).astype(np.uint64).tolist())
+
+
+def log_dirichlet_draws(rng: np.random.Generator, a: np.ndarray) -> np.ndarray:
+    """log of a Dirichlet draw of every row of ``a`` (float64, last axis). A gamma variate of
+    shape a < 1 is drawn as Gamma(a + 1) * U^(1/a) in log space, so tiny concentrations neither
+    underflow nor lose their shape. numpy's sampler, not ``jax.random.loggamma``: on the CPU the
+    latter's rejection loop costs ~0.5 us a variate, 20 times numpy's."""
+    a = np.asarray(a, np.float64)
+    small = a < 1
+    g = np.log(rng.standard_gamma(np.where(small, a + 1, a)))
+    g = np.where(small, g + np.log(rng.random(a.shape)) / a, g)
+    m = g.max(-1, keepdims=True)
+    return g - (m + np.log(np.exp(g - m).sum(-1, keepdims=True)))
+
+
+def dirichlet_draws(key: jax.Array, concentration, dtype=jnp.float32) -> jax.Array:
+    """A Dirichlet draw of every row (last axis) of ``concentration``, drawn on the host by
+    :func:`log_dirichlet_draws` from the Generator of ``key`` -- what posterior table draws use
+    (subject tables, new subjects' tables, a Dirichlet posterior's draws): no compilation per
+    shape, and 20 times faster than :func:`dirichlet_rows` on the CPU. (:func:`dirichlet_rows`,
+    JAX's own stream, stays for :func:`random` and the simulator, whose draws are the data.)"""
+    a = np.asarray(concentration, np.float64)
+    if a.ndim == 0:
+        raise ValueError("concentration needs a last axis of states")
+    return jnp.asarray(np.exp(log_dirichlet_draws(host_rng(key), a)), dtype)
+
+
 def random(network: Network, key: jax.Array, concentration: float = 1.0, n_draws: int | None = None,
            dtype=jnp.float32) -> Tables:
     """Tables with rows drawn from a symmetric Dirichlet(``concentration``).

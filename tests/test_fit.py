@@ -291,3 +291,30 @@ def test_dirichlet_posterior_save_load(tmp_path):
     assert isinstance(again, learn.DirichletPosterior) and again.prior == post.prior and again.network == EQ1
     for n in EQ1.names:
         np.testing.assert_array_equal(again.concentration[n], post.concentration[n])
+
+
+def test_vectorised_diagnostics_are_arviz_rank_rhat_and_ess():
+    """fit.rank_diagnostics against ArviZ's own per-entry loop, on AR(1) chains of varied
+    persistence with a constant, a binary and a stuck-apart column; shapes with odd draws, one
+    chain and too few draws."""
+    import arviz as az
+
+    rng = np.random.default_rng(0)
+    for c, n, k in [(4, 120, 40), (2, 9, 12), (1, 60, 6), (3, 7, 5), (4, 3, 4)]:
+        phi = rng.uniform(-0.3, 0.99, k)
+        x = np.zeros((c, n, k))
+        e = rng.normal(size=(c, n, k))
+        for t in range(n):
+            x[:, t] = (phi * x[:, t - 1] if t else 0) + e[:, t]
+        x[:, :, 0] = 3.0
+        x[:, :, 1] = rng.integers(0, 2, (c, n))
+        x[:, :, 2] += np.arange(c)[:, None] * 2
+        idata = az.from_dict(posterior={"a": x})
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            want = (az.rhat(idata)["a"].values, az.ess(idata, method="bulk")["a"].values,
+                    az.ess(idata, method="tail")["a"].values)
+        got = fit.rank_diagnostics(x)
+        for name, g, w in zip(("rhat", "bulk", "tail"), got, want):
+            np.testing.assert_array_equal(np.isnan(g), np.isnan(w), err_msg=f"{name} {(c, n, k)}")
+            np.testing.assert_allclose(g[~np.isnan(w)], w[~np.isnan(w)], rtol=1e-12, err_msg=f"{name} {(c, n, k)}")
