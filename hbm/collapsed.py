@@ -113,14 +113,10 @@ class DirichletTables:
 
 def _draw(conc: Mapping, names, comp: np.ndarray, key, dtype=jnp.float32) -> dict:
     """Dirichlet draws of the named tables, one per entry of ``comp`` (its component), in log
-    space (:func:`hbm.tables.dirichlet_draws`), so tiny concentrations cannot give 0/0. A Dirichlet draw is
-    positive; an entry that underflows to zero in ``dtype`` (concentrations like BDeu's 0.006)
-    is set to the smallest normal number, so no grasp becomes impossible under every draw."""
-    out = {}
-    for k, n in zip(jax.random.split(key, max(len(names), 1)), names):
-        d = dirichlet_draws(k, conc[n][comp], dtype=dtype)
-        out[n] = jnp.where(d > 0, d, jnp.finfo(d.dtype).tiny)
-    return out
+    space (:func:`hbm.tables.dirichlet_draws`, which keeps every entry positive in ``dtype``), so
+    tiny concentrations cannot give 0/0 and no grasp becomes impossible under every draw."""
+    return {n: dirichlet_draws(k, conc[n][comp], dtype=dtype)
+            for k, n in zip(jax.random.split(key, max(len(names), 1)), names)}
 
 
 def _earlier(c: np.ndarray, valid: np.ndarray) -> np.ndarray:

@@ -80,11 +80,16 @@ def dirichlet_draws(key: jax.Array, concentration, dtype=jnp.float32) -> jax.Arr
     :func:`log_dirichlet_draws` from the Generator of ``key`` -- what posterior table draws use
     (subject tables, new subjects' tables, a Dirichlet posterior's draws): no compilation per
     shape, and 20 times faster than :func:`dirichlet_rows` on the CPU. (:func:`dirichlet_rows`,
-    JAX's own stream, stays for :func:`random` and the simulator, whose draws are the data.)"""
+    JAX's own stream, stays for :func:`random` and the simulator, whose draws are the data.)
+
+    A Dirichlet draw is positive; an entry that underflows to zero in ``dtype`` (concentrations
+    like BDeu's 0.006, or a new subject's ``kappa mu`` from a short chain) is set to the
+    smallest normal number, so that no evidence becomes impossible under a draw."""
     a = np.asarray(concentration, np.float64)
     if a.ndim == 0:
         raise ValueError("concentration needs a last axis of states")
-    return jnp.asarray(np.exp(log_dirichlet_draws(host_rng(key), a)), dtype)
+    d = np.exp(log_dirichlet_draws(host_rng(key), a)).astype(np.dtype(dtype))
+    return jnp.asarray(np.maximum(d, np.finfo(d.dtype).tiny))
 
 
 def random(network: Network, key: jax.Array, concentration: float = 1.0, n_draws: int | None = None,

@@ -122,6 +122,16 @@ def test_scaling_benchmarks_tiny():
     assert r["write"]["trials"] == 40 and r["max_diff"] == 0.0
 
 
+def test_rhat_noise_experiment_tiny():
+    """Perfectly mixed chains: the worst R-hat of many entries falls as draws grow."""
+    from experiments import rhat_noise
+
+    r = rhat_noise.main(["--draws", "40", "400", "--phi", "0", "--entries", "300", "--repeats", "3"])
+    few, many = r["rows"]
+    assert few["draws"] == 40 and many["draws"] == 400
+    assert 1.0 < many["max_rhat_mean"] < few["max_rhat_mean"]
+
+
 def test_structure_experiment_generator_wins_tiny(tmp_path):
     """BDeu evidence picks the structure that generated the data, dynamic ones included."""
     from experiments import structure
