@@ -546,6 +546,11 @@ class StoreWriter:
                 unknown = sorted(set(t.streams) - {s.name for s in self.rig.sensors})
                 if unknown:
                     raise DataError(f"trial {t.trial_id!r}: stream(s) {unknown} are not in the rig {self.rig.name!r}")
+                for sensor in self.rig.sensors:
+                    st = t.streams.get(sensor.name)
+                    if st is not None and (st.values.ndim != 2 or st.values.shape[1] != sensor.n_channels):
+                        raise DataError(f"trial {t.trial_id!r}, stream {sensor.name!r}: values of shape "
+                                        f"{st.values.shape}, the rig has {sensor.n_channels} channels")
             n0, n1 = self.n_trials, self.n_trials + len(trials)
             f.resize_dimension("trial", n1)
             f.variables["trial"][n0:n1] = np.array([t.trial_id for t in trials], dtype=object)

@@ -1159,7 +1159,13 @@ def fit_stream(study: Study, store, prior: str = "uniform", *, subjects=None, ex
                         + " needs NUTS on the trials in memory (hbm.pipeline.fit_features)")
     idx = store.indices(subjects, exclude)
     check_store(study, store, idx)
-    say = _say if progress else (lambda msg: None)
+    last = [0.0]
+
+    def say(msg: str) -> None:  # at most every 5 s, and at the end of each pass
+        if progress and (msg.endswith(f" {len(idx)}/{len(idx)} trials") or time.monotonic() - last[0] >= 5):
+            last[0] = time.monotonic()
+            _say(msg)
+
     if discretiser is None:
         discretiser = stream.fit(store, study.features, subjects=subjects, exclude=exclude, chunk=chunk,
                                  progress=say)

@@ -133,3 +133,14 @@ def test_streaming_errors_are_named_before_any_sample_is_read(flex, tmp_path):
             pipeline.fit_stream(st, store, "uniform", progress=False)
     with pytest.raises(fd.DataError, match="not found"):
         fd.open_store(tmp_path / "nothing.nc")
+
+
+def test_the_writer_names_a_stream_of_the_wrong_width(flex, tmp_path):
+    _, ds = flex
+    t = ds.trials[0]
+    bad = fd.Trial(t.trial_id, t.subject, {"flex": fd.Stream(t.streams["flex"].time, t.streams["flex"].values[:, :3])},
+                   dict(t.labels))
+    with pytest.raises(fd.DataError, match=f"trial {t.trial_id!r}, stream 'flex': values of shape .*8 channels"):
+        with fd.StoreWriter(tmp_path / "d.nc", ds.rig, ds.labels) as w:
+            w.append([bad])
+    assert list(tmp_path.iterdir()) == []
