@@ -335,6 +335,11 @@ def _header(ds, source: str) -> tuple:
         if name not in ds.variables:
             raise DataError(f"{source}: no {name!r} variable; every trial needs a {name} (docs/data-format.md)")
     ids = [str(x) for x in ds["trial"].values]
+    if len(set(ids)) != len(ids):
+        seen, dup = set(), set()
+        for i in ids:
+            (dup if i in seen else seen).add(i)
+        raise DataError(f"{source}: duplicate trial ids {sorted(dup)[:5]}; every trial needs its own id")
     subjects = [str(x) for x in ds["subject"].values]
     labels = {v[len("label_"):]: [str(x) for x in ds[v].values] for v in ds.data_vars if v.startswith("label_")}
     counts = {}
@@ -351,12 +356,13 @@ def _header(ds, source: str) -> tuple:
     return rig, ids, subjects, labels, counts
 
 
-def _trials(ds, rig, ids, subjects, labels, counts, lo: int, hi: int) -> list:
-    """Trials ``lo .. hi - 1`` of a stored dataset, reading only their samples."""
+def _trials(ds, rig, ids, subjects, labels, counts, lo: int, hi: int, ends_of=None) -> list:
+    """Trials ``lo .. hi - 1`` of a stored dataset, reading only their samples (``ends_of``:
+    the per-stream cumulative counts, if already computed)."""
     out = []
     spans = {}
     for name, c in counts.items():
-        ends = np.cumsum(c)
+        ends = np.cumsum(c) if ends_of is None else ends_of[name]
         a, b = int(ends[lo] - c[lo]) if hi > lo else 0, int(ends[hi - 1]) if hi > lo else 0
         time = np.asarray(ds[f"{name}_time"][a:b].values, np.float64)
         vals = np.asarray(ds[name][a:b].values, np.float64)
@@ -409,6 +415,7 @@ class Store:
         except Exception:
             self._ds.close()
             raise
+        self._ends = {name: np.cumsum(c) for name, c in self._counts.items()}
 
     def __len__(self) -> int:
         return len(self.trial_ids)
@@ -457,7 +464,7 @@ class Store:
             breaks = np.flatnonzero(np.diff(part) != 1) + 1
             for run in np.split(part, breaks):
                 trials += _trials(self._ds, self.rig, self.trial_ids, self.subjects, self.labels, self._counts,
-                                  int(run[0]), int(run[-1]) + 1)
+                                  int(run[0]), int(run[-1]) + 1, self._ends)
             yield Dataset(tuple(trials), self.rig)
 
 
@@ -496,6 +503,8 @@ class StoreWriter:
         path.parent.mkdir(parents=True, exist_ok=True)
         self._tmp = temp_sibling(path)
         self.n_trials = 0
+        self._ids: set = set()
+        self._state = "open"     # "open", then "closed" (the file is in place) or "aborted"
         text = h5py.string_dtype()
         try:
             f = self._f = h5netcdf.File(self._tmp, "w")
@@ -533,11 +542,16 @@ class StoreWriter:
 
     def append(self, trials: Iterable[Trial]) -> None:
         """Add trials (each already checked against its rig by :func:`build_trial`)."""
+        self._check_open("append to")
         trials = list(trials)
         if not trials:
             return
         f = self._f
         try:
+            ids = [t.trial_id for t in trials]
+            dup = sorted({i for i in ids if i in self._ids} | {i for i in ids if ids.count(i) > 1})
+            if dup:
+                raise DataError(f"{self.path}: duplicate trial ids {dup[:5]}; every trial needs its own id")
             for t in trials:
                 extra = sorted(set(t.labels) - set(self.labels))
                 if extra:
@@ -569,6 +583,7 @@ class StoreWriter:
                     f.variables[f"{s.name}_time"][m0:m1] = np.concatenate([p.time for p in parts])
                     f.variables[s.name][m0:m1] = np.concatenate([p.values for p in parts])
             self.n_trials = n1
+            self._ids.update(ids)
         except BaseException:
             self._abort()
             raise
@@ -577,17 +592,32 @@ class StoreWriter:
         """Finish the file and move it into place; returns its path."""
         from hbm.outputs import claim_file
 
-        if self._f is None:
+        if self._state == "closed":
             return self.path
+        self._check_open("close")
         try:
             self._f.close()
             self._f = None
             claim_file(self._tmp, self.path, self._overwrite)
+            self._state = "closed"
         finally:
-            self._abort()
+            if self._state != "closed":
+                self._abort()
+            self._tmp.unlink(missing_ok=True)
         return self.path
 
+    def _check_open(self, what: str) -> None:
+        if self._state != "open":
+            raise DataError(f"{self.path}: cannot {what} a writer that is {self._state}"
+                            + (" (an earlier error abandoned the file; nothing was written)"
+                               if self._state == "aborted" else ""))
+
+    def __del__(self):  # a writer dropped without close() leaves no partial file behind
+        if getattr(self, "_state", None) == "open":
+            self._abort()
+
     def _abort(self) -> None:
+        self._state = "aborted"
         f, self._f = getattr(self, "_f", None), None
         if f is not None:
             try:

@@ -147,7 +147,8 @@ def fit(store, spec: FeatureSpec, *, subjects=None, exclude=None, chunk: int = 2
         elif d.method == "quantile":
             edges[name] = fit_edges(np.concatenate(kept[name]), d, name)
         elif d.method == "otsu":
-            h, e = counts[name], np.linspace(lo[name], hi[name], len(counts[name]) + 1)
+            # the bin edges np.histogram uses over [lo, hi] (widened by 0.5 each way if lo == hi)
+            h, e = counts[name], np.histogram_bin_edges(np.array([lo[name], hi[name]]), bins=len(counts[name]))
             edges[name] = (otsu_of_histogram(h, e),) if d.levels == 2 else multi_otsu_of_histogram(h, e, d.levels)
         elif d.method == "robust":
             ranks, bins, cum = wanted[name]

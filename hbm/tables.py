@@ -88,8 +88,11 @@ def dirichlet_draws(key: jax.Array, concentration, dtype=jnp.float32) -> jax.Arr
     a = np.asarray(concentration, np.float64)
     if a.ndim == 0:
         raise ValueError("concentration needs a last axis of states")
-    d = np.exp(log_dirichlet_draws(host_rng(key), a)).astype(np.dtype(dtype))
-    return jnp.asarray(np.maximum(d, np.finfo(d.dtype).tiny))
+    if not np.all((a > 0) & np.isfinite(a)):
+        bad = np.argwhere(~((a > 0) & np.isfinite(a)))[0]
+        raise ValueError(f"Dirichlet concentrations must be finite and > 0; got {a[tuple(bad)]!r} at {tuple(bad)}")
+    d = jnp.asarray(np.exp(log_dirichlet_draws(host_rng(key), a)), dtype)  # float64 only under x64
+    return jnp.maximum(d, jnp.finfo(d.dtype).tiny)
 
 
 def random(network: Network, key: jax.Array, concentration: float = 1.0, n_draws: int | None = None,

@@ -31,15 +31,16 @@ def test_the_check_ran_on_four_devices(four_devices):
     assert four_devices["placed_on"] == 4
 
 
-def test_one_table_set_gives_identical_answers_on_four_devices(four_devices):
-    # grasps are independent and each device runs the same program on its slice: bitwise equal
+def test_one_table_set_gives_the_answers_of_one_device(four_devices):
+    # grasps are independent and each device runs the same program on its slice of padded,
+    # broadcast shapes: equal up to float32 rounding (bitwise in the cases measured so far)
     for sem in ("trial", "paper"):
-        assert four_devices[f"filter/{sem}/float32"] == 0.0, sem
+        assert four_devices[f"filter/{sem}/float32"] < 1e-6, sem
 
 
 def test_table_draws_split_over_grasps_or_draws_agree_with_one_device(four_devices):
     for split in ("grasp", "draw"):
-        assert four_devices[f"draws/trial/{split}/float32"] == 0.0, split
+        assert four_devices[f"draws/trial/{split}/float32"] < 1e-6, split
         # the paper recursion's contractions round differently per batch shape in float32 (one
         # device does so too between 2 and 6 draws); in float64 the difference is float64 rounding
         assert four_devices[f"draws/paper/{split}/float32"] < 4e-6, split

@@ -144,3 +144,38 @@ def test_the_writer_names_a_stream_of_the_wrong_width(flex, tmp_path):
         with fd.StoreWriter(tmp_path / "d.nc", ds.rig, ds.labels) as w:
             w.append([bad])
     assert list(tmp_path.iterdir()) == []
+
+
+def test_duplicate_ids_and_a_spent_writer_are_errors_not_files(flex, tmp_path):
+    _, ds = flex
+    p = tmp_path / "dup.nc"
+    w = fd.StoreWriter(p, ds.rig, ds.labels)
+    w.append(ds.trials[:2])
+    with pytest.raises(fd.DataError, match="duplicate trial ids"):
+        w.append(ds.trials[1:3])
+    # the failed append abandoned the file: no later call may pretend it was written
+    for call in (lambda: w.append(ds.trials[5:6]), w.close):
+        with pytest.raises(fd.DataError, match="aborted"):
+            call()
+    assert list(tmp_path.iterdir()) == []
+    # a file with duplicate ids (written by other means) is refused by the lazy reader too
+    x = fd.to_xarray(fd.Dataset(ds.trials[:2], ds.rig))
+    x = x.assign_coords(trial=["same", "same"])
+    x.to_netcdf(tmp_path / "other.nc", engine="h5netcdf")
+    with pytest.raises(fd.DataError, match="duplicate trial ids"):
+        fd.open_store(tmp_path / "other.nc")
+
+
+def test_a_constant_otsu_feature_streams_to_the_in_memory_edges(flex, tmp_path):
+    st, ds = flex
+    flat = tuple(fd.build_trial(t.trial_id, t.subject,
+                                {"flex": fd.Stream(t.streams["flex"].time, np.full_like(t.streams["flex"].values, 0.3))},
+                                dict(t.labels), ds.rig) for t in ds.trials)
+    flat = fd.Dataset(flat, ds.rig)
+    p = _written_in_chunks(flat, tmp_path / "flat.nc", 7)
+    with fd.open_store(p) as store, warnings.catch_warnings():
+        warnings.simplefilter("ignore", fspec.FeatureWarning)
+        for sp in _variants(st.features):
+            want = fspec.fit(fspec.continuous(flat, sp), sp, ds.rig)
+            got = stream.fit(store, sp, chunk=6)
+            assert got.edges == want.edges
