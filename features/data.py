@@ -412,9 +412,12 @@ class Store:
             raise DataError(f"{path}: not a readable dataset file ({type(e).__name__}: {str(e)[:120]})") from None
         try:
             self.rig, self.trial_ids, self.subjects, self.labels, self._counts = _header(self._ds, str(path))
-        except Exception:
+        except DataError:
             self._ds.close()
             raise
+        except (OSError, RuntimeError, KeyError, ValueError) as e:  # h5py on a damaged file
+            self._ds.close()
+            raise DataError(f"{path}: not a readable dataset file ({type(e).__name__}: {str(e)[:120]})") from None
         self._ends = {name: np.cumsum(c) for name, c in self._counts.items()}
 
     def __len__(self) -> int:
@@ -463,8 +466,15 @@ class Store:
             # consecutive runs are read in one slice each
             breaks = np.flatnonzero(np.diff(part) != 1) + 1
             for run in np.split(part, breaks):
-                trials += _trials(self._ds, self.rig, self.trial_ids, self.subjects, self.labels, self._counts,
-                                  int(run[0]), int(run[-1]) + 1, self._ends)
+                try:
+                    trials += _trials(self._ds, self.rig, self.trial_ids, self.subjects, self.labels, self._counts,
+                                      int(run[0]), int(run[-1]) + 1, self._ends)
+                except DataError:
+                    raise
+                except (OSError, RuntimeError, KeyError) as e:  # h5py on a damaged data region
+                    raise DataError(f"{self.path}: cannot read trials {self.trial_ids[run[0]]!r}.."
+                                    f"{self.trial_ids[run[-1]]!r} ({type(e).__name__}: {str(e)[:120]}); "
+                                    f"the file is damaged") from None
             yield Dataset(tuple(trials), self.rig)
 
 
@@ -515,13 +525,14 @@ class StoreWriter:
             for s in rig.sensors:
                 v = f.create_variable(f"{s.name}_channel", (f"{s.name}_channel",), dtype=text)
                 v[:] = np.array(s.channels, dtype=object)
-                c = f.create_variable(f"{s.name}_count", ("trial",), np.int64, chunks=(4096,))
+                c = f.create_variable(f"{s.name}_count", ("trial",), np.int64, chunks=(4096,), fletcher32=True)
                 c.attrs["sample_dimension"] = f"{s.name}_obs"
-                t = f.create_variable(f"{s.name}_time", (f"{s.name}_obs",), np.float64, chunks=(65536,))
+                t = f.create_variable(f"{s.name}_time", (f"{s.name}_obs",), np.float64, chunks=(65536,),
+                                      fletcher32=True)
                 t.attrs["units"] = "s"
                 rows = max(1, 65536 // max(1, s.n_channels))
                 v = f.create_variable(s.name, (f"{s.name}_obs", f"{s.name}_channel"), np.float64,
-                                      chunks=(rows, s.n_channels))
+                                      chunks=(rows, s.n_channels), fletcher32=True)
                 v.attrs["units"] = s.unit
             for lab in self.labels:
                 f.create_variable(f"label_{lab}", ("trial",), dtype=text)

@@ -179,3 +179,25 @@ def test_a_constant_otsu_feature_streams_to_the_in_memory_edges(flex, tmp_path):
             want = fspec.fit(fspec.continuous(flat, sp), sp, ds.rig)
             got = stream.fit(store, sp, chunk=6)
             assert got.edges == want.edges
+
+
+def test_a_damaged_file_is_an_error_naming_it(flex, tmp_path):
+    """The samples carry Fletcher-32 checksums: garbage written over the file is found when read,
+    and named, never read as data."""
+    _, ds = flex
+    p = _written_in_chunks(ds, tmp_path / "d.nc", 50)
+    raw = bytearray(p.read_bytes())
+    refused = 0
+    for frac in (0.3, 0.5, 0.7, 0.9):
+        bad = tmp_path / f"bad{frac}.nc"
+        b = bytearray(raw)
+        at = int(len(b) * frac)
+        b[at:at + 4096] = bytes(range(256)) * 16
+        bad.write_bytes(bytes(b))
+        for read in (lambda: [0 for _ in fd.open_store(bad).chunks(16)], lambda: fd.load(bad)):
+            try:
+                read()
+            except fd.DataError as e:
+                assert str(bad) in str(e)
+                refused += 1
+    assert refused == 8
