@@ -65,16 +65,18 @@ def fit(store, spec: FeatureSpec, *, subjects=None, exclude=None, chunk: int = 2
         progress: optional ``callable(str)`` told each pass's progress.
     """
     spec = spec.check(store.rig)
-    feats = [f for f in spec.features]
+    feats = spec.features
     say = progress or (lambda msg: None)
+    n_trials = len(store.indices(subjects, exclude))
+    if n_trials == 0:
+        raise ValueError("fitting a discretiser needs at least one training trial")
 
     def passes(what):
-        n = len(store.indices(subjects, exclude))
         done = 0
         for part in store.chunks(chunk, subjects, exclude):
             items = _continuous(part, spec)
             done += len(part)
-            say(f"{what}: {done}/{n} trials")
+            say(f"{what}: {done}/{n_trials} trials")
             yield items
 
     # pass 1: counts, minima, maxima (and every value of quantile features)
@@ -90,8 +92,6 @@ def fit(store, spec: FeatureSpec, *, subjects=None, exclude=None, chunk: int = 2
                 lo[f.name], hi[f.name] = min(lo[f.name], float(x.min())), max(hi[f.name], float(x.max()))
             if f.name in kept:
                 kept[f.name].append(x)
-    if not any(n.values()) and not store.indices(subjects, exclude).size:
-        raise ValueError("fitting a discretiser needs at least one training trial")
     for f in feats:
         if n[f.name] == 0 and not f.label:
             raise DataError(f"feature {f.name!r}: no valid training samples")
@@ -118,14 +118,14 @@ def fit(store, spec: FeatureSpec, *, subjects=None, exclude=None, chunk: int = 2
         if f.name in hist and hist[f.name][0] == "fine":
             total = n[f.name]
             cum = np.cumsum(counts[f.name])
-            ranks = {}
+            ranks = []  # (lower rank, upper rank, weight) per percentile, in order
             for q in f.discretise.percentiles:
                 q = np.float64(q) / 100
                 vi = total * q + (1 + q * (1 - 1 - 1)) - 1   # numpy's virtual index, method "linear"
                 below = int(np.floor(vi))
                 lo_r, hi_r = min(max(below, 0), total - 1), min(max(below + 1, 0), total - 1)
-                ranks[float(q)] = (lo_r, hi_r, float(vi - below))
-            need = {r for lo_r, hi_r, _ in ranks.values() for r in (lo_r, hi_r)}
+                ranks.append((lo_r, hi_r, float(vi - below)))
+            need = {r for lo_r, hi_r, _ in ranks for r in (lo_r, hi_r)}
             bins = {r: int(np.searchsorted(cum, r, side="right")) for r in need}
             wanted[f.name] = (ranks, bins, cum)
     picked = {name: {b: [] for b in set(w[1].values())} for name, w in wanted.items()}
@@ -156,7 +156,7 @@ def fit(store, spec: FeatureSpec, *, subjects=None, exclude=None, chunk: int = 2
             for r, b in bins.items():
                 inside = np.sort(np.concatenate(picked[name][b]))
                 values[r] = float(inside[r - (cum[b - 1] if b else 0)])
-            p_lo, p_hi = (_linear_percentile(values[a], values[b], g) for a, b, g in ranks.values())
+            p_lo, p_hi = (_linear_percentile(values[a], values[b], g) for a, b, g in ranks)
             L = d.levels
             edges[name] = tuple(p_lo + k * (p_hi - p_lo) / L for k in range(1, L))
         else:  # pragma: no cover - Discretise.check names the methods
