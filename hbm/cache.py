@@ -34,8 +34,12 @@ from pathlib import Path
 
 ENV = "GRASP_HBM_CACHE"
 _OFF = {"off", "0", "no", "false", "none"}
-#: compilations faster than this are not written (loading a tiny program costs about as much)
-MIN_COMPILE_S = 0.2
+#: compilations faster than this are not written. 0: every program, the op-by-op ones included.
+#: A NUTS run compiles hundreds of single primitives outside ``jit`` (NumPyro's initialisation,
+#: key splits, array preparation) at 0.05-0.3 s each; loading them from disk is faster. Measured
+#: (docs/architecture.md): a small pooled and a hierarchical NUTS fit, warm, 39.4 s with 0.2 s
+#: here, 24.9 s with 0; the folder grew from 2.1 to 4.6 MB.
+MIN_COMPILE_S = 0.0
 
 _state: dict = {"folder": None, "decided": False}
 

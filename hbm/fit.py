@@ -331,7 +331,6 @@ def mcmc(network: Network, data: Mapping[str, object], key: jax.Array, prior: _p
             with the figures.
         UserWarning: a table row without any data (its posterior is its prior), naming it.
     """
-    import arviz as az
     from numpyro.infer import MCMC, NUTS
 
     s = (nuts or NutsSettings()).replace(**settings)
@@ -374,9 +373,8 @@ def mcmc(network: Network, data: Mapping[str, object], key: jax.Array, prior: _p
         theta = _model.draw_subject_tables(stats, samples, k_theta) if collapsed else {}
         theta = {k: np.asarray(v) for k, v in theta.items()}
         dims, coords = _model.dims_and_coords(network, hierarchical, stats.groups)
-        idata = az.from_numpyro(run, dims={k: v for k, v in dims.items()
-                                           if not (collapsed and k.startswith("theta_"))}, coords=coords,
-                                log_likelihood=False)  # the "loglik" factor is not a pointwise likelihood
+        idata = _inference_data(run, {k: v for k, v in dims.items() if not (collapsed and k.startswith("theta_"))},
+                                coords)
     if collapsed:
         import xarray as xr
 
@@ -391,7 +389,6 @@ def _mcmc_dynamic(network, data, key, prior, latent, s, mask, trial_axes, progre
     """Pooled NUTS for a dynamic network: the forward algorithm's exact log likelihood, latent
     chains summed out (:func:`hbm.model.dynamic_pooled_model`); started at the EM estimate when
     something is latent (``init="auto"``), as for static networks."""
-    import arviz as az
     from numpyro.infer import MCMC, NUTS
 
     from hbm import learn
@@ -410,8 +407,30 @@ def _mcmc_dynamic(network, data, key, prior, latent, s, mask, trial_axes, progre
     with _double_precision():
         run.run(key, evidence, alpha)
         dims, coords = _model.dims_and_coords(network, False)
-        idata = az.from_numpyro(run, dims=dims, coords=coords, log_likelihood=False)
+        idata = _inference_data(run, dims, coords)
     return _posterior(network, idata, False, (), prior.name, s.num_chains)
+
+
+def _inference_data(run, dims, coords):
+    """ArviZ InferenceData of a finished NumPyro run: the posterior draws and the sampler's
+    statistics, as ``az.from_numpyro`` names them. Not ``az.from_numpyro`` itself: it traces the
+    model once more to find observed sites (there are none: the likelihood is a ``factor``) and
+    so draws every table from its prior op by op, one XLA compilation per table shape (28 s of
+    a short pooled run with P latent under load)."""
+    import arviz as az
+
+    samples = {k: np.asarray(v) for k, v in run.get_samples(group_by_chain=True).items()}
+    rename = {"potential_energy": "lp", "adapt_state.step_size": "step_size", "num_steps": "n_steps",
+              "accept_prob": "acceptance_rate"}
+    stats = {}
+    for name, value in run.get_extra_fields(group_by_chain=True).items():
+        if isinstance(value, (dict, tuple)):
+            continue
+        value = np.asarray(value)
+        stats[rename.get(name, name)] = -value if name == "potential_energy" else value
+        if name == "num_steps":
+            stats["tree_depth"] = np.log2(value).astype(int) + 1
+    return az.from_dict(posterior=samples, sample_stats=stats, dims=dims, coords=coords)
 
 
 def _start_at(network: Network, init: Mapping):

@@ -25,6 +25,23 @@ settings.register_profile(
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
+#: Test files by their measured cost, the dearest first (2026-12-18, 2 processes on 2 cores:
+#: test_scripts + test_benchmarks 557 s, test_fit 245 s, test_cli 228 s, ...). pytest-xdist hands
+#: whole files (--dist loadfile) to whichever process is free in collection order, and pyproject
+#: turns off its own reordering by test count; starting with the longest files is the
+#: longest-processing-time rule, so no long file starts last and becomes the run's tail. Files
+#: not named keep their order after these. The order changes no test's outcome: every file
+#: builds its own fixtures.
+DEAREST_FIRST = ("test_scripts.py", "test_cli.py", "test_fit.py", "test_dynamic.py", "test_notebooks.py",
+                 "test_benchmarks.py", "test_study_dynamic.py", "test_study.py", "test_shard.py",
+                 "test_hostile.py", "test_infer.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(DEAREST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: order within a file kept
+
+
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_programs():
     """Drop JAX's compiled programs after each test module. Every XLA executable keeps its own

@@ -1,10 +1,10 @@
-"""Every experiment and benchmark script runs with tiny arguments, so none silently rots."""
+"""Every experiment script runs with tiny arguments, so none silently rots (the benchmark
+scripts: tests/test_benchmarks.py; two files, so that the test processes can share them out)."""
 
 import json
 
 import pytest
 
-from benchmarks import query_throughput
 from experiments import quickstart
 
 
@@ -29,18 +29,6 @@ def test_quickstart_refuses_non_empty_out_and_unknown_prior(tmp_path, capsys):
     assert e.value.code == 2 and "unknown prior 'flat'" in capsys.readouterr().err
 
 
-def test_query_throughput_tiny():
-    r = query_throughput.main(["--trials", "20", "--samples", "7", "--pgmpy-rows", "3", "--repeats", "1"])
-    assert r["hbm_trial_samples_per_s"] > 0 and r["ratio_paper"] > 0
-
-
-def test_feature_extraction_benchmark_tiny():
-    from benchmarks import feature_extraction
-
-    r = feature_extraction.main(["--trials", "8", "--seconds", "1.5"])
-    assert r["trials"] == 8 and r["recovery"]["all"] > 0.9
-
-
 def test_pooling_checks_tiny(tmp_path):
     import warnings
 
@@ -56,70 +44,12 @@ def test_pooling_checks_tiny(tmp_path):
     assert json.loads((tmp_path / "checks.json").read_text())["latent"]["em_max_abs_error"] >= 0
 
 
-def test_hierarchical_nuts_benchmark_tiny():
-    import warnings
-
-    from benchmarks import hierarchical_nuts
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        r = hierarchical_nuts.main(["--subjects", "2", "--reps", "1", "--samples", "4", "--chains", "2",
-                                    "--warmup", "10", "--draws", "10"])
-    assert r["ratio"] > 0
-
-
 def test_latent_power_experiment_tiny():
     from experiments import latent_power
 
     r = latent_power.main(["--seeds", "0", "--subjects", "2", "--reps", "1", "--samples", "15", "--priors",
                            "uniform", "--bootstrap", "20"])
     assert set(r["results"]) == {"P labelled / uniform", "P latent / uniform"}
-
-
-def test_study_benchmarks_tiny():
-    from benchmarks import dataset_store, study_end_to_end
-
-    r = dataset_store.main(["--trials", "12", "--seconds", "0.5", "--channels", "3"])
-    assert r["speedup"] > 0
-    r = study_end_to_end.main(["--trials", "15", "--min-seconds", "0.5", "--max-seconds", "1", "--priors", "uniform"])
-    assert r["trials"] == 15 and r["total_s"] > 0
-
-
-def test_cli_startup_benchmark(tmp_path):
-    from benchmarks import cli_startup
-
-    assert cli_startup.main(["--repeats", "1", "--json", str(tmp_path / "s.json")]) == 0
-    rows = json.loads((tmp_path / "s.json").read_text())["rows"]
-    assert set(rows) == set(cli_startup.CASES)
-    assert all(r["median_s"] > 0 for r in rows.values())
-
-
-def test_dynamic_filter_benchmark_tiny():
-    from benchmarks import dynamic_filter
-
-    r = dynamic_filter.main(["--trials", "6", "--samples", "5", "--repeats", "1"])
-    assert r["eq1_dynamic"]["samples_per_s"] > 0
-    # the associative-scan alternative computes the same answers
-    assert r["eq1_dynamic, associative scan"]["max_abs_difference"] < 1e-4
-
-
-def test_predictive_throughput_benchmark_tiny():
-    from benchmarks import predictive_throughput
-
-    r = predictive_throughput.main(["--draws", "8", "--grasps", "3", "--samples", "5", "--repeats", "1"])
-    assert set(r["rows"]) == {"filter, draw axis", "infer.predictive", "collapsed.predictive",
-                                 "collapsed, P latent"}
-    assert all(x["draw_samples_per_s"] > 0 for x in r["rows"].values())
-
-
-def test_scaling_benchmarks_tiny():
-    from benchmarks import out_of_core, sharding
-
-    r = sharding.main(["--grasps", "16", "--draws", "4", "--samples", "5", "--repeats", "1", "--devices", "1", "2"])
-    assert [x["devices"] for x in r["results"]] == [1, 2]
-    assert all(row["max_diff"] < 1e-5 for x in r["results"] for row in x["rows"].values())
-    r = out_of_core.main(["--trials", "40", "--seconds", "1", "--chunk", "16"])
-    assert r["write"]["trials"] == 40 and r["max_diff"] == 0.0
 
 
 def test_rhat_noise_experiment_tiny():
