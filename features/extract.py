@@ -44,7 +44,7 @@ def finger_flexure(glove: np.ndarray, layout: GloveLayout) -> dict:
 
 
 def continuous(resampled: Resampled, tactile_layout: TactileLayout, glove_layout: GloveLayout,
-               window: int = 9, polyorder: int = 2) -> Continuous:
+               window: int | None = None, polyorder: int = 2) -> Continuous:
     """Force activations, flexures, speed (and the power label) of one resampled trial."""
     spec = _spec.paper_features(resampled.rate, window=window, polyorder=polyorder,
                                 tactile_layout=tactile_layout, glove_layout=glove_layout)
@@ -52,7 +52,7 @@ def continuous(resampled: Resampled, tactile_layout: TactileLayout, glove_layout
 
 
 def fit_discretiser(items: Sequence[Continuous], method: str = "range", speed_threshold: float | None = None,
-                    rate: float = DEFAULT_RATE, window: int = 9, polyorder: int = 2) -> Discretiser:
+                    rate: float = DEFAULT_RATE, window: int | None = None, polyorder: int = 2) -> Discretiser:
     """Fit level edges on training trials' valid samples (the paper's features)."""
     if method not in ("range", "quantile"):
         raise ValueError(f"method must be 'range' or 'quantile', got {method!r}")
@@ -68,7 +68,7 @@ def feature_set(items: Sequence[Continuous], discretiser: Discretiser):
 
 
 def extract(dataset: Dataset, discretiser: Discretiser | None = None, rate: float = DEFAULT_RATE,
-            method: str = "range", speed_threshold: float | None = None, window: int = 9,
+            method: str = "range", speed_threshold: float | None = None, window: int | None = None,
             polyorder: int = 2):
     """Raw trials -> ``(FeatureSet, discretiser)`` with the paper's features.
 

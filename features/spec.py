@@ -268,16 +268,36 @@ class FeatureSpec:
         return cls(tuple(Feature.from_dict(n, f) for n, f in d["features"].items()), float(d.get("rate", DEFAULT_RATE)))
 
 
+#: The span of the hand speed's Savitzky-Golay window (s): 9 samples at the paper's 30 Hz.
+SPEED_WINDOW_S = 0.3
+
+
+def speed_window(rate: float, seconds: float = SPEED_WINDOW_S, polyorder: int = 2) -> int:
+    """The Savitzky-Golay window (samples) spanning about ``seconds`` at ``rate`` Hz: the odd
+    number of samples nearest ``seconds * rate``, at least ``polyorder + 1`` (rounded up to odd).
+    A window fixed in samples would span 0.09 s at 100 Hz and 0.9 s at 10 Hz; in seconds the
+    smoothing (and the shortest velocity level it can follow) is the same at every rate."""
+    if not (rate > 0 and seconds > 0):
+        raise ValueError(f"speed_window: rate and seconds must be > 0, got {rate}, {seconds}")
+    n = max(int(round(seconds * rate)), polyorder + 1)
+    return n if n % 2 else n + 1
+
+
 def paper_features(rate: float = DEFAULT_RATE, method: str = "range", speed_threshold: float | None = None,
-                   window: int = 9, polyorder: int = 2, tactile_layout=None, glove_layout=None) -> FeatureSpec:
+                   window: int | None = None, polyorder: int = 2, tactile_layout=None,
+                   glove_layout=None) -> FeatureSpec:
     """The paper's features (section 4.2) on the paper's rig.
 
     ``method`` is the force and flexure discretiser (``range``, the paper's, or any other);
     V is slow/fast at ``speed_threshold`` (m/s) or Otsu's threshold; ``window`` / ``polyorder``
-    are the speed's Savitzky-Golay filter. The regions / finger come from the layouts'
+    are the speed's Savitzky-Golay filter (``window=None``: :func:`speed_window` of ``rate``,
+    0.3 s -- 9 samples at 30 Hz). The regions / finger come from the layouts'
     ``force_variables`` / ``flexure_variables`` (F1..F3 = index distal..proximal, X = index).
     """
     from features.layouts import cyberglove_22, tekscan_grip
+
+    if window is None:
+        window = speed_window(rate, polyorder=polyorder)
 
     tl, gl = tactile_layout or tekscan_grip(), glove_layout or cyberglove_22()
     levels = ("low", "medium", "high")

@@ -21,6 +21,37 @@ def test_features_of_rendered_demonstrations_give_back_the_levels(persistence):
         assert r[n] >= 0.99, (n, r)
 
 
+def test_every_feature_is_recovered_when_the_velocity_level_lasts():
+    """Issue 10, item 4: recovery per feature, V included, >= 0.97 at the demo's rendering when
+    the velocity level lasts (V | V[t-1], S, O, T with the demo's rows lifted: rho = 0.9, a level
+    >= 0.33 s on average). With V flipping every 33 ms (the demo's independent samples) V is
+    not recoverable from a 30 Hz camera, whatever the window: checked below as the contrast."""
+    from hbm import evaluation
+
+    net_v = networks.grasp_network(persistent=("V",))
+    got = {}
+    for rho in (0.9, 0.0):
+        pop = simulate.default_population(net_v, persistence={"V": rho})
+        sim = evaluation.simulate(jax.random.key(3), 2, 1, 90, network=net_v, population=pop)
+        fs, _ = extract.extract(sim.dataset)
+        got[rho] = simulate.recovery(sim.levels, fs)
+    for n in ("F1", "F2", "F3", "X", "V"):
+        assert got[0.9][n] >= 0.97, (n, got[0.9])
+    assert got[0.0]["V"] < 0.9, got[0.0]  # the contrast: the level flips faster than it can be seen
+
+
+def test_the_speed_window_spans_the_same_time_at_every_rate():
+    from features import spec
+
+    assert spec.speed_window(30.0) == 9  # the paper's window at its rate
+    assert [spec.speed_window(r) for r in (10.0, 40.0, 100.0)] == [3, 13, 31]
+    assert spec.speed_window(1.0) == 3  # at least polyorder + 1, odd
+    assert spec.paper_features(100.0)["V"].smoothing == 31
+    assert spec.paper_features(100.0, window=7)["V"].smoothing == 7
+    with pytest.raises(ValueError, match="rate and seconds"):
+        spec.speed_window(0.0)
+
+
 def test_persistence_keeps_the_tables_marginals():
     # 2 subjects x 32 design cells x 25 repetitions x 60 samples; kappa=inf: population tables.
     # P(F1 | P) estimated from all samples must match the table within 5 standard errors.
