@@ -92,3 +92,20 @@ def test_temporal_experiment_tiny(tmp_path):
     assert high["eq1_trial"]["mean"]["log_loss"] > high["oracle"]["mean"]["log_loss"] + 0.5
     lo, hi = high["eq1_trial"]["interval_first_seed"]["accuracy"]
     assert lo <= hi
+
+
+def test_motion_experiment_tiny(tmp_path):
+    """Velocity levels that last are recovered from the raw streams (each feature >= 0.97), and
+    both learners' coverage of the true population entries is reported per table."""
+    from experiments import motion
+
+    r = motion.main(["--seeds", "0", "--velocity-persistence", "0.9", "--subjects", "2", "--reps", "1",
+                     "--warmup", "20", "--draws", "20", "--out", str(tmp_path / "m")])
+    (run,) = r["runs"]
+    assert all(run["recovery"][n] >= 0.97 for n in ("F1", "F2", "F3", "X", "V")), run["recovery"]
+    assert set(run["coverage"]) == {"eq1 (independent samples)", "eq1 + V lag (the generator)"}
+    for c in run["coverage"].values():
+        assert 0 <= c["all"] <= 1 and c["entries"] > 0 and set(motion.SAMPLE_TABLES) <= set(c)
+    assert json.loads((tmp_path / "m" / "motion.json").read_text())["summary"]["rho=0.9"]
+    with pytest.raises(SystemExit):
+        motion.main(["--out", str(tmp_path / "m")])  # not empty: never overwritten
