@@ -25,6 +25,9 @@ import time
 import warnings
 from pathlib import Path
 
+#: trials per chunk of ``fit --data`` unless ``--chunk`` says otherwise
+DEFAULT_CHUNK = 256
+
 
 class UsageError(Exception):
     """A bad input found before any work: printed as one line, exit status 2."""
@@ -391,8 +394,9 @@ def _fit_stream(a, out: Path, prior: str) -> int:
     data_path = Path(a.data)
     disc_out = out.with_name(out.stem + ".discretiser.json")
     _check_out_file(disc_out, a.force)
-    if a.chunk < 1:
-        _fail(f"--chunk must be >= 1, got {a.chunk}")
+    chunk = DEFAULT_CHUNK if a.chunk is None else a.chunk
+    if chunk < 1:
+        _fail(f"--chunk must be >= 1, got {chunk}")
     if data_path.is_dir() and (data_path / fd.DATASET_FILE).is_file():
         data_path = data_path / fd.DATASET_FILE
     if not data_path.is_file():
@@ -404,14 +408,19 @@ def _fit_stream(a, out: Path, prior: str) -> int:
         with fd.open_store(data_path) as store:
             if a.exclude:
                 store.indices(exclude=a.exclude)  # unknown subjects: an error before any work
-            post, disc = pipeline.fit_stream(study, store, prior, exclude=a.exclude or None, chunk=a.chunk,
+            post, disc = pipeline.fit_stream(study, store, prior, exclude=a.exclude or None, chunk=chunk,
                                              progress=not a.no_progress)
             n = len(store.indices(exclude=a.exclude or None))
     except fd.DataError as e:
         _fail(str(e))
-    _write_file(out, a.force, lambda tmp: post.save(tmp, overwrite=True))
-    _write_file(disc_out, a.force, lambda tmp: disc.save(tmp, overwrite=True))
-    print(f"wrote {out} and {disc_out} (study {study.name}, prior {prior}, {n} trials streamed {a.chunk} at a time)")
+    from hbm.outputs import OutputExists, write_files
+
+    try:  # the two belong together: both or neither
+        write_files([(out, lambda tmp: post.save(tmp, overwrite=True)),
+                     (disc_out, lambda tmp: disc.save(tmp, overwrite=True))], a.force, say=_say)
+    except OutputExists as e:
+        _fail(str(e))
+    print(f"wrote {out} and {disc_out} (study {study.name}, prior {prior}, {n} trials streamed {chunk} at a time)")
     return 0
 
 
@@ -424,6 +433,9 @@ def cmd_fit(a) -> int:
     _not_an_input(out, a)
     if a.data:
         return _fit_stream(a, out, prior)
+    if a.chunk is not None:
+        _fail("--chunk applies to --data (a dataset file read a chunk of trials at a time); a --features file "
+              "is read whole: leave --chunk out")
     fs_path = Path(a.features)
     study = _study_or_paper(a)
     fs = _select(_load_features(fs_path, study if a.study else None), fs_path, exclude=a.exclude)
@@ -780,7 +792,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--data", help="or a dataset file (.nc), streamed a chunk of trials at a time in bounded "
                                   "memory: the study's features and counts, for a conjugate prior (writes the "
                                   "discretiser beside --out)")
-    p.add_argument("--chunk", type=int, default=256, help="trials per chunk with --data (default 256)")
+    p.add_argument("--chunk", type=int, help=f"trials per chunk with --data (default {DEFAULT_CHUNK})")
     p.add_argument("--prior", required=True, help=f"one of {', '.join(PRIORS)}")
     p.add_argument("--study", help="learn this study's network from its labels (latent variables summed out by "
                                    "NUTS); default the paper's study (Eq. 1)")

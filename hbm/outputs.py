@@ -124,6 +124,57 @@ def write_file(path: str | os.PathLike, write, force: bool = False, say=None) ->
         _ACTIVE.pop(str(tmp), None)
 
 
+def write_files(items, force: bool = False, say=None) -> list[Path]:
+    """Output files that belong together (a posterior and the discretiser it was coded with),
+    all or none: every ``write(tmp)`` of ``items`` (``(path, write)`` pairs) fills its temporary
+    sibling first, and only when all are written are they claimed, in order. If a claim fails
+    (a file appeared meanwhile), the files this call had already claimed under new names are
+    removed again, so no half set is left; a file that replaced an old one under ``force`` stays.
+
+    Raises:
+        OutputExists: a path exists (without ``force``), also if it appeared while writing.
+    """
+    paths = [Path(p) for p, _ in items]
+    for path in paths:
+        if path.exists() and not force:
+            raise OutputExists(f"{path} exists (use --force to replace it)")
+        if path.is_dir():
+            raise IsADirectoryError(f"output {path} is a directory, not a file")
+    tmps: list[Path] = []
+    path = tmp = None
+    try:
+        befores = []
+        for path, (_, write) in zip(paths, items):
+            _clean_stale(path, say or _say)
+            befores.append(_identity(path))
+            tmp = temp_sibling(path, path.suffix)
+            _ACTIVE[str(tmp)] = False
+            tmps.append(tmp)
+            write(tmp)
+        claimed = []
+        try:
+            for path, tmp, before in zip(paths, tmps, befores):
+                if force and before is not None and _identity(path) != before:
+                    raise OutputExists(f"{path} was replaced by another process while this one ran; this run's "
+                                       f"result is not kept")
+                claim_file(tmp, path, force and before is not None)
+                claimed.append((path, before is None))
+        except BaseException:
+            for q, new in claimed:
+                if new:
+                    q.unlink(missing_ok=True)
+            raise
+        return paths
+    except OSError as e:
+        if tmp is None:
+            raise
+        raise _as_output(e, tmp, path) from None
+    finally:
+        for t in tmps:
+            t.unlink(missing_ok=True)
+            _ACTIVE.pop(str(t), None)
+
+
 def _identity(path: Path):
     """What the output is now (None: absent), to tell whether someone replaced it meanwhile."""
     try:

@@ -196,3 +196,39 @@ def test_fit_streams_a_dataset_file_to_the_posterior_of_the_in_memory_fit(tmp_pa
         err = capsys.readouterr().err.strip()
         assert re.search(msg, err) and len(err.splitlines()) == 1, err
         assert not (tmp_path / "x.nc").exists() and not (tmp_path / "x.discretiser.json").exists()
+    # --chunk is for --data only: with a features file it is refused, not silently ignored
+    assert cli.main(["fit", "--study", "flex_glove", "--features", str(feat), "--prior", "bdeu", "--chunk", "8",
+                     "--out", str(tmp_path / "x.nc")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--chunk applies to --data" in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "x.nc").exists()
+
+
+def test_files_that_belong_together_are_written_all_or_none(tmp_path):
+    from hbm.outputs import OutputExists, write_files
+
+    a, b = tmp_path / "post.nc", tmp_path / "post.discretiser.json"
+    assert write_files([(a, lambda t: t.write_text("A")), (b, lambda t: t.write_text("B"))]) == [a, b]
+    assert a.read_text() == "A" and b.read_text() == "B"
+    a2, b2 = tmp_path / "p2.nc", tmp_path / "p2.json"
+
+    def second_fails(t):
+        raise OSError(28, "No space left on device")
+
+    with pytest.raises(OSError, match="No space left") as e:
+        write_files([(a2, lambda t: t.write_text("A")), (b2, second_fails)])
+    assert str(b2) in str(e.value)  # the error names the output, not its temporary file
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["post.discretiser.json", "post.nc"]  # nothing left
+
+    def appears_meanwhile(t):  # another process claims the second name while this one writes
+        t.write_text("B")
+        b2.write_text("theirs")
+
+    with pytest.raises(OutputExists):
+        write_files([(a2, lambda t: t.write_text("A")), (b2, appears_meanwhile)])
+    assert not a2.exists() and b2.read_text() == "theirs"  # the first is taken back; theirs is kept
+    with pytest.raises(OutputExists, match="exists"):
+        write_files([(a, lambda t: t.write_text("new")), (tmp_path / "new.json", lambda t: t.write_text("x"))])
+    assert a.read_text() == "A" and not (tmp_path / "new.json").exists()
+    write_files([(a, lambda t: t.write_text("A2")), (b, lambda t: t.write_text("B2"))], force=True)
+    assert a.read_text() == "A2" and b.read_text() == "B2"
