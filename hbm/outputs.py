@@ -128,8 +128,10 @@ def write_files(items, force: bool = False, say=None) -> list[Path]:
     """Output files that belong together (a posterior and the discretiser it was coded with),
     all or none: every ``write(tmp)`` of ``items`` (``(path, write)`` pairs) fills its temporary
     sibling first, and only when all are written are they claimed, in order. If a claim fails
-    (a file appeared meanwhile), the files this call had already claimed under new names are
-    removed again, so no half set is left; a file that replaced an old one under ``force`` stays.
+    (a file appeared, or one to be replaced was changed by another process meanwhile), every file
+    this call claimed is taken back -- a new name removed, a replaced file (``force``) restored
+    from the copy kept until the end -- so neither a half set nor a new file beside an old
+    partner is left.
 
     Raises:
         OutputExists: a path exists (without ``force``), also if it appeared while writing.
@@ -141,6 +143,7 @@ def write_files(items, force: bool = False, say=None) -> list[Path]:
         if path.is_dir():
             raise IsADirectoryError(f"output {path} is a directory, not a file")
     tmps: list[Path] = []
+    backups: list[tuple[Path, Path]] = []
     path = tmp = None
     try:
         befores = []
@@ -151,18 +154,31 @@ def write_files(items, force: bool = False, say=None) -> list[Path]:
             _ACTIVE[str(tmp)] = False
             tmps.append(tmp)
             write(tmp)
+        for path, before in zip(paths, befores):  # every check before the first claim
+            if before is not None and _identity(path) != before:
+                raise OutputExists(f"{path} was replaced by another process while this one ran; this run's "
+                                   f"result is not kept")
         claimed = []
         try:
             for path, tmp, before in zip(paths, tmps, befores):
-                if force and before is not None and _identity(path) != before:
-                    raise OutputExists(f"{path} was replaced by another process while this one ran; this run's "
-                                       f"result is not kept")
-                claim_file(tmp, path, force and before is not None)
-                claimed.append((path, before is None))
+                if before is not None:  # force: keep the old file until every claim is made
+                    bak = temp_sibling(path, ".old")
+                    _ACTIVE[str(bak)] = False
+                    backups.append((path, bak))
+                    bak.unlink()
+                    try:
+                        os.link(path, bak)
+                    except OSError:
+                        shutil.copy2(path, bak)
+                claim_file(tmp, path, before is not None)
+                claimed.append((path, before))
         except BaseException:
-            for q, new in claimed:
-                if new:
+            for q, before in claimed:
+                if before is None:
                     q.unlink(missing_ok=True)
+            for q, bak in backups:
+                if bak.exists():
+                    os.replace(bak, q)
             raise
         return paths
     except OSError as e:
@@ -170,7 +186,7 @@ def write_files(items, force: bool = False, say=None) -> list[Path]:
             raise
         raise _as_output(e, tmp, path) from None
     finally:
-        for t in tmps:
+        for t in tmps + [b for _, b in backups]:
             t.unlink(missing_ok=True)
             _ACTIVE.pop(str(t), None)
 

@@ -232,3 +232,36 @@ def test_files_that_belong_together_are_written_all_or_none(tmp_path):
     assert a.read_text() == "A" and not (tmp_path / "new.json").exists()
     write_files([(a, lambda t: t.write_text("A2")), (b, lambda t: t.write_text("B2"))], force=True)
     assert a.read_text() == "A2" and b.read_text() == "B2"
+
+    # under --force a failed claim restores what was replaced: never a new file beside an old partner
+    import os
+
+    def rewritten_meanwhile(t):
+        t.write_text("B3")
+        os.utime(b, ns=(1, 1))  # another process touches the old partner while this one writes
+
+    with pytest.raises(OutputExists, match="replaced by another process"):
+        write_files([(a, lambda t: t.write_text("A3")), (b, rewritten_meanwhile)], force=True)
+    assert a.read_text() == "A2" and b.read_text() == "B2"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["p2.json", "post.discretiser.json", "post.nc"]
+
+
+def test_a_failed_second_claim_under_force_restores_the_first(tmp_path, monkeypatch):
+    from hbm import outputs
+
+    a, b = tmp_path / "c.nc", tmp_path / "c.discretiser.json"
+    a.write_text("old A")
+    b.write_text("old B")
+    real, calls = outputs.claim_file, []
+
+    def second_fails(tmp, path, force=False):
+        calls.append(path)
+        if len(calls) == 2:
+            raise PermissionError(13, "Permission denied", str(tmp))
+        return real(tmp, path, force)
+
+    monkeypatch.setattr(outputs, "claim_file", second_fails)
+    with pytest.raises(PermissionError):
+        outputs.write_files([(a, lambda t: t.write_text("new A")), (b, lambda t: t.write_text("new B"))], force=True)
+    assert (a.read_text(), b.read_text()) == ("old A", "old B")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.discretiser.json", "c.nc"]  # no temporary left
