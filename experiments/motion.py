@@ -9,7 +9,10 @@ tables ``Dirichlet(kappa * population)``) is simulated from Eq. 1 with V's own l
 ``V | V[t-1], S, O, T`` (``hbm.networks.grasp_network(persistent=("V",))``), whose rows are the
 demo's lifted along time (``features.simulate.default_population``, ``hbm.tables.lift``): the
 same per-sample marginals, a velocity level lasting at least ``1 / (1 - rho)`` samples on
-average (0.33 s at rho = 0.9). Everything else is the demo's: raw streams rendered
+average (0.33 s at rho = 0.9). Subjects differ as in the demo (``--subject-scatter static``):
+each subject's rows are ``Dirichlet(kappa * static row)``, then lifted, so only the durations
+change with rho (``lifted`` draws them around the lifted rows instead: a small switching
+probability then scatters widely, and subjects differ far more in V). Everything else is the demo's: raw streams rendered
 (``features.simulate.render``), the paper's features extracted with the discretiser fitted on
 all trials, P labelled from the power stream.
 
@@ -24,7 +27,7 @@ Reported per seed and rho:
 
 A statistic over rho and seeds is the mean with its standard error over seeds.
 
-    python experiments/motion.py --out out/motion                   # 3 seeds x 2 rho, ~15 min
+    python experiments/motion.py --out out/motion                   # 3 seeds x 2 rho, ~6 min
     python experiments/motion.py --seeds 0 --subjects 3 --reps 1 --warmup 50 --draws 50   # quick
 """
 
@@ -50,6 +53,28 @@ def _coverage(draws, truth, prob=0.9) -> np.ndarray:
     return ((s.lower <= truth) & (truth <= s.upper)).ravel()
 
 
+def _static_scatter(key, net_v, static_population, rho: float, args):
+    """Level codes and raw streams whose subjects differ as the demo's do: each subject's rows
+    ``Dirichlet(kappa * static row)``, then lifted along time with ``rho`` (so the subjects'
+    per-sample marginals scatter as at rho = 0 and only the durations change)."""
+    import xarray as xr
+
+    from features import simulate
+    from hbm import tables
+
+    names = tuple(f"s{i + 1}" for i in range(args.subjects))
+    k_sub, k_lev, k_render = jax.random.split(key, 3)
+    own = simulate.subject_tables(net_v.without_lags(), static_population, k_sub, names, args.kappa)
+    parts = []
+    for s, k in zip(names, jax.random.split(k_lev, len(names))):
+        lifted = {n: np.asarray(t, np.float64) for n, t in tables.lift(net_v, own[s], {"V": rho}).items()}
+        lv, _ = simulate.paper_levels(net_v, lifted, k, subjects=(s,), repetitions=args.reps, n_samples=90,
+                                      kappa=np.inf)
+        parts.append(lv)
+    levels = xr.concat(parts, dim="trial")
+    return levels, simulate.render(levels, k_render)
+
+
 def one(seed: int, rho: float, args) -> dict:
     """One simulation: recovery per feature and the coverage of each learner."""
     import dataclasses
@@ -62,11 +87,15 @@ def one(seed: int, rho: float, args) -> dict:
     truth_static = simulate.default_population(net_v.without_lags())
     k_sim, k_fit = jax.random.split(jax.random.key(seed))
     t0 = time.perf_counter()
-    sim = evaluation.simulate(k_sim, args.subjects, args.reps, 90, args.kappa, network=net_v, population=truth_v)
+    if args.subject_scatter == "lifted":
+        sim = evaluation.simulate(k_sim, args.subjects, args.reps, 90, args.kappa, network=net_v, population=truth_v)
+        levels, dataset = sim.levels, sim.dataset
+    else:
+        levels, dataset = _static_scatter(k_sim, net_v, truth_static, rho, args)
     paper = study.paper()
-    fs, _ = spec.extract(sim.dataset, paper.features)
-    rec = simulate.recovery(sim.levels, fs)
-    out = {"seed": seed, "rho": rho, "trials": int(sim.levels.sizes["trial"]),
+    fs, _ = spec.extract(dataset, paper.features)
+    rec = simulate.recovery(levels, fs)
+    out = {"seed": seed, "rho": rho, "trials": int(levels.sizes["trial"]), "subject_scatter": args.subject_scatter,
            "recovery": {k: float(v) for k, v in rec.items()}, "coverage": {}}
     nuts = {k: v for k, v in (("num_warmup", args.warmup), ("num_samples", args.draws)) if v is not None}
     paper = dataclasses.replace(paper, inference={**paper.inference, **nuts})
@@ -95,6 +124,10 @@ def main(argv=None) -> dict:
     ap.add_argument("--subjects", type=int, default=6)
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--kappa", type=float, default=50.0)
+    ap.add_argument("--subject-scatter", choices=("static", "lifted"), default="static",
+                    help="static (default): each subject's rows drawn around the static rows, then lifted, so "
+                         "subjects differ in V's marginal as in the demo; lifted: drawn around the lifted rows, "
+                         "so a small switching probability scatters widely and subjects differ far more")
     ap.add_argument("--warmup", type=int, help="NUTS warm-up per chain (default: the demo's)")
     ap.add_argument("--draws", type=int, help="NUTS draws per chain (default: the demo's)")
     ap.add_argument("--out", type=Path)
@@ -102,8 +135,18 @@ def main(argv=None) -> dict:
     for rho in args.velocity_persistence:
         if not 0.0 <= rho < 1.0:
             ap.error(f"--velocity-persistence must be in [0, 1), got {rho}")
-    if args.out is not None and args.out.exists() and any(args.out.iterdir()):
-        ap.error(f"--out {args.out} is not empty; choose a new folder")
+    for name, vals in (("--velocity-persistence", args.velocity_persistence), ("--seeds", args.seeds)):
+        if len(set(vals)) != len(vals):
+            ap.error(f"{name} names a value twice ({vals}): each run would count twice in the summary")
+    if args.out is not None:  # before any work: a run that cannot be written is not started
+        if args.out.exists() and not args.out.is_dir():
+            ap.error(f"--out {args.out} is a file, not a folder")
+        if args.out.exists() and any(args.out.iterdir()):
+            ap.error(f"--out {args.out} is not empty; choose a new folder")
+        try:
+            args.out.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            ap.error(f"--out {args.out}: cannot create it ({e.strerror})")
     runs = []
     todo = [(s, r) for r in args.velocity_persistence for s in args.seeds]
     for i, (seed, rho) in enumerate(todo, 1):
@@ -137,7 +180,6 @@ def main(argv=None) -> dict:
     result = {"settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
               "runs": runs, "summary": summary}
     if args.out is not None:
-        args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "motion.json").write_text(json.dumps(result, indent=2))
         print(f"wrote {args.out / 'motion.json'}")
     return result

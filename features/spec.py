@@ -273,12 +273,14 @@ SPEED_WINDOW_S = 0.3
 
 
 def speed_window(rate: float, seconds: float = SPEED_WINDOW_S, polyorder: int = 2) -> int:
-    """The Savitzky-Golay window (samples) spanning about ``seconds`` at ``rate`` Hz: the odd
-    number of samples nearest ``seconds * rate``, at least ``polyorder + 1`` (rounded up to odd).
-    A window fixed in samples would span 0.09 s at 100 Hz and 0.9 s at 10 Hz; in seconds the
-    smoothing (and the shortest velocity level it can follow) is the same at every rate."""
-    if not (rate > 0 and seconds > 0):
-        raise ValueError(f"speed_window: rate and seconds must be > 0, got {rate}, {seconds}")
+    """The Savitzky-Golay window (samples) spanning about ``seconds`` at ``rate`` Hz:
+    ``seconds * rate`` rounded to an integer (half to even), at least ``polyorder + 1``, then up
+    to the next odd number (25 Hz: 7.5 -> 8 -> 9 samples, 0.36 s). A window fixed in samples
+    would span 0.09 s at 100 Hz and 0.9 s at 10 Hz; in seconds the smoothing (and the shortest
+    velocity level it can follow) is about the same at every rate. A trial must be at least one
+    window long (:func:`hand_speed` says so, naming it)."""
+    if not (np.isfinite(rate) and np.isfinite(seconds) and rate > 0 and seconds > 0):
+        raise ValueError(f"speed_window: rate and seconds must be finite and > 0, got {rate}, {seconds}")
     n = max(int(round(seconds * rate)), polyorder + 1)
     return n if n % 2 else n + 1
 
@@ -493,7 +495,7 @@ class Discretiser:
     edges: dict
     method: str = "range"
     rate: float = DEFAULT_RATE
-    window: int = 9
+    window: int = 9  # the speed window of files of the first version (no spec), whatever their rate
     polyorder: int = 2
     meta: dict = field(default_factory=dict)
     states: dict = field(default_factory=dict)

@@ -20,7 +20,8 @@ Where the cache lives, first match wins:
 The package's own folders get one subfolder per machine kind (CPU architecture and feature
 flags, JAX version): a home folder shared by hosts of different CPUs never hands one host
 another's executables. The cache is trusted code -- keep it in a folder only you can write
-(JAX's documentation says the same). Deleting the folder is always safe.
+(JAX's documentation says the same). Deleting the folder is always safe; JAX sets no size limit
+unless ``JAX_COMPILATION_CACHE_MAX_SIZE`` (bytes) asks it to drop the least recently used entries.
 """
 
 from __future__ import annotations

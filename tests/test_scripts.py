@@ -104,8 +104,14 @@ def test_motion_experiment_tiny(tmp_path):
     (run,) = r["runs"]
     assert all(run["recovery"][n] >= 0.97 for n in ("F1", "F2", "F3", "X", "V")), run["recovery"]
     assert set(run["coverage"]) == {"eq1 (independent samples)", "eq1 + V lag (the generator)"}
-    for c in run["coverage"].values():
-        assert 0 <= c["all"] <= 1 and c["entries"] > 0 and set(motion.SAMPLE_TABLES) <= set(c)
+    # the entries counted: Eq. 1's sample-level tables, and the lag axis (<start>, slow, fast) on V's
+    static, lagged = (run["coverage"][k]["entries"] for k in ("eq1 (independent samples)", "eq1 + V lag (the generator)"))
+    assert static == 110 and lagged == 110 + 2 * 16
     assert json.loads((tmp_path / "m" / "motion.json").read_text())["summary"]["rho=0.9"]
-    with pytest.raises(SystemExit):
-        motion.main(["--out", str(tmp_path / "m")])  # not empty: never overwritten
+    tiny = ["--seeds", "0", "--subjects", "2", "--reps", "1", "--warmup", "5", "--draws", "5"]
+    for bad in (["--out", str(tmp_path / "m")],                    # not empty: never overwritten
+                ["--out", str(tmp_path / "m" / "motion.json")],    # a file
+                ["--velocity-persistence", "0.9", "0.9"],          # a run counted twice
+                ["--velocity-persistence", "1.0"]):
+        with pytest.raises(SystemExit):
+            motion.main(tiny + bad)

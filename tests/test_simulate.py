@@ -48,8 +48,10 @@ def test_the_speed_window_spans_the_same_time_at_every_rate():
     assert spec.speed_window(1.0) == 3  # at least polyorder + 1, odd
     assert spec.paper_features(100.0)["V"].smoothing == 31
     assert spec.paper_features(100.0, window=7)["V"].smoothing == 7
-    with pytest.raises(ValueError, match="rate and seconds"):
-        spec.speed_window(0.0)
+    assert spec.speed_window(25.0) == 9  # 7.5 rounds to 8, then up to odd
+    for bad in (0.0, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="rate and seconds"):
+            spec.speed_window(bad)
 
 
 def test_persistence_keeps_the_tables_marginals():
