@@ -34,9 +34,32 @@ class OutputExists(FileExistsError):
 _ACTIVE: dict = {}
 
 
+#: the claims of a :func:`write_files` set not yet complete: path -> (identity after the claim,
+#: the backup of the file it replaced or None); what :func:`abandon_all` takes back
+_UNFINISHED: dict = {}
+
+
+def _take_back(unfinished: dict) -> None:
+    """Undo claims of an unfinished set, newest first: a file this process claimed -- and that
+    nobody changed since -- is removed again, or the file it replaced is put back."""
+    for path, (ident, bak) in reversed(list(unfinished.items())):
+        p = Path(path)
+        if _identity(p) == ident:
+            if bak is not None and Path(bak).exists():
+                os.replace(bak, p)
+            elif bak is None:
+                p.unlink(missing_ok=True)
+        unfinished.pop(path, None)
+
+
 def abandon_all() -> None:
     """Remove every staging file and folder of this process and release the names it claimed
-    (for a signal handler that ends the process at once)."""
+    (for a signal handler that ends the process at once); a set of files half claimed is taken
+    back first (:func:`write_files`)."""
+    try:
+        _take_back(_UNFINISHED)
+    except OSError:
+        pass
     for path, claimed in list(_ACTIVE.items()):
         p = Path(path)
         if claimed:
@@ -128,65 +151,66 @@ def write_files(items, force: bool = False, say=None) -> list[Path]:
     """Output files that belong together (a posterior and the discretiser it was coded with),
     all or none: every ``write(tmp)`` of ``items`` (``(path, write)`` pairs) fills its temporary
     sibling first, and only when all are written are they claimed, in order. If a claim fails
-    (a file appeared, or one to be replaced was changed by another process meanwhile), every file
-    this call claimed is taken back -- a new name removed, a replaced file (``force``) restored
-    from the copy kept until the end -- so neither a half set nor a new file beside an old
-    partner is left.
+    (a file appeared, or one to be replaced was changed by another process meanwhile) or the
+    process is stopped between claims (an exception, SIGTERM through :func:`abandon_all`), every
+    file this call claimed and nobody changed since is taken back -- a new name removed, a
+    replaced file (``force``) restored from the hard link kept until the end -- so neither a half
+    set nor a new file beside an old partner is left. (A SIGKILL between the claims cannot be
+    undone.)
 
     Raises:
         OutputExists: a path exists (without ``force``), also if it appeared while writing.
     """
     paths = [Path(p) for p, _ in items]
+    if len(set(paths)) != len(paths):
+        raise ValueError(f"write_files: a path is named twice: {[str(p) for p in paths]}")
     for path in paths:
         if path.exists() and not force:
             raise OutputExists(f"{path} exists (use --force to replace it)")
         if path.is_dir():
             raise IsADirectoryError(f"output {path} is a directory, not a file")
+    befores = [_identity(path) for path in paths]  # before any work: what --force may replace
     tmps: list[Path] = []
-    backups: list[tuple[Path, Path]] = []
+    backups: list[Path] = []
     path = tmp = None
     try:
-        befores = []
         for path, (_, write) in zip(paths, items):
             _clean_stale(path, say or _say)
-            befores.append(_identity(path))
             tmp = temp_sibling(path, path.suffix)
             _ACTIVE[str(tmp)] = False
             tmps.append(tmp)
             write(tmp)
         for path, before in zip(paths, befores):  # every check before the first claim
-            if before is not None and _identity(path) != before:
-                raise OutputExists(f"{path} was replaced by another process while this one ran; this run's "
-                                   f"result is not kept")
-        claimed = []
+            if _identity(path) != before:
+                raise OutputExists(f"{path} was created or replaced by another process while this one ran; "
+                                   f"this run's result is not kept")
         try:
             for path, tmp, before in zip(paths, tmps, befores):
-                if before is not None:  # force: keep the old file until every claim is made
+                replacing = force and before is not None
+                bak = None
+                if replacing:  # keep the old file until every claim is made
                     bak = temp_sibling(path, ".old")
                     _ACTIVE[str(bak)] = False
-                    backups.append((path, bak))
+                    backups.append(bak)
                     bak.unlink()
                     try:
                         os.link(path, bak)
                     except OSError:
                         shutil.copy2(path, bak)
-                claim_file(tmp, path, before is not None)
-                claimed.append((path, before))
+                claim_file(tmp, path, replacing)
+                _UNFINISHED[str(path)] = (_identity(path), None if bak is None else str(bak))
         except BaseException:
-            for q, before in claimed:
-                if before is None:
-                    q.unlink(missing_ok=True)
-            for q, bak in backups:
-                if bak.exists():
-                    os.replace(bak, q)
+            _take_back({k: _UNFINISHED.pop(k) for k in [str(p) for p in paths] if k in _UNFINISHED})
             raise
+        for p in paths:
+            _UNFINISHED.pop(str(p), None)
         return paths
     except OSError as e:
         if tmp is None:
             raise
         raise _as_output(e, tmp, path) from None
     finally:
-        for t in tmps + [b for _, b in backups]:
+        for t in tmps + backups:
             t.unlink(missing_ok=True)
             _ACTIVE.pop(str(t), None)
 

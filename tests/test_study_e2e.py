@@ -265,3 +265,41 @@ def test_a_failed_second_claim_under_force_restores_the_first(tmp_path, monkeypa
         outputs.write_files([(a, lambda t: t.write_text("new A")), (b, lambda t: t.write_text("new B"))], force=True)
     assert (a.read_text(), b.read_text()) == ("old A", "old B")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["c.discretiser.json", "c.nc"]  # no temporary left
+
+
+def test_write_files_never_replaces_a_file_that_appeared_and_signals_take_a_half_set_back(tmp_path, monkeypatch):
+    from hbm import outputs
+
+    a, b = tmp_path / "a.nc", tmp_path / "a.json"
+
+    def write_a(t):  # another process creates the second name while the first is written
+        t.write_text("A")
+        b.write_text("theirs")
+
+    with pytest.raises(outputs.OutputExists, match="created or replaced by another process"):
+        outputs.write_files([(a, write_a), (b, lambda t: t.write_text("B"))])
+    assert b.read_text() == "theirs" and not a.exists()
+    with pytest.raises(ValueError, match="named twice"):
+        outputs.write_files([(a, lambda t: t.write_text("1")), (a, lambda t: t.write_text("2"))])
+
+    # SIGTERM between the two claims (grasp-hbm's handler calls abandon_all, then exits at once)
+    a.write_text("old A")
+    b.write_text("old B")
+    real, calls = outputs.claim_file, []
+
+    class Exited(BaseException):
+        pass
+
+    def terminated(tmp, path, force=False):
+        calls.append(path)
+        if len(calls) == 2:
+            outputs.abandon_all()
+            at_exit.append((a.read_text(), b.read_text(), sorted(p.name for p in tmp_path.iterdir())))
+            raise Exited  # stands for os._exit: nothing after it runs
+        return real(tmp, path, force)
+
+    at_exit = []
+    monkeypatch.setattr(outputs, "claim_file", terminated)
+    with pytest.raises(Exited):
+        outputs.write_files([(a, lambda t: t.write_text("new A")), (b, lambda t: t.write_text("new B"))], force=True)
+    assert at_exit == [("old A", "old B", ["a.json", "a.nc"])]  # taken back before the exit, nothing left
