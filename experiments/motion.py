@@ -46,6 +46,12 @@ import numpy as np
 SAMPLE_TABLES = ("P", "F1", "F2", "F3", "X", "V")
 
 
+def _mean_se(values) -> tuple:
+    """Mean over seeds and its standard error (None from a single seed)."""
+    v = np.asarray(values, np.float64)
+    return float(v.mean()), (float(v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else None)
+
+
 def _coverage(draws, truth, prob=0.9) -> np.ndarray:
     from hbm.infer import summarize
 
@@ -162,15 +168,9 @@ def main(argv=None) -> dict:
     summary = {}
     for rho in args.velocity_persistence:
         rs = [r for r in runs if r["rho"] == rho]
-        row = {}
-        for k in rs[0]["recovery"]:
-            v = np.array([r["recovery"][k] for r in rs])
-            row[f"recovery {k}"] = (float(v.mean()), float(v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else None)
-        for name in rs[0]["coverage"]:
-            for k in ("all",) + SAMPLE_TABLES:
-                v = np.array([r["coverage"][name][k] for r in rs])
-                row[f"coverage {name} {k}"] = (float(v.mean()),
-                                               float(v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else None)
+        row = {f"recovery {k}": _mean_se([r["recovery"][k] for r in rs]) for k in rs[0]["recovery"]}
+        row.update({f"coverage {name} {k}": _mean_se([r["coverage"][name][k] for r in rs])
+                    for name in rs[0]["coverage"] for k in ("all",) + SAMPLE_TABLES})
         summary[f"rho={rho:g}"] = row
     print(f"\nmean +- standard error over seeds {args.seeds}:")
     for key, row in summary.items():

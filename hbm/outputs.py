@@ -117,6 +117,13 @@ def temp_sibling(path: str | os.PathLike, suffix: str = "") -> Path:
     return Path(tmp)
 
 
+def _check_output(path: Path, force: bool) -> None:
+    if path.exists() and not force:
+        raise OutputExists(f"{path} exists (use --force to replace it)")
+    if path.is_dir():
+        raise IsADirectoryError(f"output {path} is a directory, not a file")
+
+
 def write_file(path: str | os.PathLike, write, force: bool = False, say=None) -> Path:
     """Write one output file whole or not at all: ``write(tmp)`` fills a temporary sibling,
     which then claims ``path`` (:func:`claim_file`). On any error, the temporary file is
@@ -126,10 +133,7 @@ def write_file(path: str | os.PathLike, write, force: bool = False, say=None) ->
         OutputExists: ``path`` exists (without ``force``), also if it appeared while writing.
     """
     path = Path(path)
-    if path.exists() and not force:
-        raise OutputExists(f"{path} exists (use --force to replace it)")
-    if path.is_dir():
-        raise IsADirectoryError(f"output {path} is a directory, not a file")
+    _check_output(path, force)
     _clean_stale(path, say or _say)
     before = _identity(path)
     tmp = temp_sibling(path, path.suffix)
@@ -165,10 +169,7 @@ def write_files(items, force: bool = False, say=None) -> list[Path]:
     if len(set(paths)) != len(paths):
         raise ValueError(f"write_files: a path is named twice: {[str(p) for p in paths]}")
     for path in paths:
-        if path.exists() and not force:
-            raise OutputExists(f"{path} exists (use --force to replace it)")
-        if path.is_dir():
-            raise IsADirectoryError(f"output {path} is a directory, not a file")
+        _check_output(path, force)
     befores = [_identity(path) for path in paths]  # before any work: what --force may replace
     tmps: list[Path] = []
     backups: list[Path] = []
