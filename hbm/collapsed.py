@@ -402,44 +402,59 @@ def _exact(network: Network, p: _Plan, tables: DirichletTables, ev: Mapping, val
 
     for every component d, then ``P(h | data_1..t) ∝ sum_d exp(...)`` -- no filter, no draws.
     The trial part is small and computed here; the closed terms and the sum over components run
-    in one compiled float64 program (:func:`_exact_sum`) over padded (bucketed) shapes."""
+    in one compiled float64 program (:func:`_exact_sum`) over padded (bucketed) shapes. The
+    grasps go through it sorted by length, so that each call stops at the end of its longest
+    grasp instead of the batch's."""
     hyp = p.hyp
     cards, hcfg = _hypotheses(network, hyp)
     g = int(np.prod(batch, dtype=int))
     if g == 0:
         raise ValueError(f"no grasps to answer: the evidence's batch shape is {batch}")
     d = tables.n_components
-    prior = _trial_prior(network, p, tables.mean(), ev, hcfg, batch)
-    # shapes padded to buckets: components (weight zero), grasps (copies of the first) and
+    valid = np.broadcast_to(valid, tuple(batch) + (t,)).reshape(g, t)
+    # each grasp's length: one past its last valid sample (the answer holds after it)
+    length = np.where(valid.any(-1), t - np.argmax(valid[:, ::-1], axis=-1), 0)
+    order = np.argsort(length, kind="stable")
+    prior = _trial_prior(network, p, tables.mean(), ev, hcfg, batch)[:, :, order]
+    # shapes padded to buckets: components (weight zero), grasps (impossible, so ignored) and
     # samples (not valid) -- the compiled sum is reused across folds, priors and studies
     dp, tp = _bucket(d), _bucket(t)
     gb = min(_bucket(g), EXACT_GRASPS)
     gp = -(-g // gb) * gb
     prior = np.pad(prior, ((0, dp - d), (0, 0), (0, gp - g)), constant_values=-np.inf)
 
-    def pad(x, fill=0):  # (..., *batch, T) -> (..., gp, tp)
-        x = x.reshape(x.shape[:x.ndim - len(batch) - 1] + (g, t))
+    def pad(x, fill=0):  # (..., *batch, T) -> (..., gp, tp), grasps in length order
+        x = x.reshape(x.shape[:x.ndim - len(batch) - 1] + (g, t))[..., order, :]
         return np.pad(x, [(0, 0)] * (x.ndim - 2) + [(0, gp - g), (0, tp - t)], constant_values=fill)
 
-    closed, concs, ks = [], [], []
+    closed, concs, ks, hmaps = [], [], [], []
     for n in p.closed:
-        c = _Closed(network, n, hyp, ev, batch, t, valid)
-        hmap = _hypothesis_map(network, hyp, hcfg, c.hp)
+        c = _Closed(network, n, hyp, ev, batch, t, valid.reshape(tuple(batch) + (t,)))
         concs.append(np.pad(tables.concentration[n].reshape(d, -1), ((0, dp - d), (0, 0)), constant_values=1.0))
-        closed.append((pad(c.cell).astype(np.int32), pad(c.rows).astype(np.int32),
-                       pad(c.n_cell).astype(np.float64), pad(c.n_row).astype(np.float64), hmap))
+        closed.append(tuple(pad(x).astype(dt) for x, dt in ((c.cell, np.int32), (c.rows, np.int32),
+                                                             (c.n_cell, np.float64), (c.n_row, np.float64))))
+        hmaps.append(tuple(int(i) for i in _hypothesis_map(network, hyp, hcfg, c.hp)))
         ks.append(c.k)
-    valid_p = pad(np.asarray(valid).reshape(g, t), False).astype(bool)
+    block = _block(concs, ks, tp)
+    valid_p = pad(valid, False).astype(bool)
+    length_p = np.pad(length[order], (0, gp - g))
     parts = []
     with jax.enable_x64(True):
         concs_j = tuple(jnp.asarray(a) for a in concs)
         for s0 in range(0, gp, gb):
             sl = slice(s0, s0 + gb)
-            parts.append(np.asarray(_exact_sum(
-                jnp.asarray(prior[:, :, sl]), concs_j,
-                tuple((cl[:, sl], rw[:, sl], nc[:, sl], nr[:, sl], hm) for cl, rw, nc, nr, hm in closed),
-                jnp.asarray(valid_p[sl]), tuple(ks))))
-    log_joint = np.concatenate(parts, axis=1)[:, :g, :t]                      # (H, G, T)
+            prior_j = jnp.asarray(prior[:, :, sl])
+            closed_j = tuple(tuple(x[:, sl] for x in c) for c in closed)
+            if block:
+                steps = max(1, int(length_p[sl].max()))
+                out = _exact_sum(prior_j, concs_j, closed_j, jnp.asarray(valid_p[sl]), steps,
+                                 ks=tuple(ks), hmaps=tuple(hmaps), block=block)
+            else:
+                out = _exact_sum_log(prior_j, concs_j, tuple(c + (np.asarray(h, np.int32),) for c, h in
+                                                              zip(closed_j, hmaps)), jnp.asarray(valid_p[sl]), tuple(ks))
+            parts.append(np.asarray(out))
+    log_joint = np.empty((len(hcfg), g, t))
+    log_joint[:, order] = np.concatenate(parts, axis=1)[:, :g, :t]                # (H, G, T), batch order
     if not np.all(np.isfinite(log_joint).any(axis=0)):
         gi, ti = (int(i) for i in np.argwhere(~np.isfinite(log_joint).any(axis=0))[0])
         idx = tuple(int(i) for i in np.unravel_index(gi, batch)) + (ti,)
@@ -463,17 +478,102 @@ def _to_query(x: np.ndarray, hyp: Sequence[str], query: Sequence[str]) -> np.nda
     return np.moveaxis(x, [lead + kept.index(q) for q in query], list(range(lead, lead + len(query))))
 
 
-@functools.partial(jax.jit, static_argnames=("ks",))
-def _exact_sum(prior, concs, closed, valid, ks):
+#: the longest run of samples whose Dirichlet-multinomial factors :func:`_exact_sum` multiplies
+#: before taking one logarithm; shortened (:func:`_block`) where small concentrations could make
+#: the product underflow
+EXACT_BLOCK = 16
+#: the smallest product of factors a block may reach (float64 is normal down to ~2.2e-308)
+_PRODUCT_FLOOR = 1e-250
+
+
+def _block(concs: Sequence[np.ndarray], ks: Sequence[int], t: int) -> int:
+    """How many samples' factors :func:`_exact_sum` may multiply in float64 before one log.
+
+    Each sample's factor of a closed table is ``(a_cell + n_cell) / (a_row + n_row) >=
+    min(a) / (max(a_row) + t)``, for every component and hypothesis; a block's product of them
+    over all tables must stay above :data:`_PRODUCT_FLOOR`, so nothing underflows and no digit is
+    lost. Returns the longest block (a power of two up to :data:`EXACT_BLOCK`) that guarantees
+    it, or 0 where even one sample cannot (concentrations below ~1e-50): then the sums run in
+    logs (:func:`_exact_sum_log`)."""
+    log_floor = 0.0
+    for a, k in zip(concs, ks):
+        a_row = a.reshape(a.shape[0], -1, k).sum(-1)
+        log_floor += np.log(a.min()) - np.log(a_row.max() + t)
+    block = EXACT_BLOCK
+    while block >= 1 and block * log_floor < np.log(_PRODUCT_FLOOR):
+        block //= 2
+    return block
+
+
+@functools.partial(jax.jit, static_argnames=("ks", "hmaps", "block"))
+def _exact_sum(prior, concs, closed, valid, steps, *, ks, hmaps, block):
     """``log sum_d exp(log P_d(h, data_1..t))`` for every sample t, ``(H, grasps, samples)``.
 
     ``prior``: ``(D, H, G)``; per closed table its flat concentrations ``(D, rows * k)`` in
-    ``concs``, its number of states in ``ks`` and in ``closed`` ``(cell, row, n_cell, n_row,
-    hmap)``: the cell and row of every sample under each configuration of the table's hypothesis
-    parents ``(C, G, T)``, the counts of the same cell and row before it, and each hypothesis'
-    configuration ``(H,)``. One step per sample carries each table's running log terms
-    ``(D, C, G)``: the Dirichlet-multinomial factor of sample t is
-    ``(a_cell + n_cell) / (a_row + n_row)``."""
+    ``concs``, its number of states in ``ks``, each hypothesis' configuration of its hypothesis
+    parents in ``hmaps`` and in ``closed`` ``(cell, row, n_cell, n_row)``: the cell and row of
+    every sample under each configuration ``(C, G, T)`` and the counts of the same cell and row
+    before it. The Dirichlet-multinomial factor of sample t is ``(a_cell + n_cell) / (a_row +
+    n_row)``.
+
+    Samples go in blocks of ``block``: at a block's start the log joint ``L`` of every
+    component is turned into weights ``exp(L - max L)``; within it each sample multiplies the
+    running product ``R`` of every component by its factors (all tables' numerators and
+    denominators, one division), and the answer is ``max L + log sum_d w_d R_d``; at its end
+    ``L += log R``. So the work per sample and component is a few multiplications, and there is
+    one log and one exp per component per block (:func:`_block` keeps ``R`` from underflowing).
+    Only the first ``steps`` samples (dynamic) are computed; later answers repeat the last, as a
+    grasp's answer holds over samples that are not valid. Components are the minor axis, so every
+    gather reads contiguous rows."""
+    d, h, g = prior.shape
+    t = valid.shape[-1]
+    nb = -(-t // block)
+    a_cells = tuple(a.T for a in concs)                                                # (cells, D)
+    a_rows = tuple(a.reshape(d, -1, k).sum(-1).T for a, k in zip(concs, ks))           # (rows, D)
+    identity = tuple(range(h))
+
+    def blocks(x):  # (..., T) -> (nb, block, ...)
+        x = jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, nb * block - t)])
+        x = jnp.moveaxis(x.reshape(x.shape[:-1] + (nb, block)), (-2, -1), (0, 1))
+        return x
+
+    def per_hypothesis(x, hmap):  # (C, G, D) -> (H, G, D), or (1, G, D) to broadcast
+        return x if x.shape[0] == 1 or hmap == identity else x[np.asarray(hmap)]
+
+    xs_all = (tuple(tuple(blocks(x) for x in c) for c in closed), blocks(valid))
+
+    def one_block(b, state):
+        log_joint, out = state                                                          # (H, G, D)
+        top = jnp.max(log_joint, axis=-1, keepdims=True)
+        top = jnp.where(jnp.isfinite(top), top, 0.0)                                    # impossible h
+        w = jnp.exp(log_joint - top)
+
+        def step(r, xs):
+            per_table, ok = xs
+            num = den = 1.0
+            for (cell, row, n_cell, n_row), a, a_row, hmap in zip(per_table, a_cells, a_rows, hmaps):
+                num = num * per_hypothesis(a[cell] + n_cell[..., None], hmap)
+                den = den * per_hypothesis(a_row[row] + n_row[..., None], hmap)
+            r = jnp.where(ok[:, None], r * (num / den), r)
+            return r, top[..., 0] + jnp.log(jnp.sum(w * r, axis=-1))
+
+        xs = jax.tree_util.tree_map(lambda x: jax.lax.dynamic_index_in_dim(x, b, keepdims=False), xs_all)
+        r, ans = jax.lax.scan(step, jnp.ones_like(log_joint), xs)                       # (block, H, G)
+        out = jax.lax.dynamic_update_index_in_dim(out, ans, b, axis=0)
+        return log_joint + jnp.log(r), out
+
+    init = (jnp.moveaxis(prior, 0, -1), jnp.zeros((nb, block, h, g), prior.dtype))
+    _, out = jax.lax.fori_loop(0, (steps + block - 1) // block, one_block, init)
+    out = out.reshape(nb * block, h, g)
+    out = jnp.where(jnp.arange(nb * block)[:, None, None] < steps, out, out[steps - 1][None])
+    return jnp.moveaxis(out[:t], 0, -1)
+
+
+@functools.partial(jax.jit, static_argnames=("ks",))
+def _exact_sum_log(prior, concs, closed, valid, ks):
+    """:func:`_exact_sum` in logs, one sample at a time, for concentrations so small that a
+    product of factors could underflow: ``closed`` as there with each table's ``hmap`` ``(H,)``
+    appended. One step per sample carries each table's running log terms ``(D, C, G)``."""
     a_rows = tuple(a.reshape(a.shape[0], -1, k).sum(-1) for a, k in zip(concs, ks))
 
     def step(cums, xs):

@@ -216,3 +216,91 @@ def test_no_grasps_is_a_clear_error(rng, key):
     ev = {k: v[:0] for k, v in _eq1_evidence(net, rng, 2, 3).items()}
     with pytest.raises(ValueError, match="no grasps"):
         collapsed.predictive(collapsed.DirichletTables(net, _conc(net, rng, 1)), ev, ("B", "S"), key=key)
+
+
+def _kernel_inputs(rng, d=5, h=6, g=7, t=37):
+    """Random inputs of the exact sums: tables with no hypothesis parent (C = 1), with a
+    hypothesis map that is not the identity (C = 3 < H) and with one configuration per
+    hypothesis; two padded components (weight zero) and one impossible hypothesis."""
+    prior = np.log(rng.dirichlet(np.ones(h), size=(d, g))).transpose(0, 2, 1)
+    prior[-2:] = -np.inf
+    prior[:, 1] = -np.inf
+    concs, closed, ks, hmaps = [], [], [], []
+    for c, rows, k, hmap in ((1, 2, 3, (0,) * h), (3, 6, 2, tuple(i % 3 for i in range(h))),
+                             (h, h * 2, 4, tuple(range(h)))):
+        concs.append(rng.gamma(1.5, 1.0, (d, rows * k)) + 0.05)
+        cell = rng.integers(0, rows * k, (c, g, t)).astype(np.int32)
+        closed.append((cell, (cell // k).astype(np.int32), rng.integers(0, 30, (c, g, t)).astype(np.float64),
+                       rng.integers(30, 60, (c, g, t)).astype(np.float64)))
+        ks.append(k)
+        hmaps.append(hmap)
+    return prior, concs, closed, ks, hmaps
+
+
+@pytest.mark.parametrize("block", [1, 4, 16])
+def test_products_in_blocks_equal_sums_of_logs(rng, block):
+    """The exact sum multiplies each block's factors and takes one log per block; the reference
+    adds each sample's log factor. They agree to float64 rounding, the answers after the last
+    computed sample hold, and a padded component or impossible hypothesis gives no NaN."""
+    import jax.numpy as jnp
+
+    prior, concs, closed, ks, hmaps = _kernel_inputs(rng)
+    t = closed[0][0].shape[-1]
+    steps = 30
+    valid = rng.random((prior.shape[-1], t)) < 0.8
+    valid[:, steps:] = False
+    with jax.enable_x64(True):
+        got = np.asarray(collapsed._exact_sum(
+            jnp.asarray(prior), tuple(map(jnp.asarray, concs)), tuple(tuple(map(jnp.asarray, c)) for c in closed),
+            jnp.asarray(valid), steps, ks=tuple(ks), hmaps=tuple(hmaps), block=block))
+        want = np.asarray(collapsed._exact_sum_log(
+            jnp.asarray(prior), tuple(map(jnp.asarray, concs)),
+            tuple(tuple(map(jnp.asarray, c)) + (jnp.asarray(hm, jnp.int32),) for c, hm in zip(closed, hmaps)),
+            jnp.asarray(valid), tuple(ks)))
+    assert got.shape == want.shape == (prior.shape[1], prior.shape[2], t)
+    np.testing.assert_array_equal(np.isfinite(got), np.isfinite(want))
+    assert not np.isnan(got).any() and np.isneginf(got[1]).all()
+    fin = np.isfinite(want)
+    np.testing.assert_allclose(got[fin], want[fin], rtol=1e-12, atol=1e-9)
+
+
+def test_many_grasps_of_different_lengths_are_exact(rng, key):
+    """More grasps than one call of the exact sum takes, each cut to its own length (one with a
+    gap): the grasps go through sorted by length, each call stopping at its longest; every
+    answer is the brute-force one, in the batch's order."""
+    net = networks.eq1()
+    n, t = collapsed.EXACT_GRASPS + 6, 20
+    conc = _conc(net, rng, 3, shared=("X",))
+    ev = _eq1_evidence(net, rng, n, t, with_power=True)
+    length = rng.integers(1, t + 1, n)
+    length[5] = t
+    mask = np.arange(t)[None] < length[:, None]
+    mask[5, 3:9] = False
+    pred = collapsed.predictive(collapsed.DirichletTables(net, conc), ev, ("B", "S"), key=key, n_draws=3, mask=mask)
+    for i in (0, 5, int(np.argmin(length)), int(np.argmax(length[6:])) + 6, n - 1):
+        want = _reference(net, conc, ev, ("B", "S"), i, mask)
+        np.testing.assert_allclose(pred.mean[i][mask[i]], want[mask[i]], atol=3e-6)
+        np.testing.assert_allclose(pred.mean[i][length[i]:], np.broadcast_to(pred.mean[i][length[i] - 1],
+                                                                              pred.mean[i][length[i]:].shape))
+
+
+def test_blocks_shorten_for_small_concentrations_and_tiny_ones_sum_logs(rng, key):
+    """The block of samples multiplied before a log shortens where concentrations are small, so
+    the product cannot underflow; below ~1e-50 it is zero and the sums run in logs. The answers
+    stay exact either way."""
+    net = networks.eq1()
+    ks = [net.table_shape(n)[-1] for n in ("F1", "F2", "F3", "X", "V", "P")]
+    flat = [np.ones((2, int(np.prod(net.table_shape(n))))) for n in ("F1", "F2", "F3", "X", "V", "P")]
+    assert collapsed._block(flat, ks, 100) == collapsed.EXACT_BLOCK
+    small = [a * 1e-4 for a in flat]
+    assert 1 <= collapsed._block(small, ks, 100) < collapsed.EXACT_BLOCK
+    assert collapsed._block([a * 1e-60 for a in flat], ks, 100) == 0
+    # at 1e-60 a row sticks to its first state (a change costs ~1e-60), so the grasps here keep
+    # theirs, for the brute force's sake (it does not work in logs)
+    ev = _eq1_evidence(net, rng, 2, 6, with_power=True)
+    still = {n: np.repeat(e[:, :1], 6, axis=1) if net.plate(n) == "sample" else e for n, e in ev.items()}
+    for scale, e in ((1e-4, ev), (1e-60, still)):
+        conc = {n: a * scale if net.plate(n) == "sample" else a for n, a in _conc(net, rng, 2, shared=("X",)).items()}
+        pred = collapsed.predictive(collapsed.DirichletTables(net, conc), e, ("B", "S"), key=key, n_draws=2)
+        for i in range(2):
+            np.testing.assert_allclose(pred.mean[i], _reference(net, conc, e, ("B", "S"), i), atol=3e-6)
