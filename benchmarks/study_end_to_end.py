@@ -7,6 +7,11 @@ scores, figures and the report are timed as ``grasp-hbm run`` does them.
 
     python benchmarks/study_end_to_end.py                      # the study's own priors
     python benchmarks/study_end_to_end.py --priors uniform bdeu --trials 60
+    python benchmarks/study_end_to_end.py --cache cold         # every program compiled
+
+JAX's compilation cache is on, as for ``grasp-hbm run`` (``hbm.cache``): the first run on a
+machine compiles, later ones load what it compiled. ``--cache cold`` uses a new, empty cache
+folder (the first run on a machine), ``--cache off`` none; the line printed says which.
 """
 
 from __future__ import annotations
@@ -32,7 +37,18 @@ def main(argv=None) -> dict:
     ap.add_argument("--max-seconds", type=float, default=10.0)
     ap.add_argument("--priors", nargs="+", help="override the study's priors")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--cache", choices=("on", "cold", "off"), default="on",
+                    help="JAX's compilation cache: the user's folder (default), a new empty one, or none")
     args = ap.parse_args(argv)
+    cache_root = None
+    if args.cache == "cold":
+        cache_root = tempfile.mkdtemp(prefix="study-bench-cache-")
+        os.environ["GRASP_HBM_CACHE"] = cache_root
+    elif args.cache == "off":
+        os.environ["GRASP_HBM_CACHE"] = "off"
+    import hbm.cache
+
+    folder = hbm.cache.enable()
 
     from features import data as fd
     from features import simulate
@@ -85,16 +101,20 @@ def main(argv=None) -> dict:
         total = time.perf_counter() - t_all
     finally:
         shutil.rmtree(root, ignore_errors=True)
+        if cache_root:
+            shutil.rmtree(cache_root, ignore_errors=True)
     machine = f"{platform.machine()}, {os.cpu_count()} CPUs"
     print(f"study {st.name}: {len(cut)} trials, {samples} samples at {rate:g} Hz ({samples / rate / 60:.1f} min of "
-          f"recording), priors {', '.join(args.priors or st.priors)}; machine {machine}; data prepared in {prep_s:.1f} s")
+          f"recording), priors {', '.join(args.priors or st.priors)}; machine {machine}; data prepared in {prep_s:.1f} s; "
+          f"compilation cache {'off' if folder is None else ('new (cold)' if cache_root else str(folder))}")
     for k, v in stages.items():
         print(f"  {k:40s} {v:7.2f} s")
     print(f"  {'total, CSV -> report':40s} {total:7.2f} s")
     best = m["comparison"]["best_prior"]
     g = m["priors"][best][m["comparison"]["semantics"]][m["comparison"]["target"]]
     print(f"best prior {best}: accuracy {g['accuracy']:.3f} {g['intervals']['accuracy']}, log loss {g['log_loss']:.3f}")
-    return {"machine": machine, "trials": len(cut), "samples": samples, "stages_s": stages, "total_s": total}
+    return {"machine": machine, "trials": len(cut), "samples": samples, "stages_s": stages, "total_s": total,
+            "cache": args.cache}
 
 
 if __name__ == "__main__":
