@@ -8,7 +8,9 @@ A :class:`Feature` declares one variable of the network that is measured per sam
   ``norm`` (Euclidean norm) or ``speed`` (norm of the Savitzky-Golay derivative of a 3-D
   position, m/s);
 * ``smoothing``: a centred moving average over that many grid samples (1 = none); for ``speed``
-  the Savitzky-Golay window (with ``polyorder``);
+  the Savitzky-Golay window (with ``polyorder``). Or ``smoothing_s``: the same window in seconds,
+  turned into samples at the spec's rate (:func:`window_samples`), so the smoothing spans the same
+  time whatever the rate;
 * ``discretise``: a :class:`Discretise` -- the method and number of levels (any >= 2), from
   which the state labels follow unless given.
 
@@ -141,8 +143,16 @@ class Feature:
     discretise: Discretise = field(default_factory=Discretise)
     label: bool = False
     doc: str = ""
+    #: the window in seconds, if declared so: :class:`FeatureSpec` sets ``smoothing`` from it
+    smoothing_s: float | None = None
 
     def __post_init__(self):
+        if self.smoothing_s is not None:
+            ok = (isinstance(self.smoothing_s, (int, float)) and not isinstance(self.smoothing_s, bool)
+                  and np.isfinite(self.smoothing_s) and self.smoothing_s > 0)
+            if not ok:
+                raise ValueError(f"feature {self.name!r}: smoothing_s must be a number of seconds > 0, "
+                                 f"got {self.smoothing_s!r}")
         if isinstance(self.channels, str):
             object.__setattr__(self, "channels", (self.channels,))
         elif self.channels is not None:
@@ -180,7 +190,8 @@ class Feature:
                 raise ValueError(f"{where}: reduction 'speed' needs the 3 channels of a position, got {len(idx)}")
 
     def to_dict(self) -> dict:
-        d = {"source": self.source, "reduction": self.reduction, "smoothing": self.smoothing,
+        d = {"source": self.source, "reduction": self.reduction,
+             **({"smoothing": self.smoothing} if self.smoothing_s is None else {"smoothing_s": self.smoothing_s}),
              "method": self.discretise.method, "levels": self.discretise.levels,
              "states": list(self.states)}
         if self.channels is not None:
@@ -204,20 +215,23 @@ class Feature:
         where = f"feature {name!r}"
         if not isinstance(d, Mapping):
             raise ValueError(f"{where}: expected a table of settings, got {type(d).__name__}")
-        known = {"source", "channels", "reduction", "smoothing", "polyorder", "method", "levels", "states", "edges",
-                 "percentiles", "bins", "label", "doc"}
+        known = {"source", "channels", "reduction", "smoothing", "smoothing_s", "polyorder", "method", "levels",
+                 "states", "edges", "percentiles", "bins", "label", "doc"}
         unknown = sorted(set(d) - known)
         if unknown:
             raise ValueError(f"{where}: unknown setting(s) {unknown}; known: {sorted(known)}")
         if "source" not in d:
             raise ValueError(f"{where}: needs 'source' (a stream of the rig)")
+        if "smoothing" in d and "smoothing_s" in d:
+            raise ValueError(f"{where}: give 'smoothing' (samples) or 'smoothing_s' (seconds), not both")
         states = d.get("states")
         levels = d.get("levels", len(states) if states is not None else 3)
         disc = Discretise(d.get("method", "range"), levels, tuple(states) if states is not None else None,
                           tuple(d["edges"]) if d.get("edges") is not None else None,
                           tuple(d.get("percentiles", (1.0, 99.0))), int(d.get("bins", 256)))
         return cls(name, str(d["source"]), d.get("channels"), d.get("reduction", "mean"), d.get("smoothing", 1),
-                   int(d.get("polyorder", 2)), disc, bool(d.get("label", False)), str(d.get("doc", "")))
+                   int(d.get("polyorder", 2)), disc, bool(d.get("label", False)), str(d.get("doc", "")),
+                   d.get("smoothing_s"))
 
 
 @dataclass(frozen=True)
@@ -237,6 +251,10 @@ class FeatureSpec:
             raise ValueError("features: none declared")
         if not (isinstance(self.rate, (int, float)) and self.rate > 0 and np.isfinite(self.rate)):
             raise ValueError(f"features: rate must be a positive number of Hz, got {self.rate!r}")
+        object.__setattr__(self, "features", tuple(
+            f if f.smoothing_s is None else replace(f, smoothing=window_samples(
+                self.rate, f.smoothing_s, f.polyorder if f.reduction == "speed" else None))
+            for f in self.features))
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -272,6 +290,16 @@ class FeatureSpec:
 SPEED_WINDOW_S = 0.3
 
 
+def window_samples(rate: float, seconds: float, polyorder: int | None = None) -> int:
+    """A centred window (samples, odd) spanning about ``seconds`` at ``rate`` Hz: ``seconds *
+    rate`` rounded to an integer (half to even), at least 1 -- at least ``polyorder + 1`` for a
+    Savitzky-Golay window (:func:`speed_window`) -- then up to the next odd number."""
+    if not (np.isfinite(rate) and np.isfinite(seconds) and rate > 0 and seconds > 0):
+        raise ValueError(f"window of {seconds} s at {rate} Hz: rate and seconds must be finite and > 0")
+    n = max(int(round(seconds * rate)), 1 if polyorder is None else polyorder + 1)
+    return n if n % 2 else n + 1
+
+
 def speed_window(rate: float, seconds: float = SPEED_WINDOW_S, polyorder: int = 2) -> int:
     """The Savitzky-Golay window (samples) spanning about ``seconds`` at ``rate`` Hz:
     ``seconds * rate`` rounded to an integer (half to even), at least ``polyorder + 1``, then up
@@ -279,10 +307,7 @@ def speed_window(rate: float, seconds: float = SPEED_WINDOW_S, polyorder: int = 
     would span 0.09 s at 100 Hz and 0.9 s at 10 Hz; in seconds the smoothing (and the shortest
     velocity level it can follow) is about the same at every rate. A trial must be at least one
     window long (:func:`hand_speed` says so, naming it)."""
-    if not (np.isfinite(rate) and np.isfinite(seconds) and rate > 0 and seconds > 0):
-        raise ValueError(f"speed_window: rate and seconds must be finite and > 0, got {rate}, {seconds}")
-    n = max(int(round(seconds * rate)), polyorder + 1)
-    return n if n % 2 else n + 1
+    return window_samples(rate, seconds, polyorder)
 
 
 def paper_features(rate: float = DEFAULT_RATE, method: str = "range", speed_threshold: float | None = None,

@@ -201,6 +201,31 @@ def test_only_declared_features_are_computed_and_labels_follow_levels():
     assert spec.Discretiser.from_dict(json.loads(json.dumps(disc.to_dict()))) == disc
 
 
+def test_a_smoothing_declared_in_seconds_spans_the_same_time_at_every_rate():
+    """``smoothing_s`` becomes an odd window of samples at the spec's rate (0.3 s: 13 samples at
+    40 Hz, 3 at 10 Hz; a speed's window at least polyorder + 1); the declaration round-trips in
+    seconds, and the features are those of the same window given in samples."""
+    d = {"source": "flex", "channels": ["d"], "reduction": "channel", "smoothing_s": 0.3, "levels": 4}
+    assert spec.FeatureSpec((spec.Feature.from_dict("d", d),), 40.0)["d"].smoothing == 13
+    assert spec.FeatureSpec((spec.Feature.from_dict("d", d),), 10.0)["d"].smoothing == 3
+    assert spec.FeatureSpec((spec.Feature.from_dict("d", dict(d, smoothing_s=0.01)),), 40.0)["d"].smoothing == 1
+    fast = spec.FeatureSpec((spec.Feature("v", "position", reduction="speed", smoothing_s=0.05),), 30.0)
+    assert fast["v"].smoothing == 3
+    fsp = spec.FeatureSpec((spec.Feature.from_dict("d", d),), 40.0)
+    back = spec.FeatureSpec.from_dict(json.loads(json.dumps(fsp.to_dict())))
+    assert back.to_dict() == fsp.to_dict() and back["d"].smoothing == 13
+    assert fsp.to_dict()["features"]["d"]["smoothing_s"] == 0.3
+    assert "smoothing" not in fsp.to_dict()["features"]["d"]
+    rng = np.random.default_rng(3)
+    tr = flex_trial(n=80, values=rng.uniform(0, 100, (80, 4)))
+    samples = spec.FeatureSpec((spec.Feature("d", "flex", ("d",), "channel", smoothing=13,
+                                             discretise=spec.Discretise("range", 4)),), 40.0)
+    a, _ = spec.extract(fd.Dataset((tr,), FLEX), fsp)
+    b, _ = spec.extract(fd.Dataset((tr,), FLEX), samples)
+    np.testing.assert_array_equal(a["d"].values, b["d"].values)
+    assert len(set(a["d"].values[0].tolist())) > 1
+
+
 # ------------------------------------------------------------------------------------------------
 # study files
 
@@ -235,6 +260,10 @@ def _flex_dict():
     (lambda d: d["network"]["variables"]["thumb"]["parents"].insert(0, "thumb[t-1]") or
      d.update(priors=["uniform"], semantics=["paper"]),
      "\\[semantics\\] network 'flex_chain' is dynamic \\(thumb\\[t-1\\] of thumb\\): the paper's recursion"),
+    (lambda d: d["features"]["thumb"].update(smoothing_s=0.3),
+     "\\[features\\] feature 'thumb': give 'smoothing' \\(samples\\) or 'smoothing_s' \\(seconds\\), not both"),
+    (lambda d: d["features"]["thumb"].pop("smoothing") and d["features"]["thumb"].update(smoothing_s=0),
+     "\\[features\\] feature 'thumb': smoothing_s must be a number of seconds > 0, got 0"),
     (lambda d: d.update(priors=["flat"]), "\\[priors\\] unknown prior 'flat'"),
     (lambda d: d.update(priors=["informative"]), "\\[priors\\] 'informative' does not apply to network 'flex_chain'"),
     (lambda d: d["features"]["thumb"].update(source="glove"), "\\[features\\] feature 'thumb': source stream 'glove' is not in the rig"),
