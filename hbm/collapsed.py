@@ -164,8 +164,10 @@ def plan(network: Network, evidence: Mapping, query: Sequence[str]) -> _Plan:
 
 
 class _Closed:
-    """The Dirichlet-multinomial terms of one closed table, for every state of its unobserved
-    trial-level parents: ``(D, *cfg, batch, time)`` cumulative log terms."""
+    """What the Dirichlet-multinomial terms of one closed table read, for every configuration of
+    its unobserved trial-level parents: each sample's cell and row, the counts of the same cell
+    and row before it ``(cfg, *batch, time)``; :meth:`log_terms` turns them into cumulative log
+    terms ``(D, *cfg, *batch, time)``."""
 
     def __init__(self, network: Network, name: str, hyp: Sequence[str], ev: Mapping, batch, t: int, valid):
         v = network[name]
@@ -427,16 +429,17 @@ def _exact(network: Network, p: _Plan, tables: DirichletTables, ev: Mapping, val
         x = x.reshape(x.shape[:x.ndim - len(batch) - 1] + (g, t))[..., order, :]
         return np.pad(x, [(0, 0)] * (x.ndim - 2) + [(0, gp - g), (0, tp - t)], constant_values=fill)
 
-    closed, concs, ks, hmaps = [], [], [], []
+    closed, concs, own, ks, hmaps = [], [], [], [], []
     for n in p.closed:
         c = _Closed(network, n, hyp, ev, batch, t, valid.reshape(tuple(batch) + (t,)))
-        concs.append(np.pad(tables.concentration[n].reshape(d, -1), ((0, dp - d), (0, 0)), constant_values=1.0))
+        own.append(tables.concentration[n].reshape(d, -1))
+        concs.append(np.pad(own[-1], ((0, dp - d), (0, 0)), constant_values=1.0))
         closed.append(tuple(pad(x).astype(dt) for x, dt in ((c.cell, np.int32), (c.rows, np.int32),
                                                              (c.n_cell, np.float64), (c.n_row, np.float64))))
         hmaps.append(tuple(int(i) for i in _hypothesis_map(network, hyp, hcfg, c.hp)))
         ks.append(c.k)
-    block = _block(concs, ks, tp)
-    valid_p = pad(valid, False).astype(bool)
+    block = _block(own, ks, tp)  # the padded components' (weight zero) are 1.0: left out
+    valid_p = pad(valid.reshape(tuple(batch) + (t,)), False).astype(bool)
     length_p = np.pad(length[order], (0, gp - g))
     parts = []
     with jax.enable_x64(True):
@@ -484,6 +487,8 @@ def _to_query(x: np.ndarray, hyp: Sequence[str], query: Sequence[str]) -> np.nda
 EXACT_BLOCK = 16
 #: the smallest product of factors a block may reach (float64 is normal down to ~2.2e-308)
 _PRODUCT_FLOOR = 1e-250
+#: the largest product of one sample's numerators or denominators over the closed tables
+_PRODUCT_CEILING = 1e300
 
 
 def _block(concs: Sequence[np.ndarray], ks: Sequence[int], t: int) -> int:
@@ -493,12 +498,16 @@ def _block(concs: Sequence[np.ndarray], ks: Sequence[int], t: int) -> int:
     min(a) / (max(a_row) + t)``, for every component and hypothesis; a block's product of them
     over all tables must stay above :data:`_PRODUCT_FLOOR`, so nothing underflows and no digit is
     lost. Returns the longest block (a power of two up to :data:`EXACT_BLOCK`) that guarantees
-    it, or 0 where even one sample cannot (concentrations below ~1e-50): then the sums run in
-    logs (:func:`_exact_sum_log`)."""
-    log_floor = 0.0
+    it, or 0 -- then the sums run in logs (:func:`_exact_sum_log`) -- where even one sample
+    cannot (with five tables, concentrations below ~1e-50), or where the product of all tables'
+    denominators, divided only once per sample, could overflow (row totals above ~1e60)."""
+    log_floor = log_top = 0.0
     for a, k in zip(concs, ks):
         a_row = a.reshape(a.shape[0], -1, k).sum(-1)
         log_floor += np.log(a.min()) - np.log(a_row.max() + t)
+        log_top += np.log(a_row.max() + t)
+    if log_top > np.log(_PRODUCT_CEILING):
+        return 0
     block = EXACT_BLOCK
     while block >= 1 and block * log_floor < np.log(_PRODUCT_FLOOR):
         block //= 2
@@ -523,7 +532,8 @@ def _exact_sum(prior, concs, closed, valid, steps, *, ks, hmaps, block):
     ``L += log R``. So the work per sample and component is a few multiplications, and there is
     one log and one exp per component per block (:func:`_block` keeps ``R`` from underflowing).
     Only the first ``steps`` samples (dynamic) are computed; later answers repeat the last, as a
-    grasp's answer holds over samples that are not valid. Components are the minor axis, so every
+    grasp's answer holds over samples that are not valid (an answer held across a block's end is
+    recomputed from the new weights: equal to float64 rounding). Components are the minor axis, so every
     gather reads contiguous rows."""
     d, h, g = prior.shape
     t = valid.shape[-1]

@@ -304,3 +304,34 @@ def test_blocks_shorten_for_small_concentrations_and_tiny_ones_sum_logs(rng, key
         pred = collapsed.predictive(collapsed.DirichletTables(net, conc), e, ("B", "S"), key=key, n_draws=2)
         for i in range(2):
             np.testing.assert_allclose(pred.mean[i], _reference(net, conc, e, ("B", "S"), i), atol=3e-6)
+
+
+def test_batches_of_several_axes_and_huge_concentrations(rng, key):
+    """Evidence shaped (2, 3, T) is answered grasp by grasp as the brute force does (found by
+    review: the exact path crashed on more than one batch axis). Concentrations so large that a
+    sample's product of denominators would overflow (~1e62 a row) go through the sums in logs,
+    and answer as concentrations of 1e40 do (both are the mean tables, to ~1e-40)."""
+    net = networks.eq1()
+    t = 9
+    ev = {v: rng.integers(0, net[v].card, (2, 3, t)) for v in ("F1", "F2", "F3", "X", "V", "P")}
+    ev["O"], ev["T"] = rng.integers(0, 2, (2, 3)), rng.integers(0, 2, (2, 3))
+    mask = np.ones((2, 3, t), bool)
+    mask[1, 2, 4:] = False
+    conc = _conc(net, rng, 2, shared=("X",))
+    pred = collapsed.predictive(collapsed.DirichletTables(net, conc), ev, ("B",), key=key, n_draws=2, mask=mask)
+    assert pred.mean.shape == (2, 3, t, 4)
+    for i, j in ((0, 0), (1, 2), (0, 2)):
+        flat = {k: v[i:i + 1, j] for k, v in ev.items()}
+        want = _reference(net, conc, flat, ("B",), 0, mask[i:i + 1, j])
+        np.testing.assert_allclose(pred.mean[i, j][mask[i, j]], want[mask[i, j]], atol=3e-6)
+    ks = [net.table_shape(n)[-1] for n in ("F1", "F2", "F3", "V", "P")]
+    ones = [np.ones((1, int(np.prod(net.table_shape(n))))) for n in ("F1", "F2", "F3", "V", "P")]
+    assert collapsed._block([a * 1e62 for a in ones], ks, t) == 0
+    assert collapsed._block([a * 1e40 for a in ones], ks, t) == collapsed.EXACT_BLOCK
+    base = _conc(net, rng, 1, shared=("X",))
+    huge, big = ({n: a * s if net.plate(n) == "sample" else a for n, a in base.items()} for s in (1e62, 1e40))
+    flat = {k: v[0] for k, v in ev.items()}
+    a = collapsed.predictive(collapsed.DirichletTables(net, huge), flat, ("B", "S"), key=key, n_draws=1)
+    b = collapsed.predictive(collapsed.DirichletTables(net, big), flat, ("B", "S"), key=key, n_draws=1)
+    assert np.isfinite(a.mean).all()
+    np.testing.assert_allclose(a.mean, b.mean, atol=1e-6)
