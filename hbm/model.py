@@ -33,6 +33,7 @@ import numpyro.distributions as dist
 
 from hbm.infer import _eliminate, _gather
 from hbm.learn import prepare
+from hbm.special import lgamma
 from hbm.networks import Network
 from hbm.tables import dirichlet_draws
 
@@ -261,8 +262,8 @@ def collapsed_hierarchical_model(stats: Stats, alpha: Mapping[str, np.ndarray], 
         kappa = numpyro.sample(f"kappa_{v.name}", dist.LogNormal(jnp.log(kappa_loc), kappa_scale))
         c = jnp.asarray(stats.counts[v.name])  # (groups, *rows, card)
         a = kappa * mu + CONCENTRATION_FLOOR
-        ll = ll + jnp.sum(jax.scipy.special.gammaln(a.sum(-1)) - jax.scipy.special.gammaln(a.sum(-1) + c.sum(-1)))
-        ll = ll + jnp.sum(jax.scipy.special.gammaln(a + c) - jax.scipy.special.gammaln(a))
+        ll = ll + jnp.sum(lgamma(a.sum(-1)) - lgamma(a.sum(-1) + c.sum(-1)))
+        ll = ll + jnp.sum(lgamma(a + c) - lgamma(a))
     numpyro.factor("loglik", ll)
 
 
@@ -339,8 +340,8 @@ def collapsed_hierarchical_batch_model(counts: Mapping[int, np.ndarray], alpha: 
         a0 = jnp.broadcast_to(jnp.asarray(alpha[k]), (n_batch,) + c.shape[2:])
         mu = numpyro.sample(f"mu_card{k}", dist.Dirichlet(a0))
         a = (kappa[:, jnp.asarray(table_index[k])][..., None] * mu + CONCENTRATION_FLOOR)[:, None]  # group axis
-        ll = ll + jnp.sum(jax.scipy.special.gammaln(a.sum(-1)) - jax.scipy.special.gammaln(a.sum(-1) + c.sum(-1)))
-        ll = ll + jnp.sum(jax.scipy.special.gammaln(a + c) - jax.scipy.special.gammaln(a))
+        ll = ll + jnp.sum(lgamma(a.sum(-1)) - lgamma(a.sum(-1) + c.sum(-1)))
+        ll = ll + jnp.sum(lgamma(a + c) - lgamma(a))
     numpyro.factor("loglik", ll)
 
 
