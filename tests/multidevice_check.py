@@ -18,6 +18,14 @@ from hbm.learn import double_precision  # noqa: E402
 from hbm.networks import Network, Variable  # noqa: E402
 
 
+def max_rel_diff(a, b) -> float:
+    """The largest difference relative to the larger magnitude of the two entries."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    assert a.shape == b.shape, (a.shape, b.shape)
+    scale = np.maximum(np.maximum(np.abs(a), np.abs(b)), np.finfo(np.float64).tiny)
+    return float(np.max(np.abs(a - b) / scale, initial=0.0))
+
+
 def max_diff(a, b) -> float:
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     assert a.shape == b.shape, (a.shape, b.shape)
@@ -74,7 +82,9 @@ def main() -> dict:
                                     num_warmup=60, num_samples=60, num_chains=4, chain_method=method,
                                     progress=False)
     pa, ve = runs["parallel"].idata.posterior, runs["vectorized"].idata.posterior
-    out["chains/parallel_vs_vectorized"] = max(max_diff(pa[v].values, ve[v].values) for v in pa.data_vars)
+    # relative: the draws are kappa (~10-100) and table entries (~1e-3-1); the chains are the same
+    # Markov chains, and each run's float64 rounding is amplified by the sampler's iterations
+    out["chains/parallel_vs_vectorized"] = max(max_rel_diff(pa[v].values, ve[v].values) for v in pa.data_vars)
     out["chains/draws"] = int(pa.sizes["chain"] * pa.sizes["draw"])
     return out
 
