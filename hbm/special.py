@@ -40,6 +40,14 @@ def _series(coefficients, r2):
 @jax.custom_jvp
 def lgamma(x):
     """``log Gamma(x)`` for ``x > 0`` (see the module text); its derivative is :func:`digamma`."""
+    return _lgamma(x)
+
+
+# Both are jitted: called outside ``jit`` (NumPyro's initialisation runs the model op by op, and
+# so do density checks) each is one compiled program per shape instead of ~40 operations
+# compiled one by one; inside ``jit`` they are inlined as before.
+@jax.jit
+def _lgamma(x):
     x = jnp.asarray(x)
     small = x < _SHIFT
     z = jnp.where(small, x + _SHIFT, x)
@@ -52,6 +60,7 @@ def lgamma(x):
     return jnp.where(x == jnp.inf, jnp.inf, out)
 
 
+@jax.jit
 def digamma(x):
     """``d/dx log Gamma(x)`` for ``x > 0``."""
     x = jnp.asarray(x)
