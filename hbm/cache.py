@@ -84,6 +84,7 @@ def enable(folder: str | os.PathLike | None = None) -> Path | None:
             return _state["folder"]
         setting = os.environ.get(ENV, "").strip()
         if setting.lower() in _OFF:
+            _off()
             _state.update(folder=None, decided=True)
             return None
         own = None if setting else _users_own()
@@ -113,6 +114,19 @@ def enable(folder: str | os.PathLike | None = None) -> Path | None:
             os.environ[k.upper()] = str(v)
     _state.update(folder=folder, decided=True)
     return folder
+
+
+def _off() -> None:
+    """No persistent cache at all, even where the user's environment set a JAX cache folder
+    (``JAX_COMPILATION_CACHE_DIR``): ``off`` means nothing is written (found by review)."""
+    if "jax" in sys.modules:
+        jax = sys.modules["jax"]
+        jax.config.update("jax_enable_compilation_cache", False)
+        from jax.experimental.compilation_cache import compilation_cache
+
+        compilation_cache.reset_cache()
+    else:
+        os.environ["JAX_ENABLE_COMPILATION_CACHE"] = "false"
 
 
 def folder() -> Path | None:

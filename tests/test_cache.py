@@ -58,3 +58,17 @@ def test_a_compiled_program_is_written_and_found_by_the_next_process(tmp_path):
     r2 = _probe({"GRASP_HBM_CACHE": str(tmp_path)}, "compile")
     assert r2["folder"] == r1["folder"]
     assert sorted(p.name for p in tmp_path.rglob("*") if p.is_file()) == entries  # a hit adds no entry
+
+
+def test_off_writes_nothing_even_into_a_folder_the_user_set_for_jax(tmp_path):
+    """GRASP_HBM_CACHE=off beside JAX_COMPILATION_CACHE_DIR: no program is written there, whether
+    JAX is imported before the cache is decided or after (found by review: it was written)."""
+    own = tmp_path / "jax-own"
+    r = _probe({"GRASP_HBM_CACHE": "off", "JAX_COMPILATION_CACHE_DIR": str(own)}, "compile")
+    assert r["folder"] is None
+    assert not own.exists() or not any(p.is_file() for p in own.rglob("*"))
+    early = PROBE.replace("    import hbm.cache\n", "    import jax\n    import hbm.cache\n")
+    base = {k: v for k, v in os.environ.items() if k not in ("GRASP_HBM_CACHE", "JAX_COMPILATION_CACHE_DIR")}
+    subprocess.run([sys.executable, "-c", early, "compile"], check=True, capture_output=True, text=True,
+                   env={**base, "GRASP_HBM_CACHE": "off", "JAX_COMPILATION_CACHE_DIR": str(own)})
+    assert not own.exists() or not any(p.is_file() for p in own.rglob("*"))
