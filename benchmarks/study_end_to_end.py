@@ -46,6 +46,15 @@ def main(argv=None) -> dict:
         os.environ["GRASP_HBM_CACHE"] = cache_root
     elif args.cache == "off":
         os.environ["GRASP_HBM_CACHE"] = "off"
+    made = [cache_root] if cache_root else []
+    try:  # the temporary folders go whatever happens, an interrupted simulation included
+        return _run(args, cache_root, made)
+    finally:
+        for d in made:
+            shutil.rmtree(d, ignore_errors=True)
+
+
+def _run(args, cache_root, made: list) -> dict:
     import hbm.cache
 
     folder = hbm.cache.enable()
@@ -69,6 +78,7 @@ def main(argv=None) -> dict:
         cut.append(fd.build_trial(tr.trial_id, tr.subject, {k: (s.time[:keep], s.values[:keep]) for k, s in tr.streams.items()},
                                   tr.labels, st.rig))
     root = Path(tempfile.mkdtemp(prefix="study-bench-"))
+    made.append(root)
     fd.to_csv(fd.Dataset(tuple(cut), st.rig), root / "csv")
     prep_s = time.perf_counter() - t0
     samples = sum(len(t.streams[st.rig.sensors[0].name].time) for t in cut)
@@ -101,8 +111,6 @@ def main(argv=None) -> dict:
         total = time.perf_counter() - t_all
     finally:
         shutil.rmtree(root, ignore_errors=True)
-        if cache_root:
-            shutil.rmtree(cache_root, ignore_errors=True)
     machine = f"{platform.machine()}, {os.cpu_count()} CPUs"
     print(f"study {st.name}: {len(cut)} trials, {samples} samples at {rate:g} Hz ({samples / rate / 60:.1f} min of "
           f"recording), priors {', '.join(args.priors or st.priors)}; machine {machine}; data prepared in {prep_s:.1f} s; "

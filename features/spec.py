@@ -45,6 +45,7 @@ feature (an inverted scale).
 from __future__ import annotations
 
 import itertools
+import numbers
 import json
 import warnings
 from dataclasses import dataclass, field, replace
@@ -145,14 +146,20 @@ class Feature:
     doc: str = ""
     #: the window in seconds, if declared so: :class:`FeatureSpec` sets ``smoothing`` from it
     smoothing_s: float | None = None
+    #: set by :class:`FeatureSpec` once ``smoothing`` is the window of ``smoothing_s`` at its rate
+    _resolved: bool = field(default=False, repr=False, compare=False)
 
     def __post_init__(self):
         if self.smoothing_s is not None:
-            ok = (isinstance(self.smoothing_s, (int, float)) and not isinstance(self.smoothing_s, bool)
+            ok = (isinstance(self.smoothing_s, numbers.Real) and not isinstance(self.smoothing_s, bool)
                   and np.isfinite(self.smoothing_s) and self.smoothing_s > 0)
             if not ok:
                 raise ValueError(f"feature {self.name!r}: smoothing_s must be a number of seconds > 0, "
                                  f"got {self.smoothing_s!r}")
+            object.__setattr__(self, "smoothing_s", float(self.smoothing_s))
+            if self.smoothing != 1 and not self._resolved:
+                raise ValueError(f"feature {self.name!r}: give smoothing (samples) or smoothing_s (seconds), "
+                                 f"not both")
         if isinstance(self.channels, str):
             object.__setattr__(self, "channels", (self.channels,))
         elif self.channels is not None:
@@ -168,14 +175,16 @@ class Feature:
             raise ValueError(f"{where}: name must be an identifier (it is a network variable)")
         if self.reduction not in REDUCTIONS:
             raise ValueError(f"{where}: reduction must be one of {REDUCTIONS}, got {self.reduction!r}")
-        if isinstance(self.smoothing, bool) or not isinstance(self.smoothing, int) or self.smoothing < 1:
-            raise ValueError(f"{where}: smoothing must be an integer >= 1 (samples), got {self.smoothing!r}")
-        if self.reduction == "speed":
-            if self.smoothing % 2 == 0 or self.smoothing <= self.polyorder:
-                raise ValueError(f"{where}: the speed's Savitzky-Golay window (smoothing) must be odd and > "
-                                 f"polyorder {self.polyorder}, got {self.smoothing}")
-        elif self.smoothing > 1 and self.smoothing % 2 == 0:
-            raise ValueError(f"{where}: smoothing window must be odd (centred), got {self.smoothing}")
+        # with smoothing_s the samples follow from a FeatureSpec's rate (and are checked there)
+        if self.smoothing_s is None or self._resolved:
+            if isinstance(self.smoothing, bool) or not isinstance(self.smoothing, int) or self.smoothing < 1:
+                raise ValueError(f"{where}: smoothing must be an integer >= 1 (samples), got {self.smoothing!r}")
+            if self.reduction == "speed":
+                if self.smoothing % 2 == 0 or self.smoothing <= self.polyorder:
+                    raise ValueError(f"{where}: the speed's Savitzky-Golay window (smoothing) must be odd and > "
+                                     f"polyorder {self.polyorder}, got {self.smoothing}")
+            elif self.smoothing > 1 and self.smoothing % 2 == 0:
+                raise ValueError(f"{where}: smoothing window must be odd (centred), got {self.smoothing}")
         self.discretise.check(where)
         if self.label and self.discretise.method != "codes":
             raise ValueError(f"{where}: a label feature is read as integer codes (discretise method 'codes')")
@@ -251,10 +260,17 @@ class FeatureSpec:
             raise ValueError("features: none declared")
         if not (isinstance(self.rate, (int, float)) and self.rate > 0 and np.isfinite(self.rate)):
             raise ValueError(f"features: rate must be a positive number of Hz, got {self.rate!r}")
-        object.__setattr__(self, "features", tuple(
-            f if f.smoothing_s is None else replace(f, smoothing=window_samples(
-                self.rate, f.smoothing_s, f.polyorder if f.reduction == "speed" else None))
-            for f in self.features))
+        resolved = []
+        for f in self.features:
+            if f.smoothing_s is not None:
+                try:
+                    w = window_samples(self.rate, f.smoothing_s, f.polyorder if f.reduction == "speed" else None)
+                except ValueError as e:
+                    raise ValueError(f"feature {f.name!r}: smoothing_s = {f.smoothing_s:g} s at {self.rate:g} Hz: "
+                                     f"{e}") from None
+                f = replace(f, smoothing=w, _resolved=True)
+            resolved.append(f)
+        object.__setattr__(self, "features", tuple(resolved))
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -296,6 +312,8 @@ def window_samples(rate: float, seconds: float, polyorder: int | None = None) ->
     Savitzky-Golay window (:func:`speed_window`) -- then up to the next odd number."""
     if not (np.isfinite(rate) and np.isfinite(seconds) and rate > 0 and seconds > 0):
         raise ValueError(f"window of {seconds} s at {rate} Hz: rate and seconds must be finite and > 0")
+    if seconds * rate > 1e9:
+        raise ValueError(f"a window of {seconds:g} s at {rate:g} Hz is over 1e9 samples, longer than any recording")
     n = max(int(round(seconds * rate)), 1 if polyorder is None else polyorder + 1)
     return n if n % 2 else n + 1
 

@@ -83,8 +83,13 @@ def main() -> dict:
                                     progress=False)
     pa, ve = runs["parallel"].idata.posterior, runs["vectorized"].idata.posterior
     # relative: the draws are kappa (~10-100) and table entries (~1e-3-1); the chains are the same
-    # Markov chains, and each run's float64 rounding is amplified by the sampler's iterations
-    out["chains/parallel_vs_vectorized"] = max(max_rel_diff(pa[v].values, ve[v].values) for v in pa.data_vars)
+    # Markov chains, and each run's float64 rounding is amplified by the sampler's iterations.
+    # NUTS's own sites (mu, kappa) are float64; the subject tables drawn from them afterwards are
+    # stored in float32, where a last-digit difference can flip one rounding step (~6e-8)
+    sites = [v for v in pa.data_vars if pa[v].dtype == np.float64]
+    out["chains/parallel_vs_vectorized"] = max(max_rel_diff(pa[v].values, ve[v].values) for v in sites)
+    out["chains/float32_sites"] = max((max_rel_diff(pa[v].values, ve[v].values) for v in pa.data_vars
+                                       if v not in sites), default=0.0)
     out["chains/draws"] = int(pa.sizes["chain"] * pa.sizes["draw"])
     return out
 

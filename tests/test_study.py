@@ -224,6 +224,14 @@ def test_a_smoothing_declared_in_seconds_spans_the_same_time_at_every_rate():
     b, _ = spec.extract(fd.Dataset((tr,), FLEX), samples)
     np.testing.assert_array_equal(a["d"].values, b["d"].values)
     assert len(set(a["d"].values[0].tolist())) > 1
+    # found by review: both given in Python, numpy seconds, a window longer than any recording,
+    # and a speed feature checked before a spec resolved its seconds
+    with pytest.raises(ValueError, match="'d': give smoothing \\(samples\\) or smoothing_s"):
+        spec.Feature("d", "flex", smoothing=5, smoothing_s=0.3)
+    assert spec.FeatureSpec((spec.Feature("d", "flex", smoothing_s=np.float32(0.3)),), 40.0)["d"].smoothing == 13
+    with pytest.raises(ValueError, match="feature 'd': smoothing_s = 1e\\+308 s at 40 Hz: .*longer than any"):
+        spec.FeatureSpec((spec.Feature("d", "flex", smoothing_s=1e308),), 40.0)
+    spec.Feature("v", "position", reduction="speed", smoothing_s=0.3).check()
 
 
 # ------------------------------------------------------------------------------------------------
