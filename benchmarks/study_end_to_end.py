@@ -83,34 +83,31 @@ def _run(args, cache_root, made: list) -> dict:
     prep_s = time.perf_counter() - t0
     samples = sum(len(t.streams[st.rig.sensors[0].name].time) for t in cut)
     stages = {}
-    try:
-        t_all = time.perf_counter()
-        t0 = time.perf_counter()
-        ds = fd.from_csv(root / "csv", st.rig)
-        stages["csv import"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        # as 'grasp-hbm run' does: every prior also fitted on all trials (the run folder's posteriors/)
-        res = pipeline.run(st, ds, jax.random.key(args.seed + 1), priors=args.priors, full_fit=True, progress=False,
-                           say=lambda m: None)
-        stages.update({"features + discretisers": res.timings["features_s"],
-                       **({"hierarchical NUTS (all folds)": res.timings["hierarchical_mcmc_s"]}
-                          if "hierarchical_mcmc_s" in res.timings else {}),
-                       "learn + classify (all folds, priors)": res.timings["classify_s"]})
-        other = time.perf_counter() - t0 - sum(v for k, v in stages.items() if k != "csv import")
-        stages["fits on all trials, pipeline other"] = other
-        t0 = time.perf_counter()
-        m = pipeline.scores(res, np.random.default_rng(0))
-        stages["scores (bootstrap)"] = time.perf_counter() - t0
-        out = root / "run"
-        out.mkdir()
-        t0 = time.perf_counter()
-        pipeline.save(res, out)
-        (out / "metrics.json").write_text(json.dumps(m))
-        report.write(out, m, report.make_figures(res, m, out))
-        stages["save + figures + report"] = time.perf_counter() - t0
-        total = time.perf_counter() - t_all
-    finally:
-        shutil.rmtree(root, ignore_errors=True)
+    t_all = time.perf_counter()
+    t0 = time.perf_counter()
+    ds = fd.from_csv(root / "csv", st.rig)
+    stages["csv import"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    # as 'grasp-hbm run' does: every prior also fitted on all trials (the run folder's posteriors/)
+    res = pipeline.run(st, ds, jax.random.key(args.seed + 1), priors=args.priors, full_fit=True, progress=False,
+                       say=lambda m: None)
+    stages.update({"features + discretisers": res.timings["features_s"],
+                   **({"hierarchical NUTS (all folds)": res.timings["hierarchical_mcmc_s"]}
+                      if "hierarchical_mcmc_s" in res.timings else {}),
+                   "learn + classify (all folds, priors)": res.timings["classify_s"]})
+    other = time.perf_counter() - t0 - sum(v for k, v in stages.items() if k != "csv import")
+    stages["fits on all trials, pipeline other"] = other
+    t0 = time.perf_counter()
+    m = pipeline.scores(res, np.random.default_rng(0))
+    stages["scores (bootstrap)"] = time.perf_counter() - t0
+    out = root / "run"
+    out.mkdir()
+    t0 = time.perf_counter()
+    pipeline.save(res, out)
+    (out / "metrics.json").write_text(json.dumps(m))
+    report.write(out, m, report.make_figures(res, m, out))
+    stages["save + figures + report"] = time.perf_counter() - t0
+    total = time.perf_counter() - t_all
     machine = f"{platform.machine()}, {os.cpu_count()} CPUs"
     print(f"study {st.name}: {len(cut)} trials, {samples} samples at {rate:g} Hz ({samples / rate / 60:.1f} min of "
           f"recording), priors {', '.join(args.priors or st.priors)}; machine {machine}; data prepared in {prep_s:.1f} s; "

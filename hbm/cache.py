@@ -100,18 +100,8 @@ def enable(folder: str | os.PathLike | None = None) -> Path | None:
                       f"to silence this or {ENV}=FOLDER to choose another", stacklevel=2)
         _state.update(folder=None, decided=True)
         return None
-    settings = {"jax_compilation_cache_dir": str(folder),
-                "jax_persistent_cache_min_compile_time_secs": MIN_COMPILE_S}
-    if "jax" in sys.modules:
-        jax = sys.modules["jax"]
-        for k, v in settings.items():
-            jax.config.update(k, v)
-        from jax.experimental.compilation_cache import compilation_cache
-
-        compilation_cache.reset_cache()  # a cache decided at an earlier compilation is decided again
-    else:
-        for k, v in settings.items():
-            os.environ[k.upper()] = str(v)
+    _configure({"jax_compilation_cache_dir": str(folder),
+                "jax_persistent_cache_min_compile_time_secs": MIN_COMPILE_S})
     _state.update(folder=folder, decided=True)
     return folder
 
@@ -119,14 +109,23 @@ def enable(folder: str | os.PathLike | None = None) -> Path | None:
 def _off() -> None:
     """No persistent cache at all, even where the user's environment set a JAX cache folder
     (``JAX_COMPILATION_CACHE_DIR``): ``off`` means nothing is written (found by review)."""
+    _configure({"jax_enable_compilation_cache": False})
+
+
+def _configure(settings: dict) -> None:
+    """JAX's cache settings: in ``jax.config`` once JAX is imported (a cache decided at an
+    earlier compilation is decided again), else as environment variables, which JAX and child
+    processes such as notebook kernels read."""
     if "jax" in sys.modules:
         jax = sys.modules["jax"]
-        jax.config.update("jax_enable_compilation_cache", False)
+        for k, v in settings.items():
+            jax.config.update(k, v)
         from jax.experimental.compilation_cache import compilation_cache
 
         compilation_cache.reset_cache()
     else:
-        os.environ["JAX_ENABLE_COMPILATION_CACHE"] = "false"
+        for k, v in settings.items():
+            os.environ[k.upper()] = str(v)
 
 
 def folder() -> Path | None:

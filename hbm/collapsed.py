@@ -413,7 +413,8 @@ def _exact(network: Network, p: _Plan, tables: DirichletTables, ev: Mapping, val
     if g == 0:
         raise ValueError(f"no grasps to answer: the evidence's batch shape is {batch}")
     d = tables.n_components
-    valid = np.broadcast_to(valid, tuple(batch) + (t,)).reshape(g, t)
+    valid_b = np.broadcast_to(valid, tuple(batch) + (t,))
+    valid = valid_b.reshape(g, t)
     # each grasp's length: one past its last valid sample (the answer holds after it)
     length = np.where(valid.any(-1), t - np.argmax(valid[:, ::-1], axis=-1), 0)
     order = np.argsort(length, kind="stable")
@@ -431,7 +432,7 @@ def _exact(network: Network, p: _Plan, tables: DirichletTables, ev: Mapping, val
 
     closed, concs, own, ks, hmaps = [], [], [], [], []
     for n in p.closed:
-        c = _Closed(network, n, hyp, ev, batch, t, valid.reshape(tuple(batch) + (t,)))
+        c = _Closed(network, n, hyp, ev, batch, t, valid_b)
         own.append(tables.concentration[n].reshape(d, -1))
         concs.append(np.pad(own[-1], ((0, dp - d), (0, 0)), constant_values=1.0))
         closed.append(tuple(pad(x).astype(dt) for x, dt in ((c.cell, np.int32), (c.rows, np.int32),
@@ -439,7 +440,7 @@ def _exact(network: Network, p: _Plan, tables: DirichletTables, ev: Mapping, val
         hmaps.append(tuple(int(i) for i in _hypothesis_map(network, hyp, hcfg, c.hp)))
         ks.append(c.k)
     block = _block(own, ks, tp)  # the padded components' (weight zero) are 1.0: left out
-    valid_p = pad(valid.reshape(tuple(batch) + (t,)), False).astype(bool)
+    valid_p = pad(valid_b, False).astype(bool)
     length_p = np.pad(length[order], (0, gp - g))
     parts = []
     with jax.enable_x64(True):

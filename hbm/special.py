@@ -30,6 +30,14 @@ _LGAMMA_SERIES = (1 / 12, -1 / 360, 1 / 1260, -1 / 1680, 1 / 1188, -691 / 360360
 _DIGAMMA_SERIES = (1 / 12, -1 / 120, 1 / 252, -1 / 240, 1 / 132, -691 / 32760, 1 / 12, -3617 / 8160)
 
 
+def _shifted(x):
+    """``x``, whether it is shifted, the argument of the series (``>= 8``) and its reciprocal."""
+    x = jnp.asarray(x)
+    small = x < _SHIFT
+    z = jnp.where(small, x + _SHIFT, x)
+    return x, small, z, 1.0 / z
+
+
 def _series(coefficients, r2):
     s = coefficients[-1]
     for c in coefficients[-2::-1]:
@@ -48,10 +56,7 @@ def lgamma(x):
 # compiled one by one; inside ``jit`` they are inlined as before.
 @jax.jit
 def _lgamma(x):
-    x = jnp.asarray(x)
-    small = x < _SHIFT
-    z = jnp.where(small, x + _SHIFT, x)
-    r = 1.0 / z
+    x, small, z, r = _shifted(x)
     out = (z - 0.5) * jnp.log(z) - z + _HALF_LOG_2PI + r * _series(_LGAMMA_SERIES, r * r)
     p = x
     for j in range(1, _SHIFT):
@@ -63,10 +68,7 @@ def _lgamma(x):
 @jax.jit
 def digamma(x):
     """``d/dx log Gamma(x)`` for ``x > 0``."""
-    x = jnp.asarray(x)
-    small = x < _SHIFT
-    z = jnp.where(small, x + _SHIFT, x)
-    r = 1.0 / z
+    x, small, z, r = _shifted(x)
     out = jnp.log(z) - 0.5 * r - r * r * _series(_DIGAMMA_SERIES, r * r)
     shift = 0.0
     for j in range(_SHIFT):
