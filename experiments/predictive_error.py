@@ -6,12 +6,14 @@ with a new subject's tables two ways at the same budget:
 
 * ``sampled`` -- every table drawn from ``Dirichlet(kappa mu)`` and weighted by the grasp's
   likelihood (:func:`hbm.infer.predictive`, the estimator before 2026-12);
-* ``collapsed`` -- rows integrated where they can be, the rest from a per-grasp proposal
-  (:func:`hbm.collapsed.predictive`);
+* ``importance`` -- rows integrated where they can be, the rest importance-sampled from
+  per-grasp proposals (:func:`hbm.collapsed.predictive`, ``method="importance"``);
+* ``particles`` -- rows integrated where they can be, the rest by the collapsed particle filter
+  (:mod:`hbm.particles`, the default);
 
-and the reference ``oracle_new_subject`` (true mu and kappa) with the collapsed estimator. The
-error of P(true behaviour) at the last sample is measured against a reference run of the
-collapsed estimator with ``--reference-factor`` times the draws, and its spread over
+and the reference ``oracle_new_subject`` (true mu and kappa) with both collapsed estimators.
+The error of P(true behaviour) at the last sample is measured against a reference run of the
+particle filter with ``--reference-factor`` times the draws, and its spread over
 ``--replicates`` independent runs; the reported standard errors are compared with both.
 
     python -m experiments.predictive_error --seeds 0 1 --out results/predictive_error.json
@@ -82,13 +84,13 @@ def one_seed(seed: int, args, say) -> dict:
         say(f"  seed {seed}: {name}: reference with {args.reference_factor * n} draws ...")
         t0 = time.perf_counter()
         ref = collapsed.predictive(tables, ev, ("B", "S"), key=next(keys), n_draws=args.reference_factor * n,
-                                   mask=qmask)
+                                   mask=qmask, method="particles")
         t_ref = time.perf_counter() - t0
         p_ref = _p_true(ref, truth)
         res = {"reference_draws": args.reference_factor * n, "reference_s": t_ref,
                "reference_se_of_p_true": _summary(_se_true(ref, truth))}
-        estimators = {"collapsed": lambda k: collapsed.predictive(tables, ev, ("B", "S"), key=k, n_draws=n,
-                                                                  mask=qmask)}
+        estimators = {m: (lambda k, m=m: collapsed.predictive(tables, ev, ("B", "S"), key=k, n_draws=n, mask=qmask,
+                                                             method=m)) for m in ("particles", "importance")}
         if name == "hierarchical":
             estimators["sampled"] = lambda k: infer.predictive(study.network, fit.table_draws(post, k, n), ev,
                                                                ("B", "S"), semantics="trial", mask=qmask)
@@ -109,6 +111,7 @@ def one_seed(seed: int, args, say) -> dict:
                         "replicate_sd": _summary(reps.std(0, ddof=1)) if args.replicates > 1 else None,
                         "reported_se": _summary(ses.ravel()),
                         "share_of_grasps_se_at_most_0.01": float(np.mean(ses <= 0.01)),
+                        "share_of_grasps_se_at_most_0.005": float(np.mean(ses <= 0.005)),
                         "share_of_grasps_error_at_most_0.01": float(np.mean(err <= 0.01)),
                         # calibration of the reported se: |error| / se should be ~ |N(0, 1)| (median 0.67)
                         "median_error_over_se": float(np.median(err / np.maximum(ses, 1e-12)))}
@@ -135,13 +138,14 @@ def main(argv=None) -> int:
         r = one_seed(seed, args, say)
         results.append(r)
         for name in ("hierarchical", "oracle_new_subject"):
-            for est in ("sampled", "collapsed"):
+            for est in ("sampled", "importance", "particles"):
                 if est in r[name]:
                     x = r[name][est]
                     print(f"seed {seed} {name:18s} {est:9s} |error| of P(true B) vs {r[name]['reference_draws']} "
                           f"draws: median {x['abs_error_vs_reference']['median']:.4f} 95% "
                           f"{x['abs_error_vs_reference']['q95']:.4f}; reported se median {x['reported_se']['median']:.4f}"
                           f" 95% {x['reported_se']['q95']:.4f}; se <= 0.01 in {x['share_of_grasps_se_at_most_0.01']:.0%}"
+                          f", <= 0.005 in {x['share_of_grasps_se_at_most_0.005']:.0%}"
                           f"; {x['seconds_per_run']:.1f} s per run", flush=True)
     if args.out:
         from hbm.outputs import write_file

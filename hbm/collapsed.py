@@ -22,21 +22,32 @@ the query and any hidden ones). Under a fixed ``h`` the table rows split into th
   integrates to a Dirichlet-multinomial, computed one sample at a time as
   ``(a_k + n_k) / (sum(a) + n)`` with the counts of the samples before -- exact.
 * **open rows** (the tables of a latent sample-level variable and of its children): coupled
-  through the unobserved sequence, they are the only part sampled -- by importance sampling from
-  a proposal fitted to each grasp (:func:`_proposals`: the prior plus half the grasp's expected
-  counts, with a share ``DEFENSIVE`` of draws from the prior itself) -- and given them the latent
-  variables are summed out of each sample exactly (the filter's per-sample terms). Every grasp,
-  component and draw is evaluated in one compiled program (:func:`_open_kernel`).
+  through the unobserved sequence, they are the only part sampled. Two ways:
+
+  - the **collapsed particle filter** (:mod:`hbm.particles`, the default): particles carry the
+    latent values as Dirichlet counts and weigh each sample by its exact predictive
+    probability; no table value is ever drawn;
+  - **importance sampling** (``method="importance"``): the open rows drawn from a mixture of
+    proposals fitted to the grasp under each hypothesis (:func:`_proposals`: the prior plus
+    half the grasp's expected counts under that hypothesis, with a share ``DEFENSIVE`` from the
+    prior itself), the latent variables summed out of each sample exactly (the filter's
+    per-sample terms); with several components, each evaluation's component drawn from a pilot
+    estimate of its weight (:func:`_allocation`), and with one, a second stage fitted to the
+    first's weighted draws (:func:`_adapt`). Every grasp, component and draw is evaluated in
+    one compiled program (:func:`_open_kernel`).
 
 So the only Monte Carlo error left is that of the open rows; with no latent sample variable the
 answer is exact (one evaluation per component). Compared with drawing every table
 (:func:`hbm.infer.predictive`), the rows that carried the most noise -- the trial rows and the
-rows seen at every sample, whose likelihood is sharpest -- are integrated.
+rows seen at every sample, whose likelihood is sharpest -- are integrated. docs/architecture.md
+("The collapsed predictive") has the two samplers' errors and times side by side.
 
-Monte Carlo error: the units are the components (posterior draws; the inner draws of one
-component are averaged into it) or, with a single component, the inner draws. The reported
-``se`` is the delta-method standard error of the self-normalised estimate over those units, and
-``ess`` their effective number.
+Monte Carlo error: the particle filter's ``se`` is the delta-method error over its independent
+replicates (:data:`hbm.particles.REPLICATES`), its ``ess`` the particles' effective number.
+Importance sampling's units are the evaluations (independent when allocated or with one
+component) or, spread evenly over several components, the components (a component's inner
+draws averaged into it); ``se`` is the delta-method standard error of the self-normalised
+estimate over those units, and ``ess`` their effective number.
 """
 
 from __future__ import annotations
@@ -210,17 +221,26 @@ class _Closed:
 
 
 def predictive(tables: DirichletTables, evidence: Mapping[str, object], query=("B", "S"), *,
-               key: jax.Array, n_draws: int = 4000, mask=None, chunk: int = 256) -> infer.Predictive:
+               key: jax.Array, n_draws: int = 4000, mask=None, chunk: int = 256,
+               allocate: bool = True, method: str = "particles") -> infer.Predictive:
     """Answers along a grasp under Dirichlet tables, rows integrated where they can be.
 
     Args:
         tables: the tables' distribution (:class:`DirichletTables`).
         evidence, query, mask: as :func:`hbm.infer.filter`; ``query`` names trial-level variables.
         key: PRNG key of the inner draws of the open rows.
-        n_draws: the number of filter evaluations (component x inner draw) -- the Monte Carlo
-            budget. With ``D`` components, each gets ``ceil(n_draws / D)`` inner draws; when
-            ``D > n_draws`` an evenly spaced subset of ``n_draws`` components is used. Without
-            open rows one evaluation per component suffices and the answer is exact.
+        n_draws: the number of filter evaluations (component x inner draw) per grasp -- the
+            Monte Carlo budget. With ``D > n_draws / 2`` components an evenly spaced subset of
+            ``n_draws / 2`` is used. Without open rows one evaluation per component suffices
+            and the answer is exact.
+        method: how the open rows are integrated: ``"particles"``, the collapsed particle
+            filter (:mod:`hbm.particles`; ``n_draws`` particles per hypothesis), or
+            ``"importance"``, importance sampling from a proposal fitted to each grasp
+            (``n_draws`` evaluations; see the module docstring). Measured in
+            docs/architecture.md; either is exact in the limit.
+        allocate: importance sampling with several components: draw each grasp's evaluations' components from a
+            pilot estimate of their weight (:func:`_allocation`; the pilot costs one
+            evaluation per component); false: ``ceil(n_draws / D)`` inner draws for each.
         chunk: table draws per batch where they go through :func:`hbm.infer.predictive` (a
             dynamic network's latent chain); the static open-row path bounds its memory by
             :data:`OPEN_BUDGET` instead.
@@ -240,6 +260,8 @@ def predictive(tables: DirichletTables, evidence: Mapping[str, object], query=("
             raise ValueError(f"query variable {q!r} is sample-level; the predictive answers trial-level questions")
     if int(n_draws) < 1:
         raise ValueError(f"n_draws must be >= 1, got {n_draws}")
+    if method not in ("particles", "importance"):
+        raise ValueError(f"method must be 'particles' or 'importance', got {method!r}")
     ev = {n: np.asarray(infer._check_codes(network, n, e)) for n, e in evidence.items()}
     p = plan(network, ev, query)
     sample_ev = [n for n in p.evidence if network.plate(n) == "sample"]
@@ -271,7 +293,14 @@ def predictive(tables: DirichletTables, evidence: Mapping[str, object], query=("
         raise ValueError(f"no grasps to answer: the evidence's batch shape is {batch}")
     ev_flat = {n: np.broadcast_to(e if network.plate(n) == "sample" or e.ndim == len(full) else e[..., None],
                                   full).reshape((flat, t)) for n, e in ev.items()}
-    out = _open(network, p, tables, ev_flat, valid.reshape(flat, t), query, key, comps, inner)
+    if method == "particles":
+        from hbm import particles
+
+        comps = np.arange(n_comp) if n_comp <= n_draws else comps
+        out = particles.predictive(network, p, tables, ev_flat, valid.reshape(flat, t), query, key, comps, n_draws)
+    else:
+        out = _open(network, p, tables, ev_flat, valid.reshape(flat, t), query, key, comps,
+                    n_draws if allocate else len(comps) * inner, allocate)
     return infer.Predictive(*(x.reshape(batch + x.shape[1:]) for x in (out.mean, out.ess)),
                             se=out.se.reshape(batch + out.se.shape[1:]))
 
@@ -604,61 +633,69 @@ def _exact_sum_log(prior, concs, closed, valid, ks):
     return jnp.moveaxis(out, 0, -1)
 
 
-#: Proposal of the open rows for a grasp: ``Dirichlet(a + TEMPER * expected counts)``, the
-#: expected counts from every sample's own posterior under the mean tables. Half the counts make
-#: the proposal wider than the grasp's posterior, so the weights stay bounded while the
-#: expected counts are within a factor of two of the true ones.
+#: Proposal of the open rows for a grasp under hypothesis h: ``Dirichlet(a + TEMPER * expected
+#: counts given h)``, the expected counts from every sample's own posterior under the mean tables.
+#: Half the counts make the proposal wider than the grasp's posterior, so the weights stay bounded
+#: while the expected counts are within a factor of two of the true ones.
 TEMPER = 0.5
 #: Share of evaluations whose open rows are drawn from their prior (defensive importance
 #: sampling): the weight p / ((1 - e) q + e p) of any draw is at most 1 / e.
 DEFENSIVE = 0.1
+#: Least share of the hypothesis-conditional proposals each hypothesis gets (:func:`_open`), so
+#: that a hypothesis the mean tables nearly rule out is still proposed for.
+HYPOTHESIS_FLOOR = 0.1
 
 
-def _proposals(network: Network, p: _Plan, tables: DirichletTables, ev: Mapping, valid: np.ndarray) -> dict:
-    """``{open table: (grasps, *table_shape)}`` expected counts per grasp (times TEMPER), under
-    the components' average mean tables.
+def _proposals(network: Network, p: _Plan, tables: DirichletTables, ev: Mapping,
+               valid: np.ndarray) -> tuple[dict, np.ndarray]:
+    """The proposal's counts: ``{open table: (grasps, H, *table_shape)}`` TEMPER times the
+    expected counts of each grasp under each hypothesis, and ``(grasps, H)`` the grasp's
+    posterior of the hypotheses after its last sample, both under the components' average mean
+    tables.
 
-    For every valid sample, the posterior of the table's latent family members given the
-    sample's evidence and each hypothesis; averaged over the hypotheses with the grasp's own
-    posterior of them, except for the family's hypothesis members, which stay fixed: the row of
-    a hypothesis gets the counts it would have under that hypothesis."""
+    The counts are per hypothesis because the rows that every hypothesis reads (the children of a
+    latent variable: Eq. 1's force rows under P) take the grasp's counts in different places under
+    different hypotheses (strong: into the rows of P = high; light: P = low). An average over the
+    hypotheses would propose between the modes of an ambiguous grasp and cover neither. A row
+    indexed by hypothesis variables (Eq. 1's P rows under B and S) has the counts of its own
+    hypothesis under every one."""
     mean = {n: np.asarray(m.mean(0), np.float32) for n, m in tables.mean().items()}
     n_g, t = valid.shape
     hyp = p.hyp
     nh = len(hyp)
-    # the grasp's posterior of the hypotheses after its last sample
+    _, hcfg = _hypotheses(network, hyp)
+    n_h = len(hcfg)
     post_h, _ = infer.filter(network, mean, {n: ev[n] for n in p.evidence}, hyp, semantics="trial",
                              mask=valid, log_evidence=True, on_impossible="nan")
-    g = np.asarray(post_h, np.float64)[:, -1]
-    g = np.where(np.isfinite(g), g, 1.0 / np.prod(g.shape[1:]))           # (grasps, *hyp)
+    g = np.asarray(post_h, np.float64)[:, -1].reshape(n_g, -1)
+    g = np.where(np.isfinite(g), g, 1.0 / n_h)                                   # (grasps, H)
     rows = {n: e.reshape(-1) for n, e in ev.items()}
+    g_idx = np.broadcast_to(np.arange(n_g)[:, None], (n_g, t))
     out = {}
     for n in p.open:
         fam = network.parents(n) + (n,)
         latent = tuple(v for v in fam if v not in ev and network.plate(v) == "sample")
-        fixed_h = [j for j, h in enumerate(hyp) if h in fam]
         joint = np.asarray(infer.posterior(network, mean, rows, hyp + latent), np.float64)
-        lat_axes = tuple(range(1 + nh, joint.ndim))
+        joint = joint.reshape((n_g * t, n_h) + joint.shape[1 + nh:])
+        lat_axes = tuple(range(2, joint.ndim))
         cond = joint / np.maximum(joint.sum(axis=lat_axes, keepdims=True), 1e-300)   # P(latent | h, sample)
-        cond = cond.reshape((n_g, t) + cond.shape[1:])
-        w = g
-        if fixed_h:  # condition the grasp's posterior on the hypothesis members of the family
-            w = w / np.maximum(w.sum(axis=tuple(1 + j for j in range(nh) if j not in fixed_h), keepdims=True), 1e-300)
-        w = w.reshape((n_g, 1) + w.shape[1:] + (1,) * len(latent))
-        resp = (cond * w)
-        free = tuple(2 + j for j in range(nh) if j not in fixed_h)
-        resp = resp.sum(axis=free) if free else resp                        # (grasps, t, *fixed hyp, *latent)
-        resp = resp * valid.reshape((n_g, t) + (1,) * (resp.ndim - 2))
-        members = tuple(hyp[j] for j in fixed_h) + latent
-        counts = np.zeros((n_g,) + network.table_shape(n))
-        g_idx = np.broadcast_to(np.arange(n_g)[:, None], (n_g, t))
-        for cfg in itertools.product(*(range(network[v].card) for v in members)):
-            val = dict(zip(members, cfg))
-            idx = tuple(np.full((n_g, t), val[v]) if v in val else
-                        np.broadcast_to(ev[v], (n_g, t)) for v in fam)
-            np.add.at(counts, (g_idx,) + idx, resp[(slice(None), slice(None)) + cfg])
+        cond = cond.reshape((n_g, t) + cond.shape[1:]) * valid.reshape((n_g, t) + (1,) * (cond.ndim - 1))
+        counts = np.zeros((n_g, n_h) + network.table_shape(n))
+        for h in range(n_h):
+            val = dict(zip(hyp, hcfg[h]))
+            for cfg in itertools.product(*(range(network[v].card) for v in latent)):
+                val.update(zip(latent, cfg))
+                idx = tuple(np.full((n_g, t), val[v]) if v in val else np.broadcast_to(ev[v], (n_g, t)) for v in fam)
+                np.add.at(counts, (g_idx, np.full((n_g, t), h)) + idx, cond[(slice(None), slice(None), h) + cfg])
+        # a row indexed by hypothesis variables is read under those values only: it keeps its own
+        # counts under every hypothesis (summed over the family's hypothesis members, which the
+        # row fixes); only the hypothesis variables outside the family move the counts.
+        in_fam = tuple(1 + j for j, v in enumerate(hyp) if v in fam)
+        if in_fam:
+            c = counts.reshape((n_g,) + tuple(network[v].card for v in hyp) + counts.shape[2:])
+            counts = np.broadcast_to(c.sum(axis=in_fam, keepdims=True), c.shape).reshape(counts.shape)
         out[n] = TEMPER * counts
-    return out
+    return out, g
 
 
 #: Evaluations x grasps x samples x hypotheses in one call of the compiled open-row kernel
@@ -667,31 +704,43 @@ OPEN_BUDGET = 1 << 22
 
 
 def _open(network: Network, p: _Plan, tables: DirichletTables, ev: Mapping, valid: np.ndarray, query, key,
-          comps: np.ndarray, inner: int) -> infer.Predictive:
+          comps: np.ndarray, n_eval: int, allocate: bool) -> infer.Predictive:
     """The importance-sampled answers when some rows are open, every grasp at once.
 
-    ``ev``: ``{name: (grasps, T)}`` codes; ``valid``: ``(grasps, T)``. Each grasp's open rows
-    are drawn from its own proposal (:func:`_proposals`) -- ``inner`` evaluations per component
-    of ``comps``, a share :data:`DEFENSIVE` from the prior -- and weighted; the closed rows
-    are integrated per component and the latent variables summed out of each sample, all in one
-    compiled program over padded shapes (grasps in chunks of a power of two, samples
-    bucketed), so folds and studies reuse it. Grasp ``i``'s draws come from
+    ``ev``: ``{name: (grasps, T)}`` codes; ``valid``: ``(grasps, T)``. Each grasp gets
+    ``n_eval`` evaluations: a component of ``comps`` and a draw of the open rows from the
+    grasp's own proposal (:func:`_proposals`; a share :data:`DEFENSIVE` from the prior), weighted;
+    the closed rows are integrated per component and the latent variables summed out of each
+    sample. The components are spread evenly (``allocate`` false: ``n_eval / len(comps)`` each,
+    a stratified mixture) or drawn from the grasp's own allocation (:func:`_allocation`). All of
+    it runs in compiled programs over padded shapes (grasps in chunks of a power of two, samples
+    bucketed), so folds and studies reuse them. Grasp ``i``'s draws come from
     ``split(key, grasps)[i]`` whatever the chunking (drawn on the host: see
     :func:`_log_dirichlet_draw`)."""
     flat, t = valid.shape
-    props = _proposals(network, p, tables, ev, valid)
+    props, g = _proposals(network, p, tables, ev, valid)
     hyp = p.hyp
     cards, hcfg = _hypotheses(network, hyp)
     n_h = len(hcfg)
     conc, mean = tables.concentration, tables.mean()
     n_c = len(comps)
-    comp = np.repeat(comps, inner)
-    n_e = len(comp)
+    allocate = bool(allocate) and n_c > 1
+    iid = allocate or n_c == 1          # independent evaluations
+    adapt = n_c == 1 and n_eval >= ADAPT_MIN_DRAWS    # measured: a mixture's first stage fits too poorly
+    inner = n_eval if iid else n_eval // n_c
+    n_e = n_eval - n_eval // 4 if adapt else (n_eval if iid else n_c * inner)
+    stages = (n_eval // 4, n_e) if adapt else (n_e,)
+    even = np.repeat(np.arange(n_c), n_e // n_c).astype(np.int32) if not allocate else np.zeros(n_e, np.int32)
     tp = _bucket(t)
     gb = 1 << max(0, int(OPEN_BUDGET // (n_e * tp * n_h)).bit_length() - 1)
     gb = min(gb, 1 << max(0, flat - 1).bit_length())
     gp = -(-flat // gb) * gb
-    props = {n: _pad_rows(c, gp) for n, c in props.items()}
+    # the mixture proposal: m = 0 the prior, m = 1 + h the proposal fitted under hypothesis h
+    pi = np.concatenate([np.full((flat, 1), DEFENSIVE),
+                         (1 - DEFENSIVE) * ((1 - HYPOTHESIS_FLOOR) * g + HYPOTHESIS_FLOOR / n_h)], axis=1)
+    pi = _pad_rows(pi / pi.sum(1, keepdims=True), gp)
+    pilot_props = {n: _pad_rows(np.einsum("gh,gh...->g...", g, c), gp) for n, c in props.items()}
+    props = {n: _pad_rows(np.concatenate([np.zeros_like(c[:, :1]), c], axis=1), gp) for n, c in props.items()}
 
     def pad(x, fill=0):  # (..., grasps, T) -> (..., gp, tp); padded grasps copy grasp 0
         x = np.concatenate([x, np.repeat(x[..., :1, :], gp - flat, axis=-2)], axis=-2) if gp > flat else x
@@ -716,43 +765,151 @@ def _open(network: Network, p: _Plan, tables: DirichletTables, ev: Mapping, vali
         closed_maps.append(tuple(hmap.tolist()))
         ks.append(c.k)
     keys = jax.random.split(key, flat)
-    conc_e = {n: conc[n][comp] for n in p.open}
+    conc_c = {n: conc[n][comps] for n in p.open}
     read = {n: ev[n] for n in p.evidence}  # what the kernel observes; anything else is summed out
+    # Only the rows a grasp's likelihood can read are drawn (:func:`_read_rows`); the others
+    # (another object's rows, say) are uniform placeholders that neither the likelihood nor the
+    # weights read (their proposal is their prior: no counts).
+    used = {n: np.stack([_read_rows(network, n, read, valid, min(i, flat - 1)) for i in range(gp)]) for n in p.open}
+    floor = {n: -(1 - 1e-3) * conc_c[n].min(0) for n in p.open}    # a + c > 0 for every component
 
-    def draws(rows):
-        """Each grasp's open rows from its own stream, a defensive mixture of prior and proposal.
-        Only the rows the grasp's likelihood can read are drawn (:func:`_read_rows`); the others
-        (another object's rows, say) are uniform placeholders that neither the likelihood nor
-        the weights read (their proposal is their prior: no counts)."""
-        out = {n: np.full((len(rows), n_e) + network.table_shape(n), -np.log(network[n].card), np.float32)
-               for n in p.open}
+    def draws(rows, rngs, log_z, prop, pi_, n):
+        """``n`` evaluations of each grasp of the chunk ``rows``: components (even, or from
+        its allocation given the pilot's ``log_z``) and open rows from the mixture proposal
+        ``pi_``/``prop``, from the grasp's own stream ``rngs[j]``."""
+        out = {q: np.full((len(rows), n) + network.table_shape(q), -np.log(network[q].card), np.float32)
+               for q in p.open}
+        comp = np.broadcast_to(even[:n], (len(rows), n)).copy()
+        log_iw = np.zeros((len(rows), n))
         for j, i in enumerate(rows):
-            rng = _generator(keys[min(i, flat - 1)])
-            pick = rng.random(n_e) < DEFENSIVE
-            for n in p.open:
-                k = network[n].card
-                used = _read_rows(network, n, read, valid, min(i, flat - 1))
-                a = conc_e[n].reshape(n_e, -1, k)[:, used]
-                a_q = a + props[n][i].reshape(-1, k)[used]
-                a_q[pick] = a[pick]
-                o = out[n][j].reshape(n_e, -1, k)
-                o[:, used] = _log_dirichlet_draw(rng, a_q)
-        return out
+            rng = rngs[j]
+            if allocate:
+                comp[j], log_iw[j] = _allocation(rng, log_z[j], n)
+            m = rng.choice(len(pi_[j]), size=n, p=pi_[j])
+            for q in p.open:
+                k = network[q].card
+                a = conc_c[q][comp[j]].reshape(n, -1, k)[:, used[q][i]]
+                a_q = a + prop[q][j].reshape(len(pi_[j]), -1, k)[m][:, used[q][i]]
+                o = out[q][j].reshape(n, -1, k)
+                o[:, used[q][i]] = _log_dirichlet_draw(rng, a_q)
+        return out, comp, log_iw
 
-    run = _open_kernel(network, hyp, tuple(query), p.open, tuple(sorted(obs)), int(inner), n_c > 1,
-                       tuple(ks), tuple(closed_maps), tuple(open_maps))
+    kernels = {n: _open_kernel(network, hyp, tuple(query), p.open, tuple(sorted(obs)), int(inner) if not iid else n,
+                               not iid, tuple(ks), tuple(closed_maps), tuple(open_maps)) for n in set(stages)}
     parts = []
     with jax.enable_x64(True):
-        shared = ({n: jnp.asarray(conc[n][comps]) for n in p.open},
+        shared = ({n: jnp.asarray(conc_c[n]) for n in p.open},
                   tuple(jnp.asarray(conc[n][comps].reshape(n_c, -1)) for n in p.closed))
         for s0 in range(0, gp, gb):
             sl = slice(s0, s0 + gb)
-            parts.append([np.asarray(x) for x in run(
-                *shared, draws(range(s0, s0 + gb)), {n: jnp.asarray(props[n][sl]) for n in p.open},
-                jnp.asarray(prior[sl]), {n: jnp.asarray(e[sl]) for n, e in obs.items()}, jnp.asarray(ok[sl]),
-                tuple(tuple(jnp.asarray(x[:, sl]) for x in c) for c in closed_in))])
+            rows = range(s0, s0 + gb)
+            rngs = [_generator(keys[min(i, flat - 1)]) for i in rows]
+            args = (jnp.asarray(prior[sl]), {n: jnp.asarray(e[sl]) for n, e in obs.items()}, jnp.asarray(ok[sl]),
+                    tuple(tuple(jnp.asarray(x[:, sl]) for x in c) for c in closed_in))
+            log_z = (np.asarray(kernels[n_e][1](*shared, {n: jnp.asarray(c[sl]) for n, c in pilot_props.items()},
+                                                *args)) if allocate else None)
+            prop = {n: props[n][sl] for n in p.open}
+            for stage, n in enumerate(stages):
+                log_th, comp, log_iw = draws(rows, rngs, log_z, prop, pi[sl], n)
+                out = [np.asarray(x) for x in kernels[n][0](
+                    *shared, log_th, {q: jnp.asarray(prop[q]) for q in p.open}, jnp.asarray(np.log(pi[sl])),
+                    *args, jnp.asarray(comp), jnp.asarray(log_iw))]
+                if stage + 1 < len(stages):
+                    prop = _adapt(network, p.open, hyp, hcfg, log_th, out[-1], prop, {q: used[q][sl] for q in p.open},
+                                  {q: conc_c[q][comp] for q in p.open}, floor)
+            parts.append(out[:-1])
     acc = [np.concatenate([pt[j] for pt in parts])[:flat, :t] for j in range(len(parts[0]))]
-    return _finish(acc, inner)
+    return _finish(acc, inner if not iid else n_e)
+
+
+#: Fewest evaluations per grasp for which the proposal adapts (:func:`_adapt`): below it, the
+#: first stage's quarter would be too few draws to fit anything.
+ADAPT_MIN_DRAWS = 200
+#: The adapted proposal's variance over the first stage's weighted variance: wider than the
+#: posterior, so that its tails cover the posterior's.
+ADAPT_INFLATE = 1.5
+#: Fewest effective first-stage draws under a hypothesis for its rows' proposal to adapt.
+ADAPT_MIN_ESS = 20.0
+
+
+def _adapt(network: Network, open_: Sequence[str], hyp: Sequence[str], hcfg: np.ndarray, log_th: Mapping,
+           final: np.ndarray, prop: Mapping, used: Mapping, conc: Mapping, floor: Mapping) -> dict:
+    """The second stage's proposal counts, fitted to the first stage's weighted draws.
+
+    Under each hypothesis h the first stage's draws, weighted by their importance weights for h
+    at the grasp's last sample (``final``: ``(grasps, E, H)`` log weights), are a sample of the
+    open rows' posterior given h and the whole grasp. Each row the grasp reads gets the
+    Dirichlet with that sample's mean and ``ADAPT_INFLATE`` times its variance (the precision
+    from the summed variances), stored as counts over the components' mean concentration
+    ``base`` (so a component's proposal is ``a_c + counts``, at least ``floor``). A row keeps its
+    first-stage counts where fewer than :data:`ADAPT_MIN_ESS` effective draws speak for it. As in
+    :func:`_proposals`, a row indexed by hypothesis variables is fitted under its own
+    hypothesis, and only the hypothesis variables outside a table's family select among fits."""
+    cards = tuple(network[v].card for v in hyp)
+    n_h = len(hcfg)
+    lw = final - final.max(1, keepdims=True)
+    w = np.where(np.isfinite(lw), np.exp(lw), 0.0)                           # (G, E, H)
+    tot = w.sum(1, keepdims=True)
+    w = w / np.where(tot > 0, tot, 1.0)
+    ess = 1.0 / np.maximum((w * w).sum(1), 1e-300)                           # (G, H)
+    out = {}
+    for n in open_:
+        k = network[n].card
+        fam = network.parents(n) + (n,)
+        th = np.exp(np.asarray(log_th[n], np.float64)).reshape(final.shape[0], final.shape[1], -1, k)  # (G, E, R, k)
+        m1 = np.einsum("geh,gerk->ghrk", w, th)
+        m2 = np.einsum("geh,gerk->ghrk", w, th * th)
+        var = np.maximum(m2 - m1 * m1, 0.0).sum(-1) * ADAPT_INFLATE         # (G, H, R)
+        s = np.maximum((m1 * (1 - m1)).sum(-1) / np.maximum(var, 1e-300) - 1.0, 1.0)
+        base = np.einsum("geh,gerk->ghrk", w, np.asarray(conc[n], np.float64).reshape(th.shape))
+        fit = s[..., None] * m1 - base                                       # counts over the prior
+        fit = np.maximum(fit, floor[n].reshape(1, 1, -1, k))
+        old = prop[n][:, 1:].reshape(fit.shape)
+        good = (ess >= ADAPT_MIN_ESS)[:, :, None] & used[n][:, None, :]      # (G, H, R)
+        new = np.where(good[..., None], fit, old)
+        # rows indexed by hypothesis variables: each row's fit under its own hypothesis
+        in_fam = [j for j, v in enumerate(hyp) if v in fam]
+        if in_fam:
+            shape = network.table_shape(n)
+            parents = network.parents(n)
+            rows = np.array(list(itertools.product(*(range(c) for c in shape[:-1]))), np.int64).reshape(-1, len(parents))
+            own = hcfg[:, None, :].repeat(len(rows), 1).copy()              # (H, R, len(hyp))
+            for j in in_fam:
+                own[:, :, j] = rows[None, :, parents.index(hyp[j])]
+            h_own = np.ravel_multi_index(tuple(own[..., j] for j in range(len(hyp))), cards)   # (H, R)
+            new = new[:, h_own, np.arange(len(rows))[None, :]]
+        out[n] = np.concatenate([prop[n][:, :1], new.reshape((new.shape[0], n_h) + prop[n].shape[2:])], axis=1)
+    return out
+
+
+#: Share of a grasp's evaluations whose component is drawn uniformly when the components are
+#: allocated by their pilot weights (:func:`_allocation`): a component's importance weight
+#: ``1 / (C pi)`` is then at most ``1 / ALLOCATE_DEFENSIVE``, however wrong the pilot.
+ALLOCATE_DEFENSIVE = 0.1
+
+
+def _allocation(rng: np.random.Generator, log_z: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` components drawn for one grasp, and the log of their importance weights.
+
+    The mixture's components (posterior draws of a hierarchical prior) share a grasp's evidence
+    unevenly: an unusual grasp can rest on a few of them, and evaluations spread evenly spend
+    most of the budget where the weight is negligible. So each evaluation's component is drawn
+    from ``pi = (1 - e) softmax(log_z) + e / C`` -- ``log_z`` the pilot's estimate of each
+    component's evidence (:func:`_open_kernel`), ``e`` :data:`ALLOCATE_DEFENSIVE` -- and
+    weighted by ``1 / (C pi)``: an unbiased importance sampler of the equal-weight mixture
+    whatever the pilot, its evaluations independent (so the delta-method error over them
+    holds), and exact in the limit."""
+    c = len(log_z)
+    z = np.asarray(log_z, np.float64)
+    fin = np.isfinite(z)
+    if fin.any():
+        w = np.where(fin, np.exp(z - z[fin].max()), 0.0)
+        pi = (1 - ALLOCATE_DEFENSIVE) * w / w.sum() + ALLOCATE_DEFENSIVE / c
+    else:
+        pi = np.full(c, 1.0 / c)
+    pi = pi / pi.sum()
+    comp = np.sort(rng.choice(c, size=n, p=pi)).astype(np.int32)
+    return comp, -np.log(c * pi[comp])
 
 
 def _read_rows(network: Network, name: str, ev: Mapping, valid: np.ndarray, i: int) -> np.ndarray:
@@ -797,7 +954,6 @@ def _open_kernel(network: Network, hyp: tuple, query: tuple, open_: tuple, obser
 
     cards = tuple(network[h].card for h in hyp)
     n_h = int(np.prod(cards, dtype=int))
-    log_mix = (float(np.log1p(-DEFENSIVE)), float(np.log(DEFENSIVE)))
     q_cards = tuple(network[q].card for q in query)
     other = tuple(j for j, h in enumerate(hyp) if h not in query)
     kept = [h for h in hyp if h in query]
@@ -815,32 +971,73 @@ def _open_kernel(network: Network, hyp: tuple, query: tuple, open_: tuple, obser
         x = terms.table[terms.index] if terms.table is not None else terms.values
         return x.reshape(t, n_h)
 
-    def one(log_th, prop, prior, obs, ok, closed, conc_open, closed_conc):
-        n_c = prior.shape[0]
-        n_e = n_c * inner
-        t = ok.shape[-1]
-        ratio = jnp.zeros((n_e, n_h), jnp.float64)
+    lb = lambda x: gammaln(x.sum(-1)) - gammaln(x).sum(-1)   # noqa: E731 -- log 1 / B(x)
+    # open tables whose family holds every hypothesis variable: their proposal is the same under
+    # every hypothesis (:func:`_proposals`)
+    fixed = {n for n in open_ if all(h in network.parents(n) + (n,) for h in hyp)}
+
+    def ratio_of(log_th, a, prop):
+        """log q(theta) - log p(theta) for one Dirichlet proposal ``a + prop``, summed over the
+        rows each hypothesis reads, ``(E, H)``; ``a``: the evaluations' prior concentrations."""
+        ratio = 0.0
         for n, (free, hmap) in zip(open_, open_maps):
-            a = conc_open[n]                                     # (C, *shape) prior concentration
-            q = a + prop[n]                                      # the grasp's proposal
-            lb = lambda x: gammaln(x.sum(-1)) - gammaln(x).sum(-1)   # noqa: E731 -- log 1 / B(x)
-            const = jnp.repeat(lb(q) - lb(a), inner, axis=0)     # (E, *parents)
-            # log q(theta) - log p(theta) per row, summed over the rows a hypothesis uses
-            r = const + (prop[n] * log_th[n].astype(jnp.float64)).sum(-1)   # (E, *parents)
+            r = lb(a[n] + prop[n]) - lb(a[n]) + (prop[n] * log_th[n].astype(jnp.float64)).sum(-1)   # (E, *parents)
             if free:
                 r = r.sum(axis=tuple(1 + j for j in free))
-            ratio = ratio + r.reshape(n_e, -1)[:, jnp.asarray(hmap)]
-        ell = jax.vmap(log_lik, in_axes=(0, None, None))(log_th, obs, t)     # (E, T, H) float32
-        ell = jnp.where(ok[0][:, None], ell.astype(jnp.float64), 0.0)
-        closed_sum = jnp.zeros((n_c, t, n_h), jnp.float64)
+            ratio = ratio + r.reshape(r.shape[0], -1)[:, jnp.asarray(hmap)]
+        return ratio
+
+    def mixture_ratio(log_th, conc_open, comp, prop, log_pi):
+        """log q(theta) - log p(theta) under the mixture proposal ``sum_m pi_m Dirichlet(a +
+        prop_m)`` (m = 0 the prior itself), marginal on the rows each hypothesis reads,
+        ``(E, H)``. The Dirichlet constants are computed per component, then gathered; a table
+        whose proposal is the same under every hypothesis is computed once."""
+        n_m = log_pi.shape[0]
+        same = jnp.zeros((comp.shape[0], n_h), jnp.float64)     # the tables in ``fixed``, m >= 1
+        each = jnp.zeros((comp.shape[0], n_m - 1, n_h), jnp.float64)
+        for n, (free, hmap) in zip(open_, open_maps):
+            a = conc_open[n]                                                    # (C, *shape)
+            k = a.shape[-1]
+            lt = log_th[n].astype(jnp.float64).reshape(log_th[n].shape[0], -1, k)   # (E, rows, k)
+            if n in fixed:
+                c = prop[n][1]
+                x = (lb(a + c) - lb(a))[comp] + jnp.einsum("rk,erk->er", c.reshape(-1, k), lt).reshape(
+                    (-1,) + c.shape[:-1])                                       # (E, *parents)
+                lead = 1
+            else:
+                c = prop[n][1:]
+                x = (lb(a[:, None] + c[None]) - lb(a)[:, None])[comp] + jnp.einsum(
+                    "mrk,erk->emr", c.reshape(n_m - 1, -1, k), lt).reshape((-1, n_m - 1) + c.shape[1:-1])
+                lead = 2
+            if free:
+                x = x.sum(axis=tuple(lead + j for j in free))
+            x = x.reshape(x.shape[:lead] + (-1,))[..., jnp.asarray(hmap)]
+            if n in fixed:
+                same = same + x
+            else:
+                each = each + x
+        r = jnp.concatenate([jnp.zeros_like(same)[:, None], same[:, None] + each], axis=1)   # (E, M, H)
+        return jax.nn.logsumexp(log_pi[None, :, None] + r, axis=1)
+
+    def closed_terms(closed, closed_conc, ok, t, n_c):
+        """Each component's Dirichlet-multinomial log terms of the closed rows, ``(C, T, H)``."""
+        out = jnp.zeros((n_c, t, n_h), jnp.float64)
         for (cell, row, n_cell, n_row), a, k, hmap in zip(closed, closed_conc, ks, closed_maps):
             a_row = a.reshape(n_c, -1, k).sum(-1)
             term = jnp.log((a[:, cell] + n_cell) / (a_row[:, row] + n_row))   # (C, cfg, T)
             term = jnp.where(ok, term, 0.0)
-            closed_sum = closed_sum + jnp.swapaxes(term[:, jnp.asarray(hmap)], 1, 2)
-        step = ell.reshape((n_c, inner, t, n_h)) + closed_sum[:, None]         # (C, inner, T, H)
-        joint = prior[:, None, None, :] + jax.lax.associative_scan(jnp.add, step, axis=2)
-        joint = joint.reshape(n_e, t, n_h) - jnp.logaddexp(log_mix[0] + ratio, log_mix[1])[:, None, :]
+            out = out + jnp.swapaxes(term[:, jnp.asarray(hmap)], 1, 2)
+        return out
+
+    def one(log_th, prop, log_pi, prior, obs, ok, closed, comp, log_iw, conc_open, closed_conc):
+        n_e = comp.shape[0]
+        t = ok.shape[-1]
+        ratio = mixture_ratio(log_th, conc_open, comp, prop, log_pi)
+        ell = jax.vmap(log_lik, in_axes=(0, None, None))(log_th, obs, t)     # (E, T, H) float32
+        ell = jnp.where(ok[0][:, None], ell.astype(jnp.float64), 0.0)
+        step = ell + closed_terms(closed, closed_conc, ok, t, prior.shape[0])[comp]             # (E, T, H)
+        joint = prior[comp][:, None, :] + jax.lax.associative_scan(jnp.add, step, axis=1)
+        joint = joint - ratio[:, None, :] + log_iw[:, None, None]
         joint = jnp.where(jnp.isnan(joint), -jnp.inf, joint)
         log_w = jax.nn.logsumexp(joint, axis=-1)                                  # (E, T)
         fin = jnp.isfinite(log_w)
@@ -853,21 +1050,41 @@ def _open_kernel(network: Network, hyp: tuple, query: tuple, open_: tuple, obser
         a_ = w.reshape(w.shape + extra) * share
         bx = b.reshape(b.shape + extra)
         sums = [a_.sum(0), b.sum(0), (a_ * a_).sum(0), (a_ * bx).sum(0), (b * b).sum(0)]
-        if grouped:
+        final = joint[:, -1]                     # (E, H): each evaluation's log weights at the end
+        if grouped:  # evaluations in blocks of ``inner`` per component (a stratified mixture)
+            n_c = n_e // inner
             am = a_.reshape((n_c, inner) + a_.shape[1:]).mean(1)
             bm = b.reshape((n_c, inner) + b.shape[1:]).mean(1)
             bmx = bm.reshape(bm.shape + extra)
             sums += [inner * (am * am).sum(0), inner * (am * bmx).sum(0), inner * (bm * bm).sum(0)]
         else:
             sums += [jnp.zeros_like(sums[0]), jnp.zeros_like(sums[0]), jnp.zeros_like(sums[1])]
-        return sums
+        return sums + [final]
 
-    def run(conc_open, closed_conc, log_th, prop, prior, obs, ok, closed):
+    def pilot_one(prop, prior, obs, ok, closed, conc_open, closed_conc):
+        """``(C,)`` log of one importance weight per component, at the mean of its proposal: a
+        deterministic estimate of the component's share of the grasp's evidence."""
+        t = ok.shape[-1]
+        a = {n: conc_open[n] for n in open_}
+        q = {n: a[n] + prop[n] for n in open_}
+        log_th = {n: (jnp.log(q[n]) - jnp.log(q[n].sum(-1, keepdims=True))).astype(jnp.float32) for n in open_}
+        ell = jax.vmap(log_lik, in_axes=(0, None, None))(log_th, obs, t)     # (C, T, H)
+        ell = jnp.where(ok[0][:, None], ell.astype(jnp.float64), 0.0)
+        total = (ell + closed_terms(closed, closed_conc, ok, t, prior.shape[0])).sum(1) + prior - ratio_of(log_th, a, prop)
+        total = jnp.where(jnp.isnan(total), -jnp.inf, total)
+        return jax.nn.logsumexp(total, axis=-1)
+
+    def run(conc_open, closed_conc, log_th, prop, log_pi, prior, obs, ok, closed, comp, log_iw):
         closed = tuple(tuple(jnp.moveaxis(x, 1, 0) for x in c) for c in closed)   # grasp axis first
-        return jax.vmap(one, in_axes=(0, 0, 0, 0, 0, 0, None, None))(
-            log_th, prop, prior, obs, ok[:, None], closed, conc_open, closed_conc)
+        return jax.vmap(one, in_axes=(0, 0, 0, 0, 0, 0, 0, 0, 0, None, None))(
+            log_th, prop, log_pi, prior, obs, ok[:, None], closed, comp, log_iw, conc_open, closed_conc)
 
-    return jax.jit(run)
+    def pilot(conc_open, closed_conc, prop, prior, obs, ok, closed):
+        closed = tuple(tuple(jnp.moveaxis(x, 1, 0) for x in c) for c in closed)
+        return jax.vmap(pilot_one, in_axes=(0, 0, 0, 0, 0, None, None))(
+            prop, prior, obs, ok[:, None], closed, conc_open, closed_conc)
+
+    return jax.jit(run), jax.jit(pilot)
 
 
 def _finish(acc, inner: int) -> infer.Predictive:

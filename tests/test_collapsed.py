@@ -55,15 +55,18 @@ def test_exact_without_latent_samples(rng, key, n_comp):
     assert pred.mean.shape == (2, 4, 4, 2)
 
 
+@pytest.mark.parametrize("method", ["particles", "importance"])
 @pytest.mark.parametrize("n_comp", [1, 2])
-def test_latent_power_converges_to_the_exact_answer(rng, key, n_comp):
-    """Power latent: the open rows (P, F1..F3) are drawn; the estimate is within a few of its own
-    standard errors of the exact answer, and those errors are small with 20,000 draws."""
+def test_latent_power_converges_to_the_exact_answer(rng, key, n_comp, method):
+    """Power latent: the open rows (P, F1..F3) are sampled -- by the particle filter, or by
+    importance sampling (with two components: drawn from the pilot's allocation); the estimate
+    after every sample is within a few of its own standard errors of the exact answer, and those
+    errors are small with 20,000 draws."""
     net = networks.eq1()
     conc = _conc(net, rng, n_comp, shared=("X",))
     ev = _eq1_evidence(net, rng, 2, 3)
     pred = collapsed.predictive(collapsed.DirichletTables(net, conc), ev, ("B", "S"), key=key, n_draws=20000,
-                                chunk=2000)
+                                chunk=2000, method=method)
     for i in range(2):
         want = _reference(net, conc, ev, ("B", "S"), i)
         err = np.abs(pred.mean[i] - want)
@@ -71,19 +74,24 @@ def test_latent_power_converges_to_the_exact_answer(rng, key, n_comp):
         assert pred.se[i].max() < 0.01
 
 
-def test_monte_carlo_error_matches_replicates(rng):
+@pytest.mark.parametrize("method,n_comp", [("particles", 1), ("particles", 3), ("importance", 1), ("importance", 3)])
+def test_monte_carlo_error_matches_replicates(rng, method, n_comp):
+    """The reported standard error is the spread of independent runs (the particle filter's from
+    its replicates; importance sampling's by the delta method, allocated or not)."""
     net = networks.eq1()
-    conc = _conc(net, rng, 1)
+    conc = _conc(net, rng, n_comp)
     ev = _eq1_evidence(net, rng, 2, 6)
     dt = collapsed.DirichletTables(net, conc)
-    reps = [collapsed.predictive(dt, ev, ("B",), key=k, n_draws=300) for k in jax.random.split(jax.random.key(1), 30)]
+    reps = [collapsed.predictive(dt, ev, ("B",), key=k, n_draws=300, method=method)
+            for k in jax.random.split(jax.random.key(1), 30)]
     spread = np.std([r.mean for r in reps], axis=0, ddof=1)[..., -1, :]
     se = np.mean([r.se for r in reps], axis=0)[..., -1, :]
     ratio = se / spread
     assert np.all((ratio > 0.6) & (ratio < 1.6)), ratio
 
 
-def test_a_study_unlike_eq1_hidden_trial_label_and_latent_state(rng, key):
+@pytest.mark.parametrize("method", ["particles", "importance"])
+def test_a_study_unlike_eq1_hidden_trial_label_and_latent_state(rng, key, method):
     """Another network: a hidden trial label besides the query, a latent sample state with two
     observed children, and an observed sample variable whose parent is another observed one."""
     net = Network((
@@ -102,7 +110,7 @@ def test_a_study_unlike_eq1_hidden_trial_label_and_latent_state(rng, key):
     assert p.hyp == ("grip", "user") and set(p.closed) == {"speed", "jerk"}
     assert set(p.open) == {"phase", "flex", "emg"}
     pred = collapsed.predictive(collapsed.DirichletTables(net, conc), ev, ("grip",), key=key, n_draws=20000,
-                                chunk=2000)
+                                chunk=2000, method=method)
     for i in range(n):
         want = _reference(net, conc, ev, ("grip",), i)
         err = np.abs(pred.mean[i] - want)
@@ -335,3 +343,40 @@ def test_batches_of_several_axes_and_huge_concentrations(rng, key):
     b = collapsed.predictive(collapsed.DirichletTables(net, big), flat, ("B", "S"), key=key, n_draws=1)
     assert np.isfinite(a.mean).all()
     np.testing.assert_allclose(a.mean, b.mean, atol=1e-6)
+
+
+def test_systematic_resampling_matches_a_search_of_the_cumulative_weights(rng):
+    """The scatter-and-running-maximum resampler gives each position the ancestor a binary
+    search of the cumulative weights gives, zero weights and single particles included."""
+    from hbm import particles
+
+    with jax.enable_x64(True):
+        for n in [1, 2, 7, 33] * 20:
+            w = rng.random((3, n)) ** rng.choice([1, 8])
+            w[rng.random((3, n)) < 0.3] = 0.0
+            w[:, 0] += 1e-12
+            w /= w.sum(-1, keepdims=True)
+            u = rng.random((3, 1))
+            got = np.asarray(particles._systematic(jax.numpy.asarray(w), jax.numpy.asarray(u)))
+            pos = (u + np.arange(n)) / n
+            want = np.stack([np.minimum(np.searchsorted(np.cumsum(w[i]), pos[i], side="right"), n - 1)
+                             for i in range(3)])
+            np.testing.assert_array_equal(got, want)
+
+
+def test_particle_answers_do_not_depend_on_the_chunking(rng, key, monkeypatch):
+    """Grasp i's filter runs on its own key, so chunks of any size give the same answers; a gap
+    in the mask leaves the estimate where it was."""
+    from hbm import particles
+
+    net = networks.eq1()
+    dt = collapsed.DirichletTables(net, _conc(net, rng, 3))
+    ev = _eq1_evidence(net, rng, 5, 7)
+    mask = np.ones((5, 7), bool)
+    mask[2, 3] = False
+    big = collapsed.predictive(dt, ev, ("B", "S"), key=key, n_draws=64, mask=mask)
+    monkeypatch.setattr(particles, "PARTICLE_BUDGET", 64 * 8)   # one grasp per call
+    small = collapsed.predictive(dt, ev, ("B", "S"), key=key, n_draws=64, mask=mask)
+    np.testing.assert_array_equal(big.mean, small.mean)
+    np.testing.assert_array_equal(big.se, small.se)
+    np.testing.assert_array_equal(big.mean[2, 3], big.mean[2, 2])

@@ -1,0 +1,289 @@
+"""The collapsed particle filter: a grasp's posterior predictive by sequential Monte Carlo on
+Dirichlet counts, for the rows that :mod:`hbm.collapsed` cannot integrate exactly.
+
+Under a hypothesis h (a joint state of the unobserved trial-level variables) the open rows --
+the tables of a latent sample-level variable and of its children -- are coupled only through
+the latent sequence. Given that sequence every row is a Dirichlet-multinomial, so a particle
+need not carry table values at all: it carries the latent values it has drawn, as counts, and a
+component ``d`` of the table distribution (a posterior draw of a hierarchical prior). At sample
+t each particle
+
+* weighs the sample by its exact predictive probability given its counts, the latent values
+  summed out: ``sum_l prod_n (a_d[cell] + n[cell]) / (A_d[row] + n[row])`` over the open tables
+  ``n`` (times the closed rows' exact Dirichlet-multinomial term and, at the start, the trial
+  rows' mean -- both as in :mod:`hbm.collapsed`);
+* draws its latent values from their posterior given its counts and the sample, and adds them.
+
+This is sequential importance sampling with the locally optimal proposal; when a hypothesis's
+particles' effective number falls below half, they are resampled (systematic resampling). The
+running product of the particles' mean weights is an unbiased estimate of ``P(h, data_1..t)``
+at every t, so one pass answers every sample of the grasp. Each hypothesis has its own particle
+system, so unlikely hypotheses keep their own particles.
+
+Compared with importance sampling of the open rows from a proposal fitted to the whole grasp
+(:func:`hbm.collapsed._open`), nothing here has to guess the rows' posterior in the joint space
+of all the open rows (13 dimensions for Eq. 1), where an importance sampler's efficiency decays
+geometrically with every dimension it gets slightly wrong; each step's proposal is exact in one
+latent variable. Measured in docs/architecture.md ("The collapsed predictive").
+
+Monte Carlo error: the particles run as :data:`REPLICATES` independent filters; the answer uses
+all of them (the mean of their evidence estimates), and its standard error is the
+delta-method error of the ratio over the replicates.
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+from typing import Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hbm import infer
+from hbm.networks import Network
+
+#: Independent particle filters per hypothesis, whose spread gives the Monte Carlo error.
+REPLICATES = 8
+#: Particles x hypotheses x grasps in one call of the compiled filter: bounds its memory (the
+#: counts of each particle, a few hundred bytes).
+PARTICLE_BUDGET = 1 << 18
+
+
+def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, query, key,
+               comps: np.ndarray, n_particles: int) -> infer.Predictive:
+    """Answers along each grasp by the collapsed particle filter (see the module docstring).
+
+    ``p``: the plan (:func:`hbm.collapsed.plan`), with open rows; ``ev``: ``{name: (grasps, T)}``
+    codes; ``valid``: ``(grasps, T)``; ``comps``: the components of ``tables`` used;
+    ``n_particles``: particles per hypothesis over all replicates (:data:`REPLICATES` of them,
+    fewer below 16 particles but at least two; rounded up to a multiple of their number). Grasp ``i``'s filter runs on ``split(key, grasps)[i]`` whatever the
+    chunking."""
+    from hbm import collapsed
+
+    flat, t = valid.shape
+    hyp = p.hyp
+    cards, hcfg = collapsed._hypotheses(network, hyp)
+    n_h = len(hcfg)
+    n_rep = int(np.clip(int(n_particles) // 2, 2, REPLICATES))    # at least two, for the error
+    n_per = max(1, -(-int(n_particles) // n_rep))
+    conc, mean = tables.concentration, tables.mean()
+    n_c = len(comps)
+    latent = tuple(v for v in network.order if network.plate(v) == "sample" and v not in ev
+                   and any(v in network.parents(n) + (n,) for n in p.open))
+    lcards = tuple(network[v].card for v in latent)
+    lcfg = np.array(list(itertools.product(*(range(c) for c in lcards))), np.int64).reshape(-1, len(latent))
+    n_l = len(lcfg)
+    tp = collapsed._bucket(t)
+    per_grasp = n_rep * n_per * n_h
+    gb = 1 << max(0, int(PARTICLE_BUDGET // per_grasp).bit_length() - 1)
+    gb = min(gb, 1 << max(0, flat - 1).bit_length())
+    gp = -(-flat // gb) * gb
+
+    def pad(x, fill=0):  # (grasps, T, ...) -> (gp, tp, ...); padded grasps copy grasp 0
+        x = np.concatenate([x, np.repeat(x[:1], gp - flat, axis=0)]) if gp > flat else x
+        return np.pad(x, [(0, 0), (0, tp - t)] + [(0, 0)] * (x.ndim - 2), constant_values=fill)
+
+    ok = pad(valid, False).astype(bool)
+    # Every open table's cell and row under each hypothesis and latent configuration, (G, T, H, L):
+    # global (into the component's concentration) and local (into the particle's counts: only the
+    # cells a grasp can reach are counted, numbered per grasp).
+    cells, locs, row_locs, n_loc, n_row_loc = [], [], [], [], []
+    for n in p.open:
+        fam = network.parents(n) + (n,)
+        k = network[n].card
+        shape = network.table_shape(n)
+        idx = []
+        for v in fam:
+            if v in hyp:
+                x = hcfg[:, hyp.index(v)][None, None, :, None]
+            elif v in latent:
+                x = lcfg[:, latent.index(v)][None, None, None, :]
+            else:
+                x = np.asarray(ev[v]).reshape(flat, t)[:, :, None, None]
+            idx.append(np.broadcast_to(x, (flat, t, n_h, n_l)))
+        cell = np.ravel_multi_index(idx, shape).astype(np.int64)
+        cell = np.where(valid[:, :, None, None], cell, cell[:, :1])      # padded samples reuse a real cell
+        loc = np.zeros_like(cell)
+        rloc = np.zeros_like(cell)
+        u, ur = 1, 1
+        for g in range(flat):
+            for h in range(n_h):  # a hypothesis's particles count only the cells it can reach
+                _, inv = np.unique(cell[g, :, h], return_inverse=True)
+                loc[g, :, h] = inv.reshape(t, n_l)
+                _, rinv = np.unique(cell[g, :, h] // k, return_inverse=True)
+                rloc[g, :, h] = rinv.reshape(t, n_l)
+            u, ur = max(u, int(loc[g].max()) + 1), max(ur, int(rloc[g].max()) + 1)
+        cells.append(pad(cell).astype(np.int32))
+        locs.append(pad(loc).astype(np.int32))
+        row_locs.append(pad(rloc).astype(np.int32))
+        n_loc.append(collapsed._bucket(u))
+        n_row_loc.append(collapsed._bucket(ur))
+    # the closed rows (exact, per component) and the trial rows at their mean, as in hbm.collapsed
+    closed_in, closed_maps, ks = [], [], []
+    for n in p.closed:
+        c = collapsed._Closed(network, n, hyp, ev, (flat,), t, valid)
+        hmap = collapsed._hypothesis_map(network, hyp, hcfg, c.hp)
+        closed_in.append(tuple(np.moveaxis(pad(np.moveaxis(x, 0, -1)), -1, 1).astype(dt) for x, dt in
+                               ((c.cell, np.int32), (c.rows, np.int32), (c.n_cell, np.float64),
+                                (c.n_row, np.float64))))   # (gp, cfg, tp)
+        closed_maps.append(tuple(hmap.tolist()))
+        ks.append(c.k)
+    prior = collapsed._trial_prior(network, p, {n: m[comps] for n, m in mean.items()}, ev, hcfg, (flat,))
+    prior = collapsed._pad_rows(np.moveaxis(prior, 2, 0), gp)                    # (gp, C, H)
+    keys = jax.random.split(key, flat)
+    keys = jnp.concatenate([keys, jnp.repeat(keys[:1], gp - flat, axis=0)]) if gp > flat else keys
+
+    count = "int8" if tp < 127 else ("int16" if tp < 32767 else "int32")   # a count never exceeds the samples
+    run = _kernel(tuple(network[n].card for n in p.open), tuple(n_loc), tuple(n_row_loc), n_rep, n_per, n_h, n_l,
+                  tuple(ks), tuple(closed_maps), count)
+    outs = []
+    with jax.enable_x64(True):
+        a_open = tuple(jnp.asarray(conc[n][comps].reshape(n_c, -1)) for n in p.open)
+        a_closed = tuple(jnp.asarray(conc[n][comps].reshape(n_c, -1)) for n in p.closed)
+        for s0 in range(0, gp, gb):
+            sl = slice(s0, s0 + gb)
+            outs.append([np.asarray(x) for x in run(
+                a_open, a_closed, jnp.asarray(prior[sl]), tuple(jnp.asarray(c[sl]) for c in cells),
+                tuple(jnp.asarray(c[sl]) for c in locs), tuple(jnp.asarray(c[sl]) for c in row_locs),
+                tuple(tuple(jnp.asarray(x[sl]) for x in c) for c in closed_in), jnp.asarray(ok[sl]), keys[sl])])
+    log_z = np.concatenate([o[0] for o in outs])[:flat, :t]          # (G, T, R, H)
+    ess = np.concatenate([o[1] for o in outs])[:flat, :t]            # (G, T, R, H)
+    return _answers(log_z, ess, cards, hyp, query)
+
+
+def _answers(log_z: np.ndarray, ess: np.ndarray, cards, hyp, query) -> infer.Predictive:
+    """The replicates' evidence estimates ``(G, T, R, H)`` as answers over ``query``: the ratio
+    of their means, its delta-method error over the replicates, and the particles' effective
+    number (each hypothesis's, summed over replicates, averaged with the answer's weights)."""
+    from hbm import collapsed
+
+    g, t, r, _ = log_z.shape
+    top = np.max(np.where(np.isfinite(log_z), log_z, -np.inf), axis=(2, 3), keepdims=True)
+    w = np.where(np.isfinite(log_z), np.exp(log_z - np.where(np.isfinite(top), top, 0.0)), 0.0)   # (G, T, R, H)
+    share = w.reshape((g, t, r) + tuple(cards))
+    other = tuple(3 + j for j, h in enumerate(hyp) if h not in query)
+    if other:
+        share = share.sum(axis=other)
+    kept = [h for h in hyp if h in query]
+    share = np.moveaxis(share, [3 + kept.index(q) for q in query], list(range(3, 3 + len(query))))
+    a = share                                                        # (G, T, R, *q): w * answer
+    b = w.sum(-1)                                                    # (G, T, R)
+    bx = b.reshape(b.shape + (1,) * len(query))
+    acc = [a.sum(2), b.sum(2), (a * a).sum(2), (a * bx).sum(2), (b * b).sum(2)]
+    acc += [np.zeros_like(acc[0]), np.zeros_like(acc[0]), np.zeros_like(acc[1])]
+    out = collapsed._finish(acc, r)
+    post = w / np.maximum(b.sum(2, keepdims=True)[..., None], 1e-300)            # (G, T, R, H) weights of h
+    eff = (post * ess).sum(axis=(2, 3)) / np.maximum(post.sum(axis=(2, 3)), 1e-300) * r
+    return infer.Predictive(out.mean, eff.astype(np.float32), se=out.se)
+
+
+def _systematic(w: jax.Array, u: jax.Array) -> jax.Array:
+    """Systematic resampling along the last axis: ancestor indices of ``N`` offspring for the
+    normalised weights ``w`` and uniforms ``u`` (one per row, trailing axis 1). Particle j's
+    offspring take the positions ``[N c_{j-1} - u, N c_j - u)`` (c the cumulative weights), so
+    each position's ancestor is the last particle starting at or before it: a scatter of each
+    particle's first position and a running maximum -- O(N), no search."""
+    n = w.shape[-1]
+    lead = w.shape[:-1]
+    before = jnp.cumsum(w, -1) - w                                               # c_{j-1}
+    first = jnp.ceil(n * before - u).astype(jnp.int32)
+    first = jnp.where(first < 0, 0, first)
+    rows = jnp.arange(int(np.prod(lead, dtype=int))).reshape(lead + (1,)) * n
+    j = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32), w.shape)
+    size = int(np.prod(lead, dtype=int)) * n
+    flat = jnp.zeros(size, jnp.int32).at[
+        jnp.where(first < n, rows + first, size).reshape(-1)].max(j.reshape(-1), mode="drop")
+    return jax.lax.cummax(flat.reshape(w.shape), axis=w.ndim - 1)
+
+
+@functools.lru_cache(maxsize=32)
+def _kernel(ks_open: tuple, n_loc: tuple, n_row_loc: tuple, n_rep: int, n_per: int, n_h: int, n_l: int,
+            ks_closed: tuple, closed_maps: tuple, count: str):
+    """The compiled filter of a chunk of grasps: per grasp and sample, each replicate's and
+    hypothesis's log evidence estimate and its particles' effective number before resampling,
+    ``(T, R, H)`` each."""
+
+    def closed_terms(closed, a_closed, ok, n_c, t):
+        out = jnp.zeros((n_c, t, n_h), jnp.float64)
+        for (cell, row, n_cell, n_row), a, k, hmap in zip(closed, a_closed, ks_closed, closed_maps):
+            a_row = a.reshape(n_c, -1, k).sum(-1)
+            term = jnp.log((a[:, cell] + n_cell) / (a_row[:, row] + n_row))   # (C, cfg, T)
+            term = jnp.where(ok, term, 0.0)
+            out = out + jnp.swapaxes(term[:, jnp.asarray(hmap)], 1, 2)
+        return out
+
+    def one(a_open, a_closed, prior, cells, locs, row_locs, closed, ok, key):
+        n_c, t = prior.shape[0], ok.shape[0]
+        inc_closed = closed_terms(closed, a_closed, ok, n_c, t)                    # (C, T, H)
+        a_rows = tuple(a.reshape(n_c, -1, k).sum(-1) for a, k in zip(a_open, ks_open))
+        h_idx = jnp.arange(n_h)[None, :, None]
+        k0, key = jax.random.split(key)
+        # components spread evenly over each filter (systematic: unbiased for the equal mixture)
+        u0 = jax.random.uniform(k0, (n_rep, 1, 1), jnp.float64)   # the same components for every hypothesis
+        d = jnp.minimum(((u0 + jnp.arange(n_per)) * (n_c / n_per)).astype(jnp.int32), n_c - 1)
+        d = jnp.broadcast_to(d, (n_rep, n_h, n_per))                                # (R, H, N)
+        lw = prior[d, h_idx]
+        cnt = tuple(jnp.zeros((n_rep, n_h, n_per, u), count) for u in n_loc)
+        rcnt = tuple(jnp.zeros((n_rep, n_h, n_per, u), count) for u in n_row_loc)
+        log_z = jnp.zeros((n_rep, n_h), jnp.float64)
+
+        def pick(a, cells, d):  # each particle's component's entries at the (H, L) cells: (R, H, N, L)
+            if n_c == 1:     # one component (a conjugate posterior, the oracle): no gather per particle
+                return a[0][cells][None, :, None, :]
+            return a[d[..., None], cells[None, :, None, :]]
+
+        def step(carry, x):
+            d, lw, log_z, cnt, rcnt = carry
+            i, ok_t, cell_t, loc_t, rloc_t, inc_t = x
+            kl, kr = jax.random.split(jax.random.fold_in(key, i))
+            term = jnp.ones((n_rep, n_h, n_per, n_l), jnp.float64)
+            for a, ar, c, rc, ce, lo, rl, k in zip(a_open, a_rows, cnt, rcnt, cell_t, loc_t, rloc_t, ks_open):
+                # (H, L) cells of this sample -> each particle's predictive of its cell
+                num = pick(a, ce, d) + jnp.take_along_axis(
+                    c, jnp.broadcast_to(lo[None, :, None, :], (n_rep, n_h, n_per, n_l)), axis=-1).astype(a.dtype)
+                den = pick(ar, ce // k, d) + jnp.take_along_axis(
+                    rc, jnp.broadcast_to(rl[None, :, None, :], (n_rep, n_h, n_per, n_l)), axis=-1).astype(a.dtype)
+                term = term * (num / den)
+            tot = term.sum(-1)                                                   # (R, H, N)
+            lw_new = lw + jnp.log(tot) + (inc_t[0][None, :, None] if n_c == 1 else inc_t[d, h_idx])
+            lw = jnp.where(ok_t, lw_new, lw)
+            # each particle's latent values given its counts and the sample
+            u = jax.random.uniform(kl, (n_rep, n_h, n_per, 1), jnp.float64) * tot[..., None]
+            lat = jnp.minimum(jnp.sum(jnp.cumsum(term, -1)[..., :-1] < u, -1), n_l - 1)   # (R, H, N)
+            new_c, new_r = [], []
+            for c, rc, lo, rl in zip(cnt, rcnt, loc_t, rloc_t):
+                which = lo[h_idx, lat]                                           # (R, H, N)
+                rwhich = rl[h_idx, lat]
+                new_c.append(c + (ok_t & (which[..., None] == jnp.arange(c.shape[-1]))).astype(c.dtype))
+                new_r.append(rc + (ok_t & (rwhich[..., None] == jnp.arange(rc.shape[-1]))).astype(rc.dtype))
+            # the estimate after this sample, and resampling where the particles degenerate
+            top = jnp.max(lw, -1, keepdims=True)
+            safe = jnp.where(jnp.isfinite(top), top, 0.0)
+            w = jnp.exp(lw - safe)
+            sw = w.sum(-1, keepdims=True)
+            level = (safe + jnp.log(sw / n_per))[..., 0]                          # log mean weight
+            est = jnp.where(jnp.isfinite(top[..., 0]), log_z + level, -jnp.inf)
+            wn = w / jnp.where(sw > 0, sw, 1.0)
+            ess = jnp.where(sw[..., 0] > 0, 1.0 / jnp.sum(wn * wn, -1), 0.0)
+            flag = ok_t & (ess < n_per / 2) & jnp.isfinite(top[..., 0])          # (R, H)
+            idx = _systematic(wn, jax.random.uniform(kr, (n_rep, n_h, 1), jnp.float64))
+            idx = jnp.where(flag[..., None], idx, jnp.arange(n_per))
+            d = jnp.take_along_axis(d, idx, -1)
+            new_c = tuple(jnp.take_along_axis(c, idx[..., None], 2) for c in new_c)
+            new_r = tuple(jnp.take_along_axis(c, idx[..., None], 2) for c in new_r)
+            log_z = jnp.where(flag, est, log_z)
+            lw = jnp.where(flag[..., None], 0.0, jnp.take_along_axis(lw, idx, -1))
+            return (d, lw, log_z, new_c, new_r), (est, ess)
+
+        xs = (jnp.arange(t), ok, tuple(jnp.moveaxis(c, 0, 0) for c in cells), locs, row_locs,
+              jnp.moveaxis(inc_closed, 1, 0))
+        _, (est, ess) = jax.lax.scan(step, (d, lw, log_z, cnt, rcnt), xs)
+        return est, ess
+
+    def run(a_open, a_closed, prior, cells, locs, row_locs, closed, ok, keys):
+        return jax.vmap(one, in_axes=(None, None, 0, 0, 0, 0, 0, 0, 0))(
+            a_open, a_closed, prior, cells, locs, row_locs, closed, ok, keys)
+
+    return jax.jit(run)
