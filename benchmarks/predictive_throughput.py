@@ -11,8 +11,10 @@ untimed call) for:
 * ``collapsed.predictive`` -- the same tables' rows integrated (the held-out path of every
   Dirichlet posterior), one component per draw, exact;
 * ``collapsed, P latent`` -- the same without P in the evidence (the paper demo's held-out
-  case): P's and F1..F3's rows are open, so each of the draws is an importance-sampled
-  evaluation of the filter (its draw-samples count filter evaluations x samples).
+  case): P's and F1..F3's rows are open and go through the collapsed particle filter (the
+  default; ``--draws`` particles per hypothesis, its draw-samples count particles x samples);
+* ``... importance`` -- the same by importance sampling (``method="importance"``: each of the
+  draws an importance-sampled evaluation of the filter).
 
 and the cold time (first call, compilation included) of each.
 
@@ -77,6 +79,8 @@ def main(argv=None) -> dict:
                                                              n_draws=a.draws).mean,
         "collapsed, P latent": lambda: collapsed.predictive(dirichlet, hidden, ("B", "S"), key=jax.random.key(1),
                                                             n_draws=a.draws).mean,
+        "... importance": lambda: collapsed.predictive(dirichlet, hidden, ("B", "S"), key=jax.random.key(1),
+                                                       n_draws=a.draws, method="importance").mean,
     }
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores; jax {jax.__version__}; "
           f"{a.draws} draws x {a.grasps} grasps x {a.samples} samples (Eq. 1, P observed)")

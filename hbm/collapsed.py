@@ -229,10 +229,12 @@ def predictive(tables: DirichletTables, evidence: Mapping[str, object], query=("
         tables: the tables' distribution (:class:`DirichletTables`).
         evidence, query, mask: as :func:`hbm.infer.filter`; ``query`` names trial-level variables.
         key: PRNG key of the inner draws of the open rows.
-        n_draws: the number of filter evaluations (component x inner draw) per grasp -- the
-            Monte Carlo budget. With ``D > n_draws / 2`` components an evenly spaced subset of
-            ``n_draws / 2`` is used. Without open rows one evaluation per component suffices
-            and the answer is exact.
+        n_draws: the Monte Carlo budget per grasp: particles per hypothesis (rounded up to a
+            multiple of the filter's replicates), or importance-sampled evaluations (component
+            x draw of the open rows; allocated, from at most ``n_draws`` components, evenly
+            spread, at least two per component from at most ``n_draws / 2``; an evenly spaced
+            subset where there are more). The particles spread over every component. Without
+            open rows one evaluation per component suffices and the answer is exact.
         method: how the open rows are integrated: ``"particles"``, the collapsed particle
             filter (:mod:`hbm.particles`; ``n_draws`` particles per hypothesis), or
             ``"importance"``, importance sampling from a proposal fitted to each grasp
@@ -282,12 +284,14 @@ def predictive(tables: DirichletTables, evidence: Mapping[str, object], query=("
                                 se=np.zeros_like(mean_))
     n_comp = tables.n_components
     n_draws = int(n_draws)
-    if n_comp == 1:
-        comps, inner = np.zeros(1, int), n_draws
+    if method == "particles" or n_comp == 1:
+        # the particles spread over every component (an unbiased draw of the equal mixture)
+        comps, inner = np.arange(n_comp), n_draws
+    elif allocate:  # the pilot costs one evaluation per component: at most n_draws of them
+        comps, inner = _spread(n_comp, n_draws), n_draws
     else:  # at least two inner draws per component, for its within-component variance
-        inner = max(2, -(-n_draws // n_comp))
-        keep = min(n_comp, max(1, n_draws // inner))
-        comps = np.unique(np.linspace(0, n_comp - 1, keep).round().astype(int))
+        comps = _spread(n_comp, max(1, n_draws // 2))
+        inner = max(2, n_draws // len(comps))
     flat = int(np.prod(batch, dtype=int))
     if flat == 0:
         raise ValueError(f"no grasps to answer: the evidence's batch shape is {batch}")
@@ -296,13 +300,20 @@ def predictive(tables: DirichletTables, evidence: Mapping[str, object], query=("
     if method == "particles":
         from hbm import particles
 
-        comps = np.arange(n_comp) if n_comp <= n_draws else comps
-        out = particles.predictive(network, p, tables, ev_flat, valid.reshape(flat, t), query, key, comps, n_draws)
+        out = particles.predictive(network, p, tables, ev_flat, valid.reshape(flat, t), query, key, comps, n_draws,
+                                   batch)
     else:
         out = _open(network, p, tables, ev_flat, valid.reshape(flat, t), query, key, comps,
-                    n_draws if allocate else len(comps) * inner, allocate)
+                    n_draws if allocate else len(comps) * inner, allocate, batch)
     return infer.Predictive(*(x.reshape(batch + x.shape[1:]) for x in (out.mean, out.ess)),
                             se=out.se.reshape(batch + out.se.shape[1:]))
+
+
+def _spread(n: int, k: int) -> np.ndarray:
+    """``min(n, k)`` evenly spaced indices of ``n`` components (all of them when ``k >= n``)."""
+    if k >= n:
+        return np.arange(n)
+    return np.unique(np.linspace(0, n - 1, k).round().astype(int))
 
 
 def _dynamic(tables: DirichletTables, evidence: Mapping, query, *, key, n_draws, mask, chunk) -> infer.Predictive:
@@ -704,7 +715,7 @@ OPEN_BUDGET = 1 << 22
 
 
 def _open(network: Network, p: _Plan, tables: DirichletTables, ev: Mapping, valid: np.ndarray, query, key,
-          comps: np.ndarray, n_eval: int, allocate: bool) -> infer.Predictive:
+          comps: np.ndarray, n_eval: int, allocate: bool, batch=None) -> infer.Predictive:
     """The importance-sampled answers when some rows are open, every grasp at once.
 
     ``ev``: ``{name: (grasps, T)}`` codes; ``valid``: ``(grasps, T)``. Each grasp gets
@@ -819,7 +830,7 @@ def _open(network: Network, p: _Plan, tables: DirichletTables, ev: Mapping, vali
                                   {q: conc_c[q][comp] for q in p.open}, floor)
             parts.append(out[:-1])
     acc = [np.concatenate([pt[j] for pt in parts])[:flat, :t] for j in range(len(parts[0]))]
-    return _finish(acc, inner if not iid else n_e)
+    return _finish(acc, inner if not iid else n_e, batch)
 
 
 #: Fewest evaluations per grasp for which the proposal adapts (:func:`_adapt`): below it, the
@@ -835,6 +846,9 @@ ADAPT_MIN_ESS = 20.0
 def _adapt(network: Network, open_: Sequence[str], hyp: Sequence[str], hcfg: np.ndarray, log_th: Mapping,
            final: np.ndarray, prop: Mapping, used: Mapping, conc: Mapping, floor: Mapping) -> dict:
     """The second stage's proposal counts, fitted to the first stage's weighted draws.
+
+    The first stage's quarter of the budget only fits the proposal: the answer, its ``se`` and
+    its ``ess`` come from the second stage's three quarters.
 
     Under each hypothesis h the first stage's draws, weighted by their importance weights for h
     at the grasp's last sample (``final``: ``(grasps, E, H)`` log weights), are a sample of the
@@ -1087,12 +1101,15 @@ def _open_kernel(network: Network, hyp: tuple, query: tuple, open_: tuple, obser
     return jax.jit(run), jax.jit(pilot)
 
 
-def _finish(acc, inner: int) -> infer.Predictive:
+def _finish(acc, inner: int, batch=None) -> infer.Predictive:
     """Mean, effective number of evaluations and the delta-method Monte Carlo error over the
-    inner draws (the components are a fixed mixture)."""
+    inner draws (the components are a fixed mixture). ``acc``'s leading axis is the flattened
+    ``batch`` (named in the error of an impossible grasp)."""
     sa, sb, saa, sab, sbb, ga, gab, gb = acc
     if np.any(sb == 0):
-        idx = tuple(int(i) for i in np.argwhere(sb == 0)[0])
+        g, s = (int(i) for i in np.argwhere(sb == 0)[0])
+        idx = (np.unravel_index(g, batch) if batch else (g,)) + (s,)
+        idx = tuple(int(i) for i in idx)
         raise ValueError(f"evidence has probability zero under every table draw at (*batch, time) index {idx}; "
                          f"the posterior is undefined there")
     extra = (1,) * (sa.ndim - sb.ndim)

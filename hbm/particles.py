@@ -29,6 +29,14 @@ latent variable. Measured in docs/architecture.md ("The collapsed predictive").
 Monte Carlo error: the particles run as :data:`REPLICATES` independent filters; the answer uses
 all of them (the mean of their evidence estimates), and its standard error is the
 delta-method error of the ratio over the replicates.
+
+Limitation (found by review, 2026-12-18): the estimate is unbiased but can be heavy-tailed when
+the open rows' concentrations are tiny (well below 1 per cell, rows without data). A latent
+sequence that holds most of the evidence can then be one the step-by-step proposal almost never
+picks (1e-7 in the review's example, concentrations 0.01), and neither the replicates' spread
+nor the effective number shows it: the answer is off by many reported standard errors until the
+particles number in the tens of thousands. Rows learnt from data, or a hierarchical new
+subject's ``kappa mu``, are far from that regime; importance sampling fails there too.
 """
 
 from __future__ import annotations
@@ -46,20 +54,21 @@ from hbm.networks import Network
 
 #: Independent particle filters per hypothesis, whose spread gives the Monte Carlo error.
 REPLICATES = 8
-#: Particles x hypotheses x grasps in one call of the compiled filter: bounds its memory (the
-#: counts of each particle, a few hundred bytes).
+#: Particles x hypotheses x grasps in one call of the compiled filter: bounds its memory (per
+#: particle, the counts of the cells and rows its hypothesis can reach, and the per-step
+#: arrays of its latent configurations' terms and count updates).
 PARTICLE_BUDGET = 1 << 18
 
 
 def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, query, key,
-               comps: np.ndarray, n_particles: int) -> infer.Predictive:
+               comps: np.ndarray, n_particles: int, batch=None) -> infer.Predictive:
     """Answers along each grasp by the collapsed particle filter (see the module docstring).
 
     ``p``: the plan (:func:`hbm.collapsed.plan`), with open rows; ``ev``: ``{name: (grasps, T)}``
     codes; ``valid``: ``(grasps, T)``; ``comps``: the components of ``tables`` used;
     ``n_particles``: particles per hypothesis over all replicates (:data:`REPLICATES` of them,
     fewer below 16 particles but at least two; rounded up to a multiple of their number). Grasp ``i``'s filter runs on ``split(key, grasps)[i]`` whatever the
-    chunking."""
+    chunking. ``batch``: the grasps' batch shape, for error messages."""
     from hbm import collapsed
 
     flat, t = valid.shape
@@ -136,8 +145,13 @@ def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, quer
     keys = jnp.concatenate([keys, jnp.repeat(keys[:1], gp - flat, axis=0)]) if gp > flat else keys
 
     count = "int8" if tp < 127 else ("int16" if tp < 32767 else "int32")   # a count never exceeds the samples
+    # A sample's factor of one open table is at least min(a) / (max row total + T): when the
+    # product over the open tables could underflow float64, the filter works in logs.
+    low = sum(np.log(conc[n][comps].min()) - np.log(conc[n][comps].reshape(n_c, -1, network[n].card).sum(-1).max() + t)
+              for n in p.open)
+    logs = bool(low < np.log(1e-250))
     run = _kernel(tuple(network[n].card for n in p.open), tuple(n_loc), tuple(n_row_loc), n_rep, n_per, n_h, n_l,
-                  tuple(ks), tuple(closed_maps), count)
+                  tuple(ks), tuple(closed_maps), count, logs)
     outs = []
     with jax.enable_x64(True):
         a_open = tuple(jnp.asarray(conc[n][comps].reshape(n_c, -1)) for n in p.open)
@@ -150,10 +164,10 @@ def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, quer
                 tuple(tuple(jnp.asarray(x[sl]) for x in c) for c in closed_in), jnp.asarray(ok[sl]), keys[sl])])
     log_z = np.concatenate([o[0] for o in outs])[:flat, :t]          # (G, T, R, H)
     ess = np.concatenate([o[1] for o in outs])[:flat, :t]            # (G, T, R, H)
-    return _answers(log_z, ess, cards, hyp, query)
+    return _answers(log_z, ess, cards, hyp, query, batch)
 
 
-def _answers(log_z: np.ndarray, ess: np.ndarray, cards, hyp, query) -> infer.Predictive:
+def _answers(log_z: np.ndarray, ess: np.ndarray, cards, hyp, query, batch=None) -> infer.Predictive:
     """The replicates' evidence estimates ``(G, T, R, H)`` as answers over ``query``: the ratio
     of their means, its delta-method error over the replicates, and the particles' effective
     number (each hypothesis's, summed over replicates, averaged with the answer's weights)."""
@@ -173,7 +187,7 @@ def _answers(log_z: np.ndarray, ess: np.ndarray, cards, hyp, query) -> infer.Pre
     bx = b.reshape(b.shape + (1,) * len(query))
     acc = [a.sum(2), b.sum(2), (a * a).sum(2), (a * bx).sum(2), (b * b).sum(2)]
     acc += [np.zeros_like(acc[0]), np.zeros_like(acc[0]), np.zeros_like(acc[1])]
-    out = collapsed._finish(acc, r)
+    out = collapsed._finish(acc, r, batch)
     post = w / np.maximum(b.sum(2, keepdims=True)[..., None], 1e-300)            # (G, T, R, H) weights of h
     eff = (post * ess).sum(axis=(2, 3)) / np.maximum(post.sum(axis=(2, 3)), 1e-300) * r
     return infer.Predictive(out.mean, eff.astype(np.float32), se=out.se)
@@ -200,7 +214,7 @@ def _systematic(w: jax.Array, u: jax.Array) -> jax.Array:
 
 @functools.lru_cache(maxsize=32)
 def _kernel(ks_open: tuple, n_loc: tuple, n_row_loc: tuple, n_rep: int, n_per: int, n_h: int, n_l: int,
-            ks_closed: tuple, closed_maps: tuple, count: str):
+            ks_closed: tuple, closed_maps: tuple, count: str, logs: bool = False):
     """The compiled filter of a chunk of grasps: per grasp and sample, each replicate's and
     hypothesis's log evidence estimate and its particles' effective number before resampling,
     ``(T, R, H)`` each."""
@@ -238,16 +252,21 @@ def _kernel(ks_open: tuple, n_loc: tuple, n_row_loc: tuple, n_rep: int, n_per: i
             d, lw, log_z, cnt, rcnt = carry
             i, ok_t, cell_t, loc_t, rloc_t, inc_t = x
             kl, kr = jax.random.split(jax.random.fold_in(key, i))
-            term = jnp.ones((n_rep, n_h, n_per, n_l), jnp.float64)
+            term = jnp.zeros if logs else jnp.ones
+            term = term((n_rep, n_h, n_per, n_l), jnp.float64)
             for a, ar, c, rc, ce, lo, rl, k in zip(a_open, a_rows, cnt, rcnt, cell_t, loc_t, rloc_t, ks_open):
                 # (H, L) cells of this sample -> each particle's predictive of its cell
                 num = pick(a, ce, d) + jnp.take_along_axis(
                     c, jnp.broadcast_to(lo[None, :, None, :], (n_rep, n_h, n_per, n_l)), axis=-1).astype(a.dtype)
                 den = pick(ar, ce // k, d) + jnp.take_along_axis(
                     rc, jnp.broadcast_to(rl[None, :, None, :], (n_rep, n_h, n_per, n_l)), axis=-1).astype(a.dtype)
-                term = term * (num / den)
+                term = term + (jnp.log(num) - jnp.log(den)) if logs else term * (num / den)
+            scale = 0.0
+            if logs:  # relative to the largest latent configuration's, so nothing underflows
+                scale = jnp.max(term, -1)
+                term = jnp.exp(term - jnp.where(jnp.isfinite(scale), scale, 0.0)[..., None])
             tot = term.sum(-1)                                                   # (R, H, N)
-            lw_new = lw + jnp.log(tot) + (inc_t[0][None, :, None] if n_c == 1 else inc_t[d, h_idx])
+            lw_new = lw + jnp.log(tot) + scale + (inc_t[0][None, :, None] if n_c == 1 else inc_t[d, h_idx])
             lw = jnp.where(ok_t, lw_new, lw)
             # each particle's latent values given its counts and the sample
             u = jax.random.uniform(kl, (n_rep, n_h, n_per, 1), jnp.float64) * tot[..., None]

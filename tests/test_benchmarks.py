@@ -62,7 +62,7 @@ def test_predictive_throughput_benchmark_tiny():
 
     r = predictive_throughput.main(["--draws", "8", "--grasps", "3", "--samples", "5", "--repeats", "1"])
     assert set(r["rows"]) == {"filter, draw axis", "infer.predictive", "collapsed.predictive",
-                                 "collapsed, P latent"}
+                                 "collapsed, P latent", "... importance"}
     assert all(x["draw_samples_per_s"] > 0 for x in r["rows"].values())
 
 

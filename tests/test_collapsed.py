@@ -375,8 +375,50 @@ def test_particle_answers_do_not_depend_on_the_chunking(rng, key, monkeypatch):
     mask = np.ones((5, 7), bool)
     mask[2, 3] = False
     big = collapsed.predictive(dt, ev, ("B", "S"), key=key, n_draws=64, mask=mask)
-    monkeypatch.setattr(particles, "PARTICLE_BUDGET", 64 * 8)   # one grasp per call
+    monkeypatch.setattr(particles, "PARTICLE_BUDGET", 1)   # one grasp per call
     small = collapsed.predictive(dt, ev, ("B", "S"), key=key, n_draws=64, mask=mask)
     np.testing.assert_array_equal(big.mean, small.mean)
     np.testing.assert_array_equal(big.se, small.se)
     np.testing.assert_array_equal(big.mean[2, 3], big.mean[2, 2])
+
+
+def test_particles_work_in_logs_where_a_product_of_factors_could_underflow(key):
+    """Concentrations of 1e-110 (three open tables): the product of a sample's factors would
+    underflow float64 and make a possible grasp 'impossible'; the filter switches to logs and
+    stays within its error of the exact answer (found by review)."""
+    net = Network((Variable("B", ("a", "b"), "trial"), Variable("Z", ("p", "q"), "sample", ("B",)),
+                   Variable("X1", ("0", "1", "2"), "sample", ("Z", "B")), Variable("X2", ("0", "1", "2"), "sample", ("Z",)),
+                   Variable("X3", ("0", "1", "2"), "sample", ("Z",))), "tiny")
+    rng = np.random.default_rng(9)
+    conc = {n: a * (1e-110 if net.plate(n) == "sample" else 1.0) for n, a in _conc(net, rng, 1).items()}
+    ev = {"X1": np.array([[0, 0, 0]]), "X2": np.array([[1, 1, 1]]), "X3": np.array([[2, 2, 2]])}
+    pred = collapsed.predictive(collapsed.DirichletTables(net, conc), ev, ("B",), key=key, n_draws=4000)
+    want = _reference(net, conc, ev, ("B",), 0)
+    assert np.all(np.isfinite(pred.mean))
+    assert np.all(np.abs(pred.mean[0] - want) <= 4.5 * pred.se[0] + 2e-4)
+
+
+@pytest.mark.parametrize("method,allocate", [("importance", True), ("importance", False), ("particles", True)])
+def test_every_component_is_used_when_the_budget_allows(rng, key, method, allocate):
+    """A grasp with no valid sample gets the prior averaged over all the components -- the
+    importance path used to drop one of three at 500 draws (found by review)."""
+    net = networks.eq1()
+    conc = _conc(net, rng, 3)
+    ev = _eq1_evidence(net, rng, 2, 4)
+    mask = np.ones((2, 4), bool)
+    mask[1] = False
+    pred = collapsed.predictive(collapsed.DirichletTables(net, conc), ev, ("B",), key=key, n_draws=500, mask=mask,
+                                method=method, allocate=allocate)
+    want = _reference(net, conc, ev, ("B",), 1, mask)
+    np.testing.assert_allclose(pred.mean[1], want, atol=4.5 * float(pred.se[1].max()) + 2e-4)
+
+
+def test_an_impossible_grasp_is_named_by_its_batch_index():
+    """Evidence of probability zero under every table draw is a clear error naming the grasp by
+    its index in the batch (not in the flattened batch) and the sample (found by review)."""
+    sb = np.ones((6, 4))
+    sb[5, 2] = 0.0
+    acc = [np.ones((6, 4, 2)), sb, np.ones((6, 4, 2)), np.ones((6, 4, 2)), np.ones((6, 4)),
+           np.zeros((6, 4, 2)), np.zeros((6, 4, 2)), np.zeros((6, 4))]
+    with pytest.raises(ValueError, match=r"index \(1, 2, 2\)"):
+        collapsed._finish(acc, 10, (2, 3))
