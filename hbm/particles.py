@@ -65,10 +65,11 @@ def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, quer
     """Answers along each grasp by the collapsed particle filter (see the module docstring).
 
     ``p``: the plan (:func:`hbm.collapsed.plan`), with open rows; ``ev``: ``{name: (grasps, T)}``
-    codes; ``valid``: ``(grasps, T)``; ``comps``: the components of ``tables`` used;
-    ``n_particles``: particles per hypothesis over all replicates (:data:`REPLICATES` of them,
-    fewer below 16 particles but at least two; rounded up to a multiple of their number). Grasp ``i``'s filter runs on ``split(key, grasps)[i]`` whatever the
-    chunking. ``batch``: the grasps' batch shape, for error messages."""
+    codes; ``valid``: ``(grasps, T)``; ``comps``: the components of ``tables`` the particles
+    spread over; ``n_particles``: particles per hypothesis over all replicates
+    (:data:`REPLICATES` of them, fewer below 16 particles but at least two; rounded up to a
+    multiple of their number); ``batch``: the grasps' batch shape, for error messages. Grasp
+    ``i``'s filter runs on ``split(key, grasps)[i]`` whatever the chunking."""
     from hbm import collapsed
 
     flat, t = valid.shape
@@ -97,7 +98,7 @@ def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, quer
     ok = pad(valid, False).astype(bool)
     # Every open table's cell and row under each hypothesis and latent configuration, (G, T, H, L):
     # global (into the component's concentration) and local (into the particle's counts: only the
-    # cells a grasp can reach are counted, numbered per grasp).
+    # cells a hypothesis's particles can reach are counted, numbered per grasp and hypothesis).
     cells, locs, row_locs, n_loc, n_row_loc = [], [], [], [], []
     for n in p.open:
         fam = network.parents(n) + (n,)
@@ -296,8 +297,7 @@ def _kernel(ks_open: tuple, n_loc: tuple, n_row_loc: tuple, n_rep: int, n_per: i
             lw = jnp.where(flag[..., None], 0.0, jnp.take_along_axis(lw, idx, -1))
             return (d, lw, log_z, new_c, new_r), (est, ess)
 
-        xs = (jnp.arange(t), ok, tuple(jnp.moveaxis(c, 0, 0) for c in cells), locs, row_locs,
-              jnp.moveaxis(inc_closed, 1, 0))
+        xs = (jnp.arange(t), ok, cells, locs, row_locs, jnp.moveaxis(inc_closed, 1, 0))
         _, (est, ess) = jax.lax.scan(step, (d, lw, log_z, cnt, rcnt), xs)
         return est, ess
 
