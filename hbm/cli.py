@@ -734,10 +734,11 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--warmup", type=int, default=300, help="NUTS warmup per chain (hierarchical prior)")
     p.add_argument("--draws", type=int, default=250, help="NUTS draws per chain (hierarchical prior)")
     p.add_argument("--chains", type=int, default=4, help="NUTS chains")
-    p.add_argument("--table-draws", type=int, default=400, help="posterior table draws per answer (pooled priors)")
-    p.add_argument("--new-subject-draws", type=int, default=4000, help="new-subject table draws (hierarchical)")
+    p.add_argument("--table-draws", type=int, default=400, help="Monte Carlo budget per answer, pooled priors: table draws, or particles "
+                                                                       "per hypothesis where a latent sample variable is integrated")
+    p.add_argument("--new-subject-draws", type=int, default=4000, help="the same for a new subject of the hierarchical prior")
     p.add_argument("--oracle-draws", type=int, default=4000,
-                   help="evaluations of the reference oracle_new_subject (true tables and kappa)")
+                   help="the same for the reference oracle_new_subject (true tables and kappa)")
     p.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for the intervals")
     p.add_argument("--no-progress", action="store_true", help="no MCMC progress bar")
     p.set_defaults(fn=cmd_demo)

@@ -108,9 +108,10 @@ def loso(network: Network, items: Sequence, key: jax.Array, *, priors: Sequence[
         population, subject_tables, kappa: the true tables and subject concentration, when known
             (simulation): they give the ``population_plugin``, ``own_tables`` and (with a finite
             ``kappa``) ``oracle_new_subject`` references.
-        n_draws: evaluations per answer for the pooled priors.
-        new_subject_draws: evaluations per answer of a new subject under the hierarchical prior.
-        oracle_draws: evaluations per answer of the new-subject oracle.
+        n_draws: Monte Carlo budget per answer for the pooled priors (table draws; particles per
+            hypothesis where a latent sample variable is integrated, :mod:`hbm.particles`).
+        new_subject_draws: the same for a new subject under the hierarchical prior.
+        oracle_draws: the same for the new-subject oracle.
         method: discretiser method of force and flexure, fitted per fold on the training
             subjects only.
         mcmc: NUTS settings of the hierarchical prior (``num_warmup``, ``num_samples``,

@@ -253,7 +253,8 @@ def answers(network, tables, evidence, targets, semantics, mask, key: jax.Array,
     """``({semantics: Predictive}, draws)``: the answers of one table distribution.
 
     :class:`hbm.collapsed.DirichletTables` answer the trial semantics with the collapsed
-    predictive (rows integrated where they can be, ``n_draws`` evaluations; of a dynamic network
+    predictive (rows integrated where they can be, the rest by ``n_draws`` particles per
+    hypothesis, :mod:`hbm.particles`; of a dynamic network
     also the rows read by observed lags, else ``n_draws`` weighted draws); the paper semantics,
     tempered trial answers (``temper`` < 1, ``n_draws`` Dirichlet draws) and table draws go
     through :func:`hbm.infer.predictive`. The draws used (or drawn for the caller with
