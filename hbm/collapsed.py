@@ -229,20 +229,23 @@ def predictive(tables: DirichletTables, evidence: Mapping[str, object], query=("
         tables: the tables' distribution (:class:`DirichletTables`).
         evidence, query, mask: as :func:`hbm.infer.filter`; ``query`` names trial-level variables.
         key: PRNG key of the inner draws of the open rows.
-        n_draws: the Monte Carlo budget per grasp: particles per hypothesis (rounded up to a
-            multiple of the filter's replicates), or importance-sampled evaluations (component
-            x draw of the open rows; allocated, from at most ``n_draws`` components, evenly
-            spread, at least two per component from at most ``n_draws / 2``; an evenly spaced
-            subset where there are more). The particles spread over every component. Without
-            open rows one evaluation per component suffices and the answer is exact.
+        n_draws: the Monte Carlo budget per grasp. For the particle filter, particles per
+            hypothesis (rounded up to a multiple of its replicates); they spread over every
+            component. For importance sampling, evaluations (a component and a draw of the open
+            rows each; at least 2). Which components importance sampling averages over: with
+            ``allocate``, all of them when ``D <= n_draws``, else ``n_draws`` evenly spaced ones;
+            without, all of them when ``D <= n_draws / 2`` (each ``n_draws // D`` times), else
+            ``n_draws / 2`` evenly spaced ones (twice each). A subset is a fixed choice: its
+            error against the full mixture is not in ``se``. Without open rows one evaluation
+            per component suffices and the answer is exact.
         method: how the open rows are integrated: ``"particles"``, the collapsed particle
             filter (:mod:`hbm.particles`; ``n_draws`` particles per hypothesis), or
             ``"importance"``, importance sampling from a proposal fitted to each grasp
             (``n_draws`` evaluations; see the module docstring). Measured in
             docs/architecture.md; either is exact in the limit.
-        allocate: importance sampling with several components: draw each grasp's evaluations' components from a
-            pilot estimate of their weight (:func:`_allocation`; the pilot costs one
-            evaluation per component); false: ``ceil(n_draws / D)`` inner draws for each.
+        allocate: importance sampling with several components: draw each grasp's
+            evaluations' components from a pilot estimate of their weight (:func:`_allocation`;
+            the pilot costs one evaluation per component); false: spread them evenly (above).
         chunk: table draws per batch where they go through :func:`hbm.infer.predictive` (a
             dynamic network's latent chain); the static open-row path bounds its memory by
             :data:`OPEN_BUDGET` instead.
@@ -264,6 +267,8 @@ def predictive(tables: DirichletTables, evidence: Mapping[str, object], query=("
         raise ValueError(f"n_draws must be >= 1, got {n_draws}")
     if method not in ("particles", "importance"):
         raise ValueError(f"method must be 'particles' or 'importance', got {method!r}")
+    if method == "importance" and int(n_draws) < 2:
+        raise ValueError(f"importance sampling needs n_draws >= 2 for its Monte Carlo error, got {n_draws}")
     ev = {n: np.asarray(infer._check_codes(network, n, e)) for n, e in evidence.items()}
     p = plan(network, ev, query)
     sample_ev = [n for n in p.evidence if network.plate(n) == "sample"]
@@ -1108,7 +1113,7 @@ def _finish(acc, inner: int, batch=None) -> infer.Predictive:
     sa, sb, saa, sab, sbb, ga, gab, gb = acc
     if np.any(sb == 0):
         g, s = (int(i) for i in np.argwhere(sb == 0)[0])
-        idx = (np.unravel_index(g, batch) if batch else (g,)) + (s,)
+        idx = (np.unravel_index(g, batch) if batch is not None else (g,)) + (s,)
         idx = tuple(int(i) for i in idx)
         raise ValueError(f"evidence has probability zero under every table draw at (*batch, time) index {idx}; "
                          f"the posterior is undefined there")

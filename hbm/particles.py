@@ -31,18 +31,21 @@ all of them (the mean of their evidence estimates), and its standard error is th
 delta-method error of the ratio over the replicates.
 
 Limitation (found by review, 2026-12-18): the estimate is unbiased but can be heavy-tailed when
-the open rows' concentrations are tiny (well below 1 per cell, rows without data). A latent
-sequence that holds most of the evidence can then be one the step-by-step proposal almost never
-picks (1e-7 in the review's example, concentrations 0.01), and neither the replicates' spread
-nor the effective number shows it: the answer is off by many reported standard errors until the
-particles number in the tens of thousands. Rows learnt from data, or a hierarchical new
-subject's ``kappa mu``, are far from that regime; importance sampling fails there too.
+the open rows' concentrations are tiny (rows with less than one pseudo-count in all: rows
+without data under a sparse prior). A latent sequence that holds much of the evidence can then
+be one the step-by-step proposal almost never picks (1e-7 in the review's example at
+concentrations of 0.01; 1e-60 at 1e-30), and neither the replicates' spread nor the effective
+number shows it: the answer is off by many reported standard errors, at 0.01 until the particles
+number in the tens of thousands, at 1e-30 at any feasible number. Rows learnt from data, or a
+hierarchical new subject's ``kappa mu``, are far from that regime; importance sampling fails
+there too. :func:`predictive` warns when a row a grasp reads is in it (:data:`TINY_ROW`).
 """
 
 from __future__ import annotations
 
 import functools
 import itertools
+import warnings
 from typing import Mapping
 
 import jax
@@ -54,6 +57,9 @@ from hbm.networks import Network
 
 #: Independent particle filters per hypothesis, whose spread gives the Monte Carlo error.
 REPLICATES = 8
+#: A row whose concentrations sum below this is "tiny": :func:`predictive` warns that its answers
+#: can be off by more than their reported error (the module docstring's limitation).
+TINY_ROW = 1.0
 #: Particles x hypotheses x grasps in one call of the compiled filter: bounds its memory (per
 #: particle, the counts of the cells and rows its hypothesis can reach, and the per-step
 #: arrays of its latent configurations' terms and count updates).
@@ -130,6 +136,17 @@ def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, quer
         row_locs.append(pad(rloc).astype(np.int32))
         n_loc.append(collapsed._bucket(u))
         n_row_loc.append(collapsed._bucket(ur))
+    tiny = []
+    for n, c in zip(p.open, cells):  # rows the grasps' particles can reach, smallest total over components
+        k = network[n].card
+        rows = np.unique(c[:flat, :t][np.broadcast_to(valid[:, :, None, None], c[:flat, :t].shape)] // k)
+        low = conc[n][comps].reshape(n_c, -1, k).sum(-1)[:, rows].min() if rows.size else np.inf
+        if low < TINY_ROW:
+            tiny.append(f"{n!r} (a row total of {low:.3g})")
+    if tiny:
+        warnings.warn(f"open rows with concentrations below {TINY_ROW:g} in all: {', '.join(tiny)}; the particle "
+                      f"filter's answers can be off by more than their reported error there (hbm.particles)",
+                      stacklevel=3)
     # the closed rows (exact, per component) and the trial rows at their mean, as in hbm.collapsed
     closed_in, closed_maps, ks = [], [], []
     for n in p.closed:

@@ -392,7 +392,8 @@ def test_particles_work_in_logs_where_a_product_of_factors_could_underflow(key):
     rng = np.random.default_rng(9)
     conc = {n: a * (1e-110 if net.plate(n) == "sample" else 1.0) for n, a in _conc(net, rng, 1).items()}
     ev = {"X1": np.array([[0, 0, 0]]), "X2": np.array([[1, 1, 1]]), "X3": np.array([[2, 2, 2]])}
-    pred = collapsed.predictive(collapsed.DirichletTables(net, conc), ev, ("B",), key=key, n_draws=4000)
+    with pytest.warns(UserWarning, match=r"open rows with concentrations below 1 in all: 'Z'"):
+        pred = collapsed.predictive(collapsed.DirichletTables(net, conc), ev, ("B",), key=key, n_draws=4000)
     want = _reference(net, conc, ev, ("B",), 0)
     assert np.all(np.isfinite(pred.mean))
     assert np.all(np.abs(pred.mean[0] - want) <= 4.5 * pred.se[0] + 2e-4)
@@ -413,6 +414,14 @@ def test_every_component_is_used_when_the_budget_allows(rng, key, method, alloca
     np.testing.assert_allclose(pred.mean[1], want, atol=4.5 * float(pred.se[1].max()) + 2e-4)
 
 
+def test_importance_sampling_needs_two_evaluations_for_its_error(rng, key):
+    net = networks.eq1()
+    dt = collapsed.DirichletTables(net, _conc(net, rng, 1))
+    with pytest.raises(ValueError, match="n_draws >= 2"):
+        collapsed.predictive(dt, _eq1_evidence(net, rng, 1, 3), ("B",), key=key, n_draws=1, method="importance")
+    assert collapsed.predictive(dt, _eq1_evidence(net, rng, 1, 3), ("B",), key=key, n_draws=1).se.shape == (1, 3, 4)
+
+
 def test_an_impossible_grasp_is_named_by_its_batch_index():
     """Evidence of probability zero under every table draw is a clear error naming the grasp by
     its index in the batch (not in the flattened batch) and the sample (found by review)."""
@@ -422,3 +431,5 @@ def test_an_impossible_grasp_is_named_by_its_batch_index():
            np.zeros((6, 4, 2)), np.zeros((6, 4, 2)), np.zeros((6, 4))]
     with pytest.raises(ValueError, match=r"index \(1, 2, 2\)"):
         collapsed._finish(acc, 10, (2, 3))
+    with pytest.raises(ValueError, match=r"index \(2,\)"):
+        collapsed._finish([x[5:] for x in acc], 10, ())
