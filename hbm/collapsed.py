@@ -958,6 +958,21 @@ def _pad_rows(x: np.ndarray, n: int) -> np.ndarray:
     return np.concatenate([x, np.repeat(x[:1], n - len(x), axis=0)]) if n > len(x) else x
 
 
+def _closed_terms(closed, conc, ok, t: int, n_c: int, n_h: int, ks, maps):
+    """Each component's Dirichlet-multinomial log terms of the closed rows, ``(C, T, H)``, traced
+    inside a kernel: ``closed`` one grasp's ``(cell, row, n_cell, n_row)`` per closed table
+    (``(cfg, T)`` each, see :class:`_Closed`), ``conc`` their ``(C, cells)`` concentrations,
+    ``ks`` their cards, ``maps`` each hypothesis's configuration of the table's hypothesis
+    parents; invalid samples (``ok`` false) add nothing."""
+    out = jnp.zeros((n_c, t, n_h), jnp.float64)
+    for (cell, row, n_cell, n_row), a, k, hmap in zip(closed, conc, ks, maps):
+        a_row = a.reshape(n_c, -1, k).sum(-1)
+        term = jnp.log((a[:, cell] + n_cell) / (a_row[:, row] + n_row))   # (C, cfg, T)
+        term = jnp.where(ok, term, 0.0)
+        out = out + jnp.swapaxes(term[:, jnp.asarray(hmap)], 1, 2)
+    return out
+
+
 @functools.lru_cache(maxsize=64)
 def _open_kernel(network: Network, hyp: tuple, query: tuple, open_: tuple, observed: tuple, inner: int,
                  grouped: bool, ks: tuple, closed_maps: tuple, open_maps: tuple):
@@ -1039,14 +1054,7 @@ def _open_kernel(network: Network, hyp: tuple, query: tuple, open_: tuple, obser
         return jax.nn.logsumexp(log_pi[None, :, None] + r, axis=1)
 
     def closed_terms(closed, closed_conc, ok, t, n_c):
-        """Each component's Dirichlet-multinomial log terms of the closed rows, ``(C, T, H)``."""
-        out = jnp.zeros((n_c, t, n_h), jnp.float64)
-        for (cell, row, n_cell, n_row), a, k, hmap in zip(closed, closed_conc, ks, closed_maps):
-            a_row = a.reshape(n_c, -1, k).sum(-1)
-            term = jnp.log((a[:, cell] + n_cell) / (a_row[:, row] + n_row))   # (C, cfg, T)
-            term = jnp.where(ok, term, 0.0)
-            out = out + jnp.swapaxes(term[:, jnp.asarray(hmap)], 1, 2)
-        return out
+        return _closed_terms(closed, closed_conc, ok, t, n_c, n_h, ks, closed_maps)
 
     def one(log_th, prop, log_pi, prior, obs, ok, closed, comp, log_iw, conc_open, closed_conc):
         n_e = comp.shape[0]

@@ -237,18 +237,11 @@ def _kernel(ks_open: tuple, n_loc: tuple, n_row_loc: tuple, n_rep: int, n_per: i
     hypothesis's log evidence estimate and its particles' effective number before resampling,
     ``(T, R, H)`` each."""
 
-    def closed_terms(closed, a_closed, ok, n_c, t):
-        out = jnp.zeros((n_c, t, n_h), jnp.float64)
-        for (cell, row, n_cell, n_row), a, k, hmap in zip(closed, a_closed, ks_closed, closed_maps):
-            a_row = a.reshape(n_c, -1, k).sum(-1)
-            term = jnp.log((a[:, cell] + n_cell) / (a_row[:, row] + n_row))   # (C, cfg, T)
-            term = jnp.where(ok, term, 0.0)
-            out = out + jnp.swapaxes(term[:, jnp.asarray(hmap)], 1, 2)
-        return out
+    from hbm.collapsed import _closed_terms
 
     def one(a_open, a_closed, prior, cells, locs, row_locs, closed, ok, key):
         n_c, t = prior.shape[0], ok.shape[0]
-        inc_closed = closed_terms(closed, a_closed, ok, n_c, t)                    # (C, T, H)
+        inc_closed = _closed_terms(closed, a_closed, ok, t, n_c, n_h, ks_closed, closed_maps)   # (C, T, H)
         a_rows = tuple(a.reshape(n_c, -1, k).sum(-1) for a, k in zip(a_open, ks_open))
         h_idx = jnp.arange(n_h)[None, :, None]
         k0, key = jax.random.split(key)
