@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import functools
 import itertools
-from typing import Iterable, Mapping, NamedTuple, Sequence
+from typing import Callable, Iterable, Mapping, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -848,6 +848,44 @@ def filter(network: Network, tables, evidence: Mapping[str, object], query=("B",
         ``([n_draws,] *batch, time, |q1|, |q2|, ...)``: the normalised joint of the query after
         each sample (with ``log_evidence``: the pair ``(answers, log evidence)``).
     """
+    call = _prepare(network, tables, evidence, query, semantics, mask, carry, lookup, log_evidence,
+                    on_impossible, temper)
+    if _shard.sharded(devices):
+        placed = _shard.place(devices, split, call.tables, call.sample, call.trial, call.mask, call.out_full,
+                              call.n_draws, trial_has_time=call.semantics == "paper")
+        out = _shard.cut(call.fn(placed.tables, placed.sample, placed.trial, placed.mask, call.tau), placed)
+    else:
+        if split not in _shard.AXES:
+            raise ValueError(f"split must be one of {_shard.AXES}, got {split!r}")
+        out = call.fn(call.tables, call.sample, call.trial, call.mask, call.tau)
+    if log_evidence:  # the two parts of the compensated sum, added in float64
+        out = (out[0], np.asarray(out[1], np.float64) + np.asarray(out[2], np.float64))
+    if on_impossible == "nan":
+        return out
+    _raise_if_impossible(out[0] if log_evidence else out,
+                         "(draw, *batch, time)" if call.n_draws is not None else "(*batch, time)",
+                         len(call.out_full) + (call.n_draws is not None),
+                         time_axis=len(call.out_full) - 1 + (call.n_draws is not None))
+    return out
+
+
+class _Call(NamedTuple):
+    """A checked filter call: the compiled function and its arguments (:func:`_prepare`)."""
+
+    fn: Callable
+    tables: dict
+    sample: dict
+    trial: dict
+    mask: object
+    tau: object
+    n_draws: int | None
+    out_full: tuple
+    semantics: str
+
+
+def _prepare(network: Network, tables, evidence, query, semantics, mask, carry, lookup, log_evidence,
+             on_impossible, temper) -> _Call:
+    """Everything :func:`filter` checks and builds before it runs: the arguments are its own."""
     if semantics is None:
         semantics = "trial" if network.dynamic else "paper"
     if semantics not in SEMANTICS:
@@ -946,22 +984,7 @@ def filter(network: Network, tables, evidence: Mapping[str, object], query=("B",
         raise ValueError(f"on_impossible must be 'raise' or 'nan', got {on_impossible!r}")
     tau = jnp.asarray(1.0 if temper is None else temper, next(iter(tables.values())).dtype)
     sev = {n: ev[n] for n in sample_names}
-    if _shard.sharded(devices):
-        placed = _shard.place(devices, split, tables, sev, tev, mask, tuple(out_full), n_draws,
-                              trial_has_time=semantics == "paper")
-        out = _shard.cut(fn(placed.tables, placed.sample, placed.trial, placed.mask, tau), placed)
-    else:
-        if split not in _shard.AXES:
-            raise ValueError(f"split must be one of {_shard.AXES}, got {split!r}")
-        out = fn(tables, sev, tev, mask, tau)
-    if log_evidence:  # the two parts of the compensated sum, added in float64
-        out = (out[0], np.asarray(out[1], np.float64) + np.asarray(out[2], np.float64))
-    if on_impossible == "nan":
-        return out
-    _raise_if_impossible(out[0] if log_evidence else out, "(draw, *batch, time)" if n_draws is not None else "(*batch, time)",
-                         len(out_full) + (n_draws is not None),
-                         time_axis=len(out_full) - 1 + (n_draws is not None))
-    return out
+    return _Call(fn, tables, sev, tev, mask, tau, n_draws, tuple(out_full), semantics)
 
 
 class Predictive(NamedTuple):
@@ -1013,30 +1036,151 @@ def _weighting_evidence(network: Network, evidence: Mapping, query) -> dict:
     return keep
 
 
-@jax.jit
-def _mix(state, scale, w, answers):
-    """One chunk of draws into the running sums (w, w^2, w a, w^2 a, w^2 a^2); ``scale``
-    rescales the old sums to the new reference, ``w`` are the chunk's weights against it (both
-    in [0, 1], computed in float64 on the host)."""
-    z, z2, acc, acc_w2, acc_w2a2 = state
-    extra = (1,) * (answers.ndim - w.ndim)
-    s1 = scale.reshape(scale.shape + extra)
-    wa = w.reshape(w.shape + extra)
-    w2 = wa * wa
-    return (z * scale + w.sum(0), z2 * scale**2 + (w**2).sum(0), acc * s1 + jnp.sum(wa * answers, axis=0),
-            acc_w2 * s1**2 + jnp.sum(w2 * answers, axis=0), acc_w2a2 * s1**2 + jnp.sum(w2 * answers**2, axis=0))
+def _draw_sum(w, a):
+    """``sum_d w[d, ...] * a[d, ..., *q]``: one batched contraction over the draw axis. XLA's CPU
+    reduction over a leading axis is ~6x slower than this ``dot_general`` (98 ms against 28 ms
+    for 512 x 48 x 90 x 8 float32 on 2 cores); ``HIGHEST`` keeps float32 accumulation on
+    accelerators whose default matmul precision is lower."""
+    batch = tuple(range(1, w.ndim))
+    return jax.lax.dot_general(w, a, (((0,), (0,)), (batch, batch)), precision=jax.lax.Precision.HIGHEST)
 
 
-def _reference(top: np.ndarray, log_ev: np.ndarray):
-    """float64 running maximum of the log weights; the old sums' rescale factor and the chunk's
-    weights relative to the new maximum. A (*batch, time) entry with no possible draw yet keeps
-    the reference 0 and weights 0."""
-    new_top = np.maximum(top, log_ev.max(axis=0))
-    new_top = np.where(np.isneginf(new_top), 0.0, new_top)
-    with np.errstate(invalid="ignore", over="ignore"):
-        scale = np.where(np.isneginf(top), 0.0, np.exp(top - new_top))
-        w = np.exp(log_ev - new_top)
-    return np.where(np.isneginf(new_top), -np.inf, new_top), scale, w
+def _predictive_by_host(network, draws, evidence, query, wanted, mask, chunk, keep_draws, temper, paper_weights,
+                        split) -> dict:
+    """:func:`predictive`'s sums chunk by chunk through :func:`filter` (the path that keeps every
+    draw's answers and log weights, or splits draws over devices), mixed by the same
+    :func:`_mix_device` as :func:`_predictive_fused`: the float64 log evidence is split into the
+    float32 pair it came from. ``{semantics: (sum w, sum w^2, sum w a, m2, s2, kept answers, kept
+    log weights)}``."""
+    n_draws = len(next(iter(draws.values())))
+    state = {sem: None for sem in wanted}
+    kept_a = {sem: [] for sem in wanted}
+    kept_w = {sem: [] for sem in wanted}
+    for start in range(0, n_draws, chunk):
+        stop = min(start + chunk, n_draws)
+        idx = np.concatenate([np.arange(start, stop), np.full(chunk - (stop - start), start)])
+        sub = {n: t[idx] for n, t in draws.items()}
+        trial_ev = None
+        for sem in sorted(wanted, reverse=True):  # "trial" first: its weights may serve "paper"
+            # a draw under which the evidence is impossible gets weight zero (its answers are NaN)
+            if sem == "paper" and paper_weights == "trial":
+                if trial_ev is None:
+                    _, trial_ev = filter(network, sub, evidence, query, semantics="trial", mask=mask,
+                                         log_evidence=True, on_impossible="nan", **split)
+                a, log_ev = filter(network, sub, evidence, query, semantics="paper", mask=mask,
+                                   on_impossible="nan", **split), trial_ev
+            else:
+                a, log_ev = filter(network, sub, evidence, query, semantics=sem, mask=mask, log_evidence=True,
+                                   on_impossible="nan", temper=temper if sem == "trial" else None, **split)
+                if sem == "trial" and temper is None:
+                    trial_ev = log_ev
+            if state[sem] is None:
+                state[sem] = _weighed_start(log_ev.shape[1:], a.shape[log_ev.ndim:], 1, a.dtype)[0]
+            hi = log_ev.astype(a.dtype)
+            with np.errstate(invalid="ignore"):
+                lo = (log_ev - hi).astype(a.dtype)
+            state[sem] = _mix_jit(state[sem], a, hi, lo, jnp.asarray(stop - start, jnp.int32))
+            if keep_draws:
+                kept_a[sem].append(np.asarray(jnp.where(jnp.isnan(a), 0.0, a)[:stop - start]))
+                kept_w[sem].append(np.where(np.isnan(log_ev), -np.inf, log_ev)[:stop - start])
+    return {sem: tuple(np.asarray(x) for x in state[sem][1:]) + (kept_a[sem], kept_w[sem]) for sem in wanted}
+
+
+def _predictive_fused(network, draws, evidence, query, wanted, mask, chunk, temper, paper_weights) -> dict:
+    """:func:`predictive`'s sums with each chunk's filters, weights and sums in one compiled
+    call (:func:`_weighed_fn`): nothing per draw leaves the device. The log weights are the
+    filters' compensated pairs ``(hi, lo)`` against a float32 reference ``r`` (a draw's ``hi``):
+    ``w = exp((hi - r) + lo)``, where ``hi - r`` is exact for the weights that count (Sterbenz)
+    and the result carries float32's relative error, ~1e-7. Same output as
+    :func:`_predictive_by_host`, without kept draws."""
+    n_draws = len(next(iter(draws.values())))
+    # the filter calls one chunk needs, and per semantics (answers' call, it has evidence, weights' call)
+    calls, plan = [], []   # calls: (semantics, with log evidence, temper)
+
+    def need(*call):
+        if call not in calls:
+            calls.append(call)
+        return calls.index(call)
+
+    for sem in wanted:
+        if sem == "paper" and paper_weights == "trial":
+            plan.append((need("paper", False, None), False, need("trial", True, None)))
+        else:
+            i = need(sem, True, temper if sem == "trial" else None)
+            plan.append((i, True, i))
+    states = None
+    for start in range(0, n_draws, chunk):
+        stop = min(start + chunk, n_draws)
+        idx = np.concatenate([np.arange(start, stop), np.full(chunk - (stop - start), start)])
+        sub = {n: t[idx] for n, t in draws.items()}
+        prepared = [_prepare(network, sub, evidence, query, sem, mask, None, None, ev_, "nan", tau)
+                    for sem, ev_, tau in calls]
+        fn = _weighed_fn(tuple(c.fn for c in prepared), tuple(plan))
+        args = tuple((c.sample, c.trial, c.mask, c.tau) for c in prepared)
+        if states is None:
+            dt = next(iter(prepared[0].tables.values())).dtype
+            full = prepared[plan[0][2]].out_full
+            states = _weighed_start(full, tuple(network[q].card for q in query), len(plan), dt)
+        states = fn(states, prepared[0].tables, args, jnp.asarray(stop - start, jnp.int32))
+    return {sem: tuple(np.asarray(x) for x in st[1:]) + ([], []) for sem, st in zip(wanted, states)}
+
+
+def _weighed_start(full: tuple, q_cards: tuple, n: int, dtype) -> tuple:
+    """The empty running sums of :func:`_weighed_fn` for ``n`` semantics."""
+    z = jnp.zeros(full, dtype)
+    za = jnp.zeros(full + q_cards, dtype)
+    return tuple((jnp.full(full, -jnp.inf, dtype), z, z, za, za, za) for _ in range(n))
+
+
+@functools.lru_cache(maxsize=64)
+def _weighed_fn(fns: tuple, plan: tuple):
+    """One chunk of draws into every semantics's running sums (:func:`_mix_device`): ``fns[i]`` the filters, ``plan`` per semantics (the call of its answers,
+    whether that call also returns log evidence, the call of its weights)."""
+
+    def step(states, tables, args, n_valid):
+        outs = [fn(tables, *a) for fn, a in zip(fns, args)]
+        new = []
+        for (ai, with_ev, wi), st in zip(plan, states):
+            a = outs[ai][0] if with_ev else outs[ai]
+            new.append(_mix_device(st, a, outs[wi][1], outs[wi][2], n_valid))
+        return tuple(new)
+
+    return jax.jit(step)
+
+
+def _mix_device(state, a, hi, lo, n_valid):
+    """One chunk of draws into the running sums ``(reference, sum w, sum w^2, sum w a, m2, s2)``:
+    the reference is the largest log weight so far (the old sums are rescaled to a new one), the
+    log weights are the pairs ``(hi, lo)`` (see :func:`_predictive_fused`); draws from ``n_valid``
+    on are padding, a draw with impossible evidence (NaN) weighs zero. ``m2`` and ``s2`` are the
+    w^2-weighted mean of the answers and the sum of w^2 (a - m2)^2, merged over chunks by Chan's
+    update: the standard error then has no cancellation (``sum w^2 a^2 - ...`` in float32 lost
+    ~3e-4 of it where the weights sit on one draw, the square root of float32's rounding)."""
+    top, z, z2, acc, m2, s2 = state
+    live = (jnp.arange(hi.shape[0]) < n_valid).reshape((-1,) + (1,) * (hi.ndim - 1))
+    ok = live & jnp.isfinite(hi) & jnp.isfinite(lo)
+    new_top = jnp.maximum(top, jnp.where(ok, hi, -jnp.inf).max(0))
+    ref = jnp.where(jnp.isneginf(new_top), 0.0, new_top)
+    scale = jnp.where(jnp.isneginf(top), 0.0, jnp.exp(top - ref))
+    w = jnp.where(ok, jnp.exp((jnp.where(ok, hi, ref) - ref) + jnp.where(ok, lo, 0.0)), 0.0)
+    a = jnp.where(jnp.isnan(a), 0.0, a)
+    extra = (1,) * (a.ndim - w.ndim)
+
+    def up(x):  # a (*batch, time) array against the answers' (*batch, time, *query)
+        return x.reshape(x.shape + extra)
+
+    w2 = w * w
+    old_z2, new_z2 = z2 * scale**2, z2 * scale**2 + w2.sum(0)
+    chunk_z2 = w2.sum(0)
+    chunk_m2 = _draw_sum(w2, a) / up(jnp.where(chunk_z2 > 0, chunk_z2, 1.0))
+    chunk_s2 = _draw_sum(w2, (a - chunk_m2[None]) ** 2)
+    frac = up(jnp.where(new_z2 > 0, chunk_z2 / jnp.where(new_z2 > 0, new_z2, 1.0), 0.0))
+    delta = chunk_m2 - m2
+    return (new_top, z * scale + w.sum(0), new_z2, acc * up(scale) + _draw_sum(w, a), m2 + delta * frac,
+            s2 * up(scale**2) + chunk_s2 + delta**2 * up(old_z2) * frac)
+
+
+_mix_jit = jax.jit(_mix_device)
 
 
 def predictive(network: Network, draws, evidence: Mapping[str, object], query=("B", "S"),
@@ -1073,7 +1217,10 @@ def predictive(network: Network, draws, evidence: Mapping[str, object], query=("
       against 0.72 with ``"trial"``; docs/architecture.md).
 
     Draws are processed ``chunk`` at a time (padding the last chunk with zero weight), so
-    memory does not grow with the number of draws unless ``keep_draws``.
+    memory does not grow with the number of draws unless ``keep_draws``. Each chunk's filters,
+    weights and running sums are one compiled call (nothing per draw leaves the device unless
+    ``keep_draws`` or ``devices`` asks for it), and the standard error is accumulated without
+    cancellation (:func:`_mix_device`).
 
     ``temper`` (trial semantics): every draw's likelihood raised to ``tau`` per sample, in its
     answers and its weights alike (:func:`filter`).
@@ -1103,43 +1250,14 @@ def predictive(network: Network, draws, evidence: Mapping[str, object], query=("
     # sliced on the host: indexing a device array by a host index is one dispatched, per-shape
     # compiled gather per table and chunk (79 s of a demo's 760 s when it was done so)
     draws = {n: np.asarray(t) for n, t in draws.items()}
-    state = {sem: None for sem in wanted}
-    top = {sem: None for sem in wanted}
-    kept_a = {sem: [] for sem in wanted}
-    kept_w = {sem: [] for sem in wanted}
-    for start in range(0, n_draws, chunk):
-        stop = min(start + chunk, n_draws)
-        idx = np.concatenate([np.arange(start, stop), np.full(chunk - (stop - start), start)])
-        sub = {n: t[idx] for n, t in draws.items()}
-        trial_ev = None
-        for sem in sorted(wanted, reverse=True):  # "trial" first: its weights may serve "paper"
-            # a draw under which the evidence is impossible gets weight zero (its answers are NaN)
-            if sem == "paper" and paper_weights == "trial":
-                if trial_ev is None:
-                    _, trial_ev = filter(network, sub, evidence, query, semantics="trial", mask=mask,
-                                         log_evidence=True, on_impossible="nan", **split)
-                a, log_ev = filter(network, sub, evidence, query, semantics="paper", mask=mask,
-                                   on_impossible="nan", **split), trial_ev
-            else:
-                a, log_ev = filter(network, sub, evidence, query, semantics=sem, mask=mask, log_evidence=True,
-                                   on_impossible="nan", temper=temper if sem == "trial" else None, **split)
-                if sem == "trial" and temper is None:
-                    trial_ev = log_ev
-            log_ev = np.where(np.isnan(log_ev), -np.inf, log_ev)  # float64: see filter's log_evidence
-            a = jnp.where(jnp.isnan(a), 0.0, a)
-            log_ev[stop - start:] = -np.inf
-            if top[sem] is None:
-                top[sem] = np.full(log_ev.shape[1:], -np.inf)
-            top[sem], scale, w = _reference(top[sem], log_ev)
-            scale, w = jnp.asarray(scale, a.dtype), jnp.asarray(w, a.dtype)
-            if state[sem] is None:
-                z = jnp.zeros(log_ev.shape[1:], a.dtype)
-                za = jnp.zeros(a.shape[1:], a.dtype)
-                state[sem] = (z, z, za, za, za)
-            state[sem] = _mix(state[sem], scale, w, a)
-            if keep_draws:
-                kept_a[sem].append(np.asarray(a[:stop - start]))
-                kept_w[sem].append(log_ev[:stop - start])
+    if keep_draws or split:  # split: draws over several devices, through filter's sharded path
+        state = _predictive_by_host(network, draws, evidence, query, wanted, mask, chunk, keep_draws, temper,
+                                    paper_weights, split)
+    else:
+        state = _predictive_fused(network, draws, evidence, query, wanted, mask, chunk, temper, paper_weights)
+    kept_a = {sem: state[sem][-2] for sem in wanted}
+    kept_w = {sem: state[sem][-1] for sem in wanted}
+    state = {sem: state[sem][:-2] for sem in wanted}
     for sem in wanted:
         z_any = np.asarray(state[sem][0])
         if np.any(z_any == 0):
@@ -1153,13 +1271,13 @@ def predictive(network: Network, draws, evidence: Mapping[str, object], query=("
             w = np.exp(lw - lw.max(0, keepdims=True))
             w /= w.sum(0, keepdims=True)
         acc_dtype = state[sem][2].dtype
-        z, z2, acc, acc_w2, acc_w2a2 = (np.asarray(x, np.float64) for x in state[sem])
+        z, z2, acc, m2, s2 = (np.asarray(x, np.float64) for x in state[sem])
         extra = (1,) * (acc.ndim - z.ndim)
         zz = z.reshape(z.shape + extra)
         mean = acc / zz
         ess = z**2 / z2
         # delta-method variance of the self-normalised estimate: sum w^2 (a - mean)^2 / (sum w)^2
-        var = np.maximum(acc_w2a2 - 2 * mean * acc_w2 + mean**2 * z2.reshape(zz.shape), 0.0) / zz**2
+        var = (s2 + z2.reshape(zz.shape) * (m2 - mean) ** 2) / zz**2
         dt = np.dtype(acc_dtype)
         se, mean, ess = np.sqrt(var).astype(dt), mean.astype(dt), ess.astype(dt)
         out[sem] = (Predictive(mean, ess, np.concatenate(kept_a[sem]), w, se) if keep_draws
