@@ -21,7 +21,7 @@ def add_data_args(ap: argparse.ArgumentParser, reps: int = 3) -> None:
     ap.add_argument("--new-subject-draws", type=int, default=4000)
     ap.add_argument("--oracle-draws", type=int, default=4000, help="evaluations of the oracle_new_subject reference")
     ap.add_argument("--warmup", type=int, default=300)
-    ap.add_argument("--draws", type=int, default=250)
+    ap.add_argument("--draws", type=int, default=1000, help="NUTS draws per chain (the demo's)")
     ap.add_argument("--chains", type=int, default=4)
     ap.add_argument("--bootstrap", type=int, default=1000)
     ap.add_argument("--progress", action="store_true", help="MCMC progress bar")

@@ -732,7 +732,9 @@ def parser() -> argparse.ArgumentParser:
     _sim_args(p)
     p.add_argument("--priors", nargs="+", default=list(PRIORS), help=f"priors to compare (default: {' '.join(PRIORS)})")
     p.add_argument("--warmup", type=int, default=300, help="NUTS warmup per chain (hierarchical prior)")
-    p.add_argument("--draws", type=int, default=250, help="NUTS draws per chain (hierarchical prior)")
+    # 1,000: the worst of a fit's ~2,000 R-hats stays <= 1.01 at the demo's mixing (250 give 1.02 for
+    # perfectly mixed chains; docs/results.md, "R-hat <= 1.01")
+    p.add_argument("--draws", type=int, default=1000, help="NUTS draws per chain (hierarchical prior)")
     p.add_argument("--chains", type=int, default=4, help="NUTS chains")
     p.add_argument("--table-draws", type=int, default=400, help="Monte Carlo budget per answer, pooled priors: table draws, or particles "
                                                                        "per hypothesis where a latent sample variable is integrated")
