@@ -1038,9 +1038,10 @@ def _weighting_evidence(network: Network, evidence: Mapping, query) -> dict:
 
 def _draw_sum(w, a):
     """``sum_d w[d, ...] * a[d, ..., *q]``: one batched contraction over the draw axis. XLA's CPU
-    reduction over a leading axis is ~6x slower than this ``dot_general`` (98 ms against 28 ms
-    for 512 x 48 x 90 x 8 float32 on 2 cores); ``HIGHEST`` keeps float32 accumulation on
-    accelerators whose default matmul precision is lower."""
+    reduction over a leading axis is slower than this ``dot_general``: 98 ms against 28 ms for a
+    plain sum of 512 x 48 x 90 x 8 float32 on 2 cores, 422 ms against 66 ms for the three
+    weighted sums; ``HIGHEST`` keeps float32 accumulation on accelerators whose default matmul
+    precision is lower."""
     batch = tuple(range(1, w.ndim))
     return jax.lax.dot_general(w, a, (((0,), (0,)), (batch, batch)), precision=jax.lax.Precision.HIGHEST)
 
@@ -1155,7 +1156,9 @@ def _mix_device(state, a, hi, lo, n_valid):
     on are padding, a draw with impossible evidence (NaN) weighs zero. ``m2`` and ``s2`` are the
     w^2-weighted mean of the answers and the sum of w^2 (a - m2)^2, merged over chunks by Chan's
     update: the standard error then has no cancellation (``sum w^2 a^2 - ...`` in float32 lost
-    ~3e-4 of it where the weights sit on one draw, the square root of float32's rounding)."""
+    ~3e-4 of it where the weights sit on one draw, the square root of float32's rounding). In
+    float32 the se is accurate to ~1e-7 absolute (the rounding of ``m2 - mean``), not relative:
+    where the weights sit on one draw a true se of 1e-12 reads ~1e-7."""
     top, z, z2, acc, m2, s2 = state
     live = (jnp.arange(hi.shape[0]) < n_valid).reshape((-1,) + (1,) * (hi.ndim - 1))
     ok = live & jnp.isfinite(hi) & jnp.isfinite(lo)

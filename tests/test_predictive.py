@@ -153,3 +153,36 @@ def test_predictive_monte_carlo_error_matches_replicates():
     assert se.shape == spread.shape and np.all(se > 0)
     ratio = se[..., -1, :] / spread[..., -1, :]
     assert np.all((ratio > 0.7) & (ratio < 1.4)), ratio
+
+
+def test_predictive_mean_and_se_are_the_weighted_formulas_for_any_chunking(rng, key):
+    """The running sums over chunks (Chan's merge of the w^2-weighted moments, the reference
+    rescaled as larger log weights arrive) give exactly the self-normalised mean and its
+    delta-method se, sum w^2 (a - mean)^2 / (sum w)^2, from the filter's answers and log
+    evidence; the first chunk's draws may all be impossible (weight zero)."""
+    net = networks.eq1()
+    n_draws = 7
+    with x64():
+        draws = _f64(tables.random(net, key, 1.0, n_draws=n_draws))
+        ev = {k: v for k, v in _evidence(net, rng, 3, 6).items() if k != "X"}   # X: an uninformative leaf
+        ev["F1"][:, 0] = 0
+        f1 = draws["F1"].copy()
+        f1[:3, ..., 0] = 0.0                     # draws 0-2 cannot produce F1 = 0: weight zero
+        draws["F1"] = f1 / f1.sum(-1, keepdims=True)
+        mask = rng.random((3, 6)) > 0.25
+        for sem in ("trial", "paper"):
+            a = np.asarray(infer.filter(net, draws, ev, ("B", "S"), semantics=sem, mask=mask, on_impossible="nan"))
+            _, lw = infer.filter(net, draws, ev, ("B", "S"), semantics="trial", mask=mask, log_evidence=True,
+                                 on_impossible="nan")
+            lw = np.where(np.isnan(lw), -np.inf, np.asarray(lw))
+            assert np.all(np.isneginf(lw[:3]))
+            w = np.exp(lw - lw.max(0))
+            w = (w / w.sum(0))[..., None, None]
+            mean = np.sum(w * np.nan_to_num(a), axis=0)
+            se = np.sqrt(np.sum(w**2 * (np.nan_to_num(a) - mean) ** 2, axis=0))
+            for chunk in (1, 3, n_draws):
+                for keep in (False, True):  # the fused path and the one that keeps every draw
+                    pred = infer.predictive(net, draws, ev, ("B", "S"), semantics=sem, mask=mask, chunk=chunk,
+                                            keep_draws=keep)
+                    np.testing.assert_allclose(pred.mean, mean, rtol=1e-12, atol=1e-14, err_msg=f"{sem} {chunk}")
+                    np.testing.assert_allclose(pred.se, se, rtol=1e-10, atol=1e-14, err_msg=f"{sem} {chunk}")
