@@ -7,6 +7,13 @@ import tempfile
 # run's state): programs that several tests, notebook kernels and CLI subprocesses compile are
 # compiled once. GRASP_HBM_CACHE set by the caller (a folder, or off) wins.
 os.environ.setdefault("GRASP_HBM_CACHE", tempfile.mkdtemp(prefix="grasp-hbm-test-cache-"))
+# XLA's backend (LLVM) optimisation off for the tests, notebook kernels and subprocesses (they
+# inherit the environment): most of the suite's time is compiling programs that then run for
+# milliseconds. Measured from a clean clone on 2 cores (2026-12-20): 12.6 -> 10.7 min, every test
+# passing at both levels (the notebook that computes most, 06, goes 39 -> 77 s; the rest gain).
+# XLA's own passes still run. A caller's --xla_backend_optimization_level in XLA_FLAGS wins.
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
 import hbm.cache  # noqa: E402
 
 hbm.cache.enable()
