@@ -108,7 +108,7 @@ def main(argv=None) -> dict:
             f"({l['gap_mc_se']:.3f}) | {e['value']:.3f} ({e['mc_se']:.3f}) [{e['interval'][0]:.3f}, {e['interval'][1]:.3f}] "
             f"| {h.get('median', float('nan')):.4f} / {h.get('q95', float('nan')):.4f} / {h.get('share_at_most_0.01', float('nan')):.2f} "
             f"| {o.get('q95', float('nan')):.4f} / {o.get('share_at_most_0.005', float('nan')):.2f} "
-            f"| {r['r_hat_max'] if r['r_hat_max'] is None else round(r['r_hat_max'], 3)} "
+            f"| {'None' if r['r_hat_max'] is None else format(r['r_hat_max'], '.4f')} "
             f"| {r['ess_bulk_min'] if r['ess_bulk_min'] is None else round(r['ess_bulk_min'])} | {r['wall_s']:.0f} |")
     lines.append("")
     for k, s in summary.items():
