@@ -1091,9 +1091,10 @@ def _predictive_fused(network, draws, evidence, query, wanted, mask, chunk, temp
     """:func:`predictive`'s sums with each chunk's filters, weights and sums in one compiled
     call (:func:`_weighed_fn`): nothing per draw leaves the device. The log weights are the
     filters' compensated pairs ``(hi, lo)`` against a float32 reference ``r`` (a draw's ``hi``):
-    ``w = exp((hi - r) + lo)``, where ``hi - r`` is exact for the weights that count (Sterbenz)
-    and the result carries float32's relative error, ~1e-7. Same output as
-    :func:`_predictive_by_host`, without kept draws."""
+    ``w = exp((hi - r) + lo)``: ``hi - r`` is exact where ``hi`` is within a factor 2 of ``r``
+    (Sterbenz), else rounded, so a weight's relative error is about 6e-8 times its log gap to the
+    reference (a review measured no loss against float64 down to log evidence of -3e7). Same
+    output as :func:`_predictive_by_host`, without kept draws."""
     n_draws = len(next(iter(draws.values())))
     # the filter calls one chunk needs, and per semantics (answers' call, it has evidence, weights' call)
     calls, plan = [], []   # calls: (semantics, with log evidence, temper)
