@@ -1046,6 +1046,16 @@ def _draw_sum(w, a):
     return jax.lax.dot_general(w, a, (((0,), (0,)), (batch, batch)), precision=jax.lax.Precision.HIGHEST)
 
 
+def _chunks(draws: dict, chunk: int):
+    """``(n_valid, tables)`` per chunk of ``chunk`` draws: the last chunk padded with copies of
+    its first draw (the mix gives padding weight zero), so every chunk has one shape."""
+    n_draws = len(next(iter(draws.values())))
+    for start in range(0, n_draws, chunk):
+        stop = min(start + chunk, n_draws)
+        idx = np.concatenate([np.arange(start, stop), np.full(chunk - (stop - start), start)])
+        yield stop - start, {n: t[idx] for n, t in draws.items()}
+
+
 def _predictive_by_host(network, draws, evidence, query, wanted, mask, chunk, keep_draws, temper, paper_weights,
                         split) -> dict:
     """:func:`predictive`'s sums chunk by chunk through :func:`filter` (the path that keeps every
@@ -1053,14 +1063,10 @@ def _predictive_by_host(network, draws, evidence, query, wanted, mask, chunk, ke
     :func:`_mix_device` as :func:`_predictive_fused`: the float64 log evidence is split into the
     float32 pair it came from. ``{semantics: (sum w, sum w^2, sum w a, m2, s2, kept answers, kept
     log weights)}``."""
-    n_draws = len(next(iter(draws.values())))
     state = {sem: None for sem in wanted}
     kept_a = {sem: [] for sem in wanted}
     kept_w = {sem: [] for sem in wanted}
-    for start in range(0, n_draws, chunk):
-        stop = min(start + chunk, n_draws)
-        idx = np.concatenate([np.arange(start, stop), np.full(chunk - (stop - start), start)])
-        sub = {n: t[idx] for n, t in draws.items()}
+    for n_valid, sub in _chunks(draws, chunk):
         trial_ev = None
         for sem in sorted(wanted, reverse=True):  # "trial" first: its weights may serve "paper"
             # a draw under which the evidence is impossible gets weight zero (its answers are NaN)
@@ -1076,14 +1082,14 @@ def _predictive_by_host(network, draws, evidence, query, wanted, mask, chunk, ke
                 if sem == "trial" and temper is None:
                     trial_ev = log_ev
             if state[sem] is None:
-                state[sem] = _weighed_start(log_ev.shape[1:], a.shape[log_ev.ndim:], 1, a.dtype)[0]
+                state[sem] = _weighed_start(log_ev.shape[1:], a.shape[log_ev.ndim:], a.dtype)
             hi = log_ev.astype(a.dtype)
             with np.errstate(invalid="ignore"):
                 lo = (log_ev - hi).astype(a.dtype)
-            state[sem] = _mix_jit(state[sem], a, hi, lo, jnp.asarray(stop - start, jnp.int32))
+            state[sem] = _mix_jit(state[sem], a, hi, lo, jnp.asarray(n_valid, jnp.int32))
             if keep_draws:
-                kept_a[sem].append(np.asarray(jnp.where(jnp.isnan(a), 0.0, a)[:stop - start]))
-                kept_w[sem].append(np.where(np.isnan(log_ev), -np.inf, log_ev)[:stop - start])
+                kept_a[sem].append(np.asarray(jnp.where(jnp.isnan(a), 0.0, a)[:n_valid]))
+                kept_w[sem].append(np.where(np.isnan(log_ev), -np.inf, log_ev)[:n_valid])
     return {sem: tuple(np.asarray(x) for x in state[sem][1:]) + (kept_a[sem], kept_w[sem]) for sem in wanted}
 
 
@@ -1095,7 +1101,6 @@ def _predictive_fused(network, draws, evidence, query, wanted, mask, chunk, temp
     (Sterbenz), else rounded, so a weight's relative error is about 6e-8 times its log gap to the
     reference (a review measured no loss against float64 down to log evidence of -3e7). Same
     output as :func:`_predictive_by_host`, without kept draws."""
-    n_draws = len(next(iter(draws.values())))
     # the filter calls one chunk needs, and per semantics (answers' call, it has evidence, weights' call)
     calls, plan = [], []   # calls: (semantics, with log evidence, temper)
 
@@ -1111,33 +1116,34 @@ def _predictive_fused(network, draws, evidence, query, wanted, mask, chunk, temp
             i = need(sem, True, temper if sem == "trial" else None)
             plan.append((i, True, i))
     states = None
-    for start in range(0, n_draws, chunk):
-        stop = min(start + chunk, n_draws)
-        idx = np.concatenate([np.arange(start, stop), np.full(chunk - (stop - start), start)])
-        sub = {n: t[idx] for n, t in draws.items()}
-        prepared = [_prepare(network, sub, evidence, query, sem, mask, None, None, ev_, "nan", tau)
-                    for sem, ev_, tau in calls]
-        fn = _weighed_fn(tuple(c.fn for c in prepared), tuple(plan))
-        args = tuple((c.sample, c.trial, c.mask, c.tau) for c in prepared)
-        if states is None:
-            dt = next(iter(prepared[0].tables.values())).dtype
+    for n_valid, sub in _chunks(draws, chunk):
+        if states is None:  # the evidence is checked and laid out once (predictive checked the draws)
+            prepared = [_prepare(network, sub, evidence, query, sem, mask, None, None, ev_, "nan", tau)
+                        for sem, ev_, tau in calls]
+            fn = _weighed_fn(tuple(c.fn for c in prepared), tuple(plan))
+            args = tuple((c.sample, c.trial, c.mask, c.tau) for c in prepared)
+            tables = prepared[0].tables
+            dt = next(iter(tables.values())).dtype
             full = prepared[plan[0][2]].out_full
-            states = _weighed_start(full, tuple(network[q].card for q in query), len(plan), dt)
-        states = fn(states, prepared[0].tables, args, jnp.asarray(stop - start, jnp.int32))
+            states = tuple(_weighed_start(full, tuple(network[q].card for q in query), dt) for _ in plan)
+        else:
+            tables = {n: jnp.asarray(sub[n], dt) for n in network.names}
+        states = fn(states, tables, args, jnp.asarray(n_valid, jnp.int32))
     return {sem: tuple(np.asarray(x) for x in st[1:]) + ([], []) for sem, st in zip(wanted, states)}
 
 
-def _weighed_start(full: tuple, q_cards: tuple, n: int, dtype) -> tuple:
-    """The empty running sums of :func:`_weighed_fn` for ``n`` semantics."""
+def _weighed_start(full: tuple, q_cards: tuple, dtype) -> tuple:
+    """Empty running sums of :func:`_mix_device`."""
     z = jnp.zeros(full, dtype)
     za = jnp.zeros(full + q_cards, dtype)
-    return tuple((jnp.full(full, -jnp.inf, dtype), z, z, za, za, za) for _ in range(n))
+    return jnp.full(full, -jnp.inf, dtype), z, z, za, za, za
 
 
 @functools.lru_cache(maxsize=64)
 def _weighed_fn(fns: tuple, plan: tuple):
-    """One chunk of draws into every semantics's running sums (:func:`_mix_device`): ``fns[i]`` the filters, ``plan`` per semantics (the call of its answers,
-    whether that call also returns log evidence, the call of its weights)."""
+    """One chunk of draws into every semantics's running sums (:func:`_mix_device`): ``fns[i]``
+    the filters, ``plan`` per semantics (the call of its answers, whether that call also returns
+    log evidence, the call of its weights)."""
 
     def step(states, tables, args, n_valid):
         outs = [fn(tables, *a) for fn, a in zip(fns, args)]
@@ -1174,8 +1180,9 @@ def _mix_device(state, a, hi, lo, n_valid):
         return x.reshape(x.shape + extra)
 
     w2 = w * w
-    old_z2, new_z2 = z2 * scale**2, z2 * scale**2 + w2.sum(0)
     chunk_z2 = w2.sum(0)
+    old_z2 = z2 * scale**2
+    new_z2 = old_z2 + chunk_z2
     chunk_m2 = _draw_sum(w2, a) / up(jnp.where(chunk_z2 > 0, chunk_z2, 1.0))
     chunk_s2 = _draw_sum(w2, (a - chunk_m2[None]) ** 2)
     frac = up(jnp.where(new_z2 > 0, chunk_z2 / jnp.where(new_z2 > 0, new_z2, 1.0), 0.0))
