@@ -186,3 +186,33 @@ def test_predictive_mean_and_se_are_the_weighted_formulas_for_any_chunking(rng, 
                                             keep_draws=keep)
                     np.testing.assert_allclose(pred.mean, mean, rtol=1e-12, atol=1e-14, err_msg=f"{sem} {chunk}")
                     np.testing.assert_allclose(pred.se, se, rtol=1e-10, atol=1e-14, err_msg=f"{sem} {chunk}")
+
+
+def test_predictive_weighted_formulas_on_a_network_unlike_eq1(rng, key):
+    """The same check on another study's network: a grip label over a user, an unobserved phase
+    with its own children, sample-level speed (nothing of Eq. 1's names or shapes)."""
+    from hbm.networks import Network, Variable
+
+    net = Network((
+        Variable("grip", ("pinch", "power", "lateral"), "trial"),
+        Variable("user", ("novice", "expert"), "trial", ("grip",)),
+        Variable("phase", ("reach", "hold"), "sample", ("grip",)),
+        Variable("flex", ("lo", "hi"), "sample", ("phase",)),
+        Variable("emg", ("off", "on", "max"), "sample", ("phase", "user")),
+        Variable("speed", ("slow", "fast"), "sample", ("grip",))), "flex-emg")
+    n_draws, g, t = 9, 4, 7
+    with x64():
+        draws = _f64(tables.random(net, key, 1.0, n_draws=n_draws))
+        ev = {n: rng.integers(0, net[n].card, (g, t)) for n in ("flex", "emg", "speed")}
+        mask = rng.random((g, t)) > 0.25
+        a, lw = infer.filter(net, draws, ev, ("grip",), semantics="trial", mask=mask, log_evidence=True)
+        a, lw = np.asarray(a), np.asarray(lw)
+        w = np.exp(lw - lw.max(0))
+        w = (w / w.sum(0))[..., None]
+        mean = np.sum(w * a, axis=0)
+        se = np.sqrt(np.sum(w**2 * (a - mean) ** 2, axis=0))
+        for chunk in (1, 4, n_draws):
+            for keep in (False, True):
+                pred = infer.predictive(net, draws, ev, ("grip",), mask=mask, chunk=chunk, keep_draws=keep)
+                np.testing.assert_allclose(pred.mean, mean, rtol=1e-12, atol=1e-14, err_msg=str(chunk))
+                np.testing.assert_allclose(pred.se, se, rtol=1e-10, atol=1e-14, err_msg=str(chunk))
