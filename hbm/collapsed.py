@@ -958,13 +958,13 @@ def _pad_rows(x: np.ndarray, n: int) -> np.ndarray:
     return np.concatenate([x, np.repeat(x[:1], n - len(x), axis=0)]) if n > len(x) else x
 
 
-def _closed_terms(closed, conc, ok, t: int, n_c: int, n_h: int, ks, maps):
+def _closed_terms(closed, conc, ok, t: int, n_c: int, n_h: int, ks, maps, dtype="float64"):
     """Each component's Dirichlet-multinomial log terms of the closed rows, ``(C, T, H)``, traced
     inside a kernel: ``closed`` one grasp's ``(cell, row, n_cell, n_row)`` per closed table
     (``(cfg, T)`` each, see :class:`_Closed`), ``conc`` their ``(C, cells)`` concentrations,
     ``ks`` their cards, ``maps`` each hypothesis's configuration of the table's hypothesis
     parents; invalid samples (``ok`` false) add nothing."""
-    out = jnp.zeros((n_c, t, n_h), jnp.float64)
+    out = jnp.zeros((n_c, t, n_h), dtype)
     for (cell, row, n_cell, n_row), a, k, hmap in zip(closed, conc, ks, maps):
         a_row = a.reshape(n_c, -1, k).sum(-1)
         term = jnp.log((a[:, cell] + n_cell) / (a_row[:, row] + n_row))   # (C, cfg, T)

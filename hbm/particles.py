@@ -64,10 +64,18 @@ TINY_ROW = 1.0
 #: particle, the counts of the cells and rows its hypothesis can reach, and the per-step
 #: arrays of its latent configurations' terms and count updates).
 PARTICLE_BUDGET = 1 << 18
+#: The particle filter's floating point: ``"float32"`` or ``"float64"``. The answers' Monte
+#: Carlo error (~1e-3 and up) is far above float32's rounding of the weights (relative ~1e-7
+#: per sample, ~1e-5 over a grasp); docs/architecture.md ("The particle filter in float32").
+#: Concentrations outside :data:`FLOAT32_RANGE` run in float64 whatever this says.
+DTYPE = "float32"
+#: Where every concentration of the open and closed rows must lie for the filter to run in float32
+#: (far inside float32's normal numbers, so none rounds to 0 or inf; the trial rows enter as logs).
+FLOAT32_RANGE = (1e-30, 1e30)
 
 
 def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, query, key,
-               comps: np.ndarray, n_particles: int, batch=None) -> infer.Predictive:
+               comps: np.ndarray, n_particles: int, batch=None, dtype: str | None = None) -> infer.Predictive:
     """Answers along each grasp by the collapsed particle filter (see the module docstring).
 
     ``p``: the plan (:func:`hbm.collapsed.plan`), with open rows; ``ev``: ``{name: (grasps, T)}``
@@ -75,7 +83,8 @@ def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, quer
     spread over; ``n_particles``: particles per hypothesis over all replicates
     (:data:`REPLICATES` of them, fewer below 16 particles but at least two; rounded up to a
     multiple of their number); ``batch``: the grasps' batch shape, for error messages. Grasp
-    ``i``'s filter runs on ``split(key, grasps)[i]`` whatever the chunking."""
+    ``i``'s filter runs on ``split(key, grasps)[i]`` whatever the chunking. ``dtype``: the
+    filter's floating point (default :data:`DTYPE`)."""
     from hbm import collapsed
 
     flat, t = valid.shape
@@ -167,19 +176,40 @@ def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, quer
     # product over the open tables could underflow float64, the filter works in logs.
     low = sum(np.log(conc[n][comps].min()) - np.log(conc[n][comps].reshape(n_c, -1, network[n].card).sum(-1).max() + t)
               for n in p.open)
-    logs = bool(low < np.log(1e-250))
-    run = _kernel(tuple(network[n].card for n in p.open), tuple(n_loc), tuple(n_row_loc), n_rep, n_per, n_h, n_l,
-                  tuple(ks), tuple(closed_maps), count, logs)
+    dtype = DTYPE if dtype is None else dtype
+    if dtype not in ("float32", "float64"):
+        raise ValueError(f"dtype must be 'float32' or 'float64', got {dtype!r}")
+    lo_, hi_ = FLOAT32_RANGE
+    used = [conc[n][comps] for n in p.open + p.closed]
+    if dtype == "float32" and any(x.min() < lo_ or x.max() > hi_ for x in used if x.size):
+        dtype = "float64"    # concentrations float32 would round to 0 or inf
+    logs = bool(low < np.log(1e-250 if dtype == "float64" else 1e-30))
+    # Count arrays that read and add the same local index at every sample, hypothesis and latent
+    # configuration hold the same counts (Eq. 1: P's cells and the rows of each of P's children,
+    # all numbered by P's value): each is kept, read, added to and resampled once.
+    shared, sizes, cell_ref, row_ref = [], [], [], []
+    for arr, u in itertools.chain(zip(locs, n_loc), zip(row_locs, n_row_loc)):
+        j = next((i for i, (b, v) in enumerate(zip(shared, sizes)) if v == u and np.array_equal(b, arr)), None)
+        if j is None:
+            shared.append(arr)
+            sizes.append(u)
+            j = len(shared) - 1
+        (cell_ref if len(cell_ref) < len(locs) else row_ref).append(j)
+    run = _kernel(tuple(network[n].card for n in p.open), tuple(sizes), tuple(cell_ref), tuple(row_ref), n_rep, n_per,
+                  n_h, n_l, tuple(ks), tuple(closed_maps), count, logs, dtype)
     outs = []
-    with jax.enable_x64(True):
-        a_open = tuple(jnp.asarray(conc[n][comps].reshape(n_c, -1)) for n in p.open)
-        a_closed = tuple(jnp.asarray(conc[n][comps].reshape(n_c, -1)) for n in p.closed)
+    with jax.enable_x64(dtype == "float64"):
+        def put(x):
+            return jnp.asarray(x, dtype) if np.issubdtype(np.asarray(x).dtype, np.floating) else jnp.asarray(x)
+
+        a_open = tuple(put(conc[n][comps].reshape(n_c, -1)) for n in p.open)
+        a_closed = tuple(put(conc[n][comps].reshape(n_c, -1)) for n in p.closed)
         for s0 in range(0, gp, gb):
             sl = slice(s0, s0 + gb)
-            outs.append([np.asarray(x) for x in run(
-                a_open, a_closed, jnp.asarray(prior[sl]), tuple(jnp.asarray(c[sl]) for c in cells),
-                tuple(jnp.asarray(c[sl]) for c in locs), tuple(jnp.asarray(c[sl]) for c in row_locs),
-                tuple(tuple(jnp.asarray(x[sl]) for x in c) for c in closed_in), jnp.asarray(ok[sl]), keys[sl])])
+            outs.append([np.asarray(x, np.float64) for x in run(
+                a_open, a_closed, put(prior[sl]), tuple(jnp.asarray(c[sl]) for c in cells),
+                tuple(jnp.asarray(c[sl]) for c in shared),
+                tuple(tuple(put(x[sl]) for x in c) for c in closed_in), jnp.asarray(ok[sl]), keys[sl])])
     log_z = np.concatenate([o[0] for o in outs])[:flat, :t]          # (G, T, R, H)
     ess = np.concatenate([o[1] for o in outs])[:flat, :t]            # (G, T, R, H)
     return _answers(log_z, ess, cards, hyp, query, batch)
@@ -231,28 +261,29 @@ def _systematic(w: jax.Array, u: jax.Array) -> jax.Array:
 
 
 @functools.lru_cache(maxsize=32)
-def _kernel(ks_open: tuple, n_loc: tuple, n_row_loc: tuple, n_rep: int, n_per: int, n_h: int, n_l: int,
-            ks_closed: tuple, closed_maps: tuple, count: str, logs: bool = False):
+def _kernel(ks_open: tuple, sizes: tuple, cell_ref: tuple, row_ref: tuple, n_rep: int, n_per: int, n_h: int, n_l: int,
+            ks_closed: tuple, closed_maps: tuple, count: str, logs: bool = False, dtype: str = "float64"):
     """The compiled filter of a chunk of grasps: per grasp and sample, each replicate's and
     hypothesis's log evidence estimate and its particles' effective number before resampling,
-    ``(T, R, H)`` each."""
+    ``(T, R, H)`` each. The particles' counts are the distinct count arrays (``sizes`` local
+    entries each); open table ``i`` reads its cells' counts from array ``cell_ref[i]`` and its
+    rows' from ``row_ref[i]``."""
 
     from hbm.collapsed import _closed_terms
 
-    def one(a_open, a_closed, prior, cells, locs, row_locs, closed, ok, key):
+    def one(a_open, a_closed, prior, cells, locs, closed, ok, key):
         n_c, t = prior.shape[0], ok.shape[0]
-        inc_closed = _closed_terms(closed, a_closed, ok, t, n_c, n_h, ks_closed, closed_maps)   # (C, T, H)
+        inc_closed = _closed_terms(closed, a_closed, ok, t, n_c, n_h, ks_closed, closed_maps, dtype)   # (C, T, H)
         a_rows = tuple(a.reshape(n_c, -1, k).sum(-1) for a, k in zip(a_open, ks_open))
         h_idx = jnp.arange(n_h)[None, :, None]
         k0, key = jax.random.split(key)
         # components spread evenly over each filter (systematic: unbiased for the equal mixture)
-        u0 = jax.random.uniform(k0, (n_rep, 1, 1), jnp.float64)   # the same components for every hypothesis
+        u0 = jax.random.uniform(k0, (n_rep, 1, 1), dtype)   # the same components for every hypothesis
         d = jnp.minimum(((u0 + jnp.arange(n_per)) * (n_c / n_per)).astype(jnp.int32), n_c - 1)
         d = jnp.broadcast_to(d, (n_rep, n_h, n_per))                                # (R, H, N)
         lw = prior[d, h_idx]
-        cnt = tuple(jnp.zeros((n_rep, n_h, n_per, u), count) for u in n_loc)
-        rcnt = tuple(jnp.zeros((n_rep, n_h, n_per, u), count) for u in n_row_loc)
-        log_z = jnp.zeros((n_rep, n_h), jnp.float64)
+        cnt = tuple(jnp.zeros((n_rep, n_h, n_per, u), count) for u in sizes)
+        log_z = jnp.zeros((n_rep, n_h), dtype)
 
         def pick(a, cells, d):  # each particle's component's entries at the (H, L) cells: (R, H, N, L)
             if n_c == 1:     # one component (a conjugate posterior, the oracle): no gather per particle
@@ -260,17 +291,18 @@ def _kernel(ks_open: tuple, n_loc: tuple, n_row_loc: tuple, n_rep: int, n_per: i
             return a[d[..., None], cells[None, :, None, :]]
 
         def step(carry, x):
-            d, lw, log_z, cnt, rcnt = carry
-            i, ok_t, cell_t, loc_t, rloc_t, inc_t = x
+            d, lw, log_z, cnt = carry
+            i, ok_t, cell_t, loc_t, inc_t = x
             kl, kr = jax.random.split(jax.random.fold_in(key, i))
+            # each count array's counts at this sample's (H, L) local entries, read once
+            seen = [jnp.take_along_axis(c, jnp.broadcast_to(lo[None, :, None, :], (n_rep, n_h, n_per, n_l)), axis=-1)
+                    .astype(dtype) for c, lo in zip(cnt, loc_t)]
             term = jnp.zeros if logs else jnp.ones
-            term = term((n_rep, n_h, n_per, n_l), jnp.float64)
-            for a, ar, c, rc, ce, lo, rl, k in zip(a_open, a_rows, cnt, rcnt, cell_t, loc_t, rloc_t, ks_open):
+            term = term((n_rep, n_h, n_per, n_l), dtype)
+            for a, ar, ce, ci, ri, k in zip(a_open, a_rows, cell_t, cell_ref, row_ref, ks_open):
                 # (H, L) cells of this sample -> each particle's predictive of its cell
-                num = pick(a, ce, d) + jnp.take_along_axis(
-                    c, jnp.broadcast_to(lo[None, :, None, :], (n_rep, n_h, n_per, n_l)), axis=-1).astype(a.dtype)
-                den = pick(ar, ce // k, d) + jnp.take_along_axis(
-                    rc, jnp.broadcast_to(rl[None, :, None, :], (n_rep, n_h, n_per, n_l)), axis=-1).astype(a.dtype)
+                num = pick(a, ce, d) + seen[ci]
+                den = pick(ar, ce // k, d) + seen[ri]
                 term = term + (jnp.log(num) - jnp.log(den)) if logs else term * (num / den)
             scale = 0.0
             if logs:  # relative to the largest latent configuration's, so nothing underflows
@@ -280,14 +312,12 @@ def _kernel(ks_open: tuple, n_loc: tuple, n_row_loc: tuple, n_rep: int, n_per: i
             lw_new = lw + jnp.log(tot) + scale + (inc_t[0][None, :, None] if n_c == 1 else inc_t[d, h_idx])
             lw = jnp.where(ok_t, lw_new, lw)
             # each particle's latent values given its counts and the sample
-            u = jax.random.uniform(kl, (n_rep, n_h, n_per, 1), jnp.float64) * tot[..., None]
+            u = jax.random.uniform(kl, (n_rep, n_h, n_per, 1), dtype) * tot[..., None]
             lat = jnp.minimum(jnp.sum(jnp.cumsum(term, -1)[..., :-1] < u, -1), n_l - 1)   # (R, H, N)
-            new_c, new_r = [], []
-            for c, rc, lo, rl in zip(cnt, rcnt, loc_t, rloc_t):
+            new_c = []
+            for c, lo in zip(cnt, loc_t):
                 which = lo[h_idx, lat]                                           # (R, H, N)
-                rwhich = rl[h_idx, lat]
                 new_c.append(c + (ok_t & (which[..., None] == jnp.arange(c.shape[-1]))).astype(c.dtype))
-                new_r.append(rc + (ok_t & (rwhich[..., None] == jnp.arange(rc.shape[-1]))).astype(rc.dtype))
             # the estimate after this sample, and resampling where the particles degenerate
             top = jnp.max(lw, -1, keepdims=True)
             safe = jnp.where(jnp.isfinite(top), top, 0.0)
@@ -298,21 +328,20 @@ def _kernel(ks_open: tuple, n_loc: tuple, n_row_loc: tuple, n_rep: int, n_per: i
             wn = w / jnp.where(sw > 0, sw, 1.0)
             ess = jnp.where(sw[..., 0] > 0, 1.0 / jnp.sum(wn * wn, -1), 0.0)
             flag = ok_t & (ess < n_per / 2) & jnp.isfinite(top[..., 0])          # (R, H)
-            idx = _systematic(wn, jax.random.uniform(kr, (n_rep, n_h, 1), jnp.float64))
+            idx = _systematic(wn, jax.random.uniform(kr, (n_rep, n_h, 1), dtype))
             idx = jnp.where(flag[..., None], idx, jnp.arange(n_per))
             d = jnp.take_along_axis(d, idx, -1)
             new_c = tuple(jnp.take_along_axis(c, idx[..., None], 2) for c in new_c)
-            new_r = tuple(jnp.take_along_axis(c, idx[..., None], 2) for c in new_r)
             log_z = jnp.where(flag, est, log_z)
             lw = jnp.where(flag[..., None], 0.0, jnp.take_along_axis(lw, idx, -1))
-            return (d, lw, log_z, new_c, new_r), (est, ess)
+            return (d, lw, log_z, new_c), (est, ess)
 
-        xs = (jnp.arange(t), ok, cells, locs, row_locs, jnp.moveaxis(inc_closed, 1, 0))
-        _, (est, ess) = jax.lax.scan(step, (d, lw, log_z, cnt, rcnt), xs)
+        xs = (jnp.arange(t), ok, cells, locs, jnp.moveaxis(inc_closed, 1, 0))
+        _, (est, ess) = jax.lax.scan(step, (d, lw, log_z, cnt), xs)
         return est, ess
 
-    def run(a_open, a_closed, prior, cells, locs, row_locs, closed, ok, keys):
-        return jax.vmap(one, in_axes=(None, None, 0, 0, 0, 0, 0, 0, 0))(
-            a_open, a_closed, prior, cells, locs, row_locs, closed, ok, keys)
+    def run(a_open, a_closed, prior, cells, locs, closed, ok, keys):
+        return jax.vmap(one, in_axes=(None, None, 0, 0, 0, 0, 0, 0))(
+            a_open, a_closed, prior, cells, locs, closed, ok, keys)
 
     return jax.jit(run)

@@ -365,8 +365,10 @@ def test_systematic_resampling_matches_a_search_of_the_cumulative_weights(rng):
 
 
 def test_particle_answers_do_not_depend_on_the_chunking(rng, key, monkeypatch):
-    """Grasp i's filter runs on its own key, so chunks of any size give the same answers; a gap
-    in the mask leaves the estimate where it was."""
+    """Grasp i's filter runs on its own key, so chunks of any size give the same answers (bit
+    for bit in float64; in float32 to its rounding, which XLA's vector width changes with the
+    chunk, and bit for bit for the same chunking); a gap in the mask leaves the estimate where
+    it was."""
     from hbm import particles
 
     net = networks.eq1()
@@ -374,12 +376,24 @@ def test_particle_answers_do_not_depend_on_the_chunking(rng, key, monkeypatch):
     ev = _eq1_evidence(net, rng, 5, 7)
     mask = np.ones((5, 7), bool)
     mask[2, 3] = False
-    big = collapsed.predictive(dt, ev, ("B", "S"), key=key, n_draws=64, mask=mask)
-    monkeypatch.setattr(particles, "PARTICLE_BUDGET", 1)   # one grasp per call
-    small = collapsed.predictive(dt, ev, ("B", "S"), key=key, n_draws=64, mask=mask)
+    out = {}
+    for dtype in ("float64", "float32"):
+        monkeypatch.setattr(particles, "DTYPE", dtype)
+        monkeypatch.setattr(particles, "PARTICLE_BUDGET", 1 << 18)
+        big = collapsed.predictive(dt, ev, ("B", "S"), key=key, n_draws=64, mask=mask)
+        again = collapsed.predictive(dt, ev, ("B", "S"), key=key, n_draws=64, mask=mask)
+        monkeypatch.setattr(particles, "PARTICLE_BUDGET", 1)   # one grasp per call
+        small = collapsed.predictive(dt, ev, ("B", "S"), key=key, n_draws=64, mask=mask)
+        np.testing.assert_array_equal(big.mean, again.mean)
+        np.testing.assert_array_equal(big.se, again.se)
+        np.testing.assert_array_equal(big.mean[2, 3], big.mean[2, 2])
+        np.testing.assert_array_equal(small.mean[2, 3], small.mean[2, 2])
+        out[dtype] = big, small
+    (big, small), (big32, small32) = out["float64"], out["float32"]
     np.testing.assert_array_equal(big.mean, small.mean)
     np.testing.assert_array_equal(big.se, small.se)
-    np.testing.assert_array_equal(big.mean[2, 3], big.mean[2, 2])
+    np.testing.assert_allclose(small32.mean, big32.mean, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(small32.se, big32.se, rtol=0, atol=1e-6)
 
 
 def test_particles_work_in_logs_where_a_product_of_factors_could_underflow(key):

@@ -1,0 +1,138 @@
+"""The collapsed particle filter on the demo's held-out case, in float64 and float32, side by side.
+
+One process. The demo's data (:func:`hbm.evaluation.simulate`, seed ``--seed``; the paper's
+features extracted as the demo does), one held-out subject's grasps (P not in the evidence: the
+open rows P, F1..F3, X go through :mod:`hbm.particles`), answered under two table distributions:
+
+* ``oracle`` -- ``Dirichlet(kappa mu)`` with the true mu and kappa (one component; the demo's
+  ``oracle_new_subject``);
+* ``mixture`` -- ``--components`` components ``kappa_d mu_d``, mu_d around the true rows and
+  kappa_d scattered around kappa, the shape of a hierarchical posterior's new-subject
+  distribution (:func:`hbm.collapsed.from_posterior`), without the NUTS run.
+
+For each, ``--particles`` particles per hypothesis in each floating point; printed: the cold
+time (compilation included), the best warm time of ``--repeats``, and how far the float32
+answers lie from the float64 ones in units of their combined Monte Carlo error (the two runs
+draw different random numbers, so they differ by Monte Carlo error; float32's rounding would
+show as a shift beyond it: |z| of P(true B) at the last sample, median and 99th percentile,
+and the mean z, whose |value| * sqrt(grasps) ~ N(0, 1) when nothing is biased).
+
+    python benchmarks/particle_filter.py                      # 4,000 particles, 48 grasps
+    python benchmarks/particle_filter.py --particles 256 --components 64 --repeats 1
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+import jax
+import numpy as np
+
+
+def _timed(fn, repeats):
+    t0 = time.perf_counter()
+    out = fn()
+    cold = time.perf_counter() - t0
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return out, cold, best
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--particles", type=int, default=4000)
+    ap.add_argument("--components", type=int, default=4000)
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", help="also write the figures to this file")
+    a = ap.parse_args(argv)
+    for n in ("particles", "components", "repeats"):
+        if getattr(a, n) < 1:
+            ap.error(f"--{n} must be >= 1")
+
+    from features import spec as fspec
+    from hbm import collapsed, evaluation, particles, pipeline
+
+    sim = evaluation.simulate(jax.random.key(a.seed))
+    items = evaluation.continuous_features(sim.dataset)
+    study = evaluation.paper_study(sim.network, ("hierarchical",))
+    trials = list(sim.dataset)
+    codes = pipeline.trial_codes(study, trials)
+    subj = np.array([t.subject for t in trials])
+    test = np.flatnonzero(subj == sorted(set(subj.tolist()))[0])
+    train = np.setdiff1d(np.arange(len(trials)), test)
+    disc = fspec.fit([items[j] for j in train], study.features, sim.dataset.rig)
+    fs = fspec.feature_set(items, disc, study.features)
+    ev, qmask = pipeline.query_evidence(study, fs, test, codes)
+    truth = np.asarray(codes["B"])[test]
+    net, kappa = study.network, float(sim.settings["kappa"])
+
+    rng = np.random.default_rng(a.seed)
+    conc = {}
+    for n, mu in sim.population.items():
+        mu = np.asarray(mu, np.float64)
+        g = rng.gamma(200.0 * mu, size=(a.components,) + mu.shape)
+        mu_d = np.maximum(g / g.sum(-1, keepdims=True), 1e-12)
+        kap = kappa * np.exp(rng.normal(0.0, 0.3, (a.components,) + (1,) * mu.ndim))
+        conc[n] = kap * mu_d
+    sources = {"oracle": collapsed.known(net, sim.population, kappa),
+               "mixture": collapsed.DirichletTables(net, conc)}
+
+    def answer(tables, dtype, key):
+        old = particles.DTYPE
+        particles.DTYPE = dtype
+        try:
+            return collapsed.predictive(tables, ev, ("B", "S"), key=key, n_draws=a.particles, mask=qmask)
+        finally:
+            particles.DTYPE = old
+
+    def p_true(pr):
+        p = np.asarray(pr.mean, np.float64)[:, -1].sum(-1)
+        s = np.asarray(pr.se, np.float64)[:, -1].sum(-1)
+        return p[np.arange(len(truth)), truth], s[np.arange(len(truth)), truth]
+
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores; jax {jax.__version__}; the demo's data "
+          f"(seed {a.seed}), {len(test)} held-out grasps x {ev['F1'].shape[-1]} samples, P latent; "
+          f"{a.particles} particles per hypothesis")
+    print(f"{'tables':8s} {'dtype':8s} {'cold s':>8s} {'warm s':>8s} {'speed-up':>9s} {'median |z|':>11s} "
+          f"{'q99 |z|':>8s} {'mean z':>8s} {'median se':>10s}")
+    rows = {}
+    for name, tables in sources.items():
+        res = {}
+        for dtype in ("float64", "float32"):
+            pr, cold, warm = _timed(lambda: answer(tables, dtype, jax.random.key(a.seed + 1)), a.repeats)
+            res[dtype] = {"cold_s": cold, "warm_s": warm, "p_true": p_true(pr)}
+        (p64, s64), (p32, s32) = res["float64"]["p_true"], res["float32"]["p_true"]
+        z = (p32 - p64) / np.sqrt(np.maximum(s64 ** 2 + s32 ** 2, 1e-30))
+        for dtype in ("float64", "float32"):
+            r = res[dtype]
+            r["speed_up"] = res["float64"]["warm_s"] / r["warm_s"]
+            r["median_se"] = float(np.median(r.pop("p_true")[1]))
+        res["float32"].update(median_abs_z=float(np.median(np.abs(z))), q99_abs_z=float(np.quantile(np.abs(z), 0.99)),
+                              mean_z=float(z.mean()))
+        for dtype, r in res.items():
+            extra = (f"{r['median_abs_z']:11.2f} {r['q99_abs_z']:8.2f} {r['mean_z']:8.2f}" if dtype == "float32"
+                     else f"{'':11s} {'':8s} {'':8s}")
+            print(f"{name:8s} {dtype:8s} {r['cold_s']:8.2f} {r['warm_s']:8.3f} {r['speed_up']:8.2f}x {extra} "
+                  f"{r['median_se']:10.4f}")
+        rows[name] = res
+    out = {"seed": a.seed, "particles": a.particles, "components": a.components, "grasps": int(len(test)),
+           "rows": rows}
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(out, f, indent=1)
+    return out
+
+
+if __name__ == "__main__":
+    import hbm.cache
+
+    hbm.cache.enable()  # compile once per machine (GRASP_HBM_CACHE=off: never)
+    main()
