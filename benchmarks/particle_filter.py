@@ -10,12 +10,15 @@ open rows P, F1..F3, X go through :mod:`hbm.particles`), answered under two tabl
   kappa_d scattered around kappa, the shape of a hierarchical posterior's new-subject
   distribution (:func:`hbm.collapsed.from_posterior`), without the NUTS run.
 
-For each, ``--particles`` particles per hypothesis in each floating point; printed: the cold
-time (compilation included), the best warm time of ``--repeats``, and how far the float32
-answers lie from the float64 ones in units of their combined Monte Carlo error (the two runs
-draw different random numbers, so they differ by Monte Carlo error; float32's rounding would
-show as a shift beyond it: |z| of P(true B) at the last sample, median and 99th percentile,
-and the mean z, whose |value| * sqrt(grasps) ~ N(0, 1) when nothing is biased).
+For each, ``--particles`` particles per hypothesis in each floating point asked for; printed: the
+floating point that ran and whether in logs (:func:`hbm.particles._precision` may overrule the
+request), the first call's time (compilation included, unless the persistent compile cache
+already holds it; float64 runs first), the best warm time of ``--repeats``, and how far the
+float32 answers lie from the float64 ones in units of their combined Monte Carlo error. The two
+runs draw different random numbers, so they differ by Monte Carlo error; |z| of P(true B) at the
+last sample (median, 99th percentile) and the mean z (|value| * sqrt(grasps) ~ N(0, 1) when
+nothing is biased) detect a shift only. Whether float32 is noisier shows in the median se
+column (each run's own replicate error).
 
     python benchmarks/particle_filter.py                      # 4,000 particles, 48 grasps
     python benchmarks/particle_filter.py --particles 256 --components 64 --repeats 1
@@ -85,30 +88,56 @@ def main(argv=None) -> dict:
     sources = {"oracle": collapsed.known(net, sim.population, kappa),
                "mixture": collapsed.DirichletTables(net, conc)}
 
+    ran = []
+    real_precision = particles._precision
+
+    def precision(*args):  # what the filter chose to run in
+        out = real_precision(*args)
+        ran.append(out)
+        return out
+
+    particles._precision = precision
+
     def answer(tables, dtype, key):
         old = particles.DTYPE
         particles.DTYPE = dtype
         try:
-            return collapsed.predictive(tables, ev, ("B", "S"), key=key, n_draws=a.particles, mask=qmask)
+            return collapsed.predictive(tables, ev, ("B",), key=key, n_draws=a.particles, mask=qmask)
         finally:
             particles.DTYPE = old
 
     def p_true(pr):
-        p = np.asarray(pr.mean, np.float64)[:, -1].sum(-1)
-        s = np.asarray(pr.se, np.float64)[:, -1].sum(-1)
+        p = np.asarray(pr.mean, np.float64)[:, -1]
+        s = np.asarray(pr.se, np.float64)[:, -1]
         return p[np.arange(len(truth)), truth], s[np.arange(len(truth)), truth]
 
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores; jax {jax.__version__}; the demo's data "
           f"(seed {a.seed}), {len(test)} held-out grasps x {ev['F1'].shape[-1]} samples, P latent; "
           f"{a.particles} particles per hypothesis")
-    print(f"{'tables':8s} {'dtype':8s} {'cold s':>8s} {'warm s':>8s} {'speed-up':>9s} {'median |z|':>11s} "
-          f"{'q99 |z|':>8s} {'mean z':>8s} {'median se':>10s}")
+    print(f"{'tables':8s} {'asked':8s} {'ran':13s} {'first s':>8s} {'warm s':>8s} {'speed-up':>9s} "
+          f"{'median |z|':>11s} {'q99 |z|':>8s} {'mean z':>8s} {'median se':>10s}")
+    rows = {}
+    try:
+        rows = _compare(sources, answer, p_true, ran, truth, a)
+    finally:
+        particles._precision = real_precision
+    out = {"seed": a.seed, "particles": a.particles, "components": a.components, "grasps": int(len(test)),
+           "rows": rows}
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(out, f, indent=1)
+    return out
+
+
+def _compare(sources, answer, p_true, ran, truth, a) -> dict:
     rows = {}
     for name, tables in sources.items():
         res = {}
         for dtype in ("float64", "float32"):
             pr, cold, warm = _timed(lambda: answer(tables, dtype, jax.random.key(a.seed + 1)), a.repeats)
-            res[dtype] = {"cold_s": cold, "warm_s": warm, "p_true": p_true(pr)}
+            used, logs = ran[-1]
+            res[dtype] = {"ran": used + (" logs" if logs else ""), "cold_s": cold, "warm_s": warm,
+                          "p_true": p_true(pr)}
         (p64, s64), (p32, s32) = res["float64"]["p_true"], res["float32"]["p_true"]
         z = (p32 - p64) / np.sqrt(np.maximum(s64 ** 2 + s32 ** 2, 1e-30))
         for dtype in ("float64", "float32"):
@@ -120,15 +149,10 @@ def main(argv=None) -> dict:
         for dtype, r in res.items():
             extra = (f"{r['median_abs_z']:11.2f} {r['q99_abs_z']:8.2f} {r['mean_z']:8.2f}" if dtype == "float32"
                      else f"{'':11s} {'':8s} {'':8s}")
-            print(f"{name:8s} {dtype:8s} {r['cold_s']:8.2f} {r['warm_s']:8.3f} {r['speed_up']:8.2f}x {extra} "
-                  f"{r['median_se']:10.4f}")
+            print(f"{name:8s} {dtype:8s} {r['ran']:13s} {r['cold_s']:8.2f} {r['warm_s']:8.3f} {r['speed_up']:8.2f}x "
+                  f"{extra} {r['median_se']:10.4f}")
         rows[name] = res
-    out = {"seed": a.seed, "particles": a.particles, "components": a.components, "grasps": int(len(test)),
-           "rows": rows}
-    if a.json:
-        with open(a.json, "w") as f:
-            json.dump(out, f, indent=1)
-    return out
+    return rows
 
 
 if __name__ == "__main__":

@@ -738,8 +738,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--chains", type=int, default=4, help="NUTS chains")
     p.add_argument("--table-draws", type=int, default=400, help="Monte Carlo budget per answer, pooled priors: table draws, or particles "
                                                                        "per hypothesis where a latent sample variable is integrated")
-    p.add_argument("--new-subject-draws", type=int, default=4000, help="the same for a new subject of the hierarchical prior")
-    p.add_argument("--oracle-draws", type=int, default=4000,
+    # 8,000: the worst seed's 95% quantile of the hierarchical se of P(true B) at 4,000 (0.0125,
+    # docs/results.md) scaled by 1/sqrt(N) to <= 0.009, and the oracle's largest (0.0064) to <= 0.0045
+    p.add_argument("--new-subject-draws", type=int, default=8000, help="the same for a new subject of the hierarchical prior")
+    p.add_argument("--oracle-draws", type=int, default=8000,
                    help="the same for the reference oracle_new_subject (true tables and kappa)")
     p.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for the intervals")
     p.add_argument("--no-progress", action="store_true", help="no MCMC progress bar")

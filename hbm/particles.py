@@ -64,9 +64,11 @@ TINY_ROW = 1.0
 #: particle, the counts of the cells and rows its hypothesis can reach, and the per-step
 #: arrays of its latent configurations' terms and count updates).
 PARTICLE_BUDGET = 1 << 18
-#: The particle filter's floating point: ``"float32"`` or ``"float64"``. The answers' Monte
-#: Carlo error (~1e-3 and up) is far above float32's rounding of the weights (relative ~1e-7
-#: per sample, ~1e-5 over a grasp); docs/architecture.md ("The particle filter in float32").
+#: The particle filter's floating point: ``"float32"`` or ``"float64"``. float32 rounds relative
+#: to the numbers it adds, so the filter keeps them small (each system's log weights relative to
+#: its largest, each grasp's log evidence relative to its best system): the answers' rounding is
+#: then far below their Monte Carlo error (~1e-3 and up); docs/architecture.md ("The particle
+#: filter in float32").
 #: Concentrations outside :data:`FLOAT32_RANGE` run in float64 whatever this says.
 DTYPE = "float32"
 #: Where every concentration of the open and closed rows must lie for the filter to run in float32
@@ -172,31 +174,10 @@ def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, quer
     keys = jnp.concatenate([keys, jnp.repeat(keys[:1], gp - flat, axis=0)]) if gp > flat else keys
 
     count = "int8" if tp < 127 else ("int16" if tp < 32767 else "int32")   # a count never exceeds the samples
-    # A sample's factor of one open table is at least min(a) / (max row total + T): when the
-    # product over the open tables could underflow float64, the filter works in logs.
-    low = sum(np.log(conc[n][comps].min()) - np.log(conc[n][comps].reshape(n_c, -1, network[n].card).sum(-1).max() + t)
-              for n in p.open)
-    dtype = DTYPE if dtype is None else dtype
-    if dtype not in ("float32", "float64"):
-        raise ValueError(f"dtype must be 'float32' or 'float64', got {dtype!r}")
-    lo_, hi_ = FLOAT32_RANGE
-    used = [conc[n][comps] for n in p.open + p.closed]
-    if dtype == "float32" and any(x.min() < lo_ or x.max() > hi_ for x in used if x.size):
-        dtype = "float64"    # concentrations float32 would round to 0 or inf
-    logs = bool(low < np.log(1e-250 if dtype == "float64" else 1e-30))
-    # Count arrays that read and add the same local index at every sample, hypothesis and latent
-    # configuration hold the same counts (Eq. 1: P's cells and the rows of each of P's children,
-    # all numbered by P's value): each is kept, read, added to and resampled once.
-    shared, sizes, cell_ref, row_ref = [], [], [], []
-    for arr, u in itertools.chain(zip(locs, n_loc), zip(row_locs, n_row_loc)):
-        j = next((i for i, (b, v) in enumerate(zip(shared, sizes)) if v == u and np.array_equal(b, arr)), None)
-        if j is None:
-            shared.append(arr)
-            sizes.append(u)
-            j = len(shared) - 1
-        (cell_ref if len(cell_ref) < len(locs) else row_ref).append(j)
-    run = _kernel(tuple(network[n].card for n in p.open), tuple(sizes), tuple(cell_ref), tuple(row_ref), n_rep, n_per,
-                  n_h, n_l, tuple(ks), tuple(closed_maps), count, logs, dtype)
+    dtype, logs = _precision(network, p, conc, comps, t, DTYPE if dtype is None else dtype)
+    shared, sizes, ref = _share(locs + row_locs, n_loc + n_row_loc)
+    run = _kernel(tuple(network[n].card for n in p.open), tuple(sizes), tuple(ref[:len(locs)]), tuple(ref[len(locs):]),
+                  n_rep, n_per, n_h, n_l, tuple(ks), tuple(closed_maps), count, logs, dtype)
     outs = []
     with jax.enable_x64(dtype == "float64"):
         def put(x):
@@ -213,6 +194,40 @@ def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, quer
     log_z = np.concatenate([o[0] for o in outs])[:flat, :t]          # (G, T, R, H)
     ess = np.concatenate([o[1] for o in outs])[:flat, :t]            # (G, T, R, H)
     return _answers(log_z, ess, cards, hyp, query, batch)
+
+
+def _precision(network: Network, p, conc: Mapping, comps: np.ndarray, t: int, dtype: str) -> tuple[str, bool]:
+    """The floating point the filter runs in and whether it works in logs: ``dtype`` unless a
+    concentration of the open or closed rows lies outside :data:`FLOAT32_RANGE` (then float64);
+    logs where a sample's product of factors could underflow it -- each factor is at least
+    ``min(a) / (max row total + T)``, a bound over every component and row, so it is cautious."""
+    if dtype not in ("float32", "float64"):
+        raise ValueError(f"dtype must be 'float32' or 'float64', got {dtype!r}")
+    lo, hi = FLOAT32_RANGE
+    used = [conc[n][comps] for n in p.open + p.closed]
+    if dtype == "float32" and any(x.min() < lo or x.max() > hi for x in used if x.size):
+        dtype = "float64"    # concentrations float32 would round to 0 or inf
+    n_c = len(comps)
+    low = sum(np.log(conc[n][comps].min()) - np.log(conc[n][comps].reshape(n_c, -1, network[n].card).sum(-1).max() + t)
+              for n in p.open)
+    return dtype, bool(low < np.log(1e-250 if dtype == "float64" else 1e-30))
+
+
+def _share(arrays, sizes) -> tuple[list, list, list]:
+    """Count arrays that read and add the same local index at every sample, hypothesis and
+    latent configuration (equal index arrays ``(G, T, H, L)``, all grasps at once) hold the same
+    counts whatever is drawn, so each is kept, read, added to and resampled once (Eq. 1: P's
+    cells and the rows of each of P's children, all numbered by P's value). Returns the
+    distinct arrays, their sizes and, for each input, the index of its distinct array."""
+    distinct, dsizes, ref = [], [], []
+    for arr, u in zip(arrays, sizes):
+        j = next((i for i, (b, v) in enumerate(zip(distinct, dsizes)) if v == u and np.array_equal(b, arr)), None)
+        if j is None:
+            distinct.append(arr)
+            dsizes.append(u)
+            j = len(distinct) - 1
+        ref.append(j)
+    return distinct, dsizes, ref
 
 
 def _answers(log_z: np.ndarray, ess: np.ndarray, cards, hyp, query, batch=None) -> infer.Predictive:
@@ -277,10 +292,14 @@ def _kernel(ks_open: tuple, sizes: tuple, cell_ref: tuple, row_ref: tuple, n_rep
         a_rows = tuple(a.reshape(n_c, -1, k).sum(-1) for a, k in zip(a_open, ks_open))
         h_idx = jnp.arange(n_h)[None, :, None]
         k0, key = jax.random.split(key)
-        # components spread evenly over each filter (systematic: unbiased for the equal mixture)
-        u0 = jax.random.uniform(k0, (n_rep, 1, 1), dtype)   # the same components for every hypothesis
-        d = jnp.minimum(((u0 + jnp.arange(n_per)) * (n_c / n_per)).astype(jnp.int32), n_c - 1)
-        d = jnp.broadcast_to(d, (n_rep, n_h, n_per))                                # (R, H, N)
+        # components spread evenly over each filter (systematic: unbiased for the equal mixture):
+        # particle j takes (j n_c + k) // n_per with k uniform in 0..n_c-1 -- j n_c + k runs over
+        # 0..n_per n_c - 1 once, so every component gets n_per / n_c particles on average; in
+        # integers (split so nothing overflows int32), so no rounding moves a particle
+        k = jax.random.randint(k0, (n_rep, 1, 1), 0, n_c)   # the same components for every hypothesis
+        j = jnp.arange(n_per)
+        d = j * (n_c // n_per) + (j * (n_c % n_per) + k) // n_per
+        d = jnp.broadcast_to(d.astype(jnp.int32), (n_rep, n_h, n_per))               # (R, H, N)
         lw = prior[d, h_idx]
         cnt = tuple(jnp.zeros((n_rep, n_h, n_per, u), count) for u in sizes)
         log_z = jnp.zeros((n_rep, n_h), dtype)
@@ -318,13 +337,22 @@ def _kernel(ks_open: tuple, sizes: tuple, cell_ref: tuple, row_ref: tuple, n_rep
             for c, lo in zip(cnt, loc_t):
                 which = lo[h_idx, lat]                                           # (R, H, N)
                 new_c.append(c + (ok_t & (which[..., None] == jnp.arange(c.shape[-1]))).astype(c.dtype))
-            # the estimate after this sample, and resampling where the particles degenerate
+            # the estimate after this sample, and resampling where the particles degenerate. The
+            # answers read only differences between a grasp's systems at one sample, so the sums
+            # are kept small (float32 rounds relative to them): each system's largest log weight
+            # moves into its log_z, and the grasp's largest estimate is taken off every log_z (at
+            # valid samples only: a masked sample leaves every number as it was, bit for bit)
             top = jnp.max(lw, -1, keepdims=True)
-            safe = jnp.where(jnp.isfinite(top), top, 0.0)
-            w = jnp.exp(lw - safe)
+            safe = jnp.where(ok_t & jnp.isfinite(top), top, 0.0)
+            lw = lw - safe
+            log_z = log_z + safe[..., 0]
+            w = jnp.exp(lw)
             sw = w.sum(-1, keepdims=True)
-            level = (safe + jnp.log(sw / n_per))[..., 0]                          # log mean weight
-            est = jnp.where(jnp.isfinite(top[..., 0]), log_z + level, -jnp.inf)
+            level = jnp.log(sw / n_per)[..., 0]                                    # log mean weight
+            alive = jnp.isfinite(top[..., 0])
+            best = jnp.max(jnp.where(alive, log_z + level, -jnp.inf))
+            log_z = log_z - jnp.where(ok_t & jnp.isfinite(best), best, 0.0)
+            est = jnp.where(alive, log_z + level, -jnp.inf)
             wn = w / jnp.where(sw > 0, sw, 1.0)
             ess = jnp.where(sw[..., 0] > 0, 1.0 / jnp.sum(wn * wn, -1), 0.0)
             flag = ok_t & (ess < n_per / 2) & jnp.isfinite(top[..., 0])          # (R, H)

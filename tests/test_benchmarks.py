@@ -3,6 +3,8 @@ scripts: tests/test_scripts.py)."""
 
 import json
 
+import numpy as np
+
 from benchmarks import query_throughput
 
 
@@ -64,6 +66,20 @@ def test_predictive_throughput_benchmark_tiny():
     assert set(r["rows"]) == {"filter, draw axis", "infer.predictive", "collapsed.predictive",
                                  "collapsed, P latent", "... importance"}
     assert all(x["draw_samples_per_s"] > 0 for x in r["rows"].values())
+
+
+def test_particle_filter_benchmark_tiny():
+    from benchmarks import particle_filter
+    from hbm import particles
+
+    before = particles._precision
+    r = particle_filter.main(["--particles", "16", "--components", "4", "--repeats", "1"])
+    assert particles._precision is before                      # its spy is taken off again
+    assert set(r["rows"]) == {"oracle", "mixture"}
+    for res in r["rows"].values():
+        assert res["float64"]["ran"].startswith("float64") and res["float32"]["ran"].startswith("float32")
+        assert all(x["warm_s"] > 0 and 0 < x["median_se"] < 1 for x in res.values())
+        assert np.isfinite(res["float32"]["mean_z"])
 
 
 def test_scaling_benchmarks_tiny():

@@ -1,6 +1,8 @@
 """The collapsed predictive under Dirichlet tables against brute-force enumeration with exact
 Dirichlet integrals (tests/oracle.py: dirichlet_trial)."""
 
+import warnings
+
 import jax
 import numpy as np
 import pytest
@@ -392,25 +394,90 @@ def test_particle_answers_do_not_depend_on_the_chunking(rng, key, monkeypatch):
     (big, small), (big32, small32) = out["float64"], out["float32"]
     np.testing.assert_array_equal(big.mean, small.mean)
     np.testing.assert_array_equal(big.se, small.se)
-    np.testing.assert_allclose(small32.mean, big32.mean, rtol=0, atol=1e-6)
-    np.testing.assert_allclose(small32.se, big32.se, rtol=0, atol=1e-6)
+    # float32 rounding differs by chunk (~1e-7 here); 1e-5 is far below any Monte Carlo difference
+    np.testing.assert_allclose(small32.mean, big32.mean, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(small32.se, big32.se, rtol=0, atol=1e-5)
 
 
-def test_particles_work_in_logs_where_a_product_of_factors_could_underflow(key):
+def _spy_kernel(monkeypatch):
+    """Record the arguments of every compiled particle filter built (its static layout)."""
+    from hbm import particles
+
+    calls, real = [], particles._kernel
+
+    def spy(*args):
+        calls.append(args)
+        return real(*args)
+
+    monkeypatch.setattr(particles, "_kernel", spy)
+    return calls
+
+
+@pytest.mark.parametrize("scale,dtype", [(1e-110, "float64"), (1e-12, "float32"), (1e32, "float64")])
+def test_particles_work_in_logs_where_a_product_of_factors_could_underflow(key, monkeypatch, scale, dtype):
     """Concentrations of 1e-110 (three open tables): the product of a sample's factors would
     underflow float64 and make a possible grasp 'impossible'; the filter switches to logs and
-    stays within its error of the exact answer (found by review)."""
+    stays within its error of the exact answer (found by review). float32 cannot hold 1e-110 (nor
+    1e32 safely), so those run in float64; 1e-12 runs in float32 in logs (its products would
+    underflow float32's 1e-30 threshold)."""
     net = Network((Variable("B", ("a", "b"), "trial"), Variable("Z", ("p", "q"), "sample", ("B",)),
                    Variable("X1", ("0", "1", "2"), "sample", ("Z", "B")), Variable("X2", ("0", "1", "2"), "sample", ("Z",)),
                    Variable("X3", ("0", "1", "2"), "sample", ("Z",))), "tiny")
     rng = np.random.default_rng(9)
-    conc = {n: a * (1e-110 if net.plate(n) == "sample" else 1.0) for n, a in _conc(net, rng, 1).items()}
+    conc = {n: a * (scale if net.plate(n) == "sample" else 1.0) for n, a in _conc(net, rng, 1).items()}
     ev = {"X1": np.array([[0, 0, 0]]), "X2": np.array([[1, 1, 1]]), "X3": np.array([[2, 2, 2]])}
-    with pytest.warns(UserWarning, match=r"open rows with concentrations below 1 in all: 'Z'"):
+    calls = _spy_kernel(monkeypatch)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         pred = collapsed.predictive(collapsed.DirichletTables(net, conc), ev, ("B",), key=key, n_draws=4000)
-    want = _reference(net, conc, ev, ("B",), 0)
+    tiny = [w for w in caught if "open rows with concentrations below 1 in all: 'Z'" in str(w.message)]
+    assert len(tiny) == (1 if scale < 1 else 0)
+    *_, logs, used = calls[-1]
+    assert (used, logs) == (dtype, scale < 1)
+    if scale < 1:
+        want = _reference(net, conc, ev, ("B",), 0)
+    else:  # rows this concentrated are their means (the brute force's log-gamma differences cancel at 1e32)
+        from hbm import infer
+
+        mean = {n: (a / a.sum(-1, keepdims=True))[0] for n, a in conc.items()}
+        want = np.asarray(infer.filter(net, mean, ev, ("B",), semantics="trial"))[0]
     assert np.all(np.isfinite(pred.mean))
     assert np.all(np.abs(pred.mean[0] - want) <= 4.5 * pred.se[0] + 2e-4)
+
+
+def test_particle_count_arrays_are_shared_only_where_they_hold_the_same_counts(rng, key, monkeypatch):
+    """Eq. 1 with P latent: P's cells and the rows of F1..F3 (all numbered by P's value) are one
+    count array, so 8 arrays are 5. A child whose rows also follow an observed sample variable
+    (X | Z, W) must keep its own row counts; and the answers equal brute force either way."""
+    from hbm import particles
+
+    calls = _spy_kernel(monkeypatch)
+    net = networks.eq1()
+    dt = collapsed.DirichletTables(net, _conc(net, rng, 2))
+    collapsed.predictive(dt, _eq1_evidence(net, rng, 3, 5), ("B", "S"), key=key, n_draws=16)
+    ks_open, sizes, cell_ref, row_ref = calls[-1][:4]
+    assert len(ks_open) == 4 and len(sizes) == 5
+    assert row_ref[1:] == (cell_ref[0],) * 3                  # F1..F3's rows read P's cells
+    assert len(set(cell_ref + row_ref)) == 5
+
+    net = Network((Variable("B", ("a", "b"), "trial"), Variable("Z", ("p", "q"), "sample", ("B",)),
+                   Variable("W", ("u", "v"), "sample"), Variable("X", ("0", "1", "2"), "sample", ("Z", "W"))), "zw")
+    conc = _conc(net, rng, 1)
+    ev = {"W": np.array([[0, 1, 1, 0]]), "X": np.array([[2, 0, 1, 2]])}
+    pred = collapsed.predictive(collapsed.DirichletTables(net, conc), ev, ("B",), key=key, n_draws=4000)
+    ks_open, sizes, cell_ref, row_ref = calls[-1][:4]
+    assert ks_open == (2, 3)                                  # Z's table and X's
+    assert row_ref[1] != cell_ref[0]                          # X's rows follow (Z, W), not Z alone
+    assert len(set(cell_ref + row_ref)) == 4
+    want = _reference(net, conc, ev, ("B",), 0)
+    assert np.all(np.abs(pred.mean[0] - want) <= 4.5 * pred.se[0] + 2e-4)
+    # the grouping itself: arrays equal on one grasp only are not shared
+    a = np.zeros((2, 3, 1, 2), np.int32)
+    b = a.copy()
+    b[1, 2, 0, 1] = 1
+    distinct, dsizes, ref = particles._share([a, a.copy(), b], [2, 2, 2])
+    assert ref == [0, 0, 1] and dsizes == [2, 2] and len(distinct) == 2
+    assert particles._share([a, a.copy()], [2, 4])[2] == [0, 1]   # equal indices, other sizes: apart
 
 
 @pytest.mark.parametrize("method,allocate", [("importance", True), ("importance", False), ("particles", True)])
