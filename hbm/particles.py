@@ -279,8 +279,9 @@ def _systematic(w: jax.Array, u: jax.Array) -> jax.Array:
 def _kernel(ks_open: tuple, sizes: tuple, cell_ref: tuple, row_ref: tuple, n_rep: int, n_per: int, n_h: int, n_l: int,
             ks_closed: tuple, closed_maps: tuple, count: str, logs: bool = False, dtype: str = "float64"):
     """The compiled filter of a chunk of grasps: per grasp and sample, each replicate's and
-    hypothesis's log evidence estimate and its particles' effective number before resampling,
-    ``(T, R, H)`` each. The particles' counts are the distinct count arrays (``sizes`` local
+    hypothesis's log evidence estimate (less the grasp's largest at that sample: only their
+    differences are answers) and its particles' effective number before resampling, ``(T, R, H)``
+    each. The particles' counts are the distinct count arrays (``sizes`` local
     entries each); open table ``i`` reads its cells' counts from array ``cell_ref[i]`` and its
     rows' from ``row_ref[i]``."""
 
