@@ -18,10 +18,12 @@ float32 answers lie from the float64 ones in units of their combined Monte Carlo
 runs draw different random numbers, so they differ by Monte Carlo error; |z| of P(true B) at the
 last sample (median, 99th percentile) and the mean z (|value| * sqrt(grasps) ~ N(0, 1) when
 nothing is biased) detect a shift only. Whether float32 is noisier shows in the median se
-column (each run's own replicate error).
+column (each run's own replicate error) and, with ``--keys K``, in the answers' sd over K runs
+on independent keys (each grasp's, root mean square over the grasps).
 
     python benchmarks/particle_filter.py                      # 4,000 particles, 48 grasps
     python benchmarks/particle_filter.py --particles 256 --components 64 --repeats 1
+    python benchmarks/particle_filter.py --keys 4                  # + the answers' sd over 4 keys
 """
 
 from __future__ import annotations
@@ -54,9 +56,11 @@ def main(argv=None) -> dict:
     ap.add_argument("--components", type=int, default=4000)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--keys", type=int, default=1,
+                    help="also run each floating point on this many keys and print the answers' sd over them")
     ap.add_argument("--json", help="also write the figures to this file")
     a = ap.parse_args(argv)
-    for n in ("particles", "components", "repeats"):
+    for n in ("particles", "components", "repeats", "keys"):
         if getattr(a, n) < 1:
             ap.error(f"--{n} must be >= 1")
 
@@ -115,7 +119,8 @@ def main(argv=None) -> dict:
           f"(seed {a.seed}), {len(test)} held-out grasps x {ev['F1'].shape[-1]} samples, P latent; "
           f"{a.particles} particles per hypothesis")
     print(f"{'tables':8s} {'asked':8s} {'ran':13s} {'first s':>8s} {'warm s':>8s} {'speed-up':>9s} "
-          f"{'median |z|':>11s} {'q99 |z|':>8s} {'mean z':>8s} {'median se':>10s}")
+          f"{'median |z|':>11s} {'q99 |z|':>8s} {'mean z':>8s} {'median se':>10s}"
+          + (f" {'sd over ' + str(a.keys) + ' keys':>14s}" if a.keys > 1 else ""))
     rows = {}
     try:
         rows = _compare(sources, answer, p_true, ran, truth, a)
@@ -138,6 +143,10 @@ def _compare(sources, answer, p_true, ran, truth, a) -> dict:
             used, logs = ran[-1]
             res[dtype] = {"ran": used + (" logs" if logs else ""), "cold_s": cold, "warm_s": warm,
                           "p_true": p_true(pr)}
+            if a.keys > 1:  # the answers' spread over independent runs, each grasp's sd, rms over grasps
+                ps = [res[dtype]["p_true"][0]] + [p_true(answer(tables, dtype, jax.random.key(a.seed + 1 + i)))[0]
+                                                  for i in range(1, a.keys)]
+                res[dtype]["replicate_sd"] = float(np.sqrt(np.mean(np.var(np.asarray(ps), axis=0, ddof=1))))
         (p64, s64), (p32, s32) = res["float64"]["p_true"], res["float32"]["p_true"]
         z = (p32 - p64) / np.sqrt(np.maximum(s64 ** 2 + s32 ** 2, 1e-30))
         for dtype in ("float64", "float32"):
@@ -150,7 +159,7 @@ def _compare(sources, answer, p_true, ran, truth, a) -> dict:
             extra = (f"{r['median_abs_z']:11.2f} {r['q99_abs_z']:8.2f} {r['mean_z']:8.2f}" if dtype == "float32"
                      else f"{'':11s} {'':8s} {'':8s}")
             print(f"{name:8s} {dtype:8s} {r['ran']:13s} {r['cold_s']:8.2f} {r['warm_s']:8.3f} {r['speed_up']:8.2f}x "
-                  f"{extra} {r['median_se']:10.4f}")
+                  f"{extra} {r['median_se']:10.4f}" + (f" {r['replicate_sd']:14.5f}" if "replicate_sd" in r else ""))
         rows[name] = res
     return rows
 

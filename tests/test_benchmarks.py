@@ -73,13 +73,14 @@ def test_particle_filter_benchmark_tiny():
     from hbm import particles
 
     before = particles._precision
-    r = particle_filter.main(["--particles", "16", "--components", "4", "--repeats", "1"])
+    r = particle_filter.main(["--particles", "16", "--components", "4", "--repeats", "1", "--keys", "2"])
     assert particles._precision is before                      # its spy is taken off again
     assert set(r["rows"]) == {"oracle", "mixture"}
     for res in r["rows"].values():
         assert res["float64"]["ran"].startswith("float64") and res["float32"]["ran"].startswith("float32")
         assert all(x["warm_s"] > 0 and 0 < x["median_se"] < 1 for x in res.values())
         assert np.isfinite(res["float32"]["mean_z"])
+        assert all(0 < x["replicate_sd"] < 1 for x in res.values())
 
 
 def test_scaling_benchmarks_tiny():
