@@ -277,6 +277,21 @@ def answers(network, tables, evidence, targets, semantics, mask, key: jax.Array,
     return {s: out[s] for s in semantics}, draws
 
 
+def _name_answer_warnings(caught_now, where: str, caught: list, say) -> None:
+    """The particle filter's warnings about a fold's answers, said once each with the prior and
+    fold they concern and kept in the run's warnings (metrics.json); any other warning goes on
+    as it came."""
+    for x in caught_now:
+        msg = str(x.message)
+        if "(hbm.particles)" in msg:
+            note = f"{where}: {msg}"
+            if note not in caught:
+                caught.append(note)
+                say(f"  warning: {note}")
+        else:
+            warnings.warn_explicit(x.message, x.category, x.filename, x.lineno)
+
+
 def _tempered(temper) -> float | None:
     """A likelihood exponent, or None for none (1 is none)."""
     return None if temper is None or float(temper) == 1.0 else float(temper)
@@ -499,8 +514,11 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
             if tau == "auto":  # chosen on this fold's training subjects only
                 tau, losses = choose_temper(study, p, data, mask, s_train, jax.random.fold_in(k_learn, 1))
                 tempering.setdefault(p, {})[name] = {"tau": tau, "inner_log_loss": losses}
-            preds, draws = answers(net, dist, ev, targets, study.semantics, qmask, k_answer, n_ans,
-                                   want_draws=on_fold is not None or bool(rows), temper=tau)
+            with warnings.catch_warnings(record=True) as w_ans:
+                warnings.simplefilter("always")
+                preds, draws = answers(net, dist, ev, targets, study.semantics, qmask, k_answer, n_ans,
+                                       want_draws=on_fold is not None or bool(rows), temper=tau)
+            _name_answer_warnings(w_ans, f"prior {p}, fold {name!r}", caught, say)
             for sem, pr in preds.items():
                 probs[(p, sem)][test] = pr.mean
                 mc_se[(p, sem)][test] = pr.se

@@ -481,3 +481,21 @@ def test_a_demo_run_folder_of_before_the_study_pipeline_still_reads(tmp_path, rn
     assert sc["goals"] == {} and any("need a reference" in w for w in sc["warnings"])
     assert sc["priors"]["uniform"]["trial"]["B"]["accuracy"] == pytest.approx(
         np.mean(probs[0, 1, :, -1].sum(-1).argmax(-1) == res.truth["B"]))
+
+
+def test_a_particle_filter_warning_names_its_prior_and_fold():
+    """BDeu leaves P rows that no training trial of a fold reached at 1/32 of a pseudo-count; the
+    particle filter's warning about them reaches the run's warnings with the prior and the fold
+    it concerns (it used to go to stderr bare, naming neither)."""
+    from hbm import evaluation
+
+    sim = evaluation.simulate(jax.random.key(0), subjects=3, repetitions=1, n_samples=12)
+    items = evaluation.continuous_features(sim.dataset)
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        r = evaluation.loso(sim.network, items, jax.random.key(1), priors=("bdeu",), n_draws=16, progress=False,
+                            say=lambda msg: None)
+    named = [m for m in r.warnings if "(hbm.particles)" in m]
+    assert named and all(m.startswith("prior bdeu, fold '") for m in named)
+    assert "open rows with concentrations below 1 in all: 'P' (a row total of 0.0312)" in named[0]
+    assert not [x for x in w if "(hbm.particles)" in str(x.message)]     # said once, in the run's warnings
