@@ -514,8 +514,8 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
             if tau == "auto":  # chosen on this fold's training subjects only
                 tau, losses = choose_temper(study, p, data, mask, s_train, jax.random.fold_in(k_learn, 1))
                 tempering.setdefault(p, {})[name] = {"tau": tau, "inner_log_loss": losses}
-            with warnings.catch_warnings(record=True) as w_ans:
-                warnings.simplefilter("always")
+            with warnings.catch_warnings(record=True) as w_ans:   # the filters' errors still raise
+                warnings.simplefilter("always", UserWarning)
                 preds, draws = answers(net, dist, ev, targets, study.semantics, qmask, k_answer, n_ans,
                                        want_draws=on_fold is not None or bool(rows), temper=tau)
             _name_answer_warnings(w_ans, f"prior {p}, fold {name!r}", caught, say)
