@@ -60,6 +60,13 @@ REPLICATES = 8
 #: A row whose concentrations sum below this is "tiny": :func:`predictive` warns that its answers
 #: can be off by more than their reported error (the module docstring's limitation).
 TINY_ROW = 1.0
+
+
+class TinyRowWarning(UserWarning):
+    """Rows a grasp reads have concentrations below :data:`TINY_ROW` in all: the answers there
+    can be off by more than their reported error (the module docstring's limitation)."""
+
+
 #: Particles x hypotheses x grasps in one call of the compiled filter: bounds its memory (per
 #: particle, the counts of the cells and rows its hypothesis can reach, and the per-step
 #: arrays of its latent configurations' terms and count updates).
@@ -157,7 +164,7 @@ def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, quer
     if tiny:
         warnings.warn(f"open rows with concentrations below {TINY_ROW:g} in all: {', '.join(tiny)}; the particle "
                       f"filter's answers can be off by more than their reported error there (hbm.particles)",
-                      stacklevel=3)
+                      TinyRowWarning, stacklevel=3)
     # the closed rows (exact, per component) and the trial rows at their mean, as in hbm.collapsed
     closed_in, closed_maps, ks = [], [], []
     for n in p.closed:

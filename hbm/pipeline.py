@@ -278,13 +278,14 @@ def answers(network, tables, evidence, targets, semantics, mask, key: jax.Array,
 
 
 def _name_answer_warnings(caught_now, where: str, caught: list, say) -> None:
-    """The particle filter's warnings about a fold's answers, said once each with the prior and
-    fold they concern and kept in the run's warnings (metrics.json); any other warning goes on
-    as it came."""
+    """The particle filter's warnings about a fold's answers (:class:`hbm.particles.TinyRowWarning`),
+    said once each with the prior and fold they concern and kept in the run's warnings
+    (metrics.json); any other warning goes on as it came."""
+    from hbm.particles import TinyRowWarning
+
     for x in caught_now:
-        msg = str(x.message)
-        if "(hbm.particles)" in msg:
-            note = f"{where}: {msg}"
+        if issubclass(x.category, TinyRowWarning):
+            note = f"{where}: {x.message}"
             if note not in caught:
                 caught.append(note)
                 say(f"  warning: {note}")
