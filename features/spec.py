@@ -305,7 +305,6 @@ class FeatureSpec:
 #: The span of the hand speed's Savitzky-Golay window (s): 9 samples at the paper's 30 Hz.
 SPEED_WINDOW_S = 0.3
 
-
 def window_samples(rate: float, seconds: float, polyorder: int | None = None) -> int:
     """A centred window (samples, odd) spanning about ``seconds`` at ``rate`` Hz: ``seconds *
     rate`` rounded to an integer (half to even), at least 1 -- at least ``polyorder + 1`` for a
@@ -384,11 +383,16 @@ def moving_average(x: np.ndarray, valid: np.ndarray, window: int) -> np.ndarray:
 
 
 def hand_speed(position: np.ndarray, valid: np.ndarray, rate: float, window: int = 9, polyorder: int = 2,
-               trial_id: str = "?", stream: str = "position") -> tuple[np.ndarray, np.ndarray]:
+               trial_id: str = "?", stream: str = "position", max_gap: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Speed (m/s) of a ``(m, 3)`` position track from a Savitzky-Golay derivative.
 
-    Invalid samples are bridged by linear interpolation for the filter only; a speed sample is
-    valid when every position in its window was valid.
+    Invalid samples are bridged by linear interpolation. A speed sample is valid when every
+    invalid run that reaches into its window is a short gap inside the track: at most
+    ``max_gap`` samples (default ``window // 2``, 4 at 30 Hz: a window over such a gap still
+    holds more measured positions than interpolated ones), with valid samples on both sides. A
+    camera that loses the hand for a few frames then costs no speed samples; a longer loss, or
+    one at the track's start or end (nothing to interpolate towards), invalidates every window
+    that reaches it. ``max_gap=0``: every window must be wholly valid.
 
     Raises:
         DataError: fewer samples than the window, naming the trial and stream.
@@ -397,6 +401,10 @@ def hand_speed(position: np.ndarray, valid: np.ndarray, rate: float, window: int
 
     if window % 2 == 0 or window <= polyorder:
         raise ValueError(f"window must be odd and > polyorder, got {window}, {polyorder}")
+    if max_gap is None:
+        max_gap = window // 2
+    if max_gap < 0:
+        raise ValueError(f"max_gap must be >= 0 samples, got {max_gap}")
     m = len(position)
     if m < window or valid.sum() < 2:
         raise DataError(f"trial {trial_id!r}, stream {stream!r}: {m} samples ({int(valid.sum())} valid) "
@@ -407,11 +415,27 @@ def hand_speed(position: np.ndarray, valid: np.ndarray, rate: float, window: int
         filled[:, c] = np.interp(idx, idx[valid], position[valid, c])
     vel = savgol_filter(filled, window, polyorder, deriv=1, delta=1.0 / rate, axis=0, mode="interp")
     speed = np.linalg.norm(vel, axis=1)
+    unbridged = _unbridged(valid, max_gap)
     half = window // 2
-    bad = np.convolve((~valid).astype(float), np.ones(window), mode="same") > 0
-    bad[:half] |= np.any(~valid[:window])
-    bad[-half:] |= np.any(~valid[-window:])
+    bad = np.convolve(unbridged.astype(float), np.ones(window), mode="same") > 0
+    bad[:half] |= np.any(unbridged[:window])  # the edge windows are the first and last full ones
+    bad[-half:] |= np.any(unbridged[-window:])
     return speed, ~bad
+
+
+def _unbridged(valid: np.ndarray, max_gap: int) -> np.ndarray:
+    """The invalid samples that interpolation does not bridge: runs longer than ``max_gap``, and
+    runs at either end of the track."""
+    out = ~valid
+    bad = np.flatnonzero(~valid)
+    if bad.size == 0:
+        return out
+    breaks = np.flatnonzero(np.diff(bad) > 1)
+    starts, ends = bad[np.r_[0, breaks + 1]], bad[np.r_[breaks, bad.size - 1]]
+    for a, b in zip(starts, ends):
+        if b - a + 1 <= max_gap and a > 0 and b < len(valid) - 1:
+            out[a:b + 1] = False
+    return out
 
 
 def compute(resampled, spec: FeatureSpec, rig: Rig) -> Continuous:

@@ -89,6 +89,34 @@ def test_extractors_on_hand_made_streams():
     np.testing.assert_allclose(c.values["V"][c.valid["V"]], speed, rtol=1e-9)
 
 
+def test_hand_speed_bridges_short_losses_of_the_track_inside_it():
+    """A camera that loses the hand for up to half the speed window (4 frames at 30 Hz) costs no
+    speed sample; a longer loss, or one at either end, invalidates every window reaching it."""
+    from features.spec import hand_speed
+
+    rate, speed = 30.0, 0.25
+    t = np.arange(90) / rate
+    pos = np.stack([0.6 * speed * t, 0.8 * speed * t, 0 * t], 1)
+
+    def valid_with(*runs):
+        ok = np.ones(90, bool)
+        for a, b in runs:
+            ok[a:b] = False
+        return ok
+
+    v, ok = hand_speed(pos, valid_with((20, 24), (50, 52)), rate)  # gaps of 4 and 2 samples
+    assert ok.all()
+    np.testing.assert_allclose(v, speed, rtol=1e-9)  # a straight track: interpolation is exact
+    _, ok = hand_speed(pos, valid_with((20, 25)), rate)  # 5 samples: longer than window // 2
+    assert not ok[16:29].any() and ok[:16].all() and ok[29:].all()
+    _, ok = hand_speed(pos, valid_with((0, 2)), rate)  # at the start: nothing to interpolate from
+    assert not ok[:6].any() and ok[6:].all()
+    _, ok = hand_speed(pos, valid_with((50, 52)), rate, max_gap=0)  # every window wholly measured
+    assert not ok[46:56].any() and ok[:46].all() and ok[56:].all()
+    with pytest.raises(ValueError, match="max_gap"):
+        hand_speed(pos, valid_with(), rate, max_gap=-1)
+
+
 def test_discretiser_levels_split_the_range_and_round_trip(tmp_path):
     tr = trial(flex=lambda t: np.repeat(np.interp(t, [0, 2], [0, 90])[:, None], 22, 1))
     fs, disc = fx.extract(fd.Dataset((tr,)), speed_threshold=0.05)
