@@ -109,24 +109,29 @@ def default_population(network=None, persistence=0.0) -> dict:
     return {n: out[n] for n in net.names}
 
 
-def subject_tables(network, population, key: jax.Array, subjects, kappa: float) -> dict:
+def subject_tables(network, population, key: jax.Array, subjects, kappa) -> dict:
     """Subject-level tables around ``population``: every row ~ Dirichlet(kappa * row).
 
-    ``kappa = inf`` gives every subject the population tables.
+    ``kappa``: one number, or per table and row (:func:`hbm.tables.row_concentrations`; a
+    dynamic network's lasting rows: :func:`hbm.tables.lasting_concentrations`). A row at
+    ``kappa = inf`` is the population's in every subject.
     """
-    from hbm.tables import dirichlet_rows
+    from hbm.tables import dirichlet_rows, row_concentrations
 
+    conc = row_concentrations(network, kappa)
     out = {}
     keys = jax.random.split(key, len(subjects))
     for s, k in zip(subjects, keys):
-        if np.isinf(kappa):
+        if all(np.isinf(c).all() for c in conc.values()):
             out[s] = {n: np.asarray(population[n]) for n in network.names}
             continue
         ks = jax.random.split(k, len(network))
         tab = {}
         for kk, n in zip(ks, network.names):
-            a = np.maximum(kappa * np.asarray(population[n], dtype=np.float64), CONCENTRATION_FLOOR)
-            tab[n] = np.asarray(dirichlet_rows(kk, a), dtype=np.float32)
+            pop = np.asarray(population[n], dtype=np.float64)
+            same = np.isinf(conc[n])[..., None]
+            a = np.maximum(np.where(same, 1.0, conc[n][..., None]) * pop, CONCENTRATION_FLOOR)
+            tab[n] = np.where(same, pop, np.asarray(dirichlet_rows(kk, a), dtype=np.float64)).astype(np.float32)
         out[s] = tab
     return out
 
@@ -139,17 +144,19 @@ class SimulatedLevels(NamedTuple):
 
 
 def draw_levels(network, population, key: jax.Array, subjects=("s1", "s2", "s3"), repetitions: int = 3,
-                n_samples: int = 90, kappa: float = 50.0, persistence: float = 0.0,
+                n_samples: int = 90, kappa=50.0, persistence: float = 0.0,
                 design: Sequence[str] = (), labels: Mapping[str, str] | None = None,
                 rate: float = RATE) -> SimulatedLevels:
     """Level codes of any network: per subject, every combination of the ``design`` variables
     (trial-level, clamped in a balanced grid) ``repetitions`` times, the rest drawn ancestrally
-    from the subject's tables (each row ~ Dirichlet(kappa * population row)).
+    from the subject's tables (each row ~ Dirichlet(kappa * population row); ``kappa`` one
+    number or per table and row, as :func:`subject_tables`).
 
     Returns the codes as an ``xarray.Dataset`` (dims trial, time): every variable (trial-level
     ones along ``trial``), ``mask`` (all True), coords ``subject``, ``repetition`` and, for each
-    ``labels`` entry ``variable -> column``, a string coord ``column`` with the state labels --
-    and the subject tables drawn.
+    ``labels`` entry ``variable -> column``, a string coord ``column`` with the state labels;
+    attrs ``kappa`` (NaN where it is per row), ``persistence``, ``rate_hz`` -- and the subject
+    tables drawn.
     """
     import xarray as xr
 
@@ -157,8 +164,11 @@ def draw_levels(network, population, key: jax.Array, subjects=("s1", "s2", "s3")
 
     if not 0.0 <= persistence < 1.0:
         raise ValueError(f"persistence must be in [0, 1), got {persistence}")
-    if not kappa > 0:
+    from hbm.tables import row_concentrations
+
+    if not isinstance(kappa, Mapping) and not kappa > 0:
         raise ValueError(f"kappa must be > 0 (or inf), got {kappa}")
+    row_concentrations(network, kappa)  # every table's, before any work
     if repetitions < 1 or n_samples < 1 or len(subjects) < 1:
         raise ValueError(f"need >= 1 subject, repetition and sample, got {len(subjects)}, {repetitions}, {n_samples}")
     for v in design:
@@ -192,7 +202,8 @@ def draw_levels(network, population, key: jax.Array, subjects=("s1", "s2", "s3")
         {**{n: (("trial", "time"), cat[n].astype(np.int8)) for n in network.in_plate("sample")},
          **{n: ("trial", cat[n].astype(np.int8)) for n in network.in_plate("trial")},
          "mask": (("trial", "time"), np.ones((n_trials, n_samples), bool))},
-        coords=coords, attrs={"kappa": float(kappa), "persistence": float(persistence), "rate_hz": float(rate)})
+        coords=coords, attrs={"kappa": float(kappa) if not isinstance(kappa, Mapping) else float("nan"),
+                              "persistence": float(persistence), "rate_hz": float(rate)})
     return SimulatedLevels(ds, tables)
 
 

@@ -1156,13 +1156,22 @@ def from_posterior(posterior) -> DirichletTables | None:
     return None
 
 
-def known(network: Network, population: Mapping, kappa: float, floor: float | None = None) -> DirichletTables:
+def known(network: Network, population: Mapping, kappa, floor: float | None = None) -> DirichletTables:
     """A new subject's tables when the population tables and the concentration are known (the
     simulator's truth): every row ``Dirichlet(max(kappa * row, floor))``, one component -- the
-    reference ``oracle_new_subject``. ``floor`` defaults to the simulator's."""
+    reference ``oracle_new_subject``. ``kappa``: one number, or per table and row
+    (:func:`hbm.tables.row_concentrations`), as the simulator drew the subjects. ``floor``
+    defaults to the simulator's."""
+    from hbm.tables import row_concentrations
+
     if floor is None:
         from features.simulate import CONCENTRATION_FLOOR as floor
-    if not np.isfinite(kappa) or kappa <= 0:
+    if not isinstance(kappa, Mapping) and (not np.isfinite(kappa) or kappa <= 0):
         raise ValueError(f"kappa must be finite and > 0 for a new subject's tables, got {kappa}")
-    return DirichletTables(network, {n: np.maximum(kappa * np.asarray(population[n], np.float64), floor)[None]
-                                     for n in network.names})
+    conc = row_concentrations(network, kappa)
+    for n, c in conc.items():
+        if not np.isfinite(c).all():
+            raise ValueError(f"kappa of table {n!r} must be finite for a new subject's tables (inf: every subject "
+                             f"has the population's row, which no Dirichlet row of this kind holds)")
+    return DirichletTables(network, {n: np.maximum(conc[n][..., None] * np.asarray(population[n], np.float64),
+                                                   floor)[None] for n in network.names})

@@ -220,6 +220,24 @@ class Network:
                                       tuple(p for p in v.parents if lag_source(p) is None), v.doc)
                              for v in self.variables), name=self.name + "_without_lags")
 
+    def lasting(self, names: Sequence[str], name: str | None = None) -> "Network":
+        """The same network with each named sample-level variable's own previous value as its
+        first parent (``X | X[t-1], ...``): a dynamic network whose levels of those variables
+        can last over samples (their tables: :func:`hbm.tables.lift`). A variable that has its
+        lag already keeps it.
+
+        Raises:
+            ValueError: a name that is not a sample-level variable of this network.
+        """
+        names = tuple(names)
+        bad = [n for n in names if n not in self._index or self._index[n].plate != "sample"]
+        if bad:
+            raise ValueError(f"lasting: {bad} are not sample-level variables of network {self.name!r} "
+                             f"({self.in_plate('sample')})")
+        out = tuple(Variable(v.name, v.states, v.plate, (v.name + LAG,) + v.parents, v.doc)
+                    if v.name in names and v.name + LAG not in v.parents else v for v in self.variables)
+        return Network(out, name=name or f"{self.name}_lasting_{'_'.join(names)}")
+
     @property
     def lag_links(self) -> str:
         """The lagged parents for messages: ``"P[t-1] of P, V[t-1] of V"``."""

@@ -256,6 +256,73 @@ def lift(network: Network, static_tables: Mapping[str, jax.Array], persistence=0
     return out
 
 
+def row_concentrations(network: Network, kappa) -> dict:
+    """How tightly each row of a subject's tables follows the population's: ``{name: array of
+    the table's row shape}`` (``network.table_shape(name)[:-1]``), a subject's row being
+    ``Dirichlet(kappa_row * population row)``.
+
+    ``kappa``: one number for every row, or ``{name: number or array broadcastable to the row
+    shape}`` naming every table. Every value finite and > 0, or ``inf`` (subjects share the
+    population's rows).
+
+    Raises:
+        ValueError: a table missing or unknown, a shape that does not broadcast, a value that is
+            not > 0 (naming the table).
+    """
+    if not isinstance(kappa, Mapping):
+        kappa = {n: kappa for n in network.names}
+    missing = [n for n in network.names if n not in kappa]
+    extra = sorted(set(kappa) - set(network.names))
+    if missing or extra:
+        raise ValueError(f"row concentrations: tables {missing} missing, {extra} not in network {network.name!r}")
+    out = {}
+    for n in network.names:
+        rows = network.table_shape(n)[:-1]
+        try:
+            a = np.broadcast_to(np.asarray(kappa[n], np.float64), rows).copy()
+        except (ValueError, TypeError):
+            raise ValueError(f"row concentrations of table {n!r}: {np.shape(kappa[n])} does not broadcast to its "
+                             f"rows {rows}") from None
+        if np.isnan(a).any() or (a <= 0).any():
+            raise ValueError(f"row concentrations of table {n!r}: every value must be > 0 (or inf), "
+                             f"got {a[np.isnan(a) | (a <= 0)].ravel()[0]}")
+        out[n] = a
+    return out
+
+
+def lasting_concentrations(network: Network, kappa: float, persistence) -> dict:
+    """Row concentrations (:func:`row_concentrations`) for subjects whose levels last: of a
+    dynamic network whose tables are static rows lifted along time (:func:`lift`), with the
+    same spread between subjects as the static rows at ``kappa``.
+
+    A lifted row at a real previous state ``x`` is ``(1 - rho) r + rho e_x``. Drawn at
+    ``kappa``, its small switching part ``(1 - rho) r`` would scatter as if at ``kappa (1 -
+    rho)``: subjects would differ far more in how often a level occurs than the static rows say.
+    At ``kappa / (1 - rho)`` the draw is ``Dirichlet(kappa r + kappa rho / (1 - rho) e_x)``:
+    the switching part scatters as ``Dirichlet(kappa r)`` does, and the subjects' stationary
+    marginals as the static subjects' rows (measured in docs/results.md). The ``<start>`` rows
+    (``r`` itself) and every variable without its own lag, or at ``rho = 0``, keep ``kappa``.
+    ``persistence`` as :func:`with_persistence`.
+    """
+    own = [v.name for v in network.variables if v.name + "[t-1]" in v.parents]
+    rhos = persistence if isinstance(persistence, Mapping) else {n: persistence for n in own}
+    bad = [n for n in rhos if n not in own]
+    if bad:
+        raise ValueError(f"lasting_concentrations: {bad} have no lag of themselves in network {network.name!r} "
+                         f"(those that do: {own})")
+    out = row_concentrations(network, kappa)
+    for n, rho in rhos.items():
+        rho = float(rho)
+        if not 0 <= rho < 1:
+            raise ValueError(f"lasting_concentrations: persistence of {n!r} must be in [0, 1), got {rho}")
+        ax = network.parents(n).index(n + "[t-1]")
+        real = np.arange(network[n].card + 1) < network[n].card  # the last code is <start>
+        shape = [1] * out[n].ndim
+        shape[ax] = len(real)
+        out[n] = np.where(real.reshape(shape), out[n] / (1 - rho), out[n])
+    return out
+
+
 def unroll(network: Network, tables: Mapping[str, jax.Array], n_samples: int) -> Tables:
     """Tables of :meth:`Network.unroll` ``(n_samples)``: sample 0 reads every lagged parent's
     ``<start>`` row (the lag axis dropped), later samples the rows of the real previous states.

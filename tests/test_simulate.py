@@ -79,6 +79,30 @@ def test_subject_tables_spread_and_reproducible():
     assert np.allclose(same["s1"]["P"], POP["P"])
 
 
+def test_subject_tables_and_the_oracle_take_a_concentration_per_row():
+    """kappa per table and row: a row at inf is the population's in every subject, the others
+    scatter; hbm.collapsed.known uses the same concentrations; one kappa is the same as before."""
+    from hbm import collapsed
+
+    conc = tables.row_concentrations(EQ1, 20.0)
+    conc["P"] = conc["P"].copy()
+    conc["P"][0] = np.inf  # B = strong/sudden: every subject the population's P rows
+    a = simulate.subject_tables(EQ1, POP, jax.random.key(3), ("s1", "s2"), kappa=conc)
+    b = simulate.subject_tables(EQ1, POP, jax.random.key(3), ("s1", "s2"), kappa=20.0)
+    assert np.allclose(a["s1"]["P"][0], POP["P"][0]) and np.allclose(a["s2"]["P"][0], POP["P"][0])
+    assert not np.allclose(a["s1"]["P"][1], a["s2"]["P"][1])
+    assert np.array_equal(a["s1"]["V"], b["s1"]["V"])  # the same key, the same draws elsewhere
+    with pytest.raises(ValueError, match="table 'P' must be finite"):
+        collapsed.known(EQ1, POP, conc)
+    conc["P"][0] = 5.0
+    k = collapsed.known(EQ1, POP, conc)
+    np.testing.assert_allclose(k.concentration["P"][0, 0], np.maximum(5.0 * np.asarray(POP["P"][0]),
+                                                                         simulate.CONCENTRATION_FLOOR))
+    np.testing.assert_allclose(k.concentration["V"], collapsed.known(EQ1, POP, 20.0).concentration["V"])
+    with pytest.raises(ValueError, match="tables .* missing"):
+        simulate.draw_levels(EQ1, POP, jax.random.key(0), kappa={"P": 1.0})
+
+
 def test_simulated_levels_learnable():
     lv = simulate.simulate_levels(EQ1, POP, jax.random.key(4), repetitions=2, n_samples=30)
     data = {n: lv[n].values.astype(np.int64) for n in EQ1.names}
