@@ -16,6 +16,8 @@ def add_data_args(ap: argparse.ArgumentParser, reps: int = 3) -> None:
     ap.add_argument("--samples", type=int, default=90, help="simulated samples per trial (30 Hz)")
     ap.add_argument("--kappa", type=float, default=50.0, help="simulated subject concentration")
     ap.add_argument("--persistence", type=float, default=0.0, help="simulated sample persistence")
+    ap.add_argument("--lasting", nargs="+", default=["none"], metavar="VAR=RHO",
+                    help="simulated levels that last, each with its own lag (grasp-hbm demo --lasting)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--table-draws", type=int, default=400)
     ap.add_argument("--new-subject-draws", type=int, default=8000, help="the demo's (hbm/cli.py: the MC target)")
@@ -53,25 +55,26 @@ def run_loso(args, priors, seed: int | None = None, persistence: float | None = 
 
     seed = args.seed if seed is None else seed
     k_sim, k_loso = jax.random.split(jax.random.key(seed))
-    population = subject_tables = kappa = None
+    from hbm.cli import _lasting
+
+    truth = None
     if args.data is not None:
         from features.data import load
 
         dataset = load(args.data)
         if (args.data / "truth.json").exists():
             truth = evaluation.load_truth(args.data / "truth.json")
-            population, subject_tables, kappa = truth["population"], truth["subjects"], truth["kappa"]
         network, sim_settings = eq1(), {"data": str(args.data)}
     else:
         sim = evaluation.simulate(k_sim, args.subjects, args.reps, args.samples, args.kappa,
-                                  args.persistence if persistence is None else persistence)
+                                  args.persistence if persistence is None else persistence,
+                                  lasting=_lasting(getattr(args, "lasting", ["none"])))
         dataset, network, sim_settings = sim.dataset, sim.network, sim.settings
-        population, subject_tables = sim.population, sim.subject_tables
-        kappa = args.kappa if np.isfinite(args.kappa) else None
+        truth = sim.truth
     items = evaluation.continuous_features(dataset)
     mc = {"num_warmup": args.warmup, "num_samples": args.draws, "num_chains": args.chains}
-    res = evaluation.loso(network, items, k_loso, priors=priors, population=population, subject_tables=subject_tables,
-                          kappa=kappa, n_draws=args.table_draws, new_subject_draws=args.new_subject_draws,
+    res = evaluation.loso(network, items, k_loso, priors=priors, truth=truth,
+                          n_draws=args.table_draws, new_subject_draws=args.new_subject_draws,
                           oracle_draws=args.oracle_draws, mcmc=mc, progress=args.progress)
     res.settings["simulation"] = sim_settings
     res.settings["seed"] = seed

@@ -42,7 +42,8 @@ def main(argv=None) -> dict:
             print(f"error: {e}", file=sys.stderr)
             raise SystemExit(2)
         if (args.run / "truth.json").exists():
-            truth = evaluation.load_truth(args.run / "truth.json")["population"]
+            loaded = evaluation.load_truth(args.run / "truth.json")
+            truth = loaded.get("stationary") or loaded["population"]
     else:
         res, _ = run_loso(args, check_priors(args.priors))
         if args.data is None:

@@ -127,6 +127,19 @@ def _check_options(a) -> None:
     pers = getattr(a, "persistence", None)
     if pers is not None and not 0 <= pers < 1:
         _fail(f"--persistence must be in [0, 1), got {pers}")
+    if getattr(a, "lasting", None) is not None:
+        a.lasting = _lasting(a.lasting)
+        if a.lasting and getattr(a, "persistence", 0):
+            _fail("--lasting and --persistence are two models of lasting levels: give one")
+        if a.lasting and getattr(a, "study", None):
+            _fail("--lasting is for the paper's simulation; a study's own dynamic network lasts with --persistence")
+        if a.lasting:
+            from hbm.networks import eq1
+
+            try:
+                eq1().lasting(tuple(a.lasting))
+            except ValueError as e:
+                _fail(f"--lasting: {e}")
     seed = getattr(a, "seed", None)
     if seed is not None and not 0 <= seed < 2**63:
         _fail(f"--seed must be a non-negative integer below 2**63, got {seed}")
@@ -211,7 +224,7 @@ def cmd_demo(a) -> int:
         _say(f"[1/5] simulating {a.subjects} subjects x every condition of the paper's study x {a.reps} repetitions "
              f"({a.samples} samples at 30 Hz) ...")
         t0 = time.perf_counter()
-        sim = evaluation.simulate(k_sim, a.subjects, a.reps, a.samples, a.kappa, a.persistence)
+        sim = evaluation.simulate(k_sim, a.subjects, a.reps, a.samples, a.kappa, a.persistence, lasting=a.lasting)
         t_sim = time.perf_counter() - t0
         _say(f"[2/5] extracting features of {len(sim.dataset)} trials ...")
         t0 = time.perf_counter()
@@ -219,8 +232,7 @@ def cmd_demo(a) -> int:
         t_feat = time.perf_counter() - t0
         _say(f"[3/5] study 'paper', leave-one-subject-out with priors {', '.join(priors)} ...")
         mc = {"num_warmup": a.warmup, "num_samples": a.draws, "num_chains": a.chains}
-        res = evaluation.loso(sim.network, items, k_loso, priors=priors, population=sim.population,
-                              subject_tables=sim.subject_tables, kappa=a.kappa, n_draws=a.table_draws,
+        res = evaluation.loso(sim.network, items, k_loso, priors=priors, truth=sim.truth, n_draws=a.table_draws,
                               new_subject_draws=a.new_subject_draws, oracle_draws=a.oracle_draws, mcmc=mc,
                               progress=not a.no_progress)
         res.timings = {"simulate_s": t_sim, "continuous_features_s": t_feat, **res.timings}
@@ -229,7 +241,7 @@ def cmd_demo(a) -> int:
         _say("[4/5] scoring ...")
         m = pipeline.scores(res, np.random.default_rng(a.seed), n_boot=a.bootstrap)
         pipeline.save(res, tmp)
-        evaluation.save_truth(sim.population, sim.subject_tables, tmp / "truth.json", sim.settings)
+        evaluation.save_simulation_truth(sim, tmp / "truth.json")
         _say("[5/5] figures and report ...")
         figs = report.make_figures(res, m, tmp, sim.population)
         m["timings_s"]["total_s"] = time.perf_counter() - t_start
@@ -264,8 +276,9 @@ def cmd_simulate(a) -> int:
     with staging as tmp:
         if study is None:
             _say(f"simulating {a.subjects} subjects x 16 conditions x {a.reps} repetitions ...")
-            sim = evaluation.simulate(jax.random.key(a.seed), a.subjects, a.reps, a.samples, a.kappa, a.persistence)
-            dataset, pop, own, settings = sim.dataset, sim.population, sim.subject_tables, sim.settings
+            sim = evaluation.simulate(jax.random.key(a.seed), a.subjects, a.reps, a.samples, a.kappa, a.persistence,
+                                      lasting=a.lasting)
+            dataset, settings = sim.dataset, sim.settings
         else:
             from features.simulate import simulate_study
 
@@ -283,7 +296,10 @@ def cmd_simulate(a) -> int:
             (tmp / "csv").rmdir()
         else:
             save(dataset, tmp / "dataset.nc")
-        evaluation.save_truth(pop, own, tmp / "truth.json", settings | {"seed": a.seed})
+        if study is None:
+            evaluation.save_simulation_truth(sim, tmp / "truth.json", settings | {"seed": a.seed})
+        else:
+            evaluation.save_truth(pop, own, tmp / "truth.json", settings | {"seed": a.seed})
     print(f"wrote {len(dataset)} trials to {out} ({'CSV files' if a.csv else 'dataset.nc'}; truth in "
           f"{out / 'truth.json'})")
     return 0
@@ -541,13 +557,19 @@ def cmd_run(a) -> int:
 
         _require(truth_path, kinds.TRUTH, "--truth")
         truth = load_truth(truth_path)
-        missing = [n for n in study.network.names if n not in truth["population"]]
+        tnet = truth.get("network") or study.network
+        if tnet is not study.network:
+            try:
+                pipeline._truth_network(study, truth)
+            except ValueError as e:
+                _fail(f"{truth_path}: {e}")
+        missing = [n for n in tnet.names if n not in truth["population"]]
         if missing:
             _fail(f"{truth_path}: the true tables lack {missing}; is it the truth of another study?")
         for part, tabs in [("population", truth["population"])] + [(f"subject {s!r}", t)
                                                                    for s, t in truth["subjects"].items()]:
-            for n in study.network.names:
-                want = study.network.table_shape(n)
+            for n in tnet.names:
+                want = tnet.table_shape(n)
                 if n in tabs and tabs[n].shape != want:
                     _fail(f"{truth_path}: {part} table {n!r} has shape {tabs[n].shape}; the study's network "
                           f"needs {want} (the truth of another network? --truth none runs without references)")
@@ -566,14 +588,22 @@ def cmd_run(a) -> int:
         m["timings_s"]["total_s"] = time.perf_counter() - t0
         pipeline.save(res, tmp)
         (tmp / "metrics.json").write_text(json.dumps(m, indent=1))
-        report.write(tmp, m, report.make_figures(res, m, tmp, None if truth is None else truth["population"]))
+        report.write(tmp, m, report.make_figures(res, m, tmp, None if truth is None else _stationary(truth)))
         if truth_path is not None:
             from hbm.evaluation import save_truth
 
-            save_truth(truth["population"], truth["subjects"], tmp / "truth.json", truth.get("settings"))
+            save_truth(truth["population"], truth["subjects"], tmp / "truth.json", truth.get("settings"),
+                       network=truth.get("network"), kappa=truth["kappa"] if isinstance(truth.get("kappa"), dict)
+                       else None, stationary=truth.get("stationary"))
     _summary(m)
     print(f"wrote {out}/report.html, report.md, metrics.json, predictions.nc in {m['timings_s']['total_s']:.0f} s")
     return 0
+
+
+def _stationary(truth: dict) -> dict:
+    """The true tables of the study's network (what the figures compare the learnt ones with):
+    the stationary rows where the truth's generating network has levels that last."""
+    return truth.get("stationary") or truth["population"]
 
 
 def _check_run(run: Path) -> None:
@@ -680,7 +710,7 @@ def cmd_report(a) -> int:
 
         _require(run / "truth.json", kinds.TRUTH, "truth")
         try:
-            truth = load_truth(run / "truth.json")["population"]
+            truth = _stationary(load_truth(run / "truth.json"))
         except ValueError as e:
             _fail(str(e))
     from hbm import report
@@ -703,7 +733,30 @@ def _sim_args(p, reps=3):
     p.add_argument("--kappa", type=float, default=50.0, help="subject concentration around the population tables")
     p.add_argument("--persistence", type=float, default=0.0, help="persistence rho in [0, 1): a sample repeats the last levels with probability rho (a "
                         "dynamic study's network: each level with its own lag stays with probability rho more)")
+    p.add_argument("--lasting", nargs="+", default=["none"], metavar="VAR=RHO",
+                   help="the paper's simulation: these sample-level levels last, each with its own lag (V=0.9: a "
+                        "velocity level lasts >= 1/(1-0.9) samples on average, the per-sample marginals kept); the "
+                        "references use that generating network. 'none' (default): samples independent given the trial")
     p.add_argument("--seed", type=int, default=0, help="seed of everything random (default 0)")
+
+
+def _lasting(values) -> dict:
+    """``--lasting VAR=RHO ...`` as ``{VAR: rho}`` (``none``: nothing lasts)."""
+    if list(values) == ["none"]:
+        return {}
+    out = {}
+    for v in values:
+        name, eq, rho = str(v).partition("=")
+        try:
+            r = float(rho)
+        except ValueError:
+            r = None
+        if not eq or not name or r is None or not 0 <= r < 1:
+            _fail(f"--lasting {v!r}: expected VAR=RHO with RHO in [0, 1) (e.g. V=0.9), or 'none'")
+        if name in out:
+            _fail(f"--lasting: {name!r} is given twice")
+        out[name] = r
+    return out
 
 
 def _shipped() -> list:

@@ -327,8 +327,10 @@ def _dynamic(tables: DirichletTables, evidence: Mapping, query, *, key, n_draws,
     variable like any other -- ``X`` shifted by one sample, ``<start>`` first -- and the grasp is
     a static network's (each lagged reference a root of its own, whose identical rows in every
     component and hypothesis cancel from the answer): the rows are integrated as there, exactly
-    where nothing is latent. Otherwise (a latent chain such as ``P[t-1]``, or a gap inside a
-    grasp) ``n_draws`` Dirichlet draws weighted by each grasp's likelihood
+    where nothing is latent. A grasp whose mask has a gap leaves the lagged variable unobserved
+    there: of one component, its lagged part is factored out and only its own rows drawn
+    (:func:`_factored`). Otherwise (a latent chain such as ``P[t-1]``, or gaps under several
+    components) ``n_draws`` Dirichlet draws weighted by each grasp's likelihood
     (:func:`hbm.infer.predictive`)."""
     network = tables.network
     query = infer._check_names(network, evidence, query)
@@ -378,15 +380,113 @@ def _split(tables, ev, query, cut, mask, full, *, key, n_draws, chunk) -> infer.
     ess = np.zeros((flat, t), np.float32)
     k_exact, k_draws = jax.random.split(key)
     for rows, k in ((np.flatnonzero(ok), k_exact), (np.flatnonzero(~ok), k_draws)):
+        if rows.size == 0:
+            continue
         sub = {n: e[rows] for n, e in ev_flat.items()}
         if ok[rows[0]]:
             pr = _dynamic(tables, sub, query, key=k, n_draws=n_draws, mask=m_flat[rows], chunk=chunk)
         else:
-            pr = infer.predictive(network, tables.sample(k, n_draws), sub, query, mask=m_flat[rows], chunk=chunk)
+            pr = _factored(tables, sub, query, m_flat[rows], key=k, n_draws=n_draws, chunk=chunk)
         mean[rows], ess[rows] = np.asarray(pr.mean), np.asarray(pr.ess)
         se[rows] = np.asarray(pr.se)
     return infer.Predictive(mean.reshape(batch + mean.shape[1:]), ess.reshape(batch + (t,)),
                             se=se.reshape(batch + se.shape[1:]))
+
+
+def sample_groups(network: Network) -> list:
+    """The sample-level variables in groups that share no table row and no latent link: the
+    connected components of the graph joining each sample-level variable to its sample-level
+    parents (a lagged parent's variable included). Given the trial-level variables, one subject's
+    tables and samples of different groups are independent. Network order, each group too."""
+    sample = list(network.in_plate("sample"))
+    root = {n: n for n in sample}
+
+    def find(x):
+        while root[x] != x:
+            root[x] = root[root[x]]
+            x = root[x]
+        return x
+
+    for v in sample:
+        for p in network.parents(v):
+            src = lag_source(p) or p
+            if src in root:
+                root[find(v)] = find(src)
+    groups = {}
+    for n in sample:
+        groups.setdefault(find(n), []).append(n)
+    return [tuple(g) for g in groups.values()]
+
+
+def _part(network: Network, names) -> Network:
+    """The sub-network of every trial-level variable and the sample-level ``names``."""
+    keep = set(network.in_plate("trial")) | set(names)
+    return Network(tuple(v for v in network.variables if v.name in keep), name=f"{network.name}_part")
+
+
+def _factored(tables: DirichletTables, ev: Mapping, query, mask, *, key, n_draws, chunk) -> infer.Predictive:
+    """:func:`_dynamic` for grasps whose masks have gaps, so that a lagged variable is unobserved
+    inside them. Of one component (known tables' distribution: the oracle), the sample-level
+    groups without a lag (:func:`sample_groups`) are independent of the lagged ones given the
+    trial-level variables ``H``: ``P(H | data) ~ P(H | data_static) P(H | data_lagged) / P(H)``,
+    every factor with the trial rows at their mean (exact: one trial reads each row once). The
+    static part is integrated as any static network (exact rows, the particle filter for a
+    latent variable), the lagged part by weighted table draws of its own tables only
+    (:func:`hbm.infer.predictive`: few rows, so few draws carry it). The standard errors of the
+    two parts add in quadrature, relative to each answer. Several components (a hierarchical
+    posterior) couple the parts through the component: then the whole network's tables are
+    drawn and weighted."""
+    network = tables.network
+    lagged = {v.name for v in network.variables if any(lag_source(p) for p in v.parents)}
+    lagged |= {lag_source(p) for v in network.variables for p in v.parents if lag_source(p)}
+    groups = sample_groups(network)
+    chain = [n for g in groups if set(g) & lagged for n in g]
+    rest = [n for g in groups if not set(g) & lagged for n in g]
+    hidden = tuple(n for n in network.order if network.plate(n) == "trial" and n not in ev)
+    if tables.n_components > 1 or not any(n in ev for n in rest) or not set(query) <= set(hidden):
+        return infer.predictive(network, tables.sample(key, n_draws), ev, query, mask=mask, chunk=chunk)
+    trial_ev = {n: e for n, e in ev.items() if network.plate(n) == "trial"}
+    k_rest, k_chain = jax.random.split(key)
+    net_r, net_c = _part(network, rest), _part(network, chain)
+    part_r = predictive(DirichletTables(net_r, {n: tables.concentration[n] for n in net_r.names}),
+                        {**trial_ev, **{n: ev[n] for n in rest if n in ev}}, hidden, key=k_rest, n_draws=n_draws,
+                        mask=mask)
+    tab_c = DirichletTables(net_c, {n: tables.concentration[n] for n in net_c.names})
+    part_c = infer.predictive(net_c, tab_c.sample(k_chain, n_draws), {**trial_ev, **{n: ev[n] for n in chain if n in ev}},
+                              hidden, mask=mask, chunk=chunk)
+    prior = _trial_mean_prior(network, tables, trial_ev, hidden, len(mask))  # (grasps, *H)
+    p_r, p_c = np.asarray(part_r.mean, np.float64), np.asarray(part_c.mean, np.float64)
+    pri = prior[:, None]
+    num = np.where(pri > 0, p_r * p_c / np.where(pri > 0, pri, 1.0), 0.0)
+    axes = tuple(range(2, num.ndim))
+    post = num / np.maximum(num.sum(axis=axes, keepdims=True), 1e-300)
+    rel = np.sqrt(np.where(p_r > 0, np.asarray(part_r.se, np.float64) / np.where(p_r > 0, p_r, 1.0), 0.0) ** 2
+                  + np.where(p_c > 0, np.asarray(part_c.se, np.float64) / np.where(p_c > 0, p_c, 1.0), 0.0) ** 2)
+    se = post * rel
+    drop = tuple(2 + i for i, n in enumerate(hidden) if n not in query)
+    kept = [n for n in hidden if n in query]
+    order = [2 + kept.index(q) for q in query]
+    mean_q = post.sum(axis=drop).transpose((0, 1) + tuple(order)) if drop else post.transpose((0, 1) + tuple(order))
+    se_q = se.sum(axis=drop).transpose((0, 1) + tuple(order)) if drop else se.transpose((0, 1) + tuple(order))
+    ess = np.minimum(np.asarray(part_r.ess), np.asarray(part_c.ess))
+    return infer.Predictive(mean_q.astype(np.float32), ess.astype(np.float32), se=se_q.astype(np.float32))
+
+
+def _trial_mean_prior(network: Network, tables: DirichletTables, trial_ev: Mapping, hidden, n: int) -> np.ndarray:
+    """``P(H | trial-level evidence)`` of each of ``n`` grasps under the mean trial rows of one
+    component, ``(n, *H cards)``."""
+    mean = {k: v[0] for k, v in tables.mean().items()}
+    cards = tuple(network[h].card for h in hidden)
+    out = np.zeros((n,) + cards)
+    for cfg in itertools.product(*(range(c) for c in cards)):
+        val = {h: np.full(n, c) for h, c in zip(hidden, cfg)}
+        val.update({k: np.broadcast_to(np.asarray(v), (n,)) for k, v in trial_ev.items()})
+        p = np.ones(n)
+        for name in network.in_plate("trial"):
+            idx = tuple(val[q] for q in network.parents(name)) + (val[name],)
+            p = p * mean[name][idx]
+        out[(slice(None),) + cfg] = p
+    return out / np.maximum(out.sum(axis=tuple(range(1, out.ndim)), keepdims=True), 1e-300)
 
 
 #: grasps per call of the compiled exact sum (memory: components x hypotheses x grasps, float64)

@@ -41,32 +41,73 @@ def _say(msg: str) -> None:
 
 @dataclass
 class Simulation:
-    """Simulated demonstrations and the truth behind them."""
+    """Simulated demonstrations and the truth behind them.
+
+    ``population`` are the tables of ``network`` (the study's, which the learners use): where
+    levels last (``simulate(..., lasting=...)``) they are the stationary rows, the per-sample
+    marginals. The data come from ``generator`` (``network`` itself, or it with the lasting
+    variables' own lags) with the tables ``generator_population``, each subject's rows drawn at
+    ``concentration`` (:func:`hbm.tables.lasting_concentrations`); ``subject_tables`` are the
+    generator's. :attr:`truth` is what the references of :func:`loso` read.
+    """
 
     network: Network
     levels: object          # xarray.Dataset of level codes (features.simulate.simulate_levels)
     dataset: object         # features.data.Dataset of raw streams
-    population: dict        # true population tables
-    subject_tables: dict    # subject -> true tables
+    population: dict        # true population tables of ``network``
+    subject_tables: dict    # subject -> true tables of ``generator``
     settings: dict
+    generator: Network | None = None      # default: ``network``
+    generator_population: dict | None = None
+    concentration: object = None          # one number, or {table: row concentrations}
+
+    @property
+    def truth(self) -> dict:
+        """``{"network", "population", "subjects", "kappa"}`` of the generating model."""
+        gen = self.generator or self.network
+        return {"network": gen, "population": self.generator_population or self.population,
+                "subjects": self.subject_tables,
+                "kappa": self.settings["kappa"] if self.concentration is None else self.concentration}
 
 
 def simulate(key: jax.Array, subjects: int = 6, repetitions: int = 3, n_samples: int = 90, kappa: float = 50.0,
-             persistence: float = 0.0, network: Network | None = None, population: Mapping | None = None) -> Simulation:
+             persistence: float = 0.0, network: Network | None = None, population: Mapping | None = None,
+             lasting: Mapping[str, float] | None = None) -> Simulation:
     """Raw demonstrations of a balanced design (every subject x object x task x behaviour x
-    ``repetitions``) from :func:`features.simulate.default_population` or given tables."""
+    ``repetitions``) from :func:`features.simulate.default_population` or given tables.
+
+    ``lasting`` (``{variable: rho}``, sample-level variables of a static ``network``): those
+    levels last -- the data come from ``network.lasting(...)`` (each such variable's own lag a
+    parent) with the rows lifted along time (:func:`hbm.tables.lift`: the same per-sample
+    marginals, a level lasting ``1 / (1 - rho)`` samples or more on average) and the subjects'
+    rows drawn at :func:`hbm.tables.lasting_concentrations` (so they differ as much as the
+    static rows at ``kappa`` say). ``persistence`` copies whole samples forward instead (the
+    older model, whose oracle is not exact)."""
     from features import simulate as sim
+    from hbm import tables
 
     net = network or eq1()
     pop = {n: np.asarray(t, np.float32) for n, t in (population or sim.default_population(net)).items()}
+    gen, gen_pop, conc = net, None, None
+    if lasting:
+        if net.dynamic:
+            raise ValueError(f"lasting: network {net.name!r} has lags already ({net.lag_links}); give its static "
+                             f"counterpart")
+        if persistence:
+            raise ValueError("lasting and persistence are two models of lasting levels: choose one")
+        rhos = {str(v): float(r) for v, r in lasting.items()}
+        gen = net.lasting(tuple(rhos))
+        gen_pop = {n: np.asarray(t, np.float32) for n, t in tables.lift(gen, pop, rhos).items()}
+        conc = tables.lasting_concentrations(gen, kappa, rhos)
     names = tuple(f"s{i + 1}" for i in range(subjects))
     k_levels, k_render = jax.random.split(key)
-    levels, own = sim.paper_levels(net, pop, k_levels, subjects=names, repetitions=repetitions,
-                                   n_samples=n_samples, kappa=kappa, persistence=persistence)
+    levels, own = sim.paper_levels(gen, gen_pop or pop, k_levels, subjects=names, repetitions=repetitions,
+                                   n_samples=n_samples, kappa=kappa if conc is None else conc,
+                                   persistence=persistence)
     dataset = sim.render(levels, k_render)
     settings = {"subjects": subjects, "repetitions": repetitions, "n_samples": n_samples, "kappa": kappa,
-                "persistence": persistence, "trials": int(levels.sizes["trial"])}
-    return Simulation(net, levels, dataset, pop, own, settings)
+                "persistence": persistence, "lasting": dict(lasting or {}), "trials": int(levels.sizes["trial"])}
+    return Simulation(net, levels, dataset, pop, own, settings, gen if lasting else None, gen_pop, conc)
 
 
 def continuous_features(dataset, rate: float = 30.0) -> list:
@@ -93,7 +134,8 @@ def paper_study(network: Network | None = None, priors: Sequence[str] = PRIORS, 
 
 
 def loso(network: Network, items: Sequence, key: jax.Array, *, priors: Sequence[str] = PRIORS,
-         population: Mapping | None = None, subject_tables: Mapping | None = None, kappa: float | None = None,
+         population: Mapping | None = None, subject_tables: Mapping | None = None, kappa=None,
+         truth: Mapping | None = None,
          n_draws: int = 400, new_subject_draws: int = 4000, oracle_draws: int = 4000, method: str = "range",
          mcmc: Mapping | None = None, progress: bool = True, say: Callable[[str], None] = _say):
     """Leave-one-subject-out answers of every trial for each prior: the paper's study
@@ -108,6 +150,8 @@ def loso(network: Network, items: Sequence, key: jax.Array, *, priors: Sequence[
         population, subject_tables, kappa: the true tables and subject concentration, when known
             (simulation): they give the ``population_plugin``, ``own_tables`` and (with a finite
             ``kappa``) ``oracle_new_subject`` references.
+        truth: instead, the generating model as :attr:`Simulation.truth` gives it
+            (``network``, ``population``, ``subjects``, ``kappa``; see :func:`hbm.pipeline.run`).
         n_draws: Monte Carlo budget per answer for the pooled priors (table draws; particles per
             hypothesis where a latent sample variable is integrated, :mod:`hbm.particles`).
         new_subject_draws: the same for a new subject under the hierarchical prior.
@@ -126,29 +170,61 @@ def loso(network: Network, items: Sequence, key: jax.Array, *, priors: Sequence[
     study = paper_study(network, priors, n_draws, new_subject_draws, method, mcmc)
     study = dataclasses.replace(study, inference={**dict(study.inference), "oracle_draws": int(oracle_draws)})
     dataset = Dataset(tuple(c.resampled.trial for c in items), paper_rig())
-    truth = None if population is None else {"population": population, "subjects": subject_tables, "kappa": kappa}
+    if truth is not None and population is not None:
+        raise ValueError("loso: give the truth as truth= or as population=, subject_tables=, kappa=, not both")
+    if truth is None and population is not None:
+        truth = {"population": population, "subjects": subject_tables, "kappa": kappa}
     r = pipeline.run(study, dataset, key, truth=truth, items=items, full_fit=True, progress=progress, say=say)
     r.settings.update({"method": method,
                        "mcmc": {k: study.setting(k) for k in ("num_warmup", "num_samples", "num_chains")}})
     return r
 
 
-def save_truth(population: Mapping, subject_tables: Mapping, path, settings: Mapping | None = None) -> None:
-    """The simulator's true tables as JSON (nested lists)."""
+def save_truth(population: Mapping, subject_tables: Mapping, path, settings: Mapping | None = None, *,
+               network: Network | None = None, kappa: Mapping | None = None,
+               stationary: Mapping | None = None) -> None:
+    """The simulator's true tables as JSON (nested lists). Where the generating network is not
+    the study's (levels that last): ``network`` (its spec), ``kappa`` (the subjects' row
+    concentrations per table) and ``stationary`` (the study network's tables, the per-sample
+    marginals, which figures compare the learnt tables with)."""
     import json
     from pathlib import Path
 
-    Path(path).write_text(json.dumps({
-        "kind": "grasp-hbm-truth",
-        "population": {n: np.asarray(t).tolist() for n, t in population.items()},
-        "subjects": {s: {n: np.asarray(t).tolist() for n, t in tabs.items()} for s, tabs in subject_tables.items()},
-        "settings": dict(settings or {})}))
+    from hbm.networks import to_spec
+
+    d = {"kind": "grasp-hbm-truth",
+         "population": {n: np.asarray(t).tolist() for n, t in population.items()},
+         "subjects": {s: {n: np.asarray(t).tolist() for n, t in tabs.items()} for s, tabs in subject_tables.items()},
+         "settings": dict(settings or {})}
+    if network is not None:
+        d["network"] = {"name": network.name, "variables": to_spec(network)}
+    if kappa is not None:
+        d["kappa_rows"] = {n: np.asarray(k, np.float64).tolist() for n, k in kappa.items()}
+    if stationary is not None:
+        d["stationary"] = {n: np.asarray(t).tolist() for n, t in stationary.items()}
+    Path(path).write_text(json.dumps(d))
+
+
+def save_simulation_truth(sim: Simulation, path, settings: Mapping | None = None) -> None:
+    """:func:`save_truth` of a :class:`Simulation`: the generator's tables, and where it is not
+    the study's network, its spec, row concentrations and the stationary tables."""
+    t = sim.truth
+    if sim.generator is None:
+        save_truth(sim.population, sim.subject_tables, path, settings if settings is not None else sim.settings)
+    else:
+        save_truth(t["population"], t["subjects"], path, settings if settings is not None else sim.settings,
+                   network=t["network"], kappa=t["kappa"], stationary=sim.population)
 
 
 def load_truth(path) -> dict:
-    """``{"population": {name: array}, "subjects": {subject: {name: array}}, "settings": ...}``."""
+    """``{"population": {name: array}, "subjects": {subject: {name: array}}, "settings": ...,
+    "kappa": ...}``, and where the file has them ``"network"`` (the generating network),
+    ``"stationary"`` (the study network's tables, for figures); ``kappa`` is per table and row
+    where the file's ``kappa_rows`` say so."""
     import json
     from pathlib import Path
+
+    from hbm.networks import from_spec
 
     try:
         d = json.loads(Path(path).read_text(encoding="utf-8-sig"))
@@ -158,15 +234,32 @@ def load_truth(path) -> dict:
                "settings": d.get("settings", {})}
         kappa = out["settings"].get("kappa") if isinstance(out["settings"], dict) else None
         out["kappa"] = None if kappa is None else float(kappa)
+        if "network" in d:
+            out["network"] = from_spec(d["network"]["variables"], str(d["network"].get("name", "generator")))
+        if "stationary" in d:
+            out["stationary"] = {n: _table(path, "stationary", n, t) for n, t in d["stationary"].items()}
     except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, AttributeError, ValueError) as e:
         if isinstance(e, ValueError) and str(e).startswith(str(path)):
             raise
         raise ValueError(f"{path}: not a truth file ({type(e).__name__}: {e})") from None
     if out["kappa"] is not None and not (np.isfinite(out["kappa"]) and out["kappa"] > 0):
         out["kappa"] = None  # subjects identical to the population (kappa = inf): no new-subject oracle
+    if "kappa_rows" in d and out["kappa"] is not None:
+        out["kappa"] = {n: _concentration(path, n, k) for n, k in d["kappa_rows"].items()}
     if d.get("kind", "grasp-hbm-truth") != "grasp-hbm-truth":
         raise ValueError(f"{path}: not a truth file (kind {d.get('kind')!r})")
     return out
+
+
+def _concentration(path, name: str, rows) -> np.ndarray:
+    """A table's row concentrations read from a file: finite and > 0."""
+    try:
+        k = np.asarray(rows, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{path}: kappa_rows of table {name!r} is not a nested list of numbers") from None
+    if not np.isfinite(k).all() or (k <= 0).any():
+        raise ValueError(f"{path}: kappa_rows of table {name!r} has a value that is not finite and > 0")
+    return k
 
 
 def _table(path, part: str, name: str, rows) -> np.ndarray:
@@ -189,4 +282,5 @@ def _table(path, part: str, name: str, rows) -> np.ndarray:
     return t
 
 
-__all__ = ["simulate", "Simulation", "continuous_features", "paper_study", "loso", "save_truth", "load_truth"]
+__all__ = ["simulate", "Simulation", "continuous_features", "paper_study", "loso", "save_truth", "save_simulation_truth",
+           "load_truth"]

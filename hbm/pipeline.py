@@ -362,6 +362,31 @@ def choose_temper(study: Study, prior: str, data, mask, subjects, key: jax.Array
     return grid[int(np.argmin(loss))], {f"{tau:g}": float(v) for tau, v in zip(grid, loss)}
 
 
+def _truth_network(study: Study, truth: Mapping):
+    """The network of the true tables: ``truth["network"]``, or the study's. It must hold the
+    study's evidence and targets with the same states, or the references would answer another
+    question."""
+    tnet = truth.get("network") or study.network
+    if tnet is study.network:
+        return tnet
+    for n in tuple(study.evidence) + tuple(study.targets):
+        if n not in tnet.names:
+            raise ValueError(f"truth: network {tnet.name!r} has no variable {n!r}, which study {study.name!r} "
+                             f"reads; the references need every evidence and target variable")
+        if tnet[n].states != study.network[n].states or tnet.plate(n) != study.network.plate(n):
+            raise ValueError(f"truth: variable {n!r} of network {tnet.name!r} has states {tnet[n].states} "
+                             f"({tnet.plate(n)}), study {study.name!r} {study.network[n].states} "
+                             f"({study.network.plate(n)})")
+    return tnet
+
+
+def _finite_kappa(kappa) -> bool:
+    """A concentration that gives a new subject's tables: finite, per row where it is per row."""
+    if isinstance(kappa, Mapping):
+        return all(np.isfinite(np.asarray(v, np.float64)).all() for v in kappa.values())
+    return bool(np.isfinite(kappa))
+
+
 def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None = None,
         truth: Mapping | None = None, items: Sequence | None = None, full_fit: bool = False,
         on_fold: Callable | None = None, progress: bool = True,
@@ -372,8 +397,14 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
         key: PRNG key of everything random (MCMC, EM starts, table draws); equal keys give equal
             results.
         priors: override the study's priors.
-        truth: ``{"population": tables, "subjects": {subject: tables}}`` when known: adds the
-            ``population_plugin`` and (with ``subjects``) ``own_tables`` references.
+        truth: ``{"population": tables, "subjects": {subject: tables}, "kappa": ...}`` when
+            known (a simulation): adds the ``population_plugin``, (with ``subjects``)
+            ``own_tables`` and (with a finite ``kappa``, one number or per table and row as
+            :func:`hbm.tables.row_concentrations`) ``oracle_new_subject`` references. With
+            ``"network"``, the tables are that network's -- the one that generated the data
+            (say, the study's network with levels that last, :meth:`Network.lasting`) -- and
+            the references are its answers to the same evidence: it must have the study's
+            evidence and target variables, with their states.
         items: the trials' continuous features (:func:`features.spec.continuous`), when already
             computed.
         full_fit: also learn every prior from all trials (``result.fits``; the hierarchical one
@@ -396,6 +427,7 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
     pooled_over_folds = [p for p in priors if prior_of[p].hierarchical and not study.latent]
     check_dataset(study, dataset)
     net, targets = study.network, study.targets
+    tnet = net if truth is None else _truth_network(study, truth)
     trials = list(dataset)
     fold_list = folds(study, trials)
     codes = trial_codes(study, trials)
@@ -444,8 +476,8 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
     if truth is not None:
         refs["population_plugin"] = np.full(shape, np.nan, np.float32)
         kappa = truth.get("kappa")
-        if kappa is not None and np.isfinite(kappa):
-            oracle = collapsed.known(net, truth["population"], float(kappa))
+        if kappa is not None and _finite_kappa(kappa):
+            oracle = collapsed.known(tnet, truth["population"], kappa if isinstance(kappa, Mapping) else float(kappa))
             refs["oracle_new_subject"] = np.full(shape, np.nan, np.float32)
             ref_se["oracle_new_subject"] = np.full(shape, np.nan, np.float32)
         if truth.get("subjects") is not None:
@@ -538,18 +570,20 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
             if notes:
                 base_notes.setdefault(b, {})[name] = notes
             spent.append(f"baseline {b} {time.perf_counter() - tb:.1f} s")
+        tr = time.perf_counter()
         if oracle is not None:
             o = collapsed.predictive(oracle, ev, targets, key=jax.random.fold_in(kf, 7919),
                                      n_draws=study.setting("oracle_draws"), mask=qmask)
             refs["oracle_new_subject"][test], ref_se["oracle_new_subject"][test] = o.mean, o.se
+            spent.append(f"oracle {time.perf_counter() - tr:.1f} s")
         if truth is not None:
             refs["population_plugin"][test] = np.asarray(
-                infer.filter(net, truth["population"], ev, targets, semantics="trial", mask=qmask))
+                infer.filter(tnet, truth["population"], ev, targets, semantics="trial", mask=qmask))
             for s in sorted(set(subj[test].tolist())) if "own_tables" in refs else ():
                 rows = np.flatnonzero(subj[test] == s)
                 ev_s = {k: v[rows] for k, v in ev.items()}
                 refs["own_tables"][test[rows]] = np.asarray(
-                    infer.filter(net, truth["subjects"][s], ev_s, targets, semantics="trial", mask=qmask[rows]))
+                    infer.filter(tnet, truth["subjects"][s], ev_s, targets, semantics="trial", mask=qmask[rows]))
         say(f"  [fold {i + 1}/{len(per_fold)}] {name}: {len(test)} held out, {len(train)} training; "
             + ", ".join(spent))
     timings["classify_s"] = time.perf_counter() - t2

@@ -147,7 +147,7 @@ def log_evidence_trial(network, tables, trial_ev, sample_ev):
     return top + np.log(np.exp(cum - top).sum(0))
 
 
-def dirichlet_trial(network, components, trial_ev, sample_ev, query, mask=None):
+def dirichlet_trial(network, components, trial_ev, sample_ev, query, mask=None, gaps=False):
     """Answers after each sample of one trial when every table row is Dirichlet: the exact
     posterior predictive ``P(query | evidence so far)``, every row integrated analytically.
 
@@ -157,7 +157,10 @@ def dirichlet_trial(network, components, trial_ev, sample_ev, query, mask=None):
     Dirichlet-multinomial factor ``B(a + n) / B(a)``. Variables in neither ``trial_ev`` nor
     ``sample_ev`` are latent (barren ones too: their factors integrate to one anyway). Returns
     ``(time, |q1|, ...)``. Of a dynamic network, a lagged parent is read at the previous valid
-    sample (``<start>`` at the first): exact when the mask only cuts the grasp's end.
+    sample (``<start>`` at the first): exact when the mask only cuts the grasp's end. With
+    ``gaps``, a masked sample is a sample whose every variable is unobserved instead (enumerated
+    too): the exact answer of a dynamic network whose mask has gaps; the answer at a masked
+    sample is the one after the last valid sample before it.
     """
     from math import lgamma
 
@@ -175,18 +178,23 @@ def dirichlet_trial(network, components, trial_ev, sample_ev, query, mask=None):
         return sum(lgamma(x) for x in a) - lgamma(sum(a))
 
     for t in range(n_t):
-        valid = [s for s in range(t + 1) if mask[s]]
+        if gaps:
+            seen = [s for s in range(t + 1) if mask[s]]
+            valid = list(range(seen[-1] + 1)) if seen else []
+        else:
+            valid = [s for s in range(t + 1) if mask[s]]
+        hid = [latent if mask[s] else list(sample_vars) for s in valid]  # unobserved at each sample
         num = np.zeros(out.shape[1:])
         for h in configurations(network, hidden_t):
             a_t = dict(trial_ev, **h)
-            for seq in itertools.product(*(range(network[z].card) for z in latent for _ in valid)):
+            for seq in itertools.product(*(range(network[z].card) for i in range(len(valid)) for z in hid[i])):
                 it = iter(seq)
                 per_sample = []
-                for _s in valid:
-                    per_sample.append({z: next(it) for z in latent})
+                for i in range(len(valid)):
+                    per_sample.append({z: next(it) for z in hid[i]})
                 # counts of every table cell over this trial
                 counts = {v.name: {} for v in network.variables}
-                at = [dict(a_t, **{n: int(sample_ev[n][s]) for n in sample_ev}, **per_sample[i])
+                at = [dict(a_t, **{n: int(sample_ev[n][s]) for n in sample_ev if mask[s]}, **per_sample[i])
                       for i, s in enumerate(valid)]
                 for v in network.variables:
                     for i, r in enumerate([a_t] if v.plate == "trial" else at):

@@ -88,6 +88,17 @@ def test_demo_refuses_non_empty_output_and_bad_priors(tmp_path, capsys):
     assert not (tmp_path / "new").exists()
 
 
+def test_demo_lasting_option_is_checked_before_anything_is_written(tmp_path, capsys):
+    for args, needle in ((["--lasting", "V=1.5"], "RHO in [0, 1)"), (["--lasting", "V"], "expected VAR=RHO"),
+                         (["--lasting", "B=0.5"], "not sample-level variables"),
+                         (["--lasting", "V=0.5", "V=0.6"], "given twice"),
+                         (["--lasting", "V=0.5", "--persistence", "0.3"], "two models")):
+        assert cli.main(["demo", "--out", str(tmp_path / "new"), *args]) == 2, args
+        err = capsys.readouterr().err.strip()
+        assert needle in err and len(err.splitlines()) == 1, (args, err)
+        assert not (tmp_path / "new").exists()
+
+
 def test_every_subcommand_has_help(capsys):
     for sub in ("simulate", "features", "fit", "classify", "evaluate", "report", "demo"):
         with pytest.raises(SystemExit) as e:

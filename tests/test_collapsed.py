@@ -176,6 +176,66 @@ def test_a_gap_in_one_grasp_leaves_the_others_exact(rng, key):
     assert np.isfinite(pred.mean).all()
 
 
+def test_sample_groups_split_what_shares_no_row_and_no_latent_link():
+    net = networks.eq1().lasting(("V",))
+    assert sorted(collapsed.sample_groups(net)) == [("P", "F1", "F2", "F3"), ("V",), ("X",)]
+    assert sorted(collapsed.sample_groups(networks.eq1_dynamic())) == [("P", "F1", "F2", "F3"), ("V",), ("X",)]
+    assert collapsed.sample_groups(networks.grasp_network(force_velocity=True)) == [("P", "F1", "F2", "F3", "V"),
+                                                                                   ("X",)]
+
+
+def _gap_network():
+    """A second study's network: a grip and its outcome, a latent phase with an observed child,
+    and a speed that lasts (its own lag), depending on the outcome."""
+    return Network((Variable("grip", ("pinch", "power"), "trial"),
+                    Variable("ok", ("no", "yes"), "trial", ("grip",)),
+                    Variable("phase", ("reach", "hold"), "sample", ("grip", "ok")),
+                    Variable("emg", ("off", "on", "max"), "sample", ("phase",)),
+                    Variable("speed", ("slow", "fast"), "sample", ("speed[t-1]", "ok"))), name="gap_rig")
+
+
+def test_a_gap_inside_a_grasp_is_exact_in_the_limit_with_the_lagged_part_factored_out(rng, key):
+    """A gap in the mask leaves the lagged speed unobserved there. Of one component (a new
+    subject under known concentrations: the oracle), the static part (phase, emg) is
+    integrated as any static network and only the speed's own rows are drawn: within a few
+    standard errors of the enumeration with the gap samples latent, with errors far below those
+    of drawing every table (the older path)."""
+    net = _gap_network()
+    conc = _conc(net, rng, 1, scale=6.0)
+    n, t = 3, 5
+    ev = {"emg": rng.integers(0, 3, (n, t)), "speed": rng.integers(0, 2, (n, t))}
+    ev["speed"][0] = [0, 0, 1, 1, 1]
+    mask = np.ones((n, t), bool)
+    mask[0, 2] = False        # a gap inside
+    mask[1, 0] = False        # lost at the start
+    mask[2, 1:3] = False      # a longer gap
+    pred = collapsed.predictive(collapsed.DirichletTables(net, conc), ev, ("grip", "ok"), key=key, n_draws=4000,
+                                mask=mask)
+    whole = collapsed.infer.predictive(net, collapsed.DirichletTables(net, conc).sample(key, 4000), ev,
+                                       ("grip", "ok"), mask=mask)
+    comps = [{k: v[0] for k, v in conc.items()}]
+    for i in range(n):
+        want = oracle.dirichlet_trial(net, comps, {}, {k: v[i] for k, v in ev.items()}, ("grip", "ok"), mask[i],
+                                      gaps=True)
+        err = np.abs(pred.mean[i] - want)
+        assert np.all(err <= 4.5 * pred.se[i] + 2e-4), (i, err.max(), pred.se[i].max())
+        assert np.abs(whole.mean[i] - want).max() <= 4.5 * whole.se[i].max() + 2e-4  # the older path agrees
+    # the answer at a masked sample is the one after the last valid sample before it
+    np.testing.assert_allclose(pred.mean[0, 2], pred.mean[0, 1], atol=1e-6)
+    # a long grasp under concentrated rows (a new subject at a kappa of ~50): drawing only the
+    # speed's rows leaves a smaller error than drawing every table (here ~0.5x; on the demo's
+    # gappy grasps 6x, docs/results.md)
+    conc = {k: 25.0 * v / v.sum(-1, keepdims=True) * v.shape[-1] for k, v in conc.items()}
+    n, t = 4, 60
+    ev = {"emg": rng.integers(0, 3, (n, t)), "speed": np.repeat(rng.integers(0, 2, (n, t // 10)), 10, axis=1)}
+    mask = np.ones((n, t), bool)
+    mask[:, 20:23] = False
+    tabs = collapsed.DirichletTables(net, conc)
+    pred = collapsed.predictive(tabs, ev, ("grip", "ok"), key=key, n_draws=2000, mask=mask)
+    whole = collapsed.infer.predictive(net, tabs.sample(key, 2000), ev, ("grip", "ok"), mask=mask)
+    assert pred.se[:, -1].max() < whole.se[:, -1].max(), (pred.se[:, -1].max(), whole.se[:, -1].max())
+
+
 def test_dynamic_latent_chain_is_sampled_and_converges(rng, key):
     """P latent in eq1_dynamic: P[t-1] is not observed, so the tables are drawn and weighted
     (hbm.infer.predictive); within a few standard errors of the enumeration of every P sequence

@@ -128,3 +128,37 @@ def test_the_levels_come_with_the_subject_tables_they_were_drawn_from():
             np.testing.assert_array_equal(sim.subject_tables[s][n], replay[s][n])
     assert sim.levels.equals(simulate.simulate_levels(EQ1, POP, jax.random.key(6), subjects=("a", "b"),
                                                       repetitions=1, n_samples=5))
+
+
+def test_a_simulation_whose_levels_last_keeps_its_generator_in_truth_json(tmp_path):
+    """evaluation.simulate(lasting=...): the data come from Eq. 1 with V's own lag, subjects
+    drawn at the lasting concentrations; the truth file keeps that network, its per-row kappa
+    and the stationary tables (what the figures compare Eq. 1's learnt tables with), and reads
+    back the same; a bad kappa row is named."""
+    import json
+
+    from hbm import evaluation
+
+    sim = evaluation.simulate(jax.random.key(0), 2, 1, 30, lasting={"V": 0.9})
+    gen = sim.truth["network"]
+    assert gen.parents("V")[0] == "V[t-1]" and sim.network.name == "eq1"
+    assert sim.truth["population"]["V"].shape == gen.table_shape("V")
+    np.testing.assert_allclose(sim.truth["kappa"]["V"][:2], 500.0)  # kappa / (1 - rho) where a level lasts
+    np.testing.assert_allclose(sim.truth["kappa"]["V"][2], 50.0)  # kappa at <start>
+    runs = np.mean(sim.levels["V"].values[:, 1:] == sim.levels["V"].values[:, :-1])
+    assert runs > 0.85  # the level lasts (rho = 0.9 plus the chance of drawing the same level)
+    path = tmp_path / "truth.json"
+    evaluation.save_simulation_truth(sim, path)
+    back = evaluation.load_truth(path)
+    assert back["network"].parents("V") == gen.parents("V")
+    for n in gen.names:
+        np.testing.assert_allclose(back["population"][n], sim.truth["population"][n], rtol=1e-6)
+        np.testing.assert_allclose(back["kappa"][n], sim.truth["kappa"][n])
+        np.testing.assert_allclose(back["stationary"][n], sim.population[n], rtol=1e-6)
+    d = json.loads(path.read_text())
+    d["kappa_rows"]["V"][0][0][0][0] = -1.0
+    path.write_text(json.dumps(d))
+    with pytest.raises(ValueError, match="kappa_rows of table 'V'"):
+        evaluation.load_truth(path)
+    with pytest.raises(ValueError, match="two models"):
+        evaluation.simulate(jax.random.key(0), 2, 1, 30, persistence=0.5, lasting={"V": 0.9})

@@ -382,6 +382,43 @@ def test_a_latent_sample_variable_is_learnt_with_it_summed_out(key):
     assert acc >= 0.6 and ref >= acc - 0.15, (acc, ref)
 
 
+def test_references_are_the_answers_of_the_network_that_generated_the_data(key):
+    """A second study (the flex glove: no pressure, no position, five grasp types): its data
+    generated with the thumb's level lasting (``thumb | thumb[t-1], grasp``, subjects' rows at
+    hbm.tables.lasting_concentrations), learnt with the study's own static network. The
+    references are the generator's answers to the same evidence: the plug-in is its exact
+    filter, the oracle its new-subject predictive (exact: every lag observed). A truth network
+    that lacks a variable the study reads is refused before any work, naming it."""
+    from hbm import collapsed, infer, tables
+
+    st = dataclasses.replace(hs.load("flex_glove"), priors=("uniform",), inference={"n_draws": 20})
+    gen = st.network.lasting(("thumb",))
+    conc = tables.lasting_concentrations(gen, 30.0, {"thumb": 0.8})
+    sim = simulate.simulate_study(dataclasses.replace(st, network=gen), jax.random.key(7), subjects=3, repetitions=1,
+                                  n_samples=30, kappa=conc, persistence=0.8)
+    truth = {"network": gen, "population": sim.population, "subjects": sim.subject_tables, "kappa": conc}
+    res = pipeline.run(st, sim.dataset, key, truth=truth, say=lambda m: None)
+    assert set(res.references) == {"population_plugin", "own_tables", "oracle_new_subject"}
+    trials = list(sim.dataset)
+    subj = np.array([t.subject for t in trials])
+    test, train = np.flatnonzero(subj == "s2"), np.flatnonzero(subj != "s2")
+    items = spec.continuous(sim.dataset, st.features)
+    disc = spec.fit([items[j] for j in train], st.features, sim.dataset.rig)
+    ev, qmask = pipeline.query_evidence(st, spec.feature_set(items, disc, st.features), test,
+                                        pipeline.trial_codes(st, trials))
+    want = infer.filter(gen, sim.population, ev, st.targets, semantics="trial", mask=qmask)
+    np.testing.assert_allclose(res.references["population_plugin"][test], want, atol=2e-6)
+    own = infer.filter(gen, sim.subject_tables["s2"], ev, st.targets, semantics="trial", mask=qmask)
+    np.testing.assert_allclose(res.references["own_tables"][test], own, atol=2e-6)
+    orc = collapsed.predictive(collapsed.known(gen, sim.population, conc), ev, st.targets, key=key, n_draws=4,
+                               mask=qmask)
+    np.testing.assert_array_equal(orc.se, 0.0)  # the thumb's lag is observed: exact
+    np.testing.assert_allclose(res.references["oracle_new_subject"][test], orc.mean, atol=2e-6)
+    bad = {**truth, "network": type(gen)(tuple(v for v in gen.variables if v.name != "little"), name="no_little")}
+    with pytest.raises(ValueError, match="no variable 'little'"):
+        pipeline.run(st, sim.dataset, key, truth=bad, say=lambda m: None)
+
+
 def test_folds_of_every_kind():
     trials = [flex_trial(f"t{i}", repetition=str(i % 3)) for i in range(9)]
     trials = [dataclasses.replace(t, subject=f"s{i % 2}") for i, t in enumerate(trials)]
