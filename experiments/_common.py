@@ -16,8 +16,9 @@ def add_data_args(ap: argparse.ArgumentParser, reps: int = 3) -> None:
     ap.add_argument("--samples", type=int, default=90, help="simulated samples per trial (30 Hz)")
     ap.add_argument("--kappa", type=float, default=50.0, help="simulated subject concentration")
     ap.add_argument("--persistence", type=float, default=0.0, help="simulated sample persistence")
-    ap.add_argument("--lasting", nargs="+", default=["none"], metavar="VAR=RHO",
-                    help="simulated levels that last, each with its own lag (grasp-hbm demo --lasting)")
+    ap.add_argument("--lasting", nargs="+", default=None, metavar="VAR=RHO",
+                    help="simulated levels that last, each with its own lag (grasp-hbm demo --lasting; default the "
+                         "demo's, V=0.9; 'none': samples independent given the trial)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--table-draws", type=int, default=400)
     ap.add_argument("--new-subject-draws", type=int, default=8000, help="the demo's (hbm/cli.py: the MC target)")
@@ -55,8 +56,6 @@ def run_loso(args, priors, seed: int | None = None, persistence: float | None = 
 
     seed = args.seed if seed is None else seed
     k_sim, k_loso = jax.random.split(jax.random.key(seed))
-    from hbm.cli import _lasting
-
     truth = None
     if args.data is not None:
         from features.data import load
@@ -68,7 +67,7 @@ def run_loso(args, priors, seed: int | None = None, persistence: float | None = 
     else:
         sim = evaluation.simulate(k_sim, args.subjects, args.reps, args.samples, args.kappa,
                                   args.persistence if persistence is None else persistence,
-                                  lasting=_lasting(getattr(args, "lasting", ["none"])))
+                                  lasting=_lasting_of(args, persistence))
         dataset, network, sim_settings = sim.dataset, sim.network, sim.settings
         truth = sim.truth
     items = evaluation.continuous_features(dataset)
@@ -80,6 +79,22 @@ def run_loso(args, priors, seed: int | None = None, persistence: float | None = 
     res.settings["seed"] = seed
     m = pipeline.scores(res, np.random.default_rng(seed), n_boot=args.bootstrap)
     return res, m
+
+
+def _lasting_of(args, persistence) -> dict:
+    """``--lasting`` as the demo reads it: its default unless a sample persistence is asked for
+    (``--persistence``, or a script's sweep over it, whose rho = 0 means independent samples)."""
+    from hbm.cli import DEMO_LASTING, _lasting
+
+    given = getattr(args, "lasting", None)
+    pers = args.persistence if persistence is None else persistence
+    if given is None:
+        return {} if (pers or persistence is not None) else dict(DEMO_LASTING)
+    out = _lasting(given)
+    if out and pers:
+        print("error: --lasting and --persistence are two models of lasting levels: give one", file=sys.stderr)
+        raise SystemExit(2)
+    return out
 
 
 def first_target(m: dict, prior: str | None = None, semantics: str = "trial") -> dict:

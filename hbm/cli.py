@@ -109,6 +109,12 @@ def _check_priors(names) -> tuple:
     return tuple(out)
 
 
+#: The demo's simulated motion (``--lasting``): a velocity level lasts >= 1 / (1 - 0.9) samples,
+#: 0.33 s at 30 Hz, on average -- a hand does not change speed every 33 ms (issue 10, item 4;
+#: docs/results.md). The learners still use Eq. 1, which counts those samples as independent.
+DEMO_LASTING = {"V": 0.9}
+
+
 _COUNTS = ("subjects", "reps", "samples", "warmup", "draws", "chains", "table_draws", "new_subject_draws",
            "num_warmup", "num_samples", "num_chains", "n_draws", "bootstrap")
 
@@ -127,11 +133,15 @@ def _check_options(a) -> None:
     pers = getattr(a, "persistence", None)
     if pers is not None and not 0 <= pers < 1:
         _fail(f"--persistence must be in [0, 1), got {pers}")
-    if getattr(a, "lasting", None) is not None:
-        a.lasting = _lasting(a.lasting)
-        if a.lasting and getattr(a, "persistence", 0):
+    if hasattr(a, "lasting"):
+        given = a.lasting is not None
+        if not given:  # the paper's default, unless another model of lasting levels is asked for
+            a.lasting = {} if getattr(a, "persistence", 0) or getattr(a, "study", None) else dict(DEMO_LASTING)
+        else:
+            a.lasting = _lasting(a.lasting)
+        if given and a.lasting and getattr(a, "persistence", 0):
             _fail("--lasting and --persistence are two models of lasting levels: give one")
-        if a.lasting and getattr(a, "study", None):
+        if given and a.lasting and getattr(a, "study", None):
             _fail("--lasting is for the paper's simulation; a study's own dynamic network lasts with --persistence")
         if a.lasting:
             from hbm.networks import eq1
@@ -733,10 +743,11 @@ def _sim_args(p, reps=3):
     p.add_argument("--kappa", type=float, default=50.0, help="subject concentration around the population tables")
     p.add_argument("--persistence", type=float, default=0.0, help="persistence rho in [0, 1): a sample repeats the last levels with probability rho (a "
                         "dynamic study's network: each level with its own lag stays with probability rho more)")
-    p.add_argument("--lasting", nargs="+", default=["none"], metavar="VAR=RHO",
-                   help="the paper's simulation: these sample-level levels last, each with its own lag (V=0.9: a "
-                        "velocity level lasts >= 1/(1-0.9) samples on average, the per-sample marginals kept); the "
-                        "references use that generating network. 'none' (default): samples independent given the trial")
+    p.add_argument("--lasting", nargs="+", default=None, metavar="VAR=RHO",
+                   help="the paper's simulation: these sample-level levels last, each with its own lag (V=0.9, the "
+                        "default: a velocity level lasts >= 1/(1-0.9) samples, 0.33 s, on average; the per-sample "
+                        "marginals kept); the references use that generating network. 'none': samples independent "
+                        "given the trial, Eq. 1's own assumption")
     p.add_argument("--seed", type=int, default=0, help="seed of everything random (default 0)")
 
 
