@@ -1,6 +1,7 @@
 """Monte Carlo error of the new-subject predictive on the demo's data, measured.
 
-For each seed: simulate the demo's data (``grasp-hbm demo`` defaults), hold out one subject, fit
+For each seed: simulate the demo's data (``grasp-hbm demo`` defaults, its velocity lasting unless
+``--lasting none``), hold out one subject, fit
 the hierarchical prior on the others (the demo's NUTS settings), and answer the held-out grasps
 with a new subject's tables two ways at the same budget:
 
@@ -53,8 +54,10 @@ def one_seed(seed: int, args, say) -> dict:
     from features import spec as fspec
     from hbm import collapsed, evaluation, fit, infer, pipeline
 
+    from hbm.cli import DEMO_LASTING, _lasting
+
     k_sim, k_fit, k_ans = jax.random.split(jax.random.key(seed), 3)
-    sim = evaluation.simulate(k_sim)
+    sim = evaluation.simulate(k_sim, lasting=DEMO_LASTING if args.lasting is None else _lasting(args.lasting))
     items = evaluation.continuous_features(sim.dataset)
     study = evaluation.paper_study(sim.network, ("hierarchical",))
     trials = list(sim.dataset)
@@ -78,7 +81,8 @@ def one_seed(seed: int, args, say) -> dict:
     n = args.draws
     out = {"seed": seed, "held_out": held, "grasps": int(len(test)), "draws": n, "fit_s": t_fit}
     sources = {"hierarchical": collapsed.from_posterior(post),
-               "oracle_new_subject": collapsed.known(study.network, sim.population, float(sim.settings["kappa"]))}
+               "oracle_new_subject": collapsed.known(sim.truth["network"], sim.truth["population"],
+                                                     sim.truth["kappa"])}   # on the generating network
     keys = iter(jax.random.split(k_ans, 1000))
     for name, tables in sources.items():
         say(f"  seed {seed}: {name}: reference with {args.reference_factor * n} draws ...")
@@ -130,6 +134,8 @@ def main(argv=None) -> int:
     ap.add_argument("--reference-factor", type=int, default=25)
     ap.add_argument("--replicates", type=int, default=3)
     ap.add_argument("--grasps", type=int, default=0, help="only the first N held-out grasps (0: all)")
+    ap.add_argument("--lasting", nargs="+", default=None, metavar="VAR=RHO",
+                    help="simulated levels that last (default the demo's, V=0.9; 'none': independent samples)")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args(argv)
     results = []

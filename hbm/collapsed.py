@@ -257,16 +257,16 @@ def predictive(tables: DirichletTables, evidence: Mapping[str, object], query=("
     if not isinstance(tables, DirichletTables):
         raise TypeError(f"tables must be DirichletTables, got {type(tables).__name__}")
     network = tables.network
+    if method not in ("particles", "importance"):
+        raise ValueError(f"method must be 'particles' or 'importance', got {method!r}")
     if network.dynamic:
-        return _dynamic(tables, evidence, query, key=key, n_draws=n_draws, mask=mask, chunk=chunk)
+        return _dynamic(tables, evidence, query, key=key, n_draws=n_draws, mask=mask, chunk=chunk, method=method)
     query = infer._check_names(network, evidence, query)
     for q in query:
         if network.plate(q) != "trial":
             raise ValueError(f"query variable {q!r} is sample-level; the predictive answers trial-level questions")
     if int(n_draws) < 1:
         raise ValueError(f"n_draws must be >= 1, got {n_draws}")
-    if method not in ("particles", "importance"):
-        raise ValueError(f"method must be 'particles' or 'importance', got {method!r}")
     if method == "importance" and int(n_draws) < 2:
         raise ValueError(f"importance sampling needs n_draws >= 2 for its Monte Carlo error, got {n_draws}")
     ev = {n: np.asarray(infer._check_codes(network, n, e)) for n, e in evidence.items()}
@@ -321,7 +321,8 @@ def _spread(n: int, k: int) -> np.ndarray:
     return np.unique(np.linspace(0, n - 1, k).round().astype(int))
 
 
-def _dynamic(tables: DirichletTables, evidence: Mapping, query, *, key, n_draws, mask, chunk) -> infer.Predictive:
+def _dynamic(tables: DirichletTables, evidence: Mapping, query, *, key, n_draws, mask, chunk,
+             method: str = "particles") -> infer.Predictive:
     """:func:`predictive` of a dynamic network. When every lagged parent's variable is in the
     evidence and the mask only cuts a grasp's end, the lagged parent ``X[t-1]`` is an observed
     variable like any other -- ``X`` shifted by one sample, ``<start>`` first -- and the grasp is
@@ -345,7 +346,7 @@ def _dynamic(tables: DirichletTables, evidence: Mapping, query, *, key, n_draws,
         m = np.broadcast_to(m, full)
         cut = np.all(m[..., 1:] <= m[..., :-1], axis=-1) if m.dtype == bool else np.ones(full[:-1], bool)
         if not cut.all():  # each grasp on its own path: exact unless its mask has a gap
-            return _split(tables, ev, query, cut, m, full, key=key, n_draws=n_draws, chunk=chunk)
+            return _split(tables, ev, query, cut, m, full, key=key, n_draws=n_draws, chunk=chunk, method=method)
     names = set(network.names)
     alias = {}
     for p in lags:  # an identifier for each lagged reference
@@ -363,10 +364,11 @@ def _dynamic(tables: DirichletTables, evidence: Mapping, query, *, key, n_draws,
         x = ev[lag_source(p)]
         start = np.full(x.shape[:-1] + (1,), network[p].card - 1, x.dtype)
         ev[alias[p]] = np.concatenate([start, x[..., :-1]], axis=-1)
-    return predictive(DirichletTables(static, conc), ev, query, key=key, n_draws=n_draws, mask=mask, chunk=chunk)
+    return predictive(DirichletTables(static, conc), ev, query, key=key, n_draws=n_draws, mask=mask, chunk=chunk,
+                      method=method)
 
 
-def _split(tables, ev, query, cut, mask, full, *, key, n_draws, chunk) -> infer.Predictive:
+def _split(tables, ev, query, cut, mask, full, *, key, n_draws, chunk, method="particles") -> infer.Predictive:
     """:func:`_dynamic` for a batch in which some grasps' masks have gaps: those grasps get
     weighted draws, the others the exact path; the answers put back in batch order."""
     network = tables.network
@@ -384,9 +386,9 @@ def _split(tables, ev, query, cut, mask, full, *, key, n_draws, chunk) -> infer.
             continue
         sub = {n: e[rows] for n, e in ev_flat.items()}
         if ok[rows[0]]:
-            pr = _dynamic(tables, sub, query, key=k, n_draws=n_draws, mask=m_flat[rows], chunk=chunk)
+            pr = _dynamic(tables, sub, query, key=k, n_draws=n_draws, mask=m_flat[rows], chunk=chunk, method=method)
         else:
-            pr = _factored(tables, sub, query, m_flat[rows], key=k, n_draws=n_draws, chunk=chunk)
+            pr = _factored(tables, sub, query, m_flat[rows], key=k, n_draws=n_draws, chunk=chunk, method=method)
         mean[rows], ess[rows] = np.asarray(pr.mean), np.asarray(pr.ess)
         se[rows] = np.asarray(pr.se)
     return infer.Predictive(mean.reshape(batch + mean.shape[1:]), ess.reshape(batch + (t,)),
@@ -424,7 +426,8 @@ def _part(network: Network, names) -> Network:
     return Network(tuple(v for v in network.variables if v.name in keep), name=f"{network.name}_part")
 
 
-def _factored(tables: DirichletTables, ev: Mapping, query, mask, *, key, n_draws, chunk) -> infer.Predictive:
+def _factored(tables: DirichletTables, ev: Mapping, query, mask, *, key, n_draws, chunk,
+              method: str = "particles") -> infer.Predictive:
     """:func:`_dynamic` for grasps whose masks have gaps, so that a lagged variable is unobserved
     inside them. Of one component (known tables' distribution: the oracle), the sample-level
     groups without a lag (:func:`sample_groups`) are independent of the lagged ones given the
@@ -450,7 +453,7 @@ def _factored(tables: DirichletTables, ev: Mapping, query, mask, *, key, n_draws
     net_r, net_c = _part(network, rest), _part(network, chain)
     part_r = predictive(DirichletTables(net_r, {n: tables.concentration[n] for n in net_r.names}),
                         {**trial_ev, **{n: ev[n] for n in rest if n in ev}}, hidden, key=k_rest, n_draws=n_draws,
-                        mask=mask)
+                        mask=mask, method=method)
     tab_c = DirichletTables(net_c, {n: tables.concentration[n] for n in net_c.names})
     part_c = infer.predictive(net_c, tab_c.sample(k_chain, n_draws), {**trial_ev, **{n: ev[n] for n in chain if n in ev}},
                               hidden, mask=mask, chunk=chunk)
