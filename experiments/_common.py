@@ -67,7 +67,7 @@ def run_loso(args, priors, seed: int | None = None, persistence: float | None = 
     else:
         sim = evaluation.simulate(k_sim, args.subjects, args.reps, args.samples, args.kappa,
                                   args.persistence if persistence is None else persistence,
-                                  lasting=_lasting_of(args, persistence))
+                                  lasting=_levels(args))
         dataset, network, sim_settings = sim.dataset, sim.network, sim.settings
         truth = sim.truth
     items = evaluation.continuous_features(dataset)
@@ -81,20 +81,39 @@ def run_loso(args, priors, seed: int | None = None, persistence: float | None = 
     return res, m
 
 
-def _lasting_of(args, persistence) -> dict:
-    """``--lasting`` as the demo reads it: its default unless a sample persistence is asked for
-    (``--persistence``, or a script's sweep over it, whose rho = 0 means independent samples)."""
-    from hbm.cli import DEMO_LASTING, _lasting
+def _levels(args) -> dict:
+    if not hasattr(args, "lasting_levels"):
+        check_lasting(args)
+    return args.lasting_levels
+
+
+def check_lasting(args, sweep: bool = False) -> None:
+    """``--lasting`` checked before any work (one line and exit status 2 when it is bad), kept
+    as ``args.lasting_levels``: the demo's default unless a sample persistence is asked for.
+    ``sweep``: the script runs its own sweep over sample persistence (rho = 0 meaning independent
+    samples), so ``--lasting`` is refused and nothing lasts."""
+    from hbm.cli import DEMO_LASTING, UsageError, _lasting
+    from hbm.networks import eq1
 
     given = getattr(args, "lasting", None)
-    pers = args.persistence if persistence is None else persistence
-    if given is None:
-        return {} if (pers or persistence is not None) else dict(DEMO_LASTING)
-    out = _lasting(given)
-    if out and pers:
-        print("error: --lasting and --persistence are two models of lasting levels: give one", file=sys.stderr)
+    try:
+        if given is not None and sweep:
+            raise UsageError("--lasting: this script sweeps the sample persistence itself; run it without --lasting")
+        if given is None:
+            out = {} if (sweep or args.persistence) else dict(DEMO_LASTING)
+        else:
+            out = _lasting(given)
+            if out and args.persistence:
+                raise UsageError("--lasting and --persistence are two models of lasting levels: give one")
+        if out:
+            try:
+                eq1().lasting(tuple(out))
+            except ValueError as e:
+                raise UsageError(f"--lasting: {e}") from None
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2)
-    return out
+    args.lasting_levels = out
 
 
 def first_target(m: dict, prior: str | None = None, semantics: str = "trial") -> dict:

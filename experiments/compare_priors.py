@@ -17,7 +17,7 @@ from pathlib import Path
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from experiments._common import (add_data_args, check_out, check_priors, first_target, run_loso,  # noqa: E402
+from experiments._common import (add_data_args, check_lasting, check_out, check_priors, first_target, run_loso,  # noqa: E402
                                  staged, write_json)
 
 
@@ -32,6 +32,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", type=Path, help="directory for comparison.json and compare_priors.png")
     ap.add_argument("--force", action="store_true")
     args = ap.parse_args(argv)
+    check_lasting(args)
     check_out(args.out, args.force)
     priors = check_priors(args.priors)
     keys = ("log_loss", "accuracy", "ece")

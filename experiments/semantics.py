@@ -20,7 +20,7 @@ from pathlib import Path
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from experiments._common import add_data_args, check_out, check_priors, run_loso, write_json, staged  # noqa: E402
+from experiments._common import add_data_args, check_lasting, check_out, check_priors, run_loso, write_json, staged  # noqa: E402
 
 
 def main(argv=None) -> dict:
@@ -33,6 +33,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", type=Path, help="directory for semantics.json and semantics.png")
     ap.add_argument("--force", action="store_true")
     args = ap.parse_args(argv)
+    check_lasting(args, sweep=True)
     check_out(args.out, args.force)
     priors = check_priors(args.priors)
     out = {"priors": list(priors), "settings": {}}

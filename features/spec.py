@@ -305,6 +305,7 @@ class FeatureSpec:
 #: The span of the hand speed's Savitzky-Golay window (s): 9 samples at the paper's 30 Hz.
 SPEED_WINDOW_S = 0.3
 
+
 def window_samples(rate: float, seconds: float, polyorder: int | None = None) -> int:
     """A centred window (samples, odd) spanning about ``seconds`` at ``rate`` Hz: ``seconds *
     rate`` rounded to an integer (half to even), at least 1 -- at least ``polyorder + 1`` for a
@@ -386,13 +387,13 @@ def hand_speed(position: np.ndarray, valid: np.ndarray, rate: float, window: int
                trial_id: str = "?", stream: str = "position", max_gap: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Speed (m/s) of a ``(m, 3)`` position track from a Savitzky-Golay derivative.
 
-    Invalid samples are bridged by linear interpolation. A speed sample is valid when every
-    invalid run that reaches into its window is a short gap inside the track: at most
-    ``max_gap`` samples (default ``window // 2``, 4 at 30 Hz: a window over such a gap still
-    holds more measured positions than interpolated ones), with valid samples on both sides. A
-    camera that loses the hand for a few frames then costs no speed samples; a longer loss, or
-    one at the track's start or end (nothing to interpolate towards), invalidates every window
-    that reaches it. ``max_gap=0``: every window must be wholly valid.
+    Invalid samples are bridged by linear interpolation. A speed sample is valid when its
+    window holds at most ``max_gap`` invalid samples (default ``window // 2``, 4 at 30 Hz: more
+    measured positions than interpolated ones) and every invalid run reaching into it is a gap
+    inside the track, with valid samples on both sides. A camera that loses the hand for a few
+    frames then costs no speed samples; a longer loss, losses that add up within a window, or
+    one at the track's start or end (nothing to interpolate towards) invalidate every window
+    they reach. ``max_gap=0``: every window must be wholly valid.
 
     Raises:
         DataError: fewer samples than the window, naming the trial and stream.
@@ -417,9 +418,11 @@ def hand_speed(position: np.ndarray, valid: np.ndarray, rate: float, window: int
     speed = np.linalg.norm(vel, axis=1)
     unbridged = _unbridged(valid, max_gap)
     half = window // 2
-    bad = np.convolve(unbridged.astype(float), np.ones(window), mode="same") > 0
-    bad[:half] |= np.any(unbridged[:window])  # the edge windows are the first and last full ones
-    bad[-half:] |= np.any(unbridged[-window:])
+    lost = np.convolve((~valid).astype(float), np.ones(window), mode="same")   # interpolated, per window
+    bad = (np.convolve(unbridged.astype(float), np.ones(window), mode="same") > 0) | (lost > max_gap)
+    # the edge samples' windows are the first and last full ones
+    bad[:half] |= np.any(unbridged[:window]) or (~valid[:window]).sum() > max_gap
+    bad[-half:] |= np.any(unbridged[-window:]) or (~valid[-window:]).sum() > max_gap
     return speed, ~bad
 
 

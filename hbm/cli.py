@@ -581,10 +581,11 @@ def cmd_run(a) -> int:
             for n in tnet.names:
                 want = tnet.table_shape(n)
                 if n in tabs and tabs[n].shape != want:
-                    _fail(f"{truth_path}: {part} table {n!r} has shape {tabs[n].shape}; the study's network "
+                    _fail(f"{truth_path}: {part} table {n!r} has shape {tabs[n].shape}; network {tnet.name!r} "
                           f"needs {want} (the truth of another network? --truth none runs without references)")
         _say(f"true tables from {truth_path}: the references population_plugin, own_tables"
-             f"{' and oracle_new_subject' if truth.get('kappa') else ''} are computed")
+             f"{' and oracle_new_subject' if truth.get('kappa') is not None and pipeline._finite_kappa(truth['kappa']) else ''}"
+             f" are computed")
     if truth is not None:
         unknown = sorted(set(dataset.subjects) - set(truth["subjects"]))
         if unknown:

@@ -434,11 +434,14 @@ def _factored(tables: DirichletTables, ev: Mapping, query, mask, *, key, n_draws
     trial-level variables ``H``: ``P(H | data) ~ P(H | data_static) P(H | data_lagged) / P(H)``,
     every factor with the trial rows at their mean (exact: one trial reads each row once). The
     static part is integrated as any static network (exact rows, the particle filter for a
-    latent variable), the lagged part by weighted table draws of its own tables only
-    (:func:`hbm.infer.predictive`: few rows, so few draws carry it). The standard errors of the
-    two parts add in quadrature, relative to each answer. Several components (a hierarchical
-    posterior) couple the parts through the component: then the whole network's tables are
-    drawn and weighted."""
+    latent variable), the lagged part by weighted draws of its own sample-level rows only, the
+    trial rows at their mean there too (:func:`hbm.infer.predictive`: few rows, so few draws
+    carry it). Monte Carlo error: the lagged part's by the delta method of the self-normalised
+    estimate of the combined answer, each draw's answer times the static part's ratio; the
+    static part's added in quadrature, its cells' relative errors taken as independent (each
+    hypothesis has its own particle system), through the normalisation. Several components (a
+    hierarchical posterior) couple the parts through the component: then the whole network's
+    tables are drawn and weighted."""
     network = tables.network
     lagged = {v.name for v in network.variables if any(lag_source(p) for p in v.parents)}
     lagged |= {lag_source(p) for v in network.variables for p in v.parents if lag_source(p)}
@@ -455,24 +458,68 @@ def _factored(tables: DirichletTables, ev: Mapping, query, mask, *, key, n_draws
                         {**trial_ev, **{n: ev[n] for n in rest if n in ev}}, hidden, key=k_rest, n_draws=n_draws,
                         mask=mask, method=method)
     tab_c = DirichletTables(net_c, {n: tables.concentration[n] for n in net_c.names})
-    part_c = infer.predictive(net_c, tab_c.sample(k_chain, n_draws), {**trial_ev, **{n: ev[n] for n in chain if n in ev}},
-                              hidden, mask=mask, chunk=chunk)
-    prior = _trial_mean_prior(network, tables, trial_ev, hidden, len(mask))  # (grasps, *H)
-    p_r, p_c = np.asarray(part_r.mean, np.float64), np.asarray(part_c.mean, np.float64)
-    pri = prior[:, None]
-    num = np.where(pri > 0, p_r * p_c / np.where(pri > 0, pri, 1.0), 0.0)
-    axes = tuple(range(2, num.ndim))
-    post = num / np.maximum(num.sum(axis=axes, keepdims=True), 1e-300)
-    rel = np.sqrt(np.where(p_r > 0, np.asarray(part_r.se, np.float64) / np.where(p_r > 0, p_r, 1.0), 0.0) ** 2
-                  + np.where(p_c > 0, np.asarray(part_c.se, np.float64) / np.where(p_c > 0, p_c, 1.0), 0.0) ** 2)
-    se = post * rel
-    drop = tuple(2 + i for i, n in enumerate(hidden) if n not in query)
-    kept = [n for n in hidden if n in query]
-    order = [2 + kept.index(q) for q in query]
-    mean_q = post.sum(axis=drop).transpose((0, 1) + tuple(order)) if drop else post.transpose((0, 1) + tuple(order))
-    se_q = se.sum(axis=drop).transpose((0, 1) + tuple(order)) if drop else se.transpose((0, 1) + tuple(order))
-    ess = np.minimum(np.asarray(part_r.ess), np.asarray(part_c.ess))
-    return infer.Predictive(mean_q.astype(np.float32), ess.astype(np.float32), se=se_q.astype(np.float32))
+    draws = tab_c.sample(k_chain, n_draws)
+    mean = tables.mean()
+    for n in net_c.in_plate("trial"):  # read once per trial: their mean is exact, drawing them only adds noise
+        draws[n] = jnp.broadcast_to(jnp.asarray(mean[n][0], draws[n].dtype), draws[n].shape)
+    prior = _trial_mean_prior(network, tables, trial_ev, hidden, len(mask))        # (G, *H)
+    p_r = np.asarray(part_r.mean, np.float64)
+    se_r = np.asarray(part_r.se, np.float64)
+    ev_c = {**trial_ev, **{n: ev[n] for n in chain if n in ev}}
+    g, t = mask.shape
+    n_h = int(np.prod(prior.shape[1:]))
+    step = max(1, (1 << 23) // (int(n_draws) * t * n_h))     # grasps per chunk: the draws' answers kept
+    mean_q = se_q = ess = None
+    for s0 in range(0, g, step):
+        sl = slice(s0, s0 + step)
+        pc = infer.predictive(net_c, draws, {k: np.asarray(v)[sl] for k, v in ev_c.items()}, hidden,
+                              mask=mask[sl], chunk=chunk, keep_draws=True)
+        out = _combine(p_r[sl], se_r[sl], prior[sl], np.asarray(pc.draws, np.float64),
+                       np.asarray(pc.weights, np.float64), hidden, query)
+        if mean_q is None:
+            mean_q = np.zeros((g,) + out[0].shape[1:], np.float32)
+            se_q = np.zeros_like(mean_q)
+            ess = np.zeros((g, t), np.float32)
+        mean_q[sl], se_q[sl] = out
+        ess[sl] = np.minimum(np.asarray(part_r.ess)[sl], np.asarray(pc.ess))
+    return infer.Predictive(mean_q, ess, se=se_q)
+
+
+def _combine(p_r, se_r, prior, q_d, w_d, hidden, query):
+    """The answer ``P(Q | data) ~ sum_H:Q r(H) sum_d w_d q_d(H)`` with ``r = p_r / prior``, and
+    its standard error. ``p_r, se_r`` ``(G, T, *H)``; ``prior`` ``(G, *H)``; ``q_d`` the lagged
+    part's draws' answers ``(D, G, T, *H)`` with normalised weights ``w_d`` ``(D, G, T)``."""
+    g, t = p_r.shape[:2]
+    hshape = p_r.shape[2:]
+    n_h = int(np.prod(hshape))
+    pri = prior.reshape(g, 1, n_h)
+    r = np.where(pri > 0, p_r.reshape(g, t, n_h) / np.where(pri > 0, pri, 1.0), 0.0)      # (G, T, H)
+    a = r[None] * q_d.reshape(q_d.shape[:3] + (n_h,))                                    # (D, G, T, H)
+    b = a.sum(-1)                                                                        # (D, G, T)
+    num = np.einsum("dgt,dgth->gth", w_d, a)
+    den = np.einsum("dgt,dgt->gt", w_d, b)
+    bad = ~(den > 0)
+    if bad.any():  # both parts rule every hypothesis out (in float64: no underflow hides it)
+        raise FloatingPointError(f"collapsed._factored: the static and lagged parts of {int(bad.sum())} "
+                                 f"grasp-samples give no hypothesis a positive probability together")
+    post = num / den[..., None]                                                          # (G, T, H)
+    # the query's cells: each H cell's index into the query's joint
+    kept = [i for i, n in enumerate(hidden) if n in query]
+    cells = np.array(list(itertools.product(*(range(c) for c in hshape))), np.int64).reshape(n_h, len(hidden))
+    qcards = tuple(hshape[hidden.index(n)] for n in query)
+    qidx = np.ravel_multi_index(tuple(cells[:, hidden.index(n)] for n in query), qcards) if kept else np.zeros(n_h, int)
+    n_q = int(np.prod(qcards))
+    onehot = (qidx[:, None] == np.arange(n_q)[None]).astype(np.float64)                  # (H, Q)
+    post_q = post @ onehot                                                               # (G, T, Q)
+    a_q = a @ onehot                                                                     # (D, G, T, Q)
+    # lagged part: self-normalised delta method, sum_d w_d^2 (a_d - post b_d)^2 / (sum_d w_d b_d)^2
+    var_c = np.einsum("dgt,dgtq->gtq", w_d ** 2, (a_q - post_q[None] * b[..., None]) ** 2) / den[..., None] ** 2
+    # static part: relative errors rho_h of its cells, independent, through the normalisation
+    rho = np.where(p_r > 0, se_r / np.where(p_r > 0, p_r, 1.0), 0.0).reshape(g, t, n_h)
+    var_r = np.einsum("gthq,gth->gtq", (post[..., None] * (onehot[None, None] - post_q[:, :, None, :])) ** 2,
+                      rho ** 2)
+    se = np.sqrt(var_c + var_r)
+    return post_q.reshape((g, t) + qcards).astype(np.float32), se.reshape((g, t) + qcards).astype(np.float32)
 
 
 def _trial_mean_prior(network: Network, tables: DirichletTables, trial_ev: Mapping, hidden, n: int) -> np.ndarray:

@@ -82,7 +82,9 @@ def simulate(key: jax.Array, subjects: int = 6, repetitions: int = 3, n_samples:
     marginals, a level lasting ``1 / (1 - rho)`` samples or more on average) and the subjects'
     rows drawn at :func:`hbm.tables.lasting_concentrations` (so they differ as much as the
     static rows at ``kappa`` say). ``persistence`` copies whole samples forward instead (the
-    older model, whose oracle is not exact)."""
+    older model, whose oracle is not exact). The default here is Eq. 1's own assumption
+    (independent samples given the trial); ``grasp-hbm demo`` simulates ``lasting={"V": 0.9}``
+    (``hbm.cli.DEMO_LASTING``)."""
     from features import simulate as sim
     from hbm import tables
 
@@ -212,8 +214,9 @@ def save_simulation_truth(sim: Simulation, path, settings: Mapping | None = None
     if sim.generator is None:
         save_truth(sim.population, sim.subject_tables, path, settings if settings is not None else sim.settings)
     else:
+        finite = all(np.isfinite(k).all() for k in t["kappa"].values())   # kappa = inf: no new-subject oracle
         save_truth(t["population"], t["subjects"], path, settings if settings is not None else sim.settings,
-                   network=t["network"], kappa=t["kappa"], stationary=sim.population)
+                   network=t["network"], kappa=t["kappa"] if finite else None, stationary=sim.population)
 
 
 def load_truth(path) -> dict:
@@ -228,6 +231,8 @@ def load_truth(path) -> dict:
 
     try:
         d = json.loads(Path(path).read_text(encoding="utf-8-sig"))
+        if isinstance(d, dict) and d.get("kind", "grasp-hbm-truth") != "grasp-hbm-truth":
+            raise ValueError(f"{path}: not a truth file (kind {d.get('kind')!r})")
         out = {"population": {n: _table(path, "population", n, t) for n, t in d["population"].items()},
                "subjects": {s: {n: _table(path, f"subject {s!r}", n, t) for n, t in tabs.items()}
                             for s, tabs in d["subjects"].items()},
@@ -238,16 +243,15 @@ def load_truth(path) -> dict:
             out["network"] = from_spec(d["network"]["variables"], str(d["network"].get("name", "generator")))
         if "stationary" in d:
             out["stationary"] = {n: _table(path, "stationary", n, t) for n, t in d["stationary"].items()}
+        rows = {n: _concentration(path, n, k) for n, k in d["kappa_rows"].items()} if "kappa_rows" in d else None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, AttributeError, ValueError) as e:
         if isinstance(e, ValueError) and str(e).startswith(str(path)):
             raise
         raise ValueError(f"{path}: not a truth file ({type(e).__name__}: {e})") from None
     if out["kappa"] is not None and not (np.isfinite(out["kappa"]) and out["kappa"] > 0):
         out["kappa"] = None  # subjects identical to the population (kappa = inf): no new-subject oracle
-    if "kappa_rows" in d and out["kappa"] is not None:
-        out["kappa"] = {n: _concentration(path, n, k) for n, k in d["kappa_rows"].items()}
-    if d.get("kind", "grasp-hbm-truth") != "grasp-hbm-truth":
-        raise ValueError(f"{path}: not a truth file (kind {d.get('kind')!r})")
+    if rows is not None:  # the subjects' concentration per table and row
+        out["kappa"] = rows
     return out
 
 

@@ -367,6 +367,16 @@ def _truth_network(study: Study, truth: Mapping):
     study's evidence and targets with the same states, or the references would answer another
     question."""
     tnet = truth.get("network") or study.network
+    parts = [("population", truth.get("population") or {})]
+    parts += [(f"subject {s!r}", t) for s, t in (truth.get("subjects") or {}).items()]
+    for part, tabs in parts:  # the true tables are the truth network's, not (say) the study's static ones
+        for n in tnet.names:
+            if n in tabs and tuple(np.shape(tabs[n])) != tnet.table_shape(n):
+                raise ValueError(f"truth: {part} table {n!r} has shape {np.shape(tabs[n])}; network {tnet.name!r} "
+                                 f"needs {tnet.table_shape(n)} (the tables of another network? give truth['network'])")
+        missing = [n for n in tnet.names if n not in tabs]
+        if missing:
+            raise ValueError(f"truth: {part} tables lack {missing} of network {tnet.name!r}")
     if tnet is study.network:
         return tnet
     for n in tuple(study.evidence) + tuple(study.targets):

@@ -343,6 +343,12 @@ _FOLDS = {"loso": "every subject was held out in turn (leave-one-subject-out)",
           "given": "the answers are for subject(s) {subjects}, held out of the fit"}
 
 
+def _lasting_text(lasting: dict) -> str:
+    """``{"V": 0.9}`` as the report says it: which levels last, for how long on average."""
+    parts = [f"{v} lasting (rho {r:g}: {1 / (1 - r):.3g} samples or more on average)" for v, r in lasting.items()]
+    return ", ".join(parts) + ", drawn from the study's network with their own lags"
+
+
 def blocks(metrics: dict, figures: dict) -> list:
     """The report as blocks: ``("h", level, text)``, ``("p", text)``, ``("table", header, rows)``,
     ``("fig", name, path, caption)``."""
@@ -365,8 +371,9 @@ def blocks(metrics: dict, figures: dict) -> list:
     out = [("h", 1, f"grasp-hbm: study {m['study']}")]
     out.append(("p", f"{m['trials']} trials from {len(m['subjects'])} subjects"
                 + (f" (simulated: {sim.get('repetitions')} repetition(s) of every condition, {sim.get('n_samples')} "
-                   f"samples per grasp, subject concentration kappa = {sim.get('kappa')}, persistence "
-                   f"{sim.get('persistence')})" if sim else "")
+                   f"samples per grasp, subject concentration kappa = {sim.get('kappa')}, "
+                   + (_lasting_text(sim['lasting']) if sim.get("lasting") else f"persistence {sim.get('persistence')}")
+                   + ")" if sim else "")
                 + f"; {how}. Targets: {', '.join(m['targets'])}. "
                   "Intervals are 90% bootstrap intervals that resample subjects (each with all its trials); ± x is "
                   "the Monte Carlo standard error of a score (what more evaluations would remove)."))

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hbm.networks import Network, lag_source
+from hbm.networks import LAG, Network, lag_source
 
 Tables = dict[str, jax.Array]
 
@@ -290,7 +290,7 @@ def row_concentrations(network: Network, kappa) -> dict:
     return out
 
 
-def lasting_concentrations(network: Network, kappa: float, persistence) -> dict:
+def lasting_concentrations(network: Network, kappa, persistence) -> dict:
     """Row concentrations (:func:`row_concentrations`) for subjects whose levels last: of a
     dynamic network whose tables are static rows lifted along time (:func:`lift`), with the
     same spread between subjects as the static rows at ``kappa``.
@@ -301,10 +301,11 @@ def lasting_concentrations(network: Network, kappa: float, persistence) -> dict:
     At ``kappa / (1 - rho)`` the draw is ``Dirichlet(kappa r + kappa rho / (1 - rho) e_x)``:
     the switching part scatters as ``Dirichlet(kappa r)`` does, and the subjects' stationary
     marginals as the static subjects' rows (measured in docs/results.md). The ``<start>`` rows
-    (``r`` itself) and every variable without its own lag, or at ``rho = 0``, keep ``kappa``.
-    ``persistence`` as :func:`with_persistence`.
+    (``r`` itself) and every variable without its own lag, or at ``rho = 0``, keep ``kappa``
+    (one number, or per table and row as :func:`row_concentrations`). ``persistence`` as
+    :func:`with_persistence`.
     """
-    own = [v.name for v in network.variables if v.name + "[t-1]" in v.parents]
+    own = [v.name for v in network.variables if v.name + LAG in v.parents]
     rhos = persistence if isinstance(persistence, Mapping) else {n: persistence for n in own}
     bad = [n for n in rhos if n not in own]
     if bad:
@@ -315,7 +316,7 @@ def lasting_concentrations(network: Network, kappa: float, persistence) -> dict:
         rho = float(rho)
         if not 0 <= rho < 1:
             raise ValueError(f"lasting_concentrations: persistence of {n!r} must be in [0, 1), got {rho}")
-        ax = network.parents(n).index(n + "[t-1]")
+        ax = network.parents(n).index(n + LAG)
         real = np.arange(network[n].card + 1) < network[n].card  # the last code is <start>
         shape = [1] * out[n].ndim
         shape[ax] = len(real)

@@ -223,17 +223,24 @@ def test_a_gap_inside_a_grasp_is_exact_in_the_limit_with_the_lagged_part_factore
     # the answer at a masked sample is the one after the last valid sample before it
     np.testing.assert_allclose(pred.mean[0, 2], pred.mean[0, 1], atol=1e-6)
     # a long grasp under concentrated rows (a new subject at a kappa of ~50): drawing only the
-    # speed's rows leaves a smaller error than drawing every table (here ~0.5x; on the demo's
-    # gappy grasps 6x, docs/results.md)
+    # speed's rows leaves a smaller error than drawing every table (on the demo's gappy grasps
+    # ~6x, docs/architecture.md)
     conc = {k: 25.0 * v / v.sum(-1, keepdims=True) * v.shape[-1] for k, v in conc.items()}
     n, t = 4, 60
     ev = {"emg": rng.integers(0, 3, (n, t)), "speed": np.repeat(rng.integers(0, 2, (n, t // 10)), 10, axis=1)}
     mask = np.ones((n, t), bool)
     mask[:, 20:23] = False
     tabs = collapsed.DirichletTables(net, conc)
-    pred = collapsed.predictive(tabs, ev, ("grip", "ok"), key=key, n_draws=2000, mask=mask)
-    whole = collapsed.infer.predictive(net, tabs.sample(key, 2000), ev, ("grip", "ok"), mask=mask)
-    assert pred.se[:, -1].max() < whole.se[:, -1].max(), (pred.se[:, -1].max(), whole.se[:, -1].max())
+    keys = jax.random.split(key, 6)
+    runs = [collapsed.predictive(tabs, ev, ("grip", "ok"), key=k, n_draws=1000, mask=mask) for k in keys]
+    fact = np.stack([r.mean[:, -1] for r in runs])
+    whole = np.stack([collapsed.infer.predictive(net, tabs.sample(k, 1000), ev, ("grip", "ok"), mask=mask).mean[:, -1]
+                      for k in keys])
+    sd_f, sd_w = fact.std(0, ddof=1).max(), whole.std(0, ddof=1).max()   # the answers' spread over 6 keys
+    assert sd_f < 0.5 * sd_w, (sd_f, sd_w)
+    # and the reported error is the spread's size (the sd of 6 runs is itself good to ~30%)
+    ratio = np.mean([r.se[:, -1] for r in runs], 0).sum() / fact.std(0, ddof=1).sum()
+    assert 0.5 < ratio < 2.0, ratio
 
 
 def test_dynamic_latent_chain_is_sampled_and_converges(rng, key):

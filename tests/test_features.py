@@ -91,7 +91,8 @@ def test_extractors_on_hand_made_streams():
 
 def test_hand_speed_bridges_short_losses_of_the_track_inside_it():
     """A camera that loses the hand for up to half the speed window (4 frames at 30 Hz) costs no
-    speed sample; a longer loss, or one at either end, invalidates every window reaching it."""
+    speed sample; a longer loss, losses adding up to more within a window, or one at either end
+    invalidate every window reaching them."""
     from features.spec import hand_speed
 
     rate, speed = 30.0, 0.25
@@ -111,6 +112,14 @@ def test_hand_speed_bridges_short_losses_of_the_track_inside_it():
     assert not ok[16:29].any() and ok[:16].all() and ok[29:].all()
     _, ok = hand_speed(pos, valid_with((0, 2)), rate)  # at the start: nothing to interpolate from
     assert not ok[:6].any() and ok[6:].all()
+    # short losses that add up: every other frame lost, or two 4-frame losses a frame apart,
+    # leave windows with more interpolated positions than measured ones
+    every_other = np.ones(90, bool)
+    every_other[20:70:2] = False
+    _, ok = hand_speed(pos, every_other, rate)
+    assert not ok[24:65:2].any() and ok[25:66:2].all()  # 5 of 9 lost at even centres, 4 at odd ones
+    _, ok = hand_speed(pos, valid_with((30, 34), (35, 39)), rate)
+    assert not ok[32:37].any() and ok[:26].all() and ok[43:].all()
     _, ok = hand_speed(pos, valid_with((50, 52)), rate, max_gap=0)  # every window wholly measured
     assert not ok[46:56].any() and ok[:46].all() and ok[56:].all()
     with pytest.raises(ValueError, match="max_gap"):

@@ -417,6 +417,10 @@ def test_references_are_the_answers_of_the_network_that_generated_the_data(key):
     bad = {**truth, "network": type(gen)(tuple(v for v in gen.variables if v.name != "little"), name="no_little")}
     with pytest.raises(ValueError, match="no variable 'little'"):
         pipeline.run(st, sim.dataset, key, truth=bad, say=lambda m: None)
+    # the generator's tables without the generator: their shapes are not the study network's
+    with pytest.raises(ValueError, match="population table 'thumb' has shape"):
+        pipeline.run(st, sim.dataset, key, truth={k: v for k, v in truth.items() if k != "network"},
+                     say=lambda m: None)
 
 
 def test_folds_of_every_kind():
