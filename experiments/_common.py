@@ -18,7 +18,7 @@ def add_data_args(ap: argparse.ArgumentParser, reps: int = 3) -> None:
     ap.add_argument("--persistence", type=float, default=0.0, help="simulated sample persistence")
     ap.add_argument("--lasting", nargs="+", default=None, metavar="VAR=RHO",
                     help="simulated levels that last, each with its own lag (grasp-hbm demo --lasting; default the "
-                         "demo's, V=0.9; 'none': samples independent given the trial)")
+                         "paper study file's; 'none': samples independent given the trial)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--table-draws", type=int, default=400)
     ap.add_argument("--new-subject-draws", type=int, default=8000, help="the demo's (hbm/cli.py: the MC target)")
@@ -84,36 +84,28 @@ def run_loso(args, priors, seed: int | None = None, persistence: float | None = 
 def _levels(args) -> dict:
     if not hasattr(args, "lasting_levels"):
         check_lasting(args)
+    if args.lasting_levels is None:  # the paper study file's default
+        from hbm.evaluation import paper_lasting
+
+        return paper_lasting()
     return args.lasting_levels
 
 
 def check_lasting(args, sweep: bool = False) -> None:
     """``--lasting`` checked before any work (one line and exit status 2 when it is bad), kept
-    as ``args.lasting_levels``: the demo's default unless a sample persistence is asked for.
-    ``sweep``: the script runs its own sweep over sample persistence (rho = 0 meaning independent
-    samples), so ``--lasting`` is refused and nothing lasts."""
-    from hbm.cli import DEMO_LASTING, UsageError, _lasting
-    from hbm.networks import eq1
+    as ``args.lasting_levels`` (:func:`hbm.cli.resolve_lasting`; ``None``: the paper study
+    file's default). ``sweep``: the script runs its own sweep over sample persistence (rho = 0
+    meaning independent samples), so ``--lasting`` is refused and nothing lasts."""
+    from hbm.cli import UsageError, resolve_lasting
 
     given = getattr(args, "lasting", None)
     try:
         if given is not None and sweep:
             raise UsageError("--lasting: this script sweeps the sample persistence itself; run it without --lasting")
-        if given is None:
-            out = {} if (sweep or args.persistence) else dict(DEMO_LASTING)
-        else:
-            out = _lasting(given)
-            if out and args.persistence:
-                raise UsageError("--lasting and --persistence are two models of lasting levels: give one")
-        if out:
-            try:
-                eq1().lasting(tuple(out))
-            except ValueError as e:
-                raise UsageError(f"--lasting: {e}") from None
+        args.lasting_levels = resolve_lasting(given, args.persistence, sweep)
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2)
-    args.lasting_levels = out
 
 
 def first_target(m: dict, prior: str | None = None, semantics: str = "trial") -> dict:

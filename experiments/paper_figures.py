@@ -43,8 +43,7 @@ def main(argv=None) -> dict:
             print(f"error: {e}", file=sys.stderr)
             raise SystemExit(2)
         if (args.run / "truth.json").exists():
-            loaded = evaluation.load_truth(args.run / "truth.json")
-            truth = loaded.get("stationary") or loaded["population"]
+            truth = evaluation.stationary_tables(evaluation.load_truth(args.run / "truth.json"))
     else:
         res, _ = run_loso(args, check_priors(args.priors))
         if args.data is None:

@@ -54,10 +54,11 @@ def one_seed(seed: int, args, say) -> dict:
     from features import spec as fspec
     from hbm import collapsed, evaluation, fit, infer, pipeline
 
-    from hbm.cli import DEMO_LASTING, _lasting
+    from hbm.cli import _lasting
 
     k_sim, k_fit, k_ans = jax.random.split(jax.random.key(seed), 3)
-    sim = evaluation.simulate(k_sim, lasting=DEMO_LASTING if args.lasting is None else _lasting(args.lasting))
+    sim = evaluation.simulate(k_sim, lasting=evaluation.paper_lasting() if args.lasting is None
+                              else _lasting(args.lasting))
     items = evaluation.continuous_features(sim.dataset)
     study = evaluation.paper_study(sim.network, ("hierarchical",))
     trials = list(sim.dataset)
@@ -135,7 +136,7 @@ def main(argv=None) -> int:
     ap.add_argument("--replicates", type=int, default=3)
     ap.add_argument("--grasps", type=int, default=0, help="only the first N held-out grasps (0: all)")
     ap.add_argument("--lasting", nargs="+", default=None, metavar="VAR=RHO",
-                    help="simulated levels that last (default the demo's, V=0.9; 'none': independent samples)")
+                    help="simulated levels that last (default the paper study file's; 'none': independent samples)")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args(argv)
     results = []

@@ -109,12 +109,6 @@ def _check_priors(names) -> tuple:
     return tuple(out)
 
 
-#: The demo's simulated motion (``--lasting``): a velocity level lasts >= 1 / (1 - 0.9) samples,
-#: 0.33 s at 30 Hz, on average -- a hand does not change speed every 33 ms (issue 10, item 4;
-#: docs/results.md). The learners still use Eq. 1, which counts those samples as independent.
-DEMO_LASTING = {"V": 0.9}
-
-
 _COUNTS = ("subjects", "reps", "samples", "warmup", "draws", "chains", "table_draws", "new_subject_draws",
            "num_warmup", "num_samples", "num_chains", "n_draws", "bootstrap")
 
@@ -134,22 +128,7 @@ def _check_options(a) -> None:
     if pers is not None and not 0 <= pers < 1:
         _fail(f"--persistence must be in [0, 1), got {pers}")
     if hasattr(a, "lasting"):
-        given = a.lasting is not None
-        if not given:  # the paper's default, unless another model of lasting levels is asked for
-            a.lasting = {} if getattr(a, "persistence", 0) or getattr(a, "study", None) else dict(DEMO_LASTING)
-        else:
-            a.lasting = _lasting(a.lasting)
-        if given and a.lasting and getattr(a, "persistence", 0):
-            _fail("--lasting and --persistence are two models of lasting levels: give one")
-        if given and a.lasting and getattr(a, "study", None):
-            _fail("--lasting is for the paper's simulation; a study's own dynamic network lasts with --persistence")
-        if a.lasting:
-            from hbm.networks import eq1
-
-            try:
-                eq1().lasting(tuple(a.lasting))
-            except ValueError as e:
-                _fail(f"--lasting: {e}")
+        a.lasting = resolve_lasting(a.lasting, getattr(a, "persistence", 0), bool(getattr(a, "study", None)))
     seed = getattr(a, "seed", None)
     if seed is not None and not 0 <= seed < 2**63:
         _fail(f"--seed must be a non-negative integer below 2**63, got {seed}")
@@ -234,7 +213,8 @@ def cmd_demo(a) -> int:
         _say(f"[1/5] simulating {a.subjects} subjects x every condition of the paper's study x {a.reps} repetitions "
              f"({a.samples} samples at 30 Hz) ...")
         t0 = time.perf_counter()
-        sim = evaluation.simulate(k_sim, a.subjects, a.reps, a.samples, a.kappa, a.persistence, lasting=a.lasting)
+        sim = evaluation.simulate(k_sim, a.subjects, a.reps, a.samples, a.kappa, a.persistence,
+                                  lasting=evaluation.paper_lasting() if a.lasting is None else a.lasting)
         t_sim = time.perf_counter() - t0
         _say(f"[2/5] extracting features of {len(sim.dataset)} trials ...")
         t0 = time.perf_counter()
@@ -287,7 +267,7 @@ def cmd_simulate(a) -> int:
         if study is None:
             _say(f"simulating {a.subjects} subjects x 16 conditions x {a.reps} repetitions ...")
             sim = evaluation.simulate(jax.random.key(a.seed), a.subjects, a.reps, a.samples, a.kappa, a.persistence,
-                                      lasting=a.lasting)
+                                      lasting=evaluation.paper_lasting() if a.lasting is None else a.lasting)
             dataset, settings = sim.dataset, sim.settings
         else:
             from features.simulate import simulate_study
@@ -555,7 +535,7 @@ def cmd_run(a) -> int:
     import numpy as np
 
     from hbm import pipeline, report
-    from hbm.evaluation import load_truth
+    from hbm.evaluation import load_truth, stationary_tables
 
     dataset = _load_data(data, study)
     from hbm.pipeline import check_dataset
@@ -599,7 +579,7 @@ def cmd_run(a) -> int:
         m["timings_s"]["total_s"] = time.perf_counter() - t0
         pipeline.save(res, tmp)
         (tmp / "metrics.json").write_text(json.dumps(m, indent=1))
-        report.write(tmp, m, report.make_figures(res, m, tmp, None if truth is None else _stationary(truth)))
+        report.write(tmp, m, report.make_figures(res, m, tmp, None if truth is None else stationary_tables(truth)))
         if truth_path is not None:
             from hbm.evaluation import save_truth
 
@@ -609,12 +589,6 @@ def cmd_run(a) -> int:
     _summary(m)
     print(f"wrote {out}/report.html, report.md, metrics.json, predictions.nc in {m['timings_s']['total_s']:.0f} s")
     return 0
-
-
-def _stationary(truth: dict) -> dict:
-    """The true tables of the study's network (what the figures compare the learnt ones with):
-    the stationary rows where the truth's generating network has levels that last."""
-    return truth.get("stationary") or truth["population"]
 
 
 def _check_run(run: Path) -> None:
@@ -717,11 +691,11 @@ def cmd_report(a) -> int:
         m = _study_metrics(res, a.seed, a.bootstrap)
     truth = None
     if (run / "truth.json").exists():
-        from hbm.evaluation import load_truth
+        from hbm.evaluation import load_truth, stationary_tables
 
         _require(run / "truth.json", kinds.TRUTH, "truth")
         try:
-            truth = _stationary(load_truth(run / "truth.json"))
+            truth = stationary_tables(load_truth(run / "truth.json"))
         except ValueError as e:
             _fail(str(e))
     from hbm import report
@@ -745,11 +719,34 @@ def _sim_args(p, reps=3):
     p.add_argument("--persistence", type=float, default=0.0, help="persistence rho in [0, 1): a sample repeats the last levels with probability rho (a "
                         "dynamic study's network: each level with its own lag stays with probability rho more)")
     p.add_argument("--lasting", nargs="+", default=None, metavar="VAR=RHO",
-                   help="the paper's simulation: these sample-level levels last, each with its own lag (V=0.9, the "
-                        "default: a velocity level lasts >= 1/(1-0.9) samples, 0.33 s, on average; the per-sample "
-                        "marginals kept); the references use that generating network. 'none': samples independent "
-                        "given the trial, Eq. 1's own assumption")
+                   help="the paper's simulation: these sample-level levels last, each with its own lag (default: "
+                        "the paper study file's [simulation] lasting, V=0.9: a velocity level lasts >= 1/(1-0.9) "
+                        "samples, 0.33 s, on average; the per-sample marginals kept); the references use that "
+                        "generating network. 'none': samples independent given the trial, Eq. 1's own assumption")
     p.add_argument("--seed", type=int, default=0, help="seed of everything random (default 0)")
+
+
+def resolve_lasting(given, persistence: float = 0.0, own_model: bool = False):
+    """``--lasting`` checked before any work (:class:`UsageError` naming what is wrong): the
+    levels that last, ``{}`` for none, or ``None`` for the paper study file's ``[simulation]``
+    default (:func:`hbm.evaluation.paper_lasting`, read where the simulation runs). Without
+    ``--lasting``, a sample ``persistence`` or a study's own model (``own_model``: ``--study``,
+    or a script's sweep over persistence) means nothing lasts."""
+    if given is None:
+        return {} if persistence or own_model else None
+    out = _lasting(given)
+    if out and persistence:
+        _fail("--lasting and --persistence are two models of lasting levels: give one")
+    if out and own_model:
+        _fail("--lasting is for the paper's simulation; a study's own dynamic network lasts with --persistence")
+    if out:
+        from hbm.networks import eq1
+
+        try:
+            eq1().lasting(tuple(out))
+        except ValueError as e:
+            _fail(f"--lasting: {e}")
+    return out
 
 
 def _lasting(values) -> dict:

@@ -83,8 +83,8 @@ def simulate(key: jax.Array, subjects: int = 6, repetitions: int = 3, n_samples:
     rows drawn at :func:`hbm.tables.lasting_concentrations` (so they differ as much as the
     static rows at ``kappa`` say). ``persistence`` copies whole samples forward instead (the
     older model, whose oracle is not exact). The default here is Eq. 1's own assumption
-    (independent samples given the trial); ``grasp-hbm demo`` simulates ``lasting={"V": 0.9}``
-    (``hbm.cli.DEMO_LASTING``)."""
+    (independent samples given the trial); ``grasp-hbm demo`` simulates the paper study file's
+    (:func:`paper_lasting`)."""
     from features import simulate as sim
     from hbm import tables
 
@@ -110,6 +110,20 @@ def simulate(key: jax.Array, subjects: int = 6, repetitions: int = 3, n_samples:
     settings = {"subjects": subjects, "repetitions": repetitions, "n_samples": n_samples, "kappa": kappa,
                 "persistence": persistence, "lasting": dict(lasting or {}), "trials": int(levels.sizes["trial"])}
     return Simulation(net, levels, dataset, pop, own, settings, gen if lasting else None, gen_pop, conc)
+
+
+def paper_lasting() -> dict:
+    """The levels that last in the paper's simulated study, ``{variable: rho}``: the paper study
+    file's ``[simulation] lasting`` (what ``grasp-hbm demo`` simulates unless told otherwise)."""
+    from hbm import study as hs
+
+    return {str(v): float(r) for v, r in hs.paper().simulation.get("lasting", {}).items()}
+
+
+def stationary_tables(truth: Mapping) -> dict:
+    """The true tables of the study's network from :func:`load_truth` (what figures compare the
+    learnt ones with): the stationary rows where the generating network has levels that last."""
+    return truth.get("stationary") or truth["population"]
 
 
 def continuous_features(dataset, rate: float = 30.0) -> list:
@@ -287,4 +301,4 @@ def _table(path, part: str, name: str, rows) -> np.ndarray:
 
 
 __all__ = ["simulate", "Simulation", "continuous_features", "paper_study", "loso", "save_truth", "save_simulation_truth",
-           "load_truth"]
+           "load_truth", "paper_lasting", "stationary_tables"]

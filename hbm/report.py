@@ -344,7 +344,7 @@ _FOLDS = {"loso": "every subject was held out in turn (leave-one-subject-out)",
 
 
 def _lasting_text(lasting: dict) -> str:
-    """``{"V": 0.9}`` as the report says it: which levels last, for how long on average."""
+    """``{variable: rho}`` as the report says it: which levels last, for how long on average."""
     parts = [f"{v} lasting (rho {r:g}: {1 / (1 - r):.3g} samples or more on average)" for v, r in lasting.items()]
     return ", ".join(parts) + ", drawn from the study's network with their own lags"
 

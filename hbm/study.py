@@ -33,6 +33,9 @@ has these parts; ``docs/studies.md`` has complete examples and :func:`paper` /
                (``mug_pour = {object = "mug", task = "pickup_pour"}``: the first trial matching)
 ``baselines``  learners the network is compared with on the same folds and features:
                ``"naive_bayes"``, ``"class_hmm"``, ``"logistic"`` (:mod:`hbm.baselines`)
+``simulation`` how the study's own simulated data are drawn (``grasp-hbm demo`` for the paper's):
+               ``lasting = {X = rho}``, sample-level variables whose level lasts, each with its
+               own lag (:func:`hbm.evaluation.simulate`)
 ``goals``      targets the scores are read against, on the first target and the best prior:
                ``accuracy_gap`` and ``log_loss_gap`` (at most this far from the reference, the
                new-subject oracle where there is one), ``ece`` (at most this, for prior
@@ -138,6 +141,7 @@ class Study:
     examples: tuple[tuple[str, tuple[tuple[str, str], ...]], ...] = ()
     goals: Mapping = field(default_factory=dict)
     baselines: tuple[str, ...] = ()
+    simulation: Mapping = field(default_factory=dict)
 
     def __post_init__(self):
         self.validate()
@@ -323,6 +327,18 @@ class Study:
                     self._fail("goals", f"ece_prior {v!r} is not a prior; known: {PRIORS}")
             elif isinstance(v, bool) or not isinstance(v, (int, float)) or not (v >= 0 and v < float("inf")):
                 self._fail("goals", f"{k} must be a finite number >= 0, got {v!r}")
+        unknown = sorted(set(self.simulation) - {"lasting"})
+        if unknown:
+            self._fail("simulation", f"unknown setting(s) {unknown}; known: ['lasting']")
+        lasting = self.simulation.get("lasting", {})
+        if not isinstance(lasting, Mapping):
+            self._fail("simulation", "lasting: expected a table variable = rho")
+        for v, rho in lasting.items():
+            if v not in self.network.names or self.network.plate(v) != "sample":
+                self._fail("simulation", f"lasting: {v!r} is not a sample-level variable of network "
+                                         f"{self.network.name!r}")
+            if isinstance(rho, bool) or not isinstance(rho, (int, float)) or not 0 <= rho < 1:
+                self._fail("simulation", f"lasting: {v} = {rho!r}; rho must be a number in [0, 1)")
 
     # -- plain data -------------------------------------------------------------------------------
     def to_dict(self) -> dict:
@@ -335,7 +351,8 @@ class Study:
                 "folds": self.folds.to_dict(), "priors": list(self.priors), "semantics": list(self.semantics),
                 "inference": dict(self.inference),
                 "report": {"examples": {n: dict(m) for n, m in self.examples}}, "goals": dict(self.goals),
-                "baselines": list(self.baselines)}
+                "baselines": list(self.baselines),
+                "simulation": {k: dict(v) if isinstance(v, Mapping) else v for k, v in self.simulation.items()}}
 
     @classmethod
     def from_dict(cls, d: Mapping, source: str = "<study>") -> "Study":
@@ -345,7 +362,7 @@ class Study:
         if not isinstance(d, Mapping):
             fail("study", "expected a table")
         known = {"name", "description", "rig", "features", "network", "labels", "latent", "targets", "hidden",
-                 "folds", "priors", "semantics", "inference", "report", "goals", "baselines"}
+                 "folds", "priors", "semantics", "inference", "report", "goals", "baselines", "simulation"}
         unknown = sorted(set(d) - known)
         if unknown:
             fail("study", f"unknown part(s) {unknown}; known: {sorted(known)}")
@@ -433,10 +450,13 @@ class Study:
         goals = d.get("goals", {})
         if not isinstance(goals, Mapping):
             fail("goals", "expected a table of goals")
+        simulation = d.get("simulation", {})
+        if not isinstance(simulation, Mapping):
+            fail("simulation", "expected a table of simulation settings")
         return cls(str(d.get("name", Path(source).stem)), rig, spec, net, tuple(labels), names("latent"),
                    names("targets"), names("hidden"), folds, names("priors", ("uniform",)),
                    names("semantics", ("trial",)), dict(inference), source, examples, dict(goals),
-                   names("baselines"))
+                   names("baselines"), {k: dict(v) if isinstance(v, Mapping) else v for k, v in simulation.items()})
 
     def save(self, path) -> Path:
         """As JSON (the same structure a TOML study file has)."""

@@ -423,6 +423,22 @@ def test_references_are_the_answers_of_the_network_that_generated_the_data(key):
                      say=lambda m: None)
 
 
+def test_the_study_file_says_which_simulated_levels_last():
+    """The paper's study declares the demo's lasting velocity ([simulation] lasting), so nothing
+    above the network names it; a bad declaration names the section and the variable."""
+    from hbm import evaluation
+
+    assert evaluation.paper_lasting() == {"V": 0.9}
+    assert hs.Study.from_dict(hs.paper().to_dict()).simulation == {"lasting": {"V": 0.9}}
+    for bad, match in (({"lasting": {"B": 0.5}}, "'B' is not a sample-level variable"),
+                       ({"lasting": {"V": 1.0}}, r"rho must be a number in \[0, 1\)"),
+                       ({"speed": 1}, "unknown setting")):
+        d = hs.paper().to_dict()
+        d["simulation"] = bad
+        with pytest.raises(hs.StudyError, match=r"\[simulation\] .*" + match):
+            hs.Study.from_dict(d)
+
+
 def test_folds_of_every_kind():
     trials = [flex_trial(f"t{i}", repetition=str(i % 3)) for i in range(9)]
     trials = [dataclasses.replace(t, subject=f"s{i % 2}") for i, t in enumerate(trials)]
