@@ -547,22 +547,10 @@ def cmd_run(a) -> int:
 
         _require(truth_path, kinds.TRUTH, "--truth")
         truth = load_truth(truth_path)
-        tnet = truth.get("network") or study.network
-        if tnet is not study.network:
-            try:
-                pipeline._truth_network(study, truth)
-            except ValueError as e:
-                _fail(f"{truth_path}: {e}")
-        missing = [n for n in tnet.names if n not in truth["population"]]
-        if missing:
-            _fail(f"{truth_path}: the true tables lack {missing}; is it the truth of another study?")
-        for part, tabs in [("population", truth["population"])] + [(f"subject {s!r}", t)
-                                                                   for s, t in truth["subjects"].items()]:
-            for n in tnet.names:
-                want = tnet.table_shape(n)
-                if n in tabs and tabs[n].shape != want:
-                    _fail(f"{truth_path}: {part} table {n!r} has shape {tabs[n].shape}; network {tnet.name!r} "
-                          f"needs {want} (the truth of another network? --truth none runs without references)")
+        try:  # the same check pipeline.run makes, here before anything is written
+            pipeline._truth_network(study, truth)
+        except ValueError as e:
+            _fail(f"{truth_path}: {e}; is it the truth of another study? (--truth none runs without references)")
         _say(f"true tables from {truth_path}: the references population_plugin, own_tables"
              f"{' and oracle_new_subject' if truth.get('kappa') is not None and pipeline._finite_kappa(truth['kappa']) else ''}"
              f" are computed")

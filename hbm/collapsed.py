@@ -443,8 +443,7 @@ def _factored(tables: DirichletTables, ev: Mapping, query, mask, *, key, n_draws
     hierarchical posterior) couple the parts through the component: then the whole network's
     tables are drawn and weighted."""
     network = tables.network
-    lagged = {v.name for v in network.variables if any(lag_source(p) for p in v.parents)}
-    lagged |= {lag_source(p) for v in network.variables for p in v.parents if lag_source(p)}
+    lagged = {lag_source(p) for p in network.lagged} | {v.name for v in network.variables if network.lags(v.name)}
     groups = sample_groups(network)
     chain = [n for g in groups if set(g) & lagged for n in g]
     rest = [n for g in groups if not set(g) & lagged for n in g]
@@ -462,7 +461,12 @@ def _factored(tables: DirichletTables, ev: Mapping, query, mask, *, key, n_draws
     mean = tables.mean()
     for n in net_c.in_plate("trial"):  # read once per trial: their mean is exact, drawing them only adds noise
         draws[n] = jnp.broadcast_to(jnp.asarray(mean[n][0], draws[n].dtype), draws[n].shape)
-    prior = _trial_mean_prior(network, tables, trial_ev, hidden, len(mask))        # (G, *H)
+    # P(H | trial-level evidence) at the mean trial rows, (G, *H)
+    trial = _Plan(hidden, tuple(n for n in network.order if network.plate(n) == "trial"), (), (), {})
+    cards, hcfg = _hypotheses(network, hidden)
+    log_prior = _trial_prior(network, trial, {n: m[:1] for n, m in mean.items()}, trial_ev, hcfg, (len(mask),))[0]
+    prior = np.exp(log_prior - log_prior.max(0)).T                                   # (G, H)
+    prior = (prior / prior.sum(-1, keepdims=True)).reshape((len(mask),) + cards)
     p_r = np.asarray(part_r.mean, np.float64)
     se_r = np.asarray(part_r.se, np.float64)
     ev_c = {**trial_ev, **{n: ev[n] for n in chain if n in ev}}
@@ -520,23 +524,6 @@ def _combine(p_r, se_r, prior, q_d, w_d, hidden, query):
                       rho ** 2)
     se = np.sqrt(var_c + var_r)
     return post_q.reshape((g, t) + qcards).astype(np.float32), se.reshape((g, t) + qcards).astype(np.float32)
-
-
-def _trial_mean_prior(network: Network, tables: DirichletTables, trial_ev: Mapping, hidden, n: int) -> np.ndarray:
-    """``P(H | trial-level evidence)`` of each of ``n`` grasps under the mean trial rows of one
-    component, ``(n, *H cards)``."""
-    mean = {k: v[0] for k, v in tables.mean().items()}
-    cards = tuple(network[h].card for h in hidden)
-    out = np.zeros((n,) + cards)
-    for cfg in itertools.product(*(range(c) for c in cards)):
-        val = {h: np.full(n, c) for h, c in zip(hidden, cfg)}
-        val.update({k: np.broadcast_to(np.asarray(v), (n,)) for k, v in trial_ev.items()})
-        p = np.ones(n)
-        for name in network.in_plate("trial"):
-            idx = tuple(val[q] for q in network.parents(name)) + (val[name],)
-            p = p * mean[name][idx]
-        out[(slice(None),) + cfg] = p
-    return out / np.maximum(out.sum(axis=tuple(range(1, out.ndim)), keepdims=True), 1e-300)
 
 
 #: grasps per call of the compiled exact sum (memory: components x hypotheses x grasps, float64)

@@ -201,23 +201,30 @@ def _row_label(network: Network, name: str, a: np.ndarray, bad: np.ndarray, n_dr
     return "[" + ", ".join(parts) + "]"
 
 
+def _persistence(network: Network, persistence, who: str) -> dict:
+    """``{name: rho}`` of the variables with their own lag: one ``rho`` for all of them or a
+    mapping, each in [0, 1) (a ValueError from ``who`` naming the variable otherwise)."""
+    own = [v.name for v in network.variables if v.name + LAG in v.parents]
+    rhos = persistence if isinstance(persistence, Mapping) else {n: persistence for n in own}
+    bad = [n for n in rhos if n not in own]
+    if bad:
+        raise ValueError(f"{who}: {bad} have no lag of themselves in network {network.name!r} (those that do: {own})")
+    out = {}
+    for n, rho in rhos.items():
+        out[n] = float(rho)
+        if not 0 <= out[n] < 1:
+            raise ValueError(f"{who}: persistence of {n!r} must be in [0, 1), got {out[n]}")
+    return out
+
+
 def with_persistence(network: Network, tables: Mapping[str, jax.Array], persistence) -> Tables:
     """Tables whose levels last: every variable ``X`` with its own lag ``X[t-1]`` as a parent
     keeps its previous state with probability ``rho`` more, ``(1 - rho) * row + rho * [x' = x]``
     at ``X[t-1] = x`` (the ``<start>`` rows unchanged). ``rho`` in [0, 1): 0 leaves the tables as
     they are; a level then lasts ``1 / (1 - rho)`` samples or more on average. ``persistence`` is
     one ``rho`` for all such variables or ``{name: rho}``."""
-    own = [v.name for v in network.variables if v.name + "[t-1]" in v.parents]
-    rhos = persistence if isinstance(persistence, Mapping) else {n: persistence for n in own}
-    bad = [n for n in rhos if n not in own]
-    if bad:
-        raise ValueError(f"with_persistence: {bad} have no lag of themselves in network {network.name!r} "
-                         f"(those that do: {own})")
     out = dict(tables)
-    for n, rho in rhos.items():
-        rho = float(rho)
-        if not 0 <= rho < 1:
-            raise ValueError(f"with_persistence: persistence of {n!r} must be in [0, 1), got {rho}")
+    for n, rho in _persistence(network, persistence, "with_persistence").items():
         t = np.asarray(tables[n], np.float64)
         ax = network.parents(n).index(n + "[t-1]") + t.ndim - len(network.table_shape(n))
         card = network[n].card
@@ -305,17 +312,8 @@ def lasting_concentrations(network: Network, kappa, persistence) -> dict:
     (one number, or per table and row as :func:`row_concentrations`). ``persistence`` as
     :func:`with_persistence`.
     """
-    own = [v.name for v in network.variables if v.name + LAG in v.parents]
-    rhos = persistence if isinstance(persistence, Mapping) else {n: persistence for n in own}
-    bad = [n for n in rhos if n not in own]
-    if bad:
-        raise ValueError(f"lasting_concentrations: {bad} have no lag of themselves in network {network.name!r} "
-                         f"(those that do: {own})")
     out = row_concentrations(network, kappa)
-    for n, rho in rhos.items():
-        rho = float(rho)
-        if not 0 <= rho < 1:
-            raise ValueError(f"lasting_concentrations: persistence of {n!r} must be in [0, 1), got {rho}")
+    for n, rho in _persistence(network, persistence, "lasting_concentrations").items():
         ax = network.parents(n).index(n + LAG)
         real = np.arange(network[n].card + 1) < network[n].card  # the last code is <start>
         shape = [1] * out[n].ndim
