@@ -9,6 +9,8 @@ from pathlib import Path
 
 
 def add_data_args(ap: argparse.ArgumentParser, reps: int = 3) -> None:
+    from hbm.cli import _target
+
     ap.add_argument("--data", type=Path, help="a dataset directory instead of simulated data (truth.json in it, "
                                               "if present, gives the oracle)")
     ap.add_argument("--subjects", type=int, default=6, help="simulated subjects")
@@ -23,6 +25,9 @@ def add_data_args(ap: argparse.ArgumentParser, reps: int = 3) -> None:
     ap.add_argument("--table-draws", type=int, default=400)
     ap.add_argument("--new-subject-draws", type=int, default=8000, help="the demo's (hbm/cli.py: the MC target)")
     ap.add_argument("--oracle-draws", type=int, default=8000, help="evaluations of the oracle_new_subject reference")
+    ap.add_argument("--target-se", type=_target, default=0.01, help="the demo's adaptive budget (grasp-hbm demo "
+                                                                     "--target-se; 'none': fixed)")
+    ap.add_argument("--oracle-target-se", type=_target, default=0.005, help="the same for the oracle (the demo's)")
     ap.add_argument("--warmup", type=int, default=300)
     ap.add_argument("--draws", type=int, default=1000, help="NUTS draws per chain (the demo's)")
     ap.add_argument("--chains", type=int, default=4)
@@ -74,7 +79,8 @@ def run_loso(args, priors, seed: int | None = None, persistence: float | None = 
     mc = {"num_warmup": args.warmup, "num_samples": args.draws, "num_chains": args.chains}
     res = evaluation.loso(network, items, k_loso, priors=priors, truth=truth,
                           n_draws=args.table_draws, new_subject_draws=args.new_subject_draws,
-                          oracle_draws=args.oracle_draws, mcmc=mc, progress=args.progress)
+                          oracle_draws=args.oracle_draws, mcmc=mc, target_se=args.target_se,
+                          oracle_target_se=args.oracle_target_se, progress=args.progress)
     res.settings["simulation"] = sim_settings
     res.settings["seed"] = seed
     m = pipeline.scores(res, np.random.default_rng(seed), n_boot=args.bootstrap)

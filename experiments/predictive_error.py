@@ -11,6 +11,9 @@ with a new subject's tables two ways at the same budget:
   per-grasp proposals (:func:`hbm.collapsed.predictive`, ``method="importance"``);
 * ``particles`` -- rows integrated where they can be, the rest by the collapsed particle filter
   (:mod:`hbm.particles`, the default);
+* ``adaptive`` -- the particle filter with the demo's adaptive budget: grasps whose error at the
+  last sample is above ``--target-se`` (the oracle's: ``--oracle-target-se``) rerun with 4x the
+  particles, up to 64x (:func:`hbm.collapsed.predictive`, ``target_se``);
 
 and the reference ``oracle_new_subject`` (true mu and kappa) with both collapsed estimators.
 The error of P(true behaviour) at the last sample is measured against a reference run of the
@@ -18,6 +21,7 @@ particle filter with ``--reference-factor`` times the draws, and its spread over
 ``--replicates`` independent runs; the reported standard errors are compared with both.
 
     python -m experiments.predictive_error --seeds 0 1 --out results/predictive_error.json
+    python -m experiments.predictive_error --estimators particles adaptive --draws 8000   # the demo's
 """
 
 from __future__ import annotations
@@ -37,8 +41,12 @@ def _p_true(pred, truth):
 
 
 def _se_true(pred, truth):
-    """The se of P(true B): bounded by the sum of its joint entries' se (over S)."""
-    se = np.asarray(pred.se, np.float64)[:, -1].sum(-1)
+    """The se of P(true B): the estimator's own where it gives it (``marginal_se``), else bounded by
+    the sum of its joint entries' se (over S)."""
+    if pred.marginal_se is not None:
+        se = np.asarray(pred.marginal_se[0], np.float64)[:, -1]
+    else:
+        se = np.asarray(pred.se, np.float64)[:, -1].sum(-1)
     return se[np.arange(len(truth)), truth]
 
 
@@ -72,7 +80,7 @@ def one_seed(seed: int, args, say) -> dict:
     say(f"  seed {seed}: NUTS on {len(train)} training grasps (held out {held}) ...")
     t0 = time.perf_counter()
     post = fit.mcmc_folds(study.network, [(data, subj[train], mask)], k_fit, "uniform", num_warmup=300,
-                          num_samples=250, num_chains=4, progress=False)[0]
+                          num_samples=args.mcmc_draws, num_chains=4, progress=False)[0]
     t_fit = time.perf_counter() - t0
     ev, qmask = pipeline.query_evidence(study, fs, test, codes)
     if args.grasps:
@@ -96,16 +104,23 @@ def one_seed(seed: int, args, say) -> dict:
                "reference_se_of_p_true": _summary(_se_true(ref, truth))}
         estimators = {m: (lambda k, m=m: collapsed.predictive(tables, ev, ("B", "S"), key=k, n_draws=n, mask=qmask,
                                                              method=m)) for m in ("particles", "importance")}
+        target = args.target_se if name == "hierarchical" else args.oracle_target_se
+        estimators["adaptive"] = lambda k: collapsed.predictive(tables, ev, ("B", "S"), key=k, n_draws=n,
+                                                                mask=qmask, target_se=target)
         if name == "hierarchical":
             estimators["sampled"] = lambda k: infer.predictive(study.network, fit.table_draws(post, k, n), ev,
                                                                ("B", "S"), semantics="trial", mask=qmask)
         for est, fn in estimators.items():
+            if est not in args.estimators:
+                continue
             say(f"  seed {seed}: {name}: {est}, {args.replicates} replicates of {n} draws ...")
-            reps, ses, secs = [], [], []
+            reps, ses, secs, budgets = [], [], [], []
             for _ in range(args.replicates):
                 t0 = time.perf_counter()
                 pr = fn(next(keys))
                 secs.append(time.perf_counter() - t0)
+                if pr.budget is not None:
+                    budgets.append(np.asarray(pr.budget))
                 reps.append(_p_true(pr, truth))
                 ses.append(_se_true(pr, truth))
             reps, ses = np.asarray(reps), np.asarray(ses)
@@ -120,6 +135,10 @@ def one_seed(seed: int, args, say) -> dict:
                         "share_of_grasps_error_at_most_0.01": float(np.mean(err <= 0.01)),
                         # calibration of the reported se: |error| / se should be ~ |N(0, 1)| (median 0.67)
                         "median_error_over_se": float(np.median(err / np.maximum(ses, 1e-12)))}
+            if est == "adaptive":
+                res[est]["target_se"] = target
+                res[est]["grasps_rerun_share"] = float(np.mean([np.mean(b > n) for b in budgets]))
+                res[est]["largest_budget"] = int(max(b.max() for b in budgets))
         out[name] = res
     return out
 
@@ -131,7 +150,13 @@ def say(msg: str) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
-    ap.add_argument("--draws", type=int, default=4000, help="the budget compared (the demo's new_subject_draws)")
+    ap.add_argument("--draws", type=int, default=4000, help="the budget compared (the demo's new_subject_draws: "
+                                                             "8000)")
+    ap.add_argument("--mcmc-draws", type=int, default=1000, help="NUTS draws per chain (4 chains; the demo's)")
+    ap.add_argument("--estimators", nargs="+", default=["sampled", "importance", "particles", "adaptive"],
+                    choices=["sampled", "importance", "particles", "adaptive"])
+    ap.add_argument("--target-se", type=float, default=0.01, help="the adaptive estimator's (the demo's)")
+    ap.add_argument("--oracle-target-se", type=float, default=0.005, help="the same for the oracle (the demo's)")
     ap.add_argument("--reference-factor", type=int, default=25)
     ap.add_argument("--replicates", type=int, default=3)
     ap.add_argument("--grasps", type=int, default=0, help="only the first N held-out grasps (0: all)")
@@ -145,7 +170,7 @@ def main(argv=None) -> int:
         r = one_seed(seed, args, say)
         results.append(r)
         for name in ("hierarchical", "oracle_new_subject"):
-            for est in ("sampled", "importance", "particles"):
+            for est in ("sampled", "importance", "particles", "adaptive"):
                 if est in r[name]:
                     x = r[name][est]
                     print(f"seed {seed} {name:18s} {est:9s} |error| of P(true B) vs {r[name]['reference_draws']} "

@@ -110,7 +110,20 @@ def _check_priors(names) -> tuple:
 
 
 _COUNTS = ("subjects", "reps", "samples", "warmup", "draws", "chains", "table_draws", "new_subject_draws",
-           "num_warmup", "num_samples", "num_chains", "n_draws", "bootstrap")
+           "oracle_draws", "num_warmup", "num_samples", "num_chains", "n_draws", "bootstrap")
+
+
+def _target(text: str):
+    """``--target-se``: a standard error in (0, 1), or ``none`` (a fixed budget)."""
+    if text.strip().lower() == "none":
+        return None
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1) or 'none', got {text!r}") from None
+    if not 0 < v < 1:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1) or 'none', got {text!r}")
+    return v
 
 
 def _check_options(a) -> None:
@@ -129,6 +142,12 @@ def _check_options(a) -> None:
         _fail(f"--persistence must be in [0, 1), got {pers}")
     if hasattr(a, "lasting"):
         a.lasting = resolve_lasting(a.lasting, getattr(a, "persistence", 0), bool(getattr(a, "study", None)))
+    for n in ("target_se", "oracle_target_se"):
+        if isinstance(getattr(a, n, None), str):
+            try:
+                setattr(a, n, _target(getattr(a, n)))
+            except argparse.ArgumentTypeError as e:
+                _fail(f"--{n.replace('_', '-')}: {e}")
     seed = getattr(a, "seed", None)
     if seed is not None and not 0 <= seed < 2**63:
         _fail(f"--seed must be a non-negative integer below 2**63, got {seed}")
@@ -224,6 +243,7 @@ def cmd_demo(a) -> int:
         mc = {"num_warmup": a.warmup, "num_samples": a.draws, "num_chains": a.chains}
         res = evaluation.loso(sim.network, items, k_loso, priors=priors, truth=sim.truth, n_draws=a.table_draws,
                               new_subject_draws=a.new_subject_draws, oracle_draws=a.oracle_draws, mcmc=mc,
+                              target_se=a.target_se, oracle_target_se=a.oracle_target_se,
                               progress=not a.no_progress)
         res.timings = {"simulate_s": t_sim, "continuous_features_s": t_feat, **res.timings}
         res.settings["simulation"] = sim.settings
@@ -793,6 +813,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--new-subject-draws", type=int, default=8000, help="the same for a new subject of the hierarchical prior")
     p.add_argument("--oracle-draws", type=int, default=8000,
                    help="the same for the reference oracle_new_subject (true tables and kappa)")
+    # issue 10: the hierarchical answers' MC se of P(true B) <= 0.01 and the oracle's < 0.005
+    p.add_argument("--target-se", default="0.01",
+                   help="adaptive budget: grasps whose Monte Carlo error at their last sample is above this run "
+                        "again with 4x the draws, up to 64x (default 0.01; 'none': fixed budgets)")
+    p.add_argument("--oracle-target-se", default="0.005",
+                   help="the same for the reference oracle_new_subject (default 0.005)")
     p.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for the intervals")
     p.add_argument("--no-progress", action="store_true", help="no MCMC progress bar")
     p.set_defaults(fn=cmd_demo)

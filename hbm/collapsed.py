@@ -54,6 +54,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+import warnings
 from dataclasses import dataclass
 from typing import Mapping, Sequence
 
@@ -220,9 +221,22 @@ class _Closed:
         return out.reshape((d,) + self.cfg_shape + out.shape[2:])
 
 
+#: An adaptive budget's growth: each rerun of the grasps above ``target_se`` has this many times
+#: the last run's draws (:func:`predictive`).
+GROWTH = 4
+#: An adaptive budget's default ceiling, as a multiple of ``n_draws`` (:func:`predictive`).
+MAX_GROWTH = 64
+
+
+class BudgetWarning(UserWarning):
+    """Grasps whose Monte Carlo error is still above ``target_se`` at the largest budget
+    :func:`predictive` may spend (``max_draws``)."""
+
+
 def predictive(tables: DirichletTables, evidence: Mapping[str, object], query=("B", "S"), *,
                key: jax.Array, n_draws: int = 4000, mask=None, chunk: int = 256,
-               allocate: bool = True, method: str = "particles") -> infer.Predictive:
+               allocate: bool = True, method: str = "particles", target_se: float | None = None,
+               max_draws: int | None = None) -> infer.Predictive:
     """Answers along a grasp under Dirichlet tables, rows integrated where they can be.
 
     Args:
@@ -249,11 +263,125 @@ def predictive(tables: DirichletTables, evidence: Mapping[str, object], query=("
         chunk: table draws per batch where they go through :func:`hbm.infer.predictive` (a
             dynamic network's latent chain); the static open-row path bounds its memory by
             :data:`OPEN_BUDGET` instead.
+        target_se: an adaptive budget: after the run at ``n_draws``, every grasp whose largest
+            Monte Carlo standard error at its last valid sample -- over the answer's cells and
+            each query variable's marginal (where the estimator gives it, else bounded by the
+            sum of its cells' errors) -- is above ``target_se`` runs again with :data:`GROWTH`
+            times the draws on a fresh key, until none is or the next budget would pass
+            ``max_draws`` (default :data:`MAX_GROWTH` x ``n_draws``; grasps still above warn,
+            :class:`BudgetWarning`). A rerun grasp's answer and error are its last run's alone:
+            that run is independent of the one whose error chose it. ``None``: one run.
 
     Returns:
         a :class:`hbm.infer.Predictive` with ``mean``, ``ess`` and ``se`` (see the module
-        docstring for the units of ``ess`` and ``se``).
+        docstring for the units of ``ess`` and ``se``); with ``target_se``, ``budget``, each
+        grasp's draws.
     """
+    out = _predictive(tables, evidence, query, key=key, n_draws=n_draws, mask=mask, chunk=chunk,
+                      allocate=allocate, method=method)
+    if target_se is None:
+        return out
+    return _adaptive(tables, evidence, query, out, key=key, n_draws=n_draws, mask=mask, chunk=chunk,
+                     allocate=allocate, method=method, target_se=target_se, max_draws=max_draws)
+
+
+def worst_se(pred: infer.Predictive, n_query: int, last: np.ndarray | None = None) -> np.ndarray:
+    """Each grasp's largest Monte Carlo standard error at sample ``last`` (``(*batch,)`` indices;
+    default its final sample): over the cells of the answer and each of the ``n_query`` query
+    variables' marginals -- their own errors where ``pred`` has them (``marginal_se``), else the
+    sum of their cells' errors, a bound (the standard deviation of a sum is at most the sum of
+    the standard deviations)."""
+    se = np.asarray(pred.se, np.float64)
+    batch = se.shape[:se.ndim - n_query - 1]
+    flat = int(np.prod(batch, dtype=int))
+    t = se.shape[len(batch)]
+    idx = np.full(flat, t - 1) if last is None else np.asarray(last).reshape(flat)
+    cells = se.reshape((flat, t) + se.shape[len(batch) + 1:])[np.arange(flat), idx]       # (G, *q)
+    worst = cells.reshape(flat, -1).max(-1)
+    for j in range(n_query):
+        if pred.marginal_se is not None:
+            m = np.asarray(pred.marginal_se[j], np.float64)
+            m = m.reshape((flat, t) + m.shape[len(batch) + 1:])[np.arange(flat), idx]
+        else:
+            m = cells.sum(axis=tuple(1 + i for i in range(n_query) if i != j)) if n_query > 1 else cells
+        worst = np.maximum(worst, m.reshape(flat, -1).max(-1))
+    return worst.reshape(batch)
+
+
+def _adaptive(tables, evidence, query, out, *, key, n_draws, mask, chunk, allocate, method, target_se,
+              max_draws) -> infer.Predictive:
+    """:func:`predictive`'s adaptive budget (its ``target_se``), from the first run's ``out``."""
+    target = float(target_se)
+    if not np.isfinite(target) or target <= 0:
+        raise ValueError(f"target_se must be a positive number, got {target_se!r}")
+    top = int(n_draws) * MAX_GROWTH if max_draws is None else int(max_draws)
+    if top < int(n_draws):
+        raise ValueError(f"max_draws ({max_draws}) is below n_draws ({n_draws})")
+    network = tables.network
+    query = infer._check_names(network, evidence, query)
+    nq = len(query)
+    mean = np.array(out.mean, np.float32)
+    batch, t = mean.shape[:mean.ndim - nq - 1], mean.shape[mean.ndim - nq - 1]
+    flat = int(np.prod(batch, dtype=int))
+    full = tuple(batch) + (t,)
+    valid = np.ones((flat, t), bool) if mask is None else np.broadcast_to(np.asarray(mask), full).reshape(flat, t)
+    last = np.where(valid.any(-1), t - 1 - np.argmax(valid[:, ::-1], axis=-1), t - 1)
+
+    def flat_of(x, per_sample):  # (*batch[, T], ...) -> (G[, T], ...)
+        x = np.asarray(x)
+        return x.reshape((flat, t) + x.shape[len(full):]) if per_sample else x.reshape((flat,) + x.shape[len(batch):])
+
+    ev = {}
+    for n, e in evidence.items():
+        e = np.asarray(e)
+        if network.plate(n) == "sample" or e.ndim == len(full):
+            ev[n] = np.broadcast_to(e, full).reshape(flat, t)
+        else:
+            ev[n] = np.broadcast_to(e, tuple(batch)).reshape(flat)
+    mean = flat_of(mean, True)
+    se = flat_of(np.array(out.se, np.float32), True).copy()
+    ess = flat_of(np.array(out.ess, np.float32), True).copy()
+    marg = None if out.marginal_se is None else [flat_of(np.array(m, np.float32), True).copy()
+                                                 for m in out.marginal_se]
+    budget = np.full(flat, int(n_draws), np.int64)
+    worst = worst_se(infer.Predictive(mean, ess, se=se, marginal_se=marg), nq, last)
+    n, round_ = int(n_draws), 0
+    while True:
+        redo = np.flatnonzero(worst > target)
+        if redo.size == 0 or n * GROWTH > top:
+            break
+        n *= GROWTH
+        round_ += 1
+        sub = _predictive(tables, {k: v[redo] for k, v in ev.items()}, query, key=jax.random.fold_in(key, round_),
+                          n_draws=n, mask=valid[redo], chunk=chunk, allocate=allocate, method=method)
+        mean[redo], se[redo], ess[redo] = np.asarray(sub.mean), np.asarray(sub.se), np.asarray(sub.ess)
+        if marg is not None and sub.marginal_se is not None:
+            for m, x in zip(marg, sub.marginal_se):
+                m[redo] = np.asarray(x)
+        elif marg is not None:  # this run gives no marginal errors: bound every grasp's by its cells'
+            marg = None
+        budget[redo] = n
+        worst[redo] = worst_se(infer.Predictive(sub.mean, sub.ess, se=sub.se, marginal_se=sub.marginal_se), nq,
+                               last[redo])
+    over = np.flatnonzero(worst > target)
+    if over.size:
+        warnings.warn(f"{over.size} of {flat} grasps have a Monte Carlo error above target_se={target:g} at "
+                      f"{n} draws, the largest budget within max_draws={top} (up to {worst.max():.3g}; grasps "
+                      f"{', '.join(map(str, over[:5].tolist()))}{', ...' if over.size > 5 else ''})",
+                      BudgetWarning, stacklevel=3)
+
+    def back(x):
+        return x.reshape(full + x.shape[2:])
+
+    return infer.Predictive(back(mean), back(ess), se=back(se),
+                            marginal_se=None if marg is None else tuple(back(m) for m in marg),
+                            budget=budget.reshape(batch))
+
+
+def _predictive(tables: DirichletTables, evidence: Mapping[str, object], query=("B", "S"), *,
+                key: jax.Array, n_draws: int = 4000, mask=None, chunk: int = 256,
+                allocate: bool = True, method: str = "particles") -> infer.Predictive:
+    """:func:`predictive` with a fixed budget."""
     if not isinstance(tables, DirichletTables):
         raise TypeError(f"tables must be DirichletTables, got {type(tables).__name__}")
     network = tables.network
@@ -311,7 +439,9 @@ def predictive(tables: DirichletTables, evidence: Mapping[str, object], query=("
         out = _open(network, p, tables, ev_flat, valid.reshape(flat, t), query, key, comps,
                     n_draws if allocate else len(comps) * inner, allocate, batch)
     return infer.Predictive(*(x.reshape(batch + x.shape[1:]) for x in (out.mean, out.ess)),
-                            se=out.se.reshape(batch + out.se.shape[1:]))
+                            se=out.se.reshape(batch + out.se.shape[1:]),
+                            marginal_se=None if out.marginal_se is None else
+                            tuple(x.reshape(batch + x.shape[1:]) for x in out.marginal_se))
 
 
 def _spread(n: int, k: int) -> np.ndarray:

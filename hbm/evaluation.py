@@ -134,10 +134,12 @@ def continuous_features(dataset, rate: float = 30.0) -> list:
 
 
 def paper_study(network: Network | None = None, priors: Sequence[str] = PRIORS, n_draws: int = 400,
-                new_subject_draws: int = 4000, method: str = "range", mcmc: Mapping | None = None):
+                new_subject_draws: int = 4000, method: str = "range", mcmc: Mapping | None = None,
+                target_se: float | None = None):
     """The paper's study file (``hbm/studies/paper.toml``) with these settings: its network
     replaced by ``network`` (Eq. 1 or a variant over the same variables), the force and flexure
-    discretiser ``method``, and the inference settings."""
+    discretiser ``method``, and the inference settings (``target_se``: the answers' adaptive
+    Monte Carlo budget, :func:`hbm.collapsed.predictive`)."""
     from features.spec import with_method
     from hbm import study as hs
 
@@ -146,14 +148,16 @@ def paper_study(network: Network | None = None, priors: Sequence[str] = PRIORS, 
     return dataclasses.replace(base, network=network or base.network, priors=tuple(priors),
                                features=with_method(base.features, method),
                                inference={**dict(base.inference), "n_draws": n_draws,
-                                          "new_subject_draws": new_subject_draws, **mc})
+                                          "new_subject_draws": new_subject_draws, **mc,
+                                          **({} if target_se is None else {"target_se": float(target_se)})})
 
 
 def loso(network: Network, items: Sequence, key: jax.Array, *, priors: Sequence[str] = PRIORS,
          population: Mapping | None = None, subject_tables: Mapping | None = None, kappa=None,
          truth: Mapping | None = None,
          n_draws: int = 400, new_subject_draws: int = 4000, oracle_draws: int = 4000, method: str = "range",
-         mcmc: Mapping | None = None, progress: bool = True, say: Callable[[str], None] = _say):
+         mcmc: Mapping | None = None, target_se: float | None = None, oracle_target_se: float | None = None,
+         progress: bool = True, say: Callable[[str], None] = _say):
     """Leave-one-subject-out answers of every trial for each prior: the paper's study
     (:func:`paper_study`) through :func:`hbm.pipeline.run`, with the fits on all subjects, the
     belief bands of the study's example grasps and the references, as a
@@ -172,6 +176,9 @@ def loso(network: Network, items: Sequence, key: jax.Array, *, priors: Sequence[
             hypothesis where a latent sample variable is integrated, :mod:`hbm.particles`).
         new_subject_draws: the same for a new subject under the hierarchical prior.
         oracle_draws: the same for the new-subject oracle.
+        target_se, oracle_target_se: an adaptive budget for the answers and for the oracle: the
+            grasps whose Monte Carlo error at their last sample is above it run again with more
+            draws (:func:`hbm.collapsed.predictive`); None: the budgets above, fixed.
         method: discretiser method of force and flexure, fitted per fold on the training
             subjects only.
         mcmc: NUTS settings of the hierarchical prior (``num_warmup``, ``num_samples``,
@@ -183,8 +190,10 @@ def loso(network: Network, items: Sequence, key: jax.Array, *, priors: Sequence[
 
     if not items:
         raise ValueError("loso needs trials")
-    study = paper_study(network, priors, n_draws, new_subject_draws, method, mcmc)
-    study = dataclasses.replace(study, inference={**dict(study.inference), "oracle_draws": int(oracle_draws)})
+    study = paper_study(network, priors, n_draws, new_subject_draws, method, mcmc, target_se)
+    study = dataclasses.replace(study, inference={**dict(study.inference), "oracle_draws": int(oracle_draws),
+                                                  **({} if oracle_target_se is None else
+                                                     {"oracle_target_se": float(oracle_target_se)})})
     dataset = Dataset(tuple(c.resampled.trial for c in items), paper_rig())
     if truth is not None and population is not None:
         raise ValueError("loso: give the truth as truth= or as population=, subject_tables=, kappa=, not both")

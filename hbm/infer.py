@@ -998,6 +998,12 @@ class Predictive(NamedTuple):
         se: ``(*batch, time, |q1|, ...)`` the Monte Carlo standard error of ``mean`` (the
             delta-method estimate for a self-normalised importance sampler,
             ``sqrt(sum w^2 (a - mean)^2) / sum w``; plain averaging: the standard error of a mean).
+        marginal_se: per query variable, ``(*batch, time, |q|)`` the Monte Carlo standard error
+            of its marginal (where the estimator gives it: :mod:`hbm.particles`; a marginal's
+            error is not a function of its cells' errors).
+        budget: ``(*batch,)`` the Monte Carlo budget (draws or particles per hypothesis) that
+            gave each grasp's answer, where an adaptive budget chose it
+            (:func:`hbm.collapsed.predictive`, ``target_se``).
     """
 
     mean: np.ndarray
@@ -1005,6 +1011,8 @@ class Predictive(NamedTuple):
     draws: np.ndarray | None = None
     weights: np.ndarray | None = None
     se: np.ndarray | None = None
+    marginal_se: tuple | None = None
+    budget: np.ndarray | None = None
 
     def interval(self, prob: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
         """Central ``prob`` interval of the draws' answers under their weights, per entry."""

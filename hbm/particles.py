@@ -164,7 +164,7 @@ def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, quer
     if tiny:
         warnings.warn(f"open rows with concentrations below {TINY_ROW:g} in all: {', '.join(tiny)}; the particle "
                       f"filter's answers can be off by more than their reported error there (hbm.particles)",
-                      TinyRowWarning, stacklevel=3)
+                      TinyRowWarning, stacklevel=4)
     # the closed rows (exact, per component) and the trial rows at their mean, as in hbm.collapsed
     closed_in, closed_maps, ks = [], [], []
     for n in p.closed:
@@ -258,9 +258,16 @@ def _answers(log_z: np.ndarray, ess: np.ndarray, cards, hyp, query, batch=None) 
     acc = [a.sum(2), b.sum(2), (a * a).sum(2), (a * bx).sum(2), (b * b).sum(2)]
     acc += [np.zeros_like(acc[0]), np.zeros_like(acc[0]), np.zeros_like(acc[1])]
     out = collapsed._finish(acc, r, batch)
+    marginal = []
+    for j in range(len(query)):  # each query variable's marginal: its own delta-method error
+        a_j = a.sum(axis=tuple(3 + i for i in range(len(query)) if i != j)) if len(query) > 1 else a
+        bj = b[..., None]
+        acc_j = [a_j.sum(2), b.sum(2), (a_j * a_j).sum(2), (a_j * bj).sum(2), (b * b).sum(2),
+                 np.zeros_like(a_j[:, :, 0]), np.zeros_like(a_j[:, :, 0]), np.zeros_like(b[:, :, 0])]
+        marginal.append(collapsed._finish(acc_j, r, batch).se)
     post = w / np.maximum(b.sum(2, keepdims=True)[..., None], 1e-300)            # (G, T, R, H) weights of h
     eff = (post * ess).sum(axis=(2, 3)) / np.maximum(post.sum(axis=(2, 3)), 1e-300) * r
-    return infer.Predictive(out.mean, eff.astype(np.float32), se=out.se)
+    return infer.Predictive(out.mean, eff.astype(np.float32), se=out.se, marginal_se=tuple(marginal))
 
 
 def _systematic(w: jax.Array, u: jax.Array) -> jax.Array:

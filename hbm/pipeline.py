@@ -249,7 +249,8 @@ def _floored(t: np.ndarray) -> np.ndarray:
 
 
 def answers(network, tables, evidence, targets, semantics, mask, key: jax.Array, n_draws: int,
-            want_draws: bool = False, temper: float | None = None) -> tuple[dict, object]:
+            want_draws: bool = False, temper: float | None = None,
+            target_se: float | None = None) -> tuple[dict, object]:
     """``({semantics: Predictive}, draws)``: the answers of one table distribution.
 
     :class:`hbm.collapsed.DirichletTables` answer the trial semantics with the collapsed
@@ -257,7 +258,8 @@ def answers(network, tables, evidence, targets, semantics, mask, key: jax.Array,
     hypothesis, :mod:`hbm.particles`; of a dynamic network
     also the rows read by observed lags, else ``n_draws`` weighted draws); the paper semantics,
     tempered trial answers (``temper`` < 1, ``n_draws`` Dirichlet draws) and table draws go
-    through :func:`hbm.infer.predictive`. The draws used (or drawn for the caller with
+    through :func:`hbm.infer.predictive`. ``target_se``: the collapsed predictive's adaptive
+    budget (:func:`hbm.collapsed.predictive`). The draws used (or drawn for the caller with
     ``want_draws``; else None) are returned too."""
     from hbm import collapsed
 
@@ -271,20 +273,33 @@ def answers(network, tables, evidence, targets, semantics, mask, key: jax.Array,
     rest = tuple(s for s in semantics if not (collapse and s == "trial"))
     draws = tables.sample(k_d, n_draws) if rest or want_draws else None
     if collapse:
-        out["trial"] = collapsed.predictive(tables, evidence, targets, key=k_c, n_draws=n_draws, mask=mask)
+        out["trial"] = collapsed.predictive(tables, evidence, targets, key=k_c, n_draws=n_draws, mask=mask,
+                                            target_se=target_se)
     if rest:
         out.update(_weighted(network, draws, evidence, targets, rest, mask, temper))
     return {s: out[s] for s in semantics}, draws
 
 
+def _rerun_note(pred, base: int) -> str:
+    """`` (k grasps rerun, up to N draws)`` where an adaptive budget reran grasps beyond the
+    first run's ``base`` draws, else ``""``."""
+    if pred is None or pred.budget is None:
+        return ""
+    more = np.asarray(pred.budget) > base
+    k = int(more.sum())
+    return f" ({k} grasp{'s' if k > 1 else ''} rerun, up to {int(np.max(pred.budget))} draws)" if k else ""
+
+
 def _name_answer_warnings(caught_now, where: str, caught: list, say) -> None:
-    """The particle filter's warnings about a fold's answers (:class:`hbm.particles.TinyRowWarning`),
-    said once each with the prior and fold they concern and kept in the run's warnings
-    (metrics.json); any other warning goes on as it came."""
+    """The particle filter's and the adaptive budget's warnings about a fold's answers
+    (:class:`hbm.particles.TinyRowWarning`, :class:`hbm.collapsed.BudgetWarning`), said once each
+    with the prior and fold they concern and kept in the run's warnings (metrics.json); any
+    other warning goes on as it came."""
+    from hbm.collapsed import BudgetWarning
     from hbm.particles import TinyRowWarning
 
     for x in caught_now:
-        if issubclass(x.category, TinyRowWarning):
+        if issubclass(x.category, (TinyRowWarning, BudgetWarning)):
             note = f"{where}: {x.message}"
             if note not in caught:
                 caught.append(note)
@@ -560,7 +575,8 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
             with warnings.catch_warnings(record=True) as w_ans:   # the filters' errors still raise
                 warnings.simplefilter("always", UserWarning)
                 preds, draws = answers(net, dist, ev, targets, study.semantics, qmask, k_answer, n_ans,
-                                       want_draws=on_fold is not None or bool(rows), temper=tau)
+                                       want_draws=on_fold is not None or bool(rows), temper=tau,
+                                       target_se=study.setting("target_se"))
             _name_answer_warnings(w_ans, f"prior {p}, fold {name!r}", caught, say)
             for sem, pr in preds.items():
                 probs[(p, sem)][test] = pr.mean
@@ -572,7 +588,8 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
             ess[p][test] = preds["trial"].ess[:, -1] if "trial" in preds else next(iter(preds.values())).ess[:, -1]
             if isinstance(dist, dict) and next(iter(dist.values())).shape[0] == 1:
                 ess[p][test] = np.inf  # a point estimate (EM): exact given it, no draws to count
-            spent.append(f"{p} {time.perf_counter() - tp:.1f} s" + (f" (temper {tau:g})" if tau != 1.0 else ""))
+            spent.append(f"{p} {time.perf_counter() - tp:.1f} s" + (f" (temper {tau:g})" if tau != 1.0 else "")
+                         + _rerun_note(preds.get("trial"), n_ans))
         for b in study.baselines:  # the same training trials, discretiser and evidence
             tb = time.perf_counter()
             base[b][test], notes = baselines.answers(b, study, data, mask, ev, qmask,
@@ -582,10 +599,14 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
             spent.append(f"baseline {b} {time.perf_counter() - tb:.1f} s")
         tr = time.perf_counter()
         if oracle is not None:
-            o = collapsed.predictive(oracle, ev, targets, key=jax.random.fold_in(kf, 7919),
-                                     n_draws=study.setting("oracle_draws"), mask=qmask)
+            with warnings.catch_warnings(record=True) as w_ans:
+                warnings.simplefilter("always", UserWarning)
+                o = collapsed.predictive(oracle, ev, targets, key=jax.random.fold_in(kf, 7919),
+                                         n_draws=study.setting("oracle_draws"), mask=qmask,
+                                         target_se=study.setting("oracle_target_se"))
+            _name_answer_warnings(w_ans, f"oracle_new_subject, fold {name!r}", caught, say)
             refs["oracle_new_subject"][test], ref_se["oracle_new_subject"][test] = o.mean, o.se
-            spent.append(f"oracle {time.perf_counter() - tr:.1f} s")
+            spent.append(f"oracle {time.perf_counter() - tr:.1f} s" + _rerun_note(o, study.setting("oracle_draws")))
         if truth is not None:
             refs["population_plugin"][test] = np.asarray(
                 infer.filter(tnet, truth["population"], ev, targets, semantics="trial", mask=qmask))
@@ -627,7 +648,8 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
         if not np.all(np.isfinite(a[mask_all.any(axis=1)])):
             raise FloatingPointError(f"answers of {k} are not finite; this is a bug, please report it")
     settings = {"priors": list(priors), "folds": study.folds.to_dict(),
-                **{k: study.setting(k) for k in ("n_draws", "new_subject_draws", "oracle_draws", "num_warmup",
+                **{k: study.setting(k) for k in ("n_draws", "new_subject_draws", "oracle_draws", "target_se",
+                                                 "oracle_target_se", "num_warmup",
                                                  "num_samples", "num_chains", "temper", "temper_grid")}}
     if tempering:
         settings["tempering"] = tempering

@@ -28,7 +28,9 @@ has these parts; ``docs/studies.md`` has complete examples and :func:`paper` /
 ``inference``  ``n_draws``, ``new_subject_draws``, ``num_warmup``, ``num_samples``, ``num_chains``,
                ``bootstrap``, ``bins``, ``threshold``, ``temper`` (a likelihood exponent per sample
                in (0, 1] for the trial semantics, or ``"auto"``: chosen in each fold from
-               ``temper_grid`` by leaving one training subject out)
+               ``temper_grid`` by leaving one training subject out), ``target_se`` and
+               ``oracle_target_se`` (an adaptive Monte Carlo budget: the grasps whose error at
+               their last sample is above it rerun with more draws, :func:`hbm.collapsed.predictive`)
 ``report``     ``examples``: named grasps whose belief the report draws, each picked by metadata
                (``mug_pour = {object = "mug", task = "pickup_pour"}``: the first trial matching)
 ``baselines``  learners the network is compared with on the same folds and features:
@@ -64,7 +66,7 @@ FOLD_KINDS = ("loso", "leave_label_out", "kfold", "given")
 SEMANTICS = ("trial", "paper")
 INFERENCE_DEFAULTS = {"n_draws": 400, "new_subject_draws": 4000, "oracle_draws": 4000, "num_warmup": 300, "num_samples": 250,
                       "num_chains": 4, "bootstrap": 1000, "bins": 10, "threshold": 0.9, "em_iterations": 300,
-                      "latent_method": "em", "temper": 1.0,
+                      "latent_method": "em", "temper": 1.0, "target_se": None, "oracle_target_se": None,
                       "temper_grid": [1.0, 0.5, 0.3, 0.2, 0.1, 0.05, 0.03, 0.02, 0.01]}
 STUDY_DIR = Path(__file__).parent / "studies"
 #: the goals a study may declare (docs/studies.md)
@@ -289,6 +291,10 @@ class Study:
             elif k == "num_warmup":
                 if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                     self._fail("inference", f"{k} must be an integer >= 0, got {v!r}")
+            elif k in ("target_se", "oracle_target_se"):
+                if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v < 1):
+                    self._fail("inference", f"{k} must be a number in (0, 1) (the Monte Carlo standard error an "
+                                            f"answer's budget grows to reach), got {v!r}")
             elif k == "threshold" and not (isinstance(v, (int, float)) and 0 < v < 1):
                 self._fail("inference", f"threshold must be in (0, 1), got {v!r}")
             elif k == "latent_method" and v not in ("em", "nuts"):

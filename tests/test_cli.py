@@ -11,6 +11,8 @@ from hbm import cli
 
 TINY_SIM = ["--subjects", "3", "--reps", "1", "--samples", "20"]
 TINY_MCMC = ["--warmup", "40", "--draws", "30", "--chains", "2"]
+# the tiny budgets' adaptive targets: looser than the demo's, so that few grasps rerun
+TINY_TARGETS = ["--target-se", "0.05", "--oracle-target-se", "0.02"]
 
 
 @pytest.fixture(scope="module")
@@ -18,7 +20,7 @@ def demo_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo") / "run"
     rc = cli.main(["demo", "--out", str(out), *TINY_SIM, *TINY_MCMC, "--priors", "uniform", "hierarchical",
                    "--table-draws", "40", "--new-subject-draws", "80", "--oracle-draws", "200", "--bootstrap", "30",
-                   "--no-progress"])
+                   *TINY_TARGETS, "--no-progress"])
     assert rc == 0
     return out
 
@@ -28,6 +30,8 @@ def test_demo_writes_every_output(demo_dir):
                  "priors.png", "belief.png", "tables.png", "confusion_B.png", "reliability_B.png", "along_S.png",
                  "per_subject.png", "posteriors/uniform.nc", "posteriors/hierarchical.nc"):
         assert (demo_dir / name).stat().st_size > 0, name
+    settings = json.loads((demo_dir / "metrics.json").read_text())["settings"]
+    assert (settings["target_se"], settings["oracle_target_se"]) == (0.05, 0.02)   # the adaptive budgets, recorded
     m = json.loads((demo_dir / "metrics.json").read_text())
     assert m["kind"] == "grasp-hbm-metrics" and m["study"] == "paper" and m["targets"] == ["B", "S"]
     for prior in ("uniform", "hierarchical"):
@@ -181,7 +185,7 @@ def test_demo_seeds_reproduces_the_demo_of_its_seed(tmp_path, demo_dir):
     from experiments import demo_seeds
 
     args = [*TINY_SIM, *TINY_MCMC, "--priors", "uniform", "hierarchical", "--table-draws", "40",
-            "--new-subject-draws", "80", "--oracle-draws", "200", "--bootstrap", "30"]
+            "--new-subject-draws", "80", "--oracle-draws", "200", "--bootstrap", "30", *TINY_TARGETS]
     r = demo_seeds.main(["--seeds", "0", "--out", str(tmp_path / "s"), "--demo-args", *args])
     want = json.loads((demo_dir / "metrics.json").read_text())["goals"]
     assert r["per_seed"][0]["goals"] == want
@@ -193,7 +197,7 @@ def test_demo_seeds_reproduces_the_demo_of_its_seed(tmp_path, demo_dir):
 
 
 def test_experiment_scripts_tiny(tmp_path, demo_dir, capsys):
-    common = [*TINY_SIM, "--table-draws", "20", "--oracle-draws", "200", "--bootstrap", "20"]
+    common = [*TINY_SIM, "--table-draws", "20", "--oracle-draws", "200", "--bootstrap", "20", *TINY_TARGETS]
     m = loso.main([*common, "--priors", "uniform", "k2", "--out", str(tmp_path / "loso")])
     assert set(m["priors"]) == {"uniform", "k2"} and (tmp_path / "loso" / "report.html").exists()
     c = compare_priors.main([*common, "--seeds", "0", "1", "--priors", "uniform", "bdeu", "--out", str(tmp_path / "cp")])

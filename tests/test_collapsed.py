@@ -581,3 +581,84 @@ def test_an_impossible_grasp_is_named_by_its_batch_index():
         collapsed._finish(acc, 10, (2, 3))
     with pytest.raises(ValueError, match=r"index \(2,\)"):
         collapsed._finish([x[5:] for x in acc], 10, ())
+
+
+def _other_network():
+    """The second study's network of test_a_study_unlike_eq1_hidden_trial_label_and_latent_state."""
+    return Network((
+        Variable("grip", ("pinch", "power", "lateral"), "trial"),
+        Variable("user", ("novice", "expert"), "trial", ("grip",)),
+        Variable("phase", ("reach", "hold"), "sample", ("grip",)),
+        Variable("flex", ("lo", "hi"), "sample", ("phase",)),
+        Variable("emg", ("off", "on", "max"), "sample", ("phase", "user")),
+        Variable("speed", ("slow", "fast"), "sample", ("grip",)),
+    ), "other")
+
+
+def test_marginal_errors_match_replicates(rng):
+    """The particle filter's error of each query variable's marginal (not a function of its
+    cells' errors) is the spread of independent runs of that marginal."""
+    net = networks.eq1()
+    dt = collapsed.DirichletTables(net, _conc(net, rng, 2))
+    ev = _eq1_evidence(net, rng, 2, 6)
+    reps = [collapsed.predictive(dt, ev, ("B", "S"), key=k, n_draws=300)
+            for k in jax.random.split(jax.random.key(2), 30)]
+    for j, axis in ((0, -1), (1, -2)):  # B's marginal sums S out, S's sums B out
+        spread = np.std([r.mean.sum(axis) for r in reps], axis=0, ddof=1)[:, -1]
+        se = np.mean([r.marginal_se[j] for r in reps], axis=0)[:, -1]
+        ratio = se / spread
+        assert np.all((ratio > 0.6) & (ratio < 1.6)), (j, ratio)
+    one = collapsed.predictive(dt, ev, ("B",), key=jax.random.key(3), n_draws=300)
+    np.testing.assert_allclose(one.marginal_se[0], one.se, rtol=1e-5, atol=1e-7)   # one variable: its cells
+
+
+def test_an_adaptive_budget_reruns_the_grasps_above_its_target_and_only_them(rng):
+    """``target_se`` on a network unlike Eq. 1: grasps at or below the target keep the first
+    run's answers bit for bit; the others rerun with 4x, 16x ... the draws until they are below it
+    (or the ceiling), and their answers are still within their error of brute force."""
+    net = _other_network()
+    dt = collapsed.DirichletTables(net, _conc(net, rng, 2))
+    n, t = 8, 5
+    ev = {v: rng.integers(0, net[v].card, (n, t)) for v in ("flex", "emg", "speed")}
+    mask = np.ones((n, t), bool)
+    mask[1, 3:] = False   # a shorter grasp: its error is read at its last valid sample
+    key = jax.random.key(4)
+    fixed = collapsed.predictive(dt, ev, ("grip",), key=key, n_draws=100, mask=mask)
+    assert fixed.budget is None
+    last = np.array([4, 2] + [4] * (n - 2))
+    first = collapsed.worst_se(fixed, 1, last)
+    target = float(np.sort(first)[n // 2])           # half of the grasps above it
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", collapsed.BudgetWarning)
+        got = collapsed.predictive(dt, ev, ("grip",), key=key, n_draws=100, mask=mask, target_se=target,
+                                   max_draws=100 * 4 ** 4)
+    kept = first <= target
+    assert kept.sum() == n // 2 + 1 and np.all(got.budget[kept] == 100) and np.all(got.budget[~kept] >= 400)
+    np.testing.assert_array_equal(got.mean[kept], fixed.mean[kept])
+    np.testing.assert_array_equal(got.se[kept], fixed.se[kept])
+    assert np.all(collapsed.worst_se(got, 1, last) <= target)
+    for i in np.flatnonzero(~kept):
+        want = _reference(net, dt.concentration, ev, ("grip",), i, mask)
+        err = np.abs(got.mean[i] - want)[mask[i]]
+        assert np.all(err <= 4.5 * got.se[i][mask[i]] + 2e-4), (i, err.max())
+
+
+def test_an_adaptive_budget_warns_at_its_ceiling_and_costs_nothing_where_the_answer_is_exact(rng, key):
+    net = networks.eq1()
+    dt = collapsed.DirichletTables(net, _conc(net, rng, 1))
+    ev = _eq1_evidence(net, rng, 3, 4)
+    fixed = collapsed.predictive(dt, ev, ("B",), key=key, n_draws=50)
+    with pytest.warns(collapsed.BudgetWarning, match=r"3 of 3 grasps .* above target_se=1e-09 at 50 draws"):
+        got = collapsed.predictive(dt, ev, ("B",), key=key, n_draws=50, target_se=1e-9, max_draws=199)
+    np.testing.assert_array_equal(got.mean, fixed.mean)
+    np.testing.assert_array_equal(got.budget, 50)
+    exact = _eq1_evidence(net, rng, 3, 4, with_power=True)        # P observed: no Monte Carlo error
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", collapsed.BudgetWarning)
+        got = collapsed.predictive(dt, exact, ("B",), key=key, n_draws=50, target_se=1e-9)
+    np.testing.assert_array_equal(got.budget, 50)
+    for bad, msg in (({"target_se": 0.0}, "target_se must be a positive number"),
+                     ({"target_se": float("nan")}, "target_se must be a positive number"),
+                     ({"target_se": 0.01, "max_draws": 10}, r"max_draws \(10\) is below n_draws \(50\)")):
+        with pytest.raises(ValueError, match=msg):
+            collapsed.predictive(dt, ev, ("B",), key=key, n_draws=50, **bad)

@@ -257,6 +257,16 @@ def test_numeric_options_are_validated(tmp_path, capsys, argv, needle):
     assert not (tmp_path / "d").exists()
 
 
+@pytest.mark.parametrize("argv,needle", [
+    (["--target-se", "0"], "--target-se: expected a number in (0, 1) or 'none', got '0'"),
+    (["--oracle-target-se", "tiny"], "--oracle-target-se: expected a number in (0, 1) or 'none', got 'tiny'"),
+    (["--oracle-draws", "0"], "--oracle-draws must be >= 1"),
+])
+def test_demo_budget_options_are_validated(tmp_path, capsys, argv, needle):
+    one_line_error(capsys, ["demo", "--out", tmp_path / "d", *argv], needle)
+    assert not (tmp_path / "d").exists()
+
+
 def test_bad_truth_tables_are_refused(made, tmp_path, capsys):
     run = tmp_path / "run"
     assert main(["classify", "--posterior", made / "bdeu.nc", "--features", made / "f.nc", "--out", run,
