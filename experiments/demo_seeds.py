@@ -27,7 +27,10 @@ from experiments._common import check_out, write_json  # noqa: E402
 
 
 def _last_se(run: Path) -> dict:
-    """Quantiles of the MC standard error of P(true B) at each grasp's last valid sample."""
+    """Quantiles of the MC standard error of P(true B) at each grasp's last valid sample: the
+    estimator's own error of B's marginal where predictions.nc has it (``marginal_mc_se__B``),
+    else approximated by the root sum of squares of its joint entries' errors (exact where those
+    are uncorrelated)."""
     import numpy as np
     import xarray as xr
 
@@ -38,14 +41,19 @@ def _last_se(run: Path) -> dict:
         rows = np.arange(len(truth))
         out = {}
         series = {"hierarchical": None, "oracle_new_subject": d.get("reference_mc_se_oracle_new_subject")}
+        own = {"oracle_new_subject": d.get("marginal_mc_se__B__oracle_new_subject")}
         if "hierarchical" in d["prior"].values:
             series["hierarchical"] = d["probs_mc_se"].sel(prior="hierarchical", semantics="trial")
+            if "marginal_mc_se__B" in d:
+                own["hierarchical"] = d["marginal_mc_se__B"].sel(prior="hierarchical", semantics="trial")
         for name, se in series.items():
             if se is None:
                 continue
             s = se.values[rows, last, truth]            # (trial, *other targets)
-            # the se of the marginal over the other targets, bounded by summing their variances
             s = np.sqrt((s.reshape(len(rows), -1) ** 2).sum(-1))
+            if own.get(name) is not None:
+                m = own[name].values[rows, last, truth]
+                s = np.where(np.isfinite(m), m, s)
             out[name] = {"median": float(np.median(s)), "q95": float(np.quantile(s, 0.95)), "max": float(s.max()),
                          "share_at_most_0.01": float((s <= 0.01).mean()),
                          "share_at_most_0.005": float((s <= 0.005).mean())}

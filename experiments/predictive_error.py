@@ -99,7 +99,7 @@ def one_seed(seed: int, args, say) -> dict:
         ref = collapsed.predictive(tables, ev, ("B", "S"), key=next(keys), n_draws=args.reference_factor * n,
                                    mask=qmask, method="particles")
         t_ref = time.perf_counter() - t0
-        p_ref = _p_true(ref, truth)
+        p_ref, se_ref = _p_true(ref, truth), _se_true(ref, truth)
         res = {"reference_draws": args.reference_factor * n, "reference_s": t_ref,
                "reference_se_of_p_true": _summary(_se_true(ref, truth))}
         estimators = {m: (lambda k, m=m: collapsed.predictive(tables, ev, ("B", "S"), key=k, n_draws=n, mask=qmask,
@@ -134,7 +134,10 @@ def one_seed(seed: int, args, say) -> dict:
                         "share_of_grasps_se_at_most_0.005": float(np.mean(ses <= 0.005)),
                         "share_of_grasps_error_at_most_0.01": float(np.mean(err <= 0.01)),
                         # calibration of the reported se: |error| / se should be ~ |N(0, 1)| (median 0.67)
-                        "median_error_over_se": float(np.median(err / np.maximum(ses, 1e-12)))}
+                        "median_error_over_se": float(np.median(err / np.maximum(ses, 1e-12))),
+                        # the same with the reference's own error in: the rms of the z-scores, ~1 if calibrated
+                        "rms_z_with_reference_error": float(np.sqrt(np.mean(err ** 2 / np.maximum(
+                            ses ** 2 + se_ref[None] ** 2, 1e-24))))}
             if est == "adaptive":
                 res[est]["target_se"] = target
                 res[est]["grasps_rerun_share"] = float(np.mean([np.mean(b > n) for b in budgets]))
@@ -178,6 +181,7 @@ def main(argv=None) -> int:
                           f"{x['abs_error_vs_reference']['q95']:.4f}; reported se median {x['reported_se']['median']:.4f}"
                           f" 95% {x['reported_se']['q95']:.4f}; se <= 0.01 in {x['share_of_grasps_se_at_most_0.01']:.0%}"
                           f", <= 0.005 in {x['share_of_grasps_se_at_most_0.005']:.0%}"
+                          f"; rms z (reference's error in) {x['rms_z_with_reference_error']:.2f}"
                           f"; {x['seconds_per_run']:.1f} s per run", flush=True)
     if args.out:
         from hbm.outputs import write_file

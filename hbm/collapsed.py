@@ -47,7 +47,9 @@ replicates (:data:`hbm.particles.REPLICATES`), its ``ess`` the particles' effect
 Importance sampling's units are the evaluations (independent when allocated or with one
 component) or, spread evenly over several components, the components (a component's inner
 draws averaged into it); ``se`` is the delta-method standard error of the self-normalised
-estimate over those units, and ``ess`` their effective number.
+estimate over those units, and ``ess`` their effective number. With ``target_se`` the budget
+adapts: the grasps whose error at their last valid sample is above it run again with more draws
+(:func:`predictive`).
 """
 
 from __future__ import annotations
@@ -288,8 +290,8 @@ def predictive(tables: DirichletTables, evidence: Mapping[str, object], query=("
 def worst_se(pred: infer.Predictive, n_query: int, last: np.ndarray | None = None) -> np.ndarray:
     """Each grasp's largest Monte Carlo standard error at sample ``last`` (``(*batch,)`` indices;
     default its final sample): over the cells of the answer and each of the ``n_query`` query
-    variables' marginals -- their own errors where ``pred`` has them (``marginal_se``), else the
-    sum of their cells' errors, a bound (the standard deviation of a sum is at most the sum of
+    variables' marginals -- their own errors where ``pred`` has them (``marginal_se``, not NaN),
+    else the sum of their cells' errors, a bound (the standard deviation of a sum is at most the sum of
     the standard deviations)."""
     se = np.asarray(pred.se, np.float64)
     batch = se.shape[:se.ndim - n_query - 1]
@@ -299,11 +301,11 @@ def worst_se(pred: infer.Predictive, n_query: int, last: np.ndarray | None = Non
     cells = se.reshape((flat, t) + se.shape[len(batch) + 1:])[np.arange(flat), idx]       # (G, *q)
     worst = cells.reshape(flat, -1).max(-1)
     for j in range(n_query):
-        if pred.marginal_se is not None:
-            m = np.asarray(pred.marginal_se[j], np.float64)
-            m = m.reshape((flat, t) + m.shape[len(batch) + 1:])[np.arange(flat), idx]
-        else:
-            m = cells.sum(axis=tuple(1 + i for i in range(n_query) if i != j)) if n_query > 1 else cells
+        m = cells.sum(axis=tuple(1 + i for i in range(n_query) if i != j)) if n_query > 1 else cells
+        if pred.marginal_se is not None:  # the estimator's own, where it gave it (NaN: not there)
+            own = np.asarray(pred.marginal_se[j], np.float64)
+            own = own.reshape((flat, t) + own.shape[len(batch) + 1:])[np.arange(flat), idx]
+            m = np.where(np.isfinite(own), own, m)
         worst = np.maximum(worst, m.reshape(flat, -1).max(-1))
     return worst.reshape(batch)
 
@@ -355,11 +357,9 @@ def _adaptive(tables, evidence, query, out, *, key, n_draws, mask, chunk, alloca
         sub = _predictive(tables, {k: v[redo] for k, v in ev.items()}, query, key=jax.random.fold_in(key, round_),
                           n_draws=n, mask=valid[redo], chunk=chunk, allocate=allocate, method=method)
         mean[redo], se[redo], ess[redo] = np.asarray(sub.mean), np.asarray(sub.se), np.asarray(sub.ess)
-        if marg is not None and sub.marginal_se is not None:
-            for m, x in zip(marg, sub.marginal_se):
-                m[redo] = np.asarray(x)
-        elif marg is not None:  # this run gives no marginal errors: bound every grasp's by its cells'
-            marg = None
+        if marg is not None:   # a run without marginal errors: NaN, its grasps bounded by their cells'
+            for j, m in enumerate(marg):
+                m[redo] = np.nan if sub.marginal_se is None else np.asarray(sub.marginal_se[j])
         budget[redo] = n
         worst[redo] = worst_se(infer.Predictive(sub.mean, sub.ess, se=sub.se, marginal_se=sub.marginal_se), nq,
                                last[redo])
@@ -510,6 +510,7 @@ def _split(tables, ev, query, cut, mask, full, *, key, n_draws, chunk, method="p
     q = tuple(network[n].card for n in query)
     mean, se = np.zeros((flat, t) + q, np.float32), np.zeros((flat, t) + q, np.float32)
     ess = np.zeros((flat, t), np.float32)
+    marg = [np.full((flat, t, c), np.nan, np.float32) for c in q]     # NaN where a part gives none
     k_exact, k_draws = jax.random.split(key)
     for rows, k in ((np.flatnonzero(ok), k_exact), (np.flatnonzero(~ok), k_draws)):
         if rows.size == 0:
@@ -521,8 +522,11 @@ def _split(tables, ev, query, cut, mask, full, *, key, n_draws, chunk, method="p
             pr = _factored(tables, sub, query, m_flat[rows], key=k, n_draws=n_draws, chunk=chunk, method=method)
         mean[rows], ess[rows] = np.asarray(pr.mean), np.asarray(pr.ess)
         se[rows] = np.asarray(pr.se)
+        for mj, x in zip(marg, pr.marginal_se or ()):
+            mj[rows] = np.asarray(x)
     return infer.Predictive(mean.reshape(batch + mean.shape[1:]), ess.reshape(batch + (t,)),
-                            se=se.reshape(batch + se.shape[1:]))
+                            se=se.reshape(batch + se.shape[1:]),
+                            marginal_se=tuple(mj.reshape(batch + mj.shape[1:]) for mj in marg))
 
 
 def sample_groups(network: Network) -> list:

@@ -999,8 +999,8 @@ class Predictive(NamedTuple):
             delta-method estimate for a self-normalised importance sampler,
             ``sqrt(sum w^2 (a - mean)^2) / sum w``; plain averaging: the standard error of a mean).
         marginal_se: per query variable, ``(*batch, time, |q|)`` the Monte Carlo standard error
-            of its marginal (where the estimator gives it: :mod:`hbm.particles`; a marginal's
-            error is not a function of its cells' errors).
+            of its marginal where the estimator gives it (:mod:`hbm.particles`; NaN for grasps
+            answered another way; a marginal's error is not a function of its cells' errors).
         budget: ``(*batch,)`` the Monte Carlo budget (draws or particles per hypothesis) that
             gave each grasp's answer, where an adaptive budget chose it
             (:func:`hbm.collapsed.predictive`, ``target_se``).

@@ -182,6 +182,9 @@ class StudyResult:
     examples: dict = field(default_factory=dict)  # example name -> trial index (the study's [report.examples])
     bands: dict = field(default_factory=dict)  # example -> (prior, semantics) -> target -> (lower, upper)
     baselines: dict = field(default_factory=dict)  # baseline -> joint answers like probs (hbm.baselines)
+    # (prior, semantics) or reference -> target -> (trials, time, |target|): the Monte Carlo se of
+    # each target's marginal where the estimator gives it (NaN elsewhere; hbm.particles)
+    marginal_se: dict = field(default_factory=dict)
 
     @property
     def priors(self) -> tuple:
@@ -496,6 +499,13 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
     probs = {(p, s): np.full(shape, np.nan, np.float32) for p in priors for s in study.semantics}
     mc_se = {(p, s): np.full(shape, np.nan, np.float32) for p in priors for s in study.semantics}
     ess = {p: np.full(n, np.nan) for p in priors}
+    marg_se = {}     # (prior, semantics) or reference -> target -> (n, m, |target|)
+
+    def keep_marginal(where, test, pred):
+        if pred is None or pred.marginal_se is None:
+            return
+        for t, x in zip(targets, pred.marginal_se):
+            marg_se.setdefault(where, {}).setdefault(t, np.full((n, m, net[t].card), np.nan, np.float32))[test] = x
     refs, ref_se = {}, {}
     oracle = None
     if truth is not None:
@@ -581,6 +591,7 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
             for sem, pr in preds.items():
                 probs[(p, sem)][test] = pr.mean
                 mc_se[(p, sem)][test] = pr.se
+                keep_marginal((p, sem), test, pr)
             for e, b in bands(net, draws, ev, qmask, rows, targets, study.semantics, temper=tau).items():
                 band[e].update({(p, sem): v for sem, v in b.items()})
             if on_fold is not None:
@@ -606,6 +617,7 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
                                          target_se=study.setting("oracle_target_se"))
             _name_answer_warnings(w_ans, f"oracle_new_subject, fold {name!r}", caught, say)
             refs["oracle_new_subject"][test], ref_se["oracle_new_subject"][test] = o.mean, o.se
+            keep_marginal("oracle_new_subject", test, o)
             spent.append(f"oracle {time.perf_counter() - tr:.1f} s" + _rerun_note(o, study.setting("oracle_draws")))
         if truth is not None:
             refs["population_plugin"][test] = np.asarray(
@@ -643,6 +655,7 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
         codes = {k: np.asarray(v)[keep] for k, v in codes.items()}
         probs, mc_se, refs, ref_se, base = ({k: v[keep] for k, v in d.items()} for d in (probs, mc_se, refs, ref_se, base))
         ess = {k: v[keep] for k, v in ess.items()}
+        marg_se = {k: {t: a[keep] for t, a in d.items()} for k, d in marg_se.items()}
         examples = {e: new_index[j] for e, j in examples.items() if j in new_index}
     for k, a in list(probs.items()) + list(refs.items()) + list(base.items()):
         if not np.all(np.isfinite(a[mask_all.any(axis=1)])):
@@ -657,7 +670,7 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
         settings["baseline_notes"] = base_notes
     return StudyResult(study, [t.trial_id for t in trials], subj, fold_of, codes_for(codes, targets), times,
                        mask_all, probs, refs, ess, {name: disc for name, _, _, disc, _ in per_fold}, diagnostics,
-                       caught, timings, settings, fits, mc_se, ref_se, examples, band, base)
+                       caught, timings, settings, fits, mc_se, ref_se, examples, band, base, marg_se)
 
 
 def _fit_all(study: Study, prior: str, data, mask, subjects, key):
@@ -769,7 +782,7 @@ def scores(result: StudyResult, rng: np.random.Generator, n_boot: int | None = N
 
     mc_rng = np.random.default_rng(rng.integers(2**63))  # after the bootstrap: its draws are unchanged
 
-    def one(joint, with_intervals=True, se=None) -> dict:
+    def one(joint, with_intervals=True, se=None, marg=None) -> dict:
         out = {}
         for t in targets:
             p = marginal(joint, targets, t)
@@ -783,10 +796,13 @@ def scores(result: StudyResult, rng: np.random.Generator, n_boot: int | None = N
                     "ece": _interval(lambda i: M.ece(final[i], truth[i], bins), boot),
                     "ece_debiased": _interval(lambda i: M.ece_debiased(final[i], truth[i], bins), boot)}
             if se is not None:
-                # the se of a marginal is at most the sum of its joint entries' (a bound, exact
-                # for a single target)
-                sc["mc_se"] = _mc_error(final, at_fraction(marginal(se, targets, t), r.mask, 1.0), truth, bins,
-                                        mc_rng)
+                # the marginal's own se where the estimator gave it, else the sum of its joint
+                # entries' (a bound, exact for a single target)
+                se_t = marginal(se, targets, t)
+                if marg is not None and t in marg:
+                    own = np.asarray(marg[t], np.float64)
+                    se_t = np.where(np.isfinite(own), own, se_t)
+                sc["mc_se"] = _mc_error(final, at_fraction(se_t, r.mask, 1.0), truth, bins, mc_rng)
             sc["per_subject"] = {s: {k: v for k, v in _target_scores(p[r.subjects == s], truth[r.subjects == s],
                                                                       r.times[r.subjects == s], r.mask[r.subjects == s],
                                                                       bins, threshold).items()
@@ -805,14 +821,15 @@ def scores(result: StudyResult, rng: np.random.Generator, n_boot: int | None = N
            "subjects": subjects, "folds": st.folds.to_dict(), "bins": bins, "decision_threshold": threshold,
            "priors": {}, "references": {}}
     for (p, sem), a in r.probs.items():
-        out["priors"].setdefault(p, {})[sem] = one(a, se=r.mc_se.get((p, sem)))
+        out["priors"].setdefault(p, {})[sem] = one(a, se=r.mc_se.get((p, sem)), marg=r.marginal_se.get((p, sem)))
         # an exact answer (no table draws to weigh) has infinitely many: null in the JSON
         out["priors"][p][sem]["effective_draws_median"] = _finite_or_none(np.nanmedian(r.ess[p]))
         out["priors"][p][sem]["effective_draws_min"] = _finite_or_none(np.nanmin(r.ess[p]))
         out["priors"][p][sem]["low_effective_draws_trials"] = [r.trial_ids[i] for i in
                                                                np.flatnonzero(r.ess[p] < ESS_WARN)]
     for name, a in r.references.items():
-        out["references"][name] = one(a, with_intervals=False, se=r.reference_se.get(name))
+        out["references"][name] = one(a, with_intervals=False, se=r.reference_se.get(name),
+                                      marg=r.marginal_se.get(name))
     if r.baselines:  # held-out learners like the priors: intervals over subjects, no Monte Carlo error
         out["baselines"] = {name: one(a) for name, a in r.baselines.items()}
     sem = "trial" if "trial" in st.semantics else st.semantics[0]
@@ -950,6 +967,14 @@ def save(result: StudyResult, directory) -> list:
         data[f"reference_{name}"] = (("trial", "time") + tdims, a)
     for name, a in r.reference_se.items():
         data[f"reference_mc_se_{name}"] = (("trial", "time") + tdims, a)
+    for t in targets:  # each target's marginal se, where the estimator gave it (NaN elsewhere)
+        if any((p, s_) in r.marginal_se for p in priors for s_ in sems):
+            nan = np.full(r.probs[(priors[0], sems[0])].shape[:2] + (st.network[t].card,), np.nan, np.float32)
+            data[f"marginal_mc_se__{t}"] = (("prior", "semantics", "trial", "time", f"state_{t}"), np.stack([
+                np.stack([r.marginal_se.get((p, s_), {}).get(t, nan) for s_ in sems]) for p in priors]))
+        for name in r.references:
+            if t in r.marginal_se.get(name, {}):
+                data[f"marginal_mc_se__{t}__{name}"] = (("trial", "time", f"state_{t}"), r.marginal_se[name][t])
     for name, a in r.baselines.items():
         data[f"baseline_{name}"] = (("trial", "time") + tdims, a)
     examples = [e for e in r.examples if r.bands.get(e)]
@@ -1033,6 +1058,18 @@ def load_run(directory) -> StudyResult:
             if v.startswith("reference_") and not v.startswith("reference_mc_se_")}
     ref_se = {v[len("reference_mc_se_"):]: ds[v].values for v in ds.data_vars if v.startswith("reference_mc_se_")}
     base = {v[len("baseline_"):]: ds[v].values for v in ds.data_vars if v.startswith("baseline_")}
+    marg_se = {}
+    for v in ds.data_vars:
+        if v.startswith("marginal_mc_se__"):
+            parts = v[len("marginal_mc_se__"):].split("__", 1)
+            if parts[0] not in st.targets:
+                continue
+            if len(parts) == 2:
+                marg_se.setdefault(parts[1], {})[parts[0]] = ds[v].values
+            else:
+                for i, p in enumerate(priors):
+                    for j, s_ in enumerate(sems):
+                        marg_se.setdefault((p, s_), {})[parts[0]] = ds[v].values[i, j]
     examples, band = {}, {}
     if "example" in ds.coords:
         for ie, e in enumerate(str(x) for x in ds["example"].values):
@@ -1048,7 +1085,8 @@ def load_run(directory) -> StudyResult:
                        json.loads(ds.attrs.get("timings", "{}")), json.loads(ds.attrs.get("settings", "{}")),
                        mc_se={(p, s): ds["probs_mc_se"].values[i, j] for i, p in enumerate(priors)
                               for j, s in enumerate(sems)} if "probs_mc_se" in ds else {}, reference_se=ref_se,
-                       examples=examples, bands=band, fits=_load_fits(d, priors), baselines=base)
+                       examples=examples, bands=band, fits=_load_fits(d, priors), baselines=base,
+                       marginal_se=marg_se)
 
 
 def _from_paper_run(ds, f):
@@ -1295,7 +1333,8 @@ def classify(study: Study, posterior, fs, key: jax.Array, n_draws: int | None = 
         raise DataError("the study's temper = \"auto\" is chosen by leaving training subjects out, and classify has "
                         "only the posterior: set temper to a number in the study file (a run's metrics.json has the "
                         "exponents its folds chose under settings.tempering)")
-    preds, _ = answers(study.network, dist, ev, study.targets, study.semantics, mask, key, n, temper=tau)
+    preds, _ = answers(study.network, dist, ev, study.targets, study.semantics, mask, key, n, temper=tau,
+                       target_se=study.setting("target_se"))
     probs = {(name, sem): np.asarray(p.mean) for sem, p in preds.items()}
     first = next(iter(preds.values()))
     import dataclasses

@@ -6,7 +6,7 @@ import re
 import numpy as np
 import pytest
 
-from experiments import compare_priors, loso, paper_figures, semantics
+from experiments import compare_priors, coverage, loso, paper_figures, semantics
 from hbm import cli
 
 TINY_SIM = ["--subjects", "3", "--reps", "1", "--samples", "20"]
@@ -32,6 +32,12 @@ def test_demo_writes_every_output(demo_dir):
         assert (demo_dir / name).stat().st_size > 0, name
     settings = json.loads((demo_dir / "metrics.json").read_text())["settings"]
     assert (settings["target_se"], settings["oracle_target_se"]) == (0.05, 0.02)   # the adaptive budgets, recorded
+    from hbm.pipeline import load_run
+
+    r = load_run(demo_dir)   # each target's own marginal error, kept where the particle filter gave it
+    for where in (("hierarchical", "trial"), "oracle_new_subject"):
+        se_b = r.marginal_se[where]["B"]
+        assert se_b.shape == r.probs[("hierarchical", "trial")].shape[:2] + (4,) and np.isfinite(se_b).any(), where
     m = json.loads((demo_dir / "metrics.json").read_text())
     assert m["kind"] == "grasp-hbm-metrics" and m["study"] == "paper" and m["targets"] == ["B", "S"]
     for prior in ("uniform", "hierarchical"):
@@ -212,3 +218,9 @@ def test_experiment_scripts_tiny(tmp_path, demo_dir, capsys):
     with pytest.raises(SystemExit) as e:
         loso.main([*common, "--priors", "flat"])
     assert e.value.code == 2
+    # coverage of the true tables against a calibrated posterior's: the tables the study's network has
+    cov = coverage.main([str(demo_dir), "--pseudo", "50", "--out", str(tmp_path / "cov.json")])
+    (run,) = cov["runs"]
+    assert set(run["tables"]) == set(load_run(demo_dir).study.network.in_plate("sample"))
+    assert 0.8 < run["overall"]["calibrated_mean"] < 0.97 and run["pseudo"] == 50   # 90% HDIs, by construction
+    assert 0 <= run["chances"]["p_every_table_at_least_floor"] <= 1 and (tmp_path / "cov.json").exists()
