@@ -43,10 +43,10 @@ def _p_true(pred, truth):
 def _se_true(pred, truth):
     """The se of P(true B): the estimator's own where it gives it (``marginal_se``), else bounded by
     the sum of its joint entries' se (over S)."""
-    if pred.marginal_se is not None:
-        se = np.asarray(pred.marginal_se[0], np.float64)[:, -1]
-    else:
-        se = np.asarray(pred.se, np.float64)[:, -1].sum(-1)
+    se = np.asarray(pred.se, np.float64)[:, -1].sum(-1)
+    if pred.marginal_se is not None:   # NaN where a grasp was answered another way: the bound there
+        own = np.asarray(pred.marginal_se[0], np.float64)[:, -1]
+        se = np.where(np.isfinite(own), own, se)
     return se[np.arange(len(truth)), truth]
 
 
@@ -138,7 +138,7 @@ def one_seed(seed: int, args, say) -> dict:
                         # the same with the reference's own error in: the rms of the z-scores, ~1 if calibrated
                         "rms_z_with_reference_error": float(np.sqrt(np.mean(err ** 2 / np.maximum(
                             ses ** 2 + se_ref[None] ** 2, 1e-24))))}
-            if est == "adaptive":
+            if est == "adaptive" and budgets:
                 res[est]["target_se"] = target
                 res[est]["grasps_rerun_share"] = float(np.mean([np.mean(b > n) for b in budgets]))
                 res[est]["largest_budget"] = int(max(b.max() for b in budgets))
@@ -151,6 +151,8 @@ def say(msg: str) -> None:
 
 
 def main(argv=None) -> int:
+    from hbm.cli import _target
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--draws", type=int, default=4000, help="the budget compared (the demo's new_subject_draws: "
@@ -158,8 +160,8 @@ def main(argv=None) -> int:
     ap.add_argument("--mcmc-draws", type=int, default=1000, help="NUTS draws per chain (4 chains; the demo's)")
     ap.add_argument("--estimators", nargs="+", default=["sampled", "importance", "particles", "adaptive"],
                     choices=["sampled", "importance", "particles", "adaptive"])
-    ap.add_argument("--target-se", type=float, default=0.01, help="the adaptive estimator's (the demo's)")
-    ap.add_argument("--oracle-target-se", type=float, default=0.005, help="the same for the oracle (the demo's)")
+    ap.add_argument("--target-se", type=_target, default=0.01, help="the adaptive estimator's (the demo's)")
+    ap.add_argument("--oracle-target-se", type=_target, default=0.005, help="the same for the oracle (the demo's)")
     ap.add_argument("--reference-factor", type=int, default=25)
     ap.add_argument("--replicates", type=int, default=3)
     ap.add_argument("--grasps", type=int, default=0, help="only the first N held-out grasps (0: all)")

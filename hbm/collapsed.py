@@ -272,19 +272,45 @@ def predictive(tables: DirichletTables, evidence: Mapping[str, object], query=("
             times the draws on a fresh key, until none is or the next budget would pass
             ``max_draws`` (default :data:`MAX_GROWTH` x ``n_draws``; grasps still above warn,
             :class:`BudgetWarning`). A rerun grasp's answer and error are its last run's alone:
-            that run is independent of the one whose error chose it. ``None``: one run.
+            that run's draws are independent of the run whose error chose it (its keys come
+            from a branch of ``key`` no run at ``n_draws`` uses). Every answer kept is still
+            one whose own error estimate passed the target -- optional stopping: the reported
+            errors are somewhat optimistic (docs/architecture.md, "An adaptive budget").
+            ``None``: one run.
 
     Returns:
         a :class:`hbm.infer.Predictive` with ``mean``, ``ess`` and ``se`` (see the module
         docstring for the units of ``ess`` and ``se``); with ``target_se``, ``budget``, each
         grasp's draws.
     """
+    top = _budget_limits(target_se, max_draws, n_draws)   # checked before any work
     out = _predictive(tables, evidence, query, key=key, n_draws=n_draws, mask=mask, chunk=chunk,
                       allocate=allocate, method=method)
     if target_se is None:
         return out
     return _adaptive(tables, evidence, query, out, key=key, n_draws=n_draws, mask=mask, chunk=chunk,
-                     allocate=allocate, method=method, target_se=target_se, max_draws=max_draws)
+                     allocate=allocate, method=method, target_se=float(target_se), top=top)
+
+
+#: The branch of ``key`` that an adaptive budget's reruns draw from (:func:`_adaptive`): a fold-in
+#: no fixed-budget run hands out (those split ``key`` into one key per grasp, and
+#: ``fold_in(key, i)`` is ``split(key, n)[i]`` under JAX's partitionable threefry).
+RERUN_BRANCH = 0x7FFF_FFF0
+
+
+def _budget_limits(target_se, max_draws, n_draws) -> int | None:
+    """The adaptive budget's ceiling, after checking ``target_se`` and ``max_draws``."""
+    if target_se is None:
+        if max_draws is not None:
+            raise ValueError("max_draws bounds an adaptive budget: give target_se too")
+        return None
+    if isinstance(target_se, bool) or not isinstance(target_se, (int, float, np.floating, np.integer)) \
+            or not np.isfinite(target_se) or target_se <= 0:
+        raise ValueError(f"target_se must be a positive number, got {target_se!r}")
+    top = int(n_draws) * MAX_GROWTH if max_draws is None else int(max_draws)
+    if top < int(n_draws):
+        raise ValueError(f"max_draws ({max_draws}) is below n_draws ({n_draws})")
+    return top
 
 
 def worst_se(pred: infer.Predictive, n_query: int, last: np.ndarray | None = None) -> np.ndarray:
@@ -311,14 +337,11 @@ def worst_se(pred: infer.Predictive, n_query: int, last: np.ndarray | None = Non
 
 
 def _adaptive(tables, evidence, query, out, *, key, n_draws, mask, chunk, allocate, method, target_se,
-              max_draws) -> infer.Predictive:
-    """:func:`predictive`'s adaptive budget (its ``target_se``), from the first run's ``out``."""
-    target = float(target_se)
-    if not np.isfinite(target) or target <= 0:
-        raise ValueError(f"target_se must be a positive number, got {target_se!r}")
-    top = int(n_draws) * MAX_GROWTH if max_draws is None else int(max_draws)
-    if top < int(n_draws):
-        raise ValueError(f"max_draws ({max_draws}) is below n_draws ({n_draws})")
+              top) -> infer.Predictive:
+    """:func:`predictive`'s adaptive budget (its ``target_se``, ceiling ``top``), from the first
+    run's ``out``. A grasp whose error is NaN counts as above the target."""
+    target = target_se
+    branch = jax.random.fold_in(key, RERUN_BRANCH)
     network = tables.network
     query = infer._check_names(network, evidence, query)
     nq = len(query)
@@ -349,12 +372,12 @@ def _adaptive(tables, evidence, query, out, *, key, n_draws, mask, chunk, alloca
     worst = worst_se(infer.Predictive(mean, ess, se=se, marginal_se=marg), nq, last)
     n, round_ = int(n_draws), 0
     while True:
-        redo = np.flatnonzero(worst > target)
+        redo = np.flatnonzero(~(worst <= target))
         if redo.size == 0 or n * GROWTH > top:
             break
         n *= GROWTH
         round_ += 1
-        sub = _predictive(tables, {k: v[redo] for k, v in ev.items()}, query, key=jax.random.fold_in(key, round_),
+        sub = _predictive(tables, {k: v[redo] for k, v in ev.items()}, query, key=jax.random.fold_in(branch, round_),
                           n_draws=n, mask=valid[redo], chunk=chunk, allocate=allocate, method=method)
         mean[redo], se[redo], ess[redo] = np.asarray(sub.mean), np.asarray(sub.se), np.asarray(sub.ess)
         if marg is not None:   # a run without marginal errors: NaN, its grasps bounded by their cells'
@@ -363,12 +386,13 @@ def _adaptive(tables, evidence, query, out, *, key, n_draws, mask, chunk, alloca
         budget[redo] = n
         worst[redo] = worst_se(infer.Predictive(sub.mean, sub.ess, se=sub.se, marginal_se=sub.marginal_se), nq,
                                last[redo])
-    over = np.flatnonzero(worst > target)
+    over = np.flatnonzero(~(worst <= target))
     if over.size:
+        where = [str(tuple(int(i) for i in np.unravel_index(g, batch))) if len(batch) > 1 else str(int(g))
+                 for g in over[:5]]
         warnings.warn(f"{over.size} of {flat} grasps have a Monte Carlo error above target_se={target:g} at "
-                      f"{n} draws, the largest budget within max_draws={top} (up to {worst.max():.3g}; grasps "
-                      f"{', '.join(map(str, over[:5].tolist()))}{', ...' if over.size > 5 else ''})",
-                      BudgetWarning, stacklevel=3)
+                      f"{n} draws, the largest budget within max_draws={top} (up to {np.nanmax(worst):.3g}; batch "
+                      f"indices {', '.join(where)}{', ...' if over.size > 5 else ''})", BudgetWarning, stacklevel=3)
 
     def back(x):
         return x.reshape(full + x.shape[2:])

@@ -1059,17 +1059,14 @@ def load_run(directory) -> StudyResult:
     ref_se = {v[len("reference_mc_se_"):]: ds[v].values for v in ds.data_vars if v.startswith("reference_mc_se_")}
     base = {v[len("baseline_"):]: ds[v].values for v in ds.data_vars if v.startswith("baseline_")}
     marg_se = {}
-    for v in ds.data_vars:
-        if v.startswith("marginal_mc_se__"):
-            parts = v[len("marginal_mc_se__"):].split("__", 1)
-            if parts[0] not in st.targets:
-                continue
-            if len(parts) == 2:
-                marg_se.setdefault(parts[1], {})[parts[0]] = ds[v].values
-            else:
-                for i, p in enumerate(priors):
-                    for j, s_ in enumerate(sems):
-                        marg_se.setdefault((p, s_), {})[parts[0]] = ds[v].values[i, j]
+    for t in st.targets:  # exact names: a target's or a reference's name may hold "__" itself
+        if f"marginal_mc_se__{t}" in ds:
+            for i, p in enumerate(priors):
+                for j, s_ in enumerate(sems):
+                    marg_se.setdefault((p, s_), {})[t] = ds[f"marginal_mc_se__{t}"].values[i, j]
+        for name in refs:
+            if f"marginal_mc_se__{t}__{name}" in ds:
+                marg_se.setdefault(name, {})[t] = ds[f"marginal_mc_se__{t}__{name}"].values
     examples, band = {}, {}
     if "example" in ds.coords:
         for ie, e in enumerate(str(x) for x in ds["example"].values):

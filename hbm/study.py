@@ -29,8 +29,11 @@ has these parts; ``docs/studies.md`` has complete examples and :func:`paper` /
                ``bootstrap``, ``bins``, ``threshold``, ``temper`` (a likelihood exponent per sample
                in (0, 1] for the trial semantics, or ``"auto"``: chosen in each fold from
                ``temper_grid`` by leaving one training subject out), ``target_se`` and
-               ``oracle_target_se`` (an adaptive Monte Carlo budget: the grasps whose error at
-               their last sample is above it rerun with more draws, :func:`hbm.collapsed.predictive`)
+               ``oracle_target_se`` (an adaptive Monte Carlo budget for the trial semantics'
+               collapsed answers -- conjugate and hierarchical posteriors, the oracle: the grasps
+               whose error at their last sample is above it rerun with more draws,
+               :func:`hbm.collapsed.predictive`; EM point tables, tempered answers and the paper
+               semantics keep their fixed budgets)
 ``report``     ``examples``: named grasps whose belief the report draws, each picked by metadata
                (``mug_pour = {object = "mug", task = "pickup_pour"}``: the first trial matching)
 ``baselines``  learners the network is compared with on the same folds and features:

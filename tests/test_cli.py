@@ -224,3 +224,15 @@ def test_experiment_scripts_tiny(tmp_path, demo_dir, capsys):
     assert set(run["tables"]) == set(load_run(demo_dir).study.network.in_plate("sample"))
     assert 0.8 < run["overall"]["calibrated_mean"] < 0.97 and run["pseudo"] == 50   # 90% HDIs, by construction
     assert 0 <= run["chances"]["p_every_table_at_least_floor"] <= 1 and (tmp_path / "cov.json").exists()
+
+
+def test_coverage_reads_a_truth_against_its_hdi():
+    """experiments/coverage's core: truths drawn from the posterior itself fall in their 90% HDIs
+    about 90% of the time, a truth far from every draw never does."""
+    rng = np.random.default_rng(3)
+    draws = rng.dirichlet([4.0, 2.0, 1.0], size=(4000, 5))             # (D, rows, states)
+    fresh = rng.dirichlet([4.0, 2.0, 1.0], size=(2000, 5))
+    inside = coverage._inside(draws, fresh, 0.9)
+    assert abs(inside.mean() - 0.9) < 0.01 and inside.shape == (2000, 5, 3)
+    far = np.broadcast_to(np.array([0.0, 0.0, 1.0]), (1, 5, 3))
+    assert not coverage._inside(draws, far, 0.9).any()

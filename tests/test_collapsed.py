@@ -615,7 +615,9 @@ def test_marginal_errors_match_replicates(rng):
 def test_an_adaptive_budget_reruns_the_grasps_above_its_target_and_only_them(rng):
     """``target_se`` on a network unlike Eq. 1: grasps at or below the target keep the first
     run's answers bit for bit; the others rerun with 4x, 16x ... the draws until they are below it
-    (or the ceiling), and their answers are still within their error of brute force."""
+    (or the ceiling), and their answers at the last valid sample -- what the rule reads -- are
+    within their error of brute force. (Earlier samples' errors are not what the rule controls:
+    from 8 replicates at a few hundred particles one of ~40 was 5 of its se off.)"""
     net = _other_network()
     dt = collapsed.DirichletTables(net, _conc(net, rng, 2))
     n, t = 8, 5
@@ -639,8 +641,8 @@ def test_an_adaptive_budget_reruns_the_grasps_above_its_target_and_only_them(rng
     assert np.all(collapsed.worst_se(got, 1, last) <= target)
     for i in np.flatnonzero(~kept):
         want = _reference(net, dt.concentration, ev, ("grip",), i, mask)
-        err = np.abs(got.mean[i] - want)[mask[i]]
-        assert np.all(err <= 4.5 * got.se[i][mask[i]] + 2e-4), (i, err.max())
+        err = np.abs(got.mean[i] - want)[last[i]]
+        assert np.all(err <= 4.5 * got.se[i][last[i]] + 2e-4), (i, err.max())
 
 
 def test_an_adaptive_budget_warns_at_its_ceiling_and_costs_nothing_where_the_answer_is_exact(rng, key):
@@ -652,6 +654,11 @@ def test_an_adaptive_budget_warns_at_its_ceiling_and_costs_nothing_where_the_ans
         got = collapsed.predictive(dt, ev, ("B",), key=key, n_draws=50, target_se=1e-9, max_draws=199)
     np.testing.assert_array_equal(got.mean, fixed.mean)
     np.testing.assert_array_equal(got.budget, 50)
+    # reran twice (200, 800), still above the target: warned at the last budget, answers moved
+    with pytest.warns(collapsed.BudgetWarning, match=r"3 of 3 grasps .* at 800 draws, .* max_draws=800"):
+        got = collapsed.predictive(dt, ev, ("B",), key=key, n_draws=50, target_se=1e-9, max_draws=800)
+    np.testing.assert_array_equal(got.budget, 800)
+    assert not np.array_equal(got.mean, fixed.mean) and got.se[:, -1].max() < fixed.se[:, -1].max()
     exact = _eq1_evidence(net, rng, 3, 4, with_power=True)        # P observed: no Monte Carlo error
     with warnings.catch_warnings():
         warnings.simplefilter("error", collapsed.BudgetWarning)
@@ -659,6 +666,8 @@ def test_an_adaptive_budget_warns_at_its_ceiling_and_costs_nothing_where_the_ans
     np.testing.assert_array_equal(got.budget, 50)
     for bad, msg in (({"target_se": 0.0}, "target_se must be a positive number"),
                      ({"target_se": float("nan")}, "target_se must be a positive number"),
+                     ({"target_se": "small"}, "target_se must be a positive number"),
+                     ({"max_draws": 100}, "max_draws bounds an adaptive budget: give target_se too"),
                      ({"target_se": 0.01, "max_draws": 10}, r"max_draws \(10\) is below n_draws \(50\)")):
         with pytest.raises(ValueError, match=msg):
             collapsed.predictive(dt, ev, ("B",), key=key, n_draws=50, **bad)

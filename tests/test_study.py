@@ -497,6 +497,13 @@ def test_every_score_of_a_run_carries_its_monte_carlo_error(key, tmp_path):
     pipeline.save(res, tmp_path)
     again = pipeline.load_run(tmp_path)
     np.testing.assert_array_equal(again.mc_se[("uniform", "trial")], res.mc_se[("uniform", "trial")])
+    # each target's own marginal error (the particle filter's) survives too, and the scores read it
+    for t in st.targets:
+        np.testing.assert_array_equal(again.marginal_se[("uniform", "trial")][t], res.marginal_se[("uniform", "trial")][t])
+    assert ("uniform", "paper") not in res.marginal_se             # weighted draws: no marginal error
+    bound = dataclasses.replace(res, marginal_se={})
+    m_bound = pipeline.scores(bound, np.random.default_rng(0), n_boot=20)["priors"]["uniform"]["trial"]["B"]["mc_se"]
+    assert m_bound != se[160]     # the sum-of-entries bound is another (larger) error than the marginal's own
 
 
 def test_a_demo_run_folder_of_before_the_study_pipeline_still_reads(tmp_path, rng):
