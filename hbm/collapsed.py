@@ -336,11 +336,24 @@ def worst_se(pred: infer.Predictive, n_query: int, last: np.ndarray | None = Non
     return worst.reshape(batch)
 
 
+def _flat_evidence(network: Network, evidence: Mapping, batch: tuple, t: int) -> dict:
+    """Evidence over a flat batch of grasps: sample-level (and per-sample trial-level) arrays
+    ``(G, T)``, trial-level ones ``(G,)``."""
+    full, flat = batch + (t,), int(np.prod(batch, dtype=int))
+    out = {}
+    for n, e in evidence.items():
+        e = np.asarray(e)
+        if network.plate(n) == "sample" or e.ndim == len(full):
+            out[n] = np.broadcast_to(e, full).reshape(flat, t)
+        else:
+            out[n] = np.broadcast_to(e, batch).reshape(flat)
+    return out
+
+
 def _adaptive(tables, evidence, query, out, *, key, n_draws, mask, chunk, allocate, method, target_se,
               top) -> infer.Predictive:
     """:func:`predictive`'s adaptive budget (its ``target_se``, ceiling ``top``), from the first
     run's ``out``. A grasp whose error is NaN counts as above the target."""
-    target = target_se
     branch = jax.random.fold_in(key, RERUN_BRANCH)
     network = tables.network
     query = infer._check_names(network, evidence, query)
@@ -356,13 +369,7 @@ def _adaptive(tables, evidence, query, out, *, key, n_draws, mask, chunk, alloca
         x = np.asarray(x)
         return x.reshape((flat, t) + x.shape[len(full):]) if per_sample else x.reshape((flat,) + x.shape[len(batch):])
 
-    ev = {}
-    for n, e in evidence.items():
-        e = np.asarray(e)
-        if network.plate(n) == "sample" or e.ndim == len(full):
-            ev[n] = np.broadcast_to(e, full).reshape(flat, t)
-        else:
-            ev[n] = np.broadcast_to(e, tuple(batch)).reshape(flat)
+    ev = _flat_evidence(network, evidence, tuple(batch), t)
     mean = flat_of(mean, True)
     se = flat_of(np.array(out.se, np.float32), True).copy()
     ess = flat_of(np.array(out.ess, np.float32), True).copy()
@@ -372,7 +379,7 @@ def _adaptive(tables, evidence, query, out, *, key, n_draws, mask, chunk, alloca
     worst = worst_se(infer.Predictive(mean, ess, se=se, marginal_se=marg), nq, last)
     n, round_ = int(n_draws), 0
     while True:
-        redo = np.flatnonzero(~(worst <= target))
+        redo = np.flatnonzero(~(worst <= target_se))
         if redo.size == 0 or n * GROWTH > top:
             break
         n *= GROWTH
@@ -386,11 +393,11 @@ def _adaptive(tables, evidence, query, out, *, key, n_draws, mask, chunk, alloca
         budget[redo] = n
         worst[redo] = worst_se(infer.Predictive(sub.mean, sub.ess, se=sub.se, marginal_se=sub.marginal_se), nq,
                                last[redo])
-    over = np.flatnonzero(~(worst <= target))
+    over = np.flatnonzero(~(worst <= target_se))
     if over.size:
         where = [str(tuple(int(i) for i in np.unravel_index(g, batch))) if len(batch) > 1 else str(int(g))
                  for g in over[:5]]
-        warnings.warn(f"{over.size} of {flat} grasps have a Monte Carlo error above target_se={target:g} at "
+        warnings.warn(f"{over.size} of {flat} grasps have a Monte Carlo error above target_se={target_se:g} at "
                       f"{n} draws, the largest budget within max_draws={top} (up to {np.nanmax(worst):.3g}; batch "
                       f"indices {', '.join(where)}{', ...' if over.size > 5 else ''})", BudgetWarning, stacklevel=3)
 
@@ -528,8 +535,7 @@ def _split(tables, ev, query, cut, mask, full, *, key, n_draws, chunk, method="p
     network = tables.network
     batch, t = full[:-1], full[-1]
     flat = int(np.prod(batch, dtype=int))
-    ev_flat = {n: (np.broadcast_to(e, full).reshape(flat, t) if network.plate(n) == "sample"
-                   else np.broadcast_to(e, batch).reshape(flat)) for n, e in ev.items()}
+    ev_flat = _flat_evidence(network, ev, batch, t)
     m_flat, ok = mask.reshape(flat, t), cut.reshape(flat)
     q = tuple(network[n].card for n in query)
     mean, se = np.zeros((flat, t) + q, np.float32), np.zeros((flat, t) + q, np.float32)

@@ -96,15 +96,7 @@ def test_monte_carlo_error_matches_replicates(rng, method, n_comp):
 def test_a_study_unlike_eq1_hidden_trial_label_and_latent_state(rng, key, method):
     """Another network: a hidden trial label besides the query, a latent sample state with two
     observed children, and an observed sample variable whose parent is another observed one."""
-    net = Network((
-        Variable("grip", ("pinch", "power", "lateral"), "trial"),
-        Variable("user", ("novice", "expert"), "trial", ("grip",)),
-        Variable("phase", ("reach", "hold"), "sample", ("grip",)),
-        Variable("flex", ("lo", "hi"), "sample", ("phase",)),
-        Variable("emg", ("off", "on", "max"), "sample", ("phase", "user")),
-        Variable("speed", ("slow", "fast"), "sample", ("grip",)),
-        Variable("jerk", ("lo", "hi"), "sample", ("speed", "user")),
-    ), "other")
+    net = _other_network(jerk=True)
     conc = _conc(net, rng, 2)
     n, t = 2, 3
     ev = {v: rng.integers(0, net[v].card, (n, t)) for v in ("flex", "emg", "speed", "jerk")}
@@ -583,8 +575,10 @@ def test_an_impossible_grasp_is_named_by_its_batch_index():
         collapsed._finish([x[5:] for x in acc], 10, ())
 
 
-def _other_network():
-    """The second study's network of test_a_study_unlike_eq1_hidden_trial_label_and_latent_state."""
+def _other_network(jerk: bool = False):
+    """A second study's network: a hidden trial label besides the query, a latent sample state
+    with two observed children, an observed sample variable (and with ``jerk``, one whose
+    parent is another observed one)."""
     return Network((
         Variable("grip", ("pinch", "power", "lateral"), "trial"),
         Variable("user", ("novice", "expert"), "trial", ("grip",)),
@@ -592,7 +586,7 @@ def _other_network():
         Variable("flex", ("lo", "hi"), "sample", ("phase",)),
         Variable("emg", ("off", "on", "max"), "sample", ("phase", "user")),
         Variable("speed", ("slow", "fast"), "sample", ("grip",)),
-    ), "other")
+    ) + ((Variable("jerk", ("lo", "hi"), "sample", ("speed", "user")),) if jerk else ()), "other")
 
 
 def test_marginal_errors_match_replicates(rng):
