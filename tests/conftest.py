@@ -7,13 +7,23 @@ import tempfile
 # run's state): programs that several tests, notebook kernels and CLI subprocesses compile are
 # compiled once. GRASP_HBM_CACHE set by the caller (a folder, or off) wins.
 os.environ.setdefault("GRASP_HBM_CACHE", tempfile.mkdtemp(prefix="grasp-hbm-test-cache-"))
-# XLA's backend (LLVM) optimisation off for the tests, notebook kernels and subprocesses (they
-# inherit the environment): most of the suite's time is compiling programs that then run for
-# milliseconds. Measured from a clean clone on 2 cores (2026-12-20): 12.6 -> 10.7 min, every test
-# passing at both levels (the notebook that computes most, 06, goes 39 -> 77 s; the rest gain).
-# XLA's own passes still run. A caller's --xla_backend_optimization_level in XLA_FLAGS wins.
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
+# Two XLA settings that make compiling cheaper, for the tests, notebook kernels and subprocesses
+# (they inherit the environment): most of the suite's time is compiling programs that then run
+# for milliseconds. Each is set unless the caller's XLA_FLAGS names it. Every test passes with
+# and without them.
+# - the backend's (LLVM's) optimisation off: from a clean clone on 2 cores (2026-12-20),
+#   12.6 -> 10.7 min;
+# - XLA CPU's older loop emitters instead of its fusion emitters: the pooling checks' tiny run
+#   (three NUTS fits, compile-bound) 48 -> 31-35 s, notebook 04 39 -> 33 s (2026-12-21).
+# Notebook 06 computes more than it compiles; its kernel keeps the backend's optimisation
+# (tests/test_notebooks.py).
+TEST_XLA_FLAGS = {"xla_backend_optimization_level": "0", "xla_cpu_use_fusion_emitters": "false"}
+_added = []
+for _flag, _value in TEST_XLA_FLAGS.items():
+    if _flag not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --{_flag}={_value}".strip()
+        _added.append(_flag)
+os.environ["GRASP_HBM_TEST_XLA_ADDED"] = ",".join(_added)   # which of them are ours, not the caller's
 import hbm.cache  # noqa: E402
 
 hbm.cache.enable()
