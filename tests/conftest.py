@@ -1,6 +1,8 @@
 import contextlib
 import gc
 import os
+import subprocess
+import sys
 import tempfile
 
 # One compilation cache for the whole run, empty at its start (so no test depends on an earlier
@@ -17,13 +19,27 @@ os.environ.setdefault("GRASP_HBM_CACHE", tempfile.mkdtemp(prefix="grasp-hbm-test
 #   (three NUTS fits, compile-bound) 48 -> 31-35 s, notebook 04 39 -> 33 s (2026-12-21).
 # Notebook 06 computes more than it compiles; its kernel keeps the backend's optimisation
 # (tests/test_notebooks.py).
+# XLA aborts a process whose XLA_FLAGS name a flag it does not know, so each is tried first in a
+# throwaway interpreter (~1 s, once: pytest-xdist's workers inherit the result) and left out if
+# this jaxlib lacks it.
 TEST_XLA_FLAGS = {"xla_backend_optimization_level": "0", "xla_cpu_use_fusion_emitters": "false"}
-_added = []
-for _flag, _value in TEST_XLA_FLAGS.items():
-    if _flag not in os.environ.get("XLA_FLAGS", ""):
-        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --{_flag}={_value}".strip()
-        _added.append(_flag)
-os.environ["GRASP_HBM_TEST_XLA_ADDED"] = ",".join(_added)   # which of them are ours, not the caller's
+
+
+def _xla_accepts(flags: str) -> bool:
+    env = {**os.environ, "XLA_FLAGS": flags}
+    r = subprocess.run([sys.executable, "-c", "import jax.numpy as jnp; jnp.zeros(1).block_until_ready()"],
+                       env=env, capture_output=True, timeout=300)
+    return r.returncode == 0
+
+
+if "GRASP_HBM_TEST_XLA_ADDED" not in os.environ:    # else pytest's first process has decided
+    _theirs = os.environ.get("XLA_FLAGS", "")
+    _wanted = [f"--{k}={v}" for k, v in TEST_XLA_FLAGS.items() if k not in _theirs]
+    _ok = _wanted if not _wanted or _xla_accepts(" ".join([_theirs] + _wanted)) else \
+        [f for f in _wanted if _xla_accepts(f"{_theirs} {f}")]
+    os.environ["XLA_FLAGS"] = " ".join([_theirs] + _ok).strip()
+    # which of them are ours, not the caller's (tests/test_notebooks.py reads it)
+    os.environ["GRASP_HBM_TEST_XLA_ADDED"] = ",".join(f[2:].split("=")[0] for f in _ok)
 import hbm.cache  # noqa: E402
 
 hbm.cache.enable()
