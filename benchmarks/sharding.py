@@ -8,13 +8,19 @@ untimed call), Eq. 1 with P observed:
 * ``filter, grasps split`` -- :func:`hbm.infer.filter` on one table set, ``--grasps`` grasps x
   ``--samples`` samples, the grasp axis split over the devices;
 * ``filter, draws split`` -- the same on ``--draws`` table draws x ``--grasps // 8`` grasps, the
-  draw axis split.
+  draw axis split;
+* ``particles, grasps split`` -- the study pipeline's held-out path with P latent:
+  :func:`hbm.collapsed.predictive` (the collapsed particle filter, ``--particles`` per
+  hypothesis) on a 64-component mixture of Dirichlet tables, ``--particle-grasps`` grasps, the
+  grasp axis split.
 
-It prints samples/s (draw-samples/s for the second), the speed-up over one device, and checks
-that every device count gives the answers of one device (max |difference|).
+It prints samples/s (draw-samples/s for the second, particle-samples/s per hypothesis for the
+third), the speed-up over one device, and checks that every device count gives the answers of
+one device (max |difference|).
 
-    python benchmarks/sharding.py                        # 8,192 grasps x 90 samples; 256 draws
-    python benchmarks/sharding.py --grasps 64 --draws 8 --samples 10 --repeats 1 --devices 1 2
+    python benchmarks/sharding.py                        # 8,192 grasps x 90 samples; 256 draws; 64 x 2,000
+    python benchmarks/sharding.py --grasps 64 --draws 8 --samples 10 --particle-grasps 8 --particles 64 \
+        --repeats 1 --devices 1 2
 """
 
 from __future__ import annotations
@@ -35,7 +41,7 @@ def _worker(a) -> dict:
     import jax
     import numpy as np
 
-    from hbm import infer, networks, tables
+    from hbm import collapsed, infer, networks, tables
 
     net = networks.eq1()
     rng = np.random.default_rng(a.seed)
@@ -48,14 +54,26 @@ def _worker(a) -> dict:
     n = len(jax.devices())
     one = tables.random(net, jax.random.key(a.seed))
     draws = tables.random(net, jax.random.key(a.seed + 1), n_draws=a.draws)
-    cases = {"filter, grasps split": (one, evidence(a.grasps), "grasp", a.grasps * a.samples),
-             "filter, draws split": (draws, evidence(max(1, a.grasps // 8)), "draw",
-                                     a.draws * max(1, a.grasps // 8) * a.samples)}
-    out = {"devices": n, "platform": jax.devices()[0].platform, "rows": {}}
-    for name, (t, ev, split, work) in cases.items():
-        def call():
-            return infer.filter(net, t, ev, semantics="paper", devices=n if n > 1 else None, split=split)
+    dev = n if n > 1 else None
 
+    def filter_on(t, ev, split):
+        return lambda: infer.filter(net, t, ev, semantics="paper", devices=dev, split=split)
+
+    mixture = collapsed.DirichletTables(net, {v: rng.gamma(2.0, 2.0, (64,) + net.table_shape(v)) + 0.5
+                                              for v in net.names})
+    ev_p = evidence(a.particle_grasps)
+    del ev_p["P"]
+
+    def particles():
+        return collapsed.predictive(mixture, ev_p, ("B", "S"), key=jax.random.key(a.seed), n_draws=a.particles,
+                                    devices=dev).mean
+
+    cases = {"filter, grasps split": (filter_on(one, evidence(a.grasps), "grasp"), a.grasps * a.samples),
+             "filter, draws split": (filter_on(draws, evidence(max(1, a.grasps // 8)), "draw"),
+                                     a.draws * max(1, a.grasps // 8) * a.samples),
+             "particles, grasps split": (particles, a.particle_grasps * a.samples * a.particles)}
+    out = {"devices": n, "platform": jax.devices()[0].platform, "rows": {}}
+    for name, (call, work) in cases.items():
         t0 = time.perf_counter()
         ans = np.asarray(jax.block_until_ready(call()))
         cold = time.perf_counter() - t0
@@ -82,6 +100,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--grasps", type=int, default=8192)
     ap.add_argument("--draws", type=int, default=256)
     ap.add_argument("--samples", type=int, default=90)
+    ap.add_argument("--particle-grasps", type=int, default=64, help="grasps of the particle filter's case")
+    ap.add_argument("--particles", type=int, default=2000, help="particles per hypothesis there")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", help="also write the figures to this file")
@@ -89,7 +109,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--reference", help=argparse.SUPPRESS)
     ap.add_argument("--save", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
-    for n in ("grasps", "draws", "samples", "repeats"):
+    for n in ("grasps", "draws", "samples", "repeats", "particle_grasps", "particles"):
         if getattr(a, n) < 1:
             ap.error(f"--{n} must be >= 1")
     if any(d < 1 for d in a.devices):
@@ -110,7 +130,8 @@ def main(argv=None) -> dict:
                 env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={d}").strip()
             args = [sys.executable, str(Path(__file__).resolve()), "--worker", "--grasps", str(a.grasps),
                     "--draws", str(a.draws), "--samples", str(a.samples), "--repeats", str(a.repeats),
-                    "--seed", str(a.seed)]
+                    "--seed", str(a.seed), "--particle-grasps", str(a.particle_grasps),
+                    "--particles", str(a.particles)]
             args += ["--save", ref] if i == 0 else ["--reference", ref]
             r = subprocess.run(args, env=env, capture_output=True, text=True)
             if r.returncode:
@@ -120,11 +141,13 @@ def main(argv=None) -> dict:
     base = {name: row["per_s"] for name, row in results[0]["rows"].items()}
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, {results[0]['platform']}; Eq. 1, paper "
           f"semantics, {a.grasps} grasps x {a.samples} samples (draws split: {a.draws} draws x "
-          f"{max(1, a.grasps // 8)} grasps); warm = best of {a.repeats}")
-    print(f"{'devices':>7}  {'path':<22} {'cold s':>8} {'warm s':>8} {'M samples/s':>12} {'speed-up':>9} {'max diff':>9}")
+          f"{max(1, a.grasps // 8)} grasps); particles: {a.particle_grasps} grasps, P latent, {a.particles} "
+          f"particles per hypothesis, 64 components; warm = best of {a.repeats}")
+    print(f"{'devices':>7}  {'path':<24} {'cold s':>8} {'warm s':>8} {'M /s':>12} {'speed-up':>9} {'max diff':>9}"
+          "   (M /s: samples; draw-samples; particle-samples per hypothesis)")
     for r in results:
         for name, row in r["rows"].items():
-            print(f"{r['devices']:>7}  {name:<22} {row['cold_s']:>8.2f} {row['warm_s']:>8.3f} "
+            print(f"{r['devices']:>7}  {name:<24} {row['cold_s']:>8.2f} {row['warm_s']:>8.3f} "
                   f"{row['per_s'] / 1e6:>12.2f} {row['per_s'] / base[name]:>8.2f}x {row['max_diff']:>9.2g}")
     out = {"results": results, "args": vars(a)}
     if a.json:

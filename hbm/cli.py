@@ -110,7 +110,21 @@ def _check_priors(names) -> tuple:
 
 
 _COUNTS = ("subjects", "reps", "samples", "warmup", "draws", "chains", "table_draws", "new_subject_draws",
-           "oracle_draws", "num_warmup", "num_samples", "num_chains", "n_draws", "bootstrap")
+           "oracle_draws", "num_warmup", "num_samples", "num_chains", "n_draws", "bootstrap", "devices")
+
+
+def _devices(a):
+    """``--devices`` as a tuple of JAX devices (None: one), checked against this process's
+    devices before any work; an error says how many there are."""
+    n = getattr(a, "devices", None)
+    if n is None or n == 1:
+        return None
+    from hbm import shard
+
+    try:
+        return shard.devices_of(n)
+    except ValueError as e:
+        _fail(f"--devices {n}: {str(e).split(': ', 1)[-1]}")
 
 
 def _target(text: str):
@@ -226,6 +240,7 @@ def cmd_demo(a) -> int:
 
     from hbm import evaluation, pipeline, report
 
+    devices = _devices(a)
     t_start = time.perf_counter()
     k_sim, k_loso = jax.random.split(jax.random.key(a.seed))
     with staging as tmp:
@@ -244,7 +259,7 @@ def cmd_demo(a) -> int:
         res = evaluation.loso(sim.network, items, k_loso, priors=priors, truth=sim.truth, n_draws=a.table_draws,
                               new_subject_draws=a.new_subject_draws, oracle_draws=a.oracle_draws, mcmc=mc,
                               target_se=a.target_se, oracle_target_se=a.oracle_target_se,
-                              progress=not a.no_progress)
+                              progress=not a.no_progress, devices=devices)
         res.timings = {"simulate_s": t_sim, "continuous_features_s": t_feat, **res.timings}
         res.settings["simulation"] = sim.settings
         res.settings["seed"] = a.seed
@@ -505,6 +520,8 @@ def cmd_classify(a) -> int:
 
     from hbm import pipeline
     from hbm.fit import load_posterior
+
+    devices = _devices(a)
     from hbm.outputs import safe_name
 
     try:
@@ -521,7 +538,7 @@ def cmd_classify(a) -> int:
                                               "fit it with 'grasp-hbm fit --study'"))
     with staging as tmp:
         _say(f"study {study.name}: classifying {fs.sizes['trial']} trials ({', '.join(study.targets)}) ...")
-        res = pipeline.classify(study, post, fs, jax.random.key(a.seed), n_draws=a.draws)
+        res = pipeline.classify(study, post, fs, jax.random.key(a.seed), n_draws=a.draws, devices=devices)
         pipeline.save(res, tmp)
     print(f"wrote {out}/predictions.nc ({len(res.trial_ids)} trials; targets {', '.join(study.targets)}; "
           f"semantics {', '.join(study.semantics)})")
@@ -555,6 +572,8 @@ def cmd_run(a) -> int:
     import numpy as np
 
     from hbm import pipeline, report
+
+    devices = _devices(a)
     from hbm.evaluation import load_truth, stationary_tables
 
     dataset = _load_data(data, study)
@@ -581,7 +600,7 @@ def cmd_run(a) -> int:
     t0 = time.perf_counter()
     with staging as tmp:
         res = pipeline.run(study, dataset, jax.random.key(a.seed), priors=priors, truth=truth, full_fit=True,
-                           progress=not a.no_progress)
+                           progress=not a.no_progress, devices=devices)
         _say("[3/3] scores, figures and report ...")
         m = pipeline.scores(res, np.random.default_rng(a.seed))
         m["timings_s"]["total_s"] = time.perf_counter() - t0
@@ -820,6 +839,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--oracle-target-se", default="0.005",
                    help="the same for the reference oracle_new_subject (default 0.005)")
     p.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for the intervals")
+    p.add_argument("--devices", type=int, default=None,
+                   help="split the held-out queries' grasps over this many JAX devices (GPUs; on a CPU, "
+                        "XLA_FLAGS=--xla_force_host_platform_device_count=N); the answers do not change")
     p.add_argument("--no-progress", action="store_true", help="no MCMC progress bar")
     p.set_defaults(fn=cmd_demo)
 
@@ -849,6 +871,9 @@ def parser() -> argparse.ArgumentParser:
         p.add_argument(flag, type=int, dest=key, help=f"override the study's inference.{key}")
     p.add_argument("--seed", type=int, default=0, help="seed of everything random (default 0)")
     p.add_argument("--force", action="store_true", help="replace a non-empty --out as a whole")
+    p.add_argument("--devices", type=int, default=None,
+                   help="split the held-out queries' grasps over this many JAX devices (GPUs; on a CPU, "
+                        "XLA_FLAGS=--xla_force_host_platform_device_count=N); the answers do not change")
     p.add_argument("--no-progress", action="store_true", help="no MCMC progress bar")
     p.set_defaults(fn=cmd_run)
 
@@ -900,6 +925,9 @@ def parser() -> argparse.ArgumentParser:
                                                            "new_subject_draws for a hierarchical posterior)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--force", action="store_true")
+    p.add_argument("--devices", type=int, default=None,
+                   help="split the held-out queries' grasps over this many JAX devices (GPUs; on a CPU, "
+                        "XLA_FLAGS=--xla_force_host_platform_device_count=N); the answers do not change")
     p.set_defaults(fn=cmd_classify)
 
     p = sub.add_parser("evaluate", help="scores of a run -> RUN/metrics.json",

@@ -238,7 +238,7 @@ class BudgetWarning(UserWarning):
 def predictive(tables: DirichletTables, evidence: Mapping[str, object], query=("B", "S"), *,
                key: jax.Array, n_draws: int = 4000, mask=None, chunk: int = 256,
                allocate: bool = True, method: str = "particles", target_se: float | None = None,
-               max_draws: int | None = None) -> infer.Predictive:
+               max_draws: int | None = None, devices=None) -> infer.Predictive:
     """Answers along a grasp under Dirichlet tables, rows integrated where they can be.
 
     Args:
@@ -277,6 +277,12 @@ def predictive(tables: DirichletTables, evidence: Mapping[str, object], query=("
             one whose own error estimate passed the target -- optional stopping: the reported
             errors are somewhat optimistic (docs/architecture.md, "An adaptive budget").
             ``None``: one run.
+        devices: split the grasps over several devices (:mod:`hbm.shard`): a sequence of JAX
+            devices or their number; ``None`` (default) or one device: as JAX places it. The
+            particle filter and the exact sum run their compiled programs on each device's share
+            of the grasps (each grasp still on its own key), and table draws weighted through
+            :func:`hbm.infer.predictive` split their draws: the answers are one device's up to
+            floating-point rounding. Importance sampling runs on one device only.
 
     Returns:
         a :class:`hbm.infer.Predictive` with ``mean``, ``ess`` and ``se`` (see the module
@@ -284,12 +290,27 @@ def predictive(tables: DirichletTables, evidence: Mapping[str, object], query=("
         grasp's draws.
     """
     top = _budget_limits(target_se, max_draws, n_draws)   # checked before any work
+    devices = _devices(devices, method)
     out = _predictive(tables, evidence, query, key=key, n_draws=n_draws, mask=mask, chunk=chunk,
-                      allocate=allocate, method=method)
+                      allocate=allocate, method=method, devices=devices)
     if target_se is None:
         return out
     return _adaptive(tables, evidence, query, out, key=key, n_draws=n_draws, mask=mask, chunk=chunk,
-                     allocate=allocate, method=method, target_se=float(target_se), top=top)
+                     allocate=allocate, method=method, target_se=float(target_se), top=top, devices=devices)
+
+
+def _devices(devices, method: str):
+    """``devices`` checked (:func:`hbm.shard.devices_of`) before any work: a tuple of several
+    devices, or ``None`` for one."""
+    from hbm import shard
+
+    if devices is None:
+        return None
+    many = int(devices) > 1 if isinstance(devices, (int, np.integer)) else len(tuple(devices)) > 1
+    if many and method == "importance":
+        raise ValueError("devices: importance sampling (method='importance') runs on one device; use the "
+                         "particle filter (method='particles', the default) to split grasps over devices")
+    return shard.devices_of(devices) if shard.sharded(devices) else None
 
 
 #: The branch of ``key`` that an adaptive budget's reruns draw from (:func:`_adaptive`): a fold-in
@@ -351,7 +372,7 @@ def _flat_evidence(network: Network, evidence: Mapping, batch: tuple, t: int) ->
 
 
 def _adaptive(tables, evidence, query, out, *, key, n_draws, mask, chunk, allocate, method, target_se,
-              top) -> infer.Predictive:
+              top, devices=None) -> infer.Predictive:
     """:func:`predictive`'s adaptive budget (its ``target_se``, ceiling ``top``), from the first
     run's ``out``. A grasp whose error is NaN counts as above the target."""
     branch = jax.random.fold_in(key, RERUN_BRANCH)
@@ -385,7 +406,8 @@ def _adaptive(tables, evidence, query, out, *, key, n_draws, mask, chunk, alloca
         n *= GROWTH
         round_ += 1
         sub = _predictive(tables, {k: v[redo] for k, v in ev.items()}, query, key=jax.random.fold_in(branch, round_),
-                          n_draws=n, mask=valid[redo], chunk=chunk, allocate=allocate, method=method)
+                          n_draws=n, mask=valid[redo], chunk=chunk, allocate=allocate, method=method,
+                          devices=devices)
         mean[redo], se[redo], ess[redo] = np.asarray(sub.mean), np.asarray(sub.se), np.asarray(sub.ess)
         if marg is not None:   # a run without marginal errors: NaN, its grasps bounded by their cells'
             for j, m in enumerate(marg):
@@ -411,15 +433,16 @@ def _adaptive(tables, evidence, query, out, *, key, n_draws, mask, chunk, alloca
 
 def _predictive(tables: DirichletTables, evidence: Mapping[str, object], query=("B", "S"), *,
                 key: jax.Array, n_draws: int = 4000, mask=None, chunk: int = 256,
-                allocate: bool = True, method: str = "particles") -> infer.Predictive:
-    """:func:`predictive` with a fixed budget."""
+                allocate: bool = True, method: str = "particles", devices=None) -> infer.Predictive:
+    """:func:`predictive` with a fixed budget; ``devices`` as checked by :func:`_devices`."""
     if not isinstance(tables, DirichletTables):
         raise TypeError(f"tables must be DirichletTables, got {type(tables).__name__}")
     network = tables.network
     if method not in ("particles", "importance"):
         raise ValueError(f"method must be 'particles' or 'importance', got {method!r}")
     if network.dynamic:
-        return _dynamic(tables, evidence, query, key=key, n_draws=n_draws, mask=mask, chunk=chunk, method=method)
+        return _dynamic(tables, evidence, query, key=key, n_draws=n_draws, mask=mask, chunk=chunk, method=method,
+                        devices=devices)
     query = infer._check_names(network, evidence, query)
     for q in query:
         if network.plate(q) != "trial":
@@ -443,7 +466,7 @@ def _predictive(tables: DirichletTables, evidence: Mapping[str, object], query=(
     else:
         valid = np.ones(full, bool)
     if not p.open:  # exact: no Monte Carlo error, infinitely many effective draws
-        mean_ = _exact(network, p, tables, ev, valid, batch, t, query)
+        mean_ = _exact(network, p, tables, ev, valid, batch, t, query, devices)
         return infer.Predictive(mean_, np.full(mean_.shape[:len(batch) + 1], np.inf, np.float32),
                                 se=np.zeros_like(mean_))
     n_comp = tables.n_components
@@ -465,7 +488,7 @@ def _predictive(tables: DirichletTables, evidence: Mapping[str, object], query=(
         from hbm import particles
 
         out = particles.predictive(network, p, tables, ev_flat, valid.reshape(flat, t), query, key, comps, n_draws,
-                                   batch)
+                                   batch, devices=devices)
     else:
         out = _open(network, p, tables, ev_flat, valid.reshape(flat, t), query, key, comps,
                     n_draws if allocate else len(comps) * inner, allocate, batch)
@@ -483,7 +506,7 @@ def _spread(n: int, k: int) -> np.ndarray:
 
 
 def _dynamic(tables: DirichletTables, evidence: Mapping, query, *, key, n_draws, mask, chunk,
-             method: str = "particles") -> infer.Predictive:
+             method: str = "particles", devices=None) -> infer.Predictive:
     """:func:`predictive` of a dynamic network. When every lagged parent's variable is in the
     evidence and the mask only cuts a grasp's end, the lagged parent ``X[t-1]`` is an observed
     variable like any other -- ``X`` shifted by one sample, ``<start>`` first -- and the grasp is
@@ -499,7 +522,8 @@ def _dynamic(tables: DirichletTables, evidence: Mapping, query, *, key, n_draws,
     ev = {n: np.asarray(infer._check_codes(network, n, e)) for n, e in evidence.items()}
     lags = list(network.lagged)
     if any(lag_source(p) not in ev for p in lags):
-        return infer.predictive(network, tables.sample(key, n_draws), evidence, query, mask=mask, chunk=chunk)
+        return infer.predictive(network, tables.sample(key, n_draws), evidence, query, mask=mask, chunk=chunk,
+                                devices=devices)
     if mask is not None:
         m = np.asarray(mask)
         sample_ev = [n for n in ev if network.plate(n) == "sample"]
@@ -507,7 +531,8 @@ def _dynamic(tables: DirichletTables, evidence: Mapping, query, *, key, n_draws,
         m = np.broadcast_to(m, full)
         cut = np.all(m[..., 1:] <= m[..., :-1], axis=-1) if m.dtype == bool else np.ones(full[:-1], bool)
         if not cut.all():  # each grasp on its own path: exact unless its mask has a gap
-            return _split(tables, ev, query, cut, m, full, key=key, n_draws=n_draws, chunk=chunk, method=method)
+            return _split(tables, ev, query, cut, m, full, key=key, n_draws=n_draws, chunk=chunk, method=method,
+                          devices=devices)
     names = set(network.names)
     alias = {}
     for p in lags:  # an identifier for each lagged reference
@@ -526,10 +551,11 @@ def _dynamic(tables: DirichletTables, evidence: Mapping, query, *, key, n_draws,
         start = np.full(x.shape[:-1] + (1,), network[p].card - 1, x.dtype)
         ev[alias[p]] = np.concatenate([start, x[..., :-1]], axis=-1)
     return predictive(DirichletTables(static, conc), ev, query, key=key, n_draws=n_draws, mask=mask, chunk=chunk,
-                      method=method)
+                      method=method, devices=devices)
 
 
-def _split(tables, ev, query, cut, mask, full, *, key, n_draws, chunk, method="particles") -> infer.Predictive:
+def _split(tables, ev, query, cut, mask, full, *, key, n_draws, chunk, method="particles",
+           devices=None) -> infer.Predictive:
     """:func:`_dynamic` for a batch in which some grasps' masks have gaps: those grasps get
     weighted draws, the others the exact path; the answers put back in batch order."""
     network = tables.network
@@ -547,9 +573,11 @@ def _split(tables, ev, query, cut, mask, full, *, key, n_draws, chunk, method="p
             continue
         sub = {n: e[rows] for n, e in ev_flat.items()}
         if ok[rows[0]]:
-            pr = _dynamic(tables, sub, query, key=k, n_draws=n_draws, mask=m_flat[rows], chunk=chunk, method=method)
+            pr = _dynamic(tables, sub, query, key=k, n_draws=n_draws, mask=m_flat[rows], chunk=chunk, method=method,
+                          devices=devices)
         else:
-            pr = _factored(tables, sub, query, m_flat[rows], key=k, n_draws=n_draws, chunk=chunk, method=method)
+            pr = _factored(tables, sub, query, m_flat[rows], key=k, n_draws=n_draws, chunk=chunk, method=method,
+                           devices=devices)
         mean[rows], ess[rows] = np.asarray(pr.mean), np.asarray(pr.ess)
         se[rows] = np.asarray(pr.se)
         for mj, x in zip(marg, pr.marginal_se or ()):
@@ -591,7 +619,7 @@ def _part(network: Network, names) -> Network:
 
 
 def _factored(tables: DirichletTables, ev: Mapping, query, mask, *, key, n_draws, chunk,
-              method: str = "particles") -> infer.Predictive:
+              method: str = "particles", devices=None) -> infer.Predictive:
     """:func:`_dynamic` for grasps whose masks have gaps, so that a lagged variable is unobserved
     inside them. Of one component (known tables' distribution: the oracle), the sample-level
     groups without a lag (:func:`sample_groups`) are independent of the lagged ones given the
@@ -613,13 +641,14 @@ def _factored(tables: DirichletTables, ev: Mapping, query, mask, *, key, n_draws
     rest = [n for g in groups if not set(g) & lagged for n in g]
     hidden = tuple(n for n in network.order if network.plate(n) == "trial" and n not in ev)
     if tables.n_components > 1 or not any(n in ev for n in rest) or not set(query) <= set(hidden):
-        return infer.predictive(network, tables.sample(key, n_draws), ev, query, mask=mask, chunk=chunk)
+        return infer.predictive(network, tables.sample(key, n_draws), ev, query, mask=mask, chunk=chunk,
+                                devices=devices)
     trial_ev = {n: e for n, e in ev.items() if network.plate(n) == "trial"}
     k_rest, k_chain = jax.random.split(key)
     net_r, net_c = _part(network, rest), _part(network, chain)
     part_r = predictive(DirichletTables(net_r, {n: tables.concentration[n] for n in net_r.names}),
                         {**trial_ev, **{n: ev[n] for n in rest if n in ev}}, hidden, key=k_rest, n_draws=n_draws,
-                        mask=mask, method=method)
+                        mask=mask, method=method, devices=devices)
     tab_c = DirichletTables(net_c, {n: tables.concentration[n] for n in net_c.names})
     draws = tab_c.sample(k_chain, n_draws)
     mean = tables.mean()
@@ -641,7 +670,7 @@ def _factored(tables: DirichletTables, ev: Mapping, query, mask, *, key, n_draws
     for s0 in range(0, g, step):
         sl = slice(s0, s0 + step)
         pc = infer.predictive(net_c, draws, {k: np.asarray(v)[sl] for k, v in ev_c.items()}, hidden,
-                              mask=mask[sl], chunk=chunk, keep_draws=True)
+                              mask=mask[sl], chunk=chunk, keep_draws=True, devices=devices)
         out = _combine(p_r[sl], se_r[sl], prior[sl], np.asarray(pc.draws, np.float64),
                        np.asarray(pc.weights, np.float64), hidden, query)
         if mean_q is None:
@@ -742,7 +771,7 @@ def _hypothesis_map(network: Network, hyp: Sequence[str], hcfg: np.ndarray, pare
 
 
 def _exact(network: Network, p: _Plan, tables: DirichletTables, ev: Mapping, valid: np.ndarray, batch, t: int,
-           query) -> np.ndarray:
+           query, devices: tuple | None = None) -> np.ndarray:
     """The answers when every relevant sample row is closed: for each hypothesis h,
 
         ``log P_d(h, data_1..t) = log P_d(h, trial evidence) + sum over closed tables of the
@@ -752,7 +781,8 @@ def _exact(network: Network, p: _Plan, tables: DirichletTables, ev: Mapping, val
     The trial part is small and computed here; the closed terms and the sum over components run
     in one compiled float64 program (:func:`_exact_sum`) over padded (bucketed) shapes. The
     grasps go through it sorted by length, so that each call stops at the end of its longest
-    grasp instead of the batch's."""
+    grasp instead of the batch's. With ``devices`` each call's grasps are split over them
+    (:func:`_exact_on`), up to :data:`EXACT_GRASPS` a device."""
     hyp = p.hyp
     cards, hcfg = _hypotheses(network, hyp)
     g = int(np.prod(batch, dtype=int))
@@ -768,7 +798,8 @@ def _exact(network: Network, p: _Plan, tables: DirichletTables, ev: Mapping, val
     # shapes padded to buckets: components (weight zero), grasps (impossible, so ignored) and
     # samples (not valid) -- the compiled sum is reused across folds, priors and studies
     dp, tp = _bucket(d), _bucket(t)
-    gb = min(_bucket(g), EXACT_GRASPS)
+    n_dev = 1 if devices is None else len(devices)
+    gb = min(_bucket(-(-g // n_dev)), EXACT_GRASPS) * n_dev
     gp = -(-g // gb) * gb
     prior = np.pad(prior, ((0, dp - d), (0, 0), (0, gp - g)), constant_values=-np.inf)
 
@@ -791,18 +822,13 @@ def _exact(network: Network, p: _Plan, tables: DirichletTables, ev: Mapping, val
     parts = []
     with jax.enable_x64(True):
         concs_j = tuple(jnp.asarray(a) for a in concs)
+        run = _exact_on(devices, tuple(ks), tuple(hmaps), block)
         for s0 in range(0, gp, gb):
             sl = slice(s0, s0 + gb)
             prior_j = jnp.asarray(prior[:, :, sl])
             closed_j = tuple(tuple(x[:, sl] for x in c) for c in closed)
-            if block:
-                steps = max(1, int(length_p[sl].max()))
-                out = _exact_sum(prior_j, concs_j, closed_j, jnp.asarray(valid_p[sl]), steps,
-                                 ks=tuple(ks), hmaps=tuple(hmaps), block=block)
-            else:
-                out = _exact_sum_log(prior_j, concs_j, tuple(c + (np.asarray(h, np.int32),) for c, h in
-                                                              zip(closed_j, hmaps)), jnp.asarray(valid_p[sl]), tuple(ks))
-            parts.append(np.asarray(out))
+            steps = max(1, int(length_p[sl].max()))
+            parts.append(np.asarray(run(prior_j, concs_j, closed_j, jnp.asarray(valid_p[sl]), steps)))
     log_joint = np.empty((len(hcfg), g, t))
     log_joint[:, order] = np.concatenate(parts, axis=1)[:, :g, :t]                # (H, G, T), batch order
     if not np.all(np.isfinite(log_joint).any(axis=0)):
@@ -815,6 +841,31 @@ def _exact(network: Network, p: _Plan, tables: DirichletTables, ev: Mapping, val
     post = post / post.sum(axis=0, keepdims=True)
     post = np.moveaxis(post, 0, -1).reshape(tuple(batch) + (t,) + cards)
     return _to_query(post, hyp, query).astype(np.float32)
+
+
+@functools.lru_cache(maxsize=16)
+def _exact_on(devices: tuple | None, ks: tuple, hmaps: tuple, block: int):
+    """:func:`_exact_sum` (``block`` > 0) or :func:`_exact_sum_log` as one function of
+    ``(prior, concs, closed, valid, steps)``; with ``devices``, the grasps (axis 2 of ``prior``,
+    1 of ``closed``, 0 of ``valid``) split over them (``shard_map``: each device runs the same
+    program on its share, reading nothing of the others')."""
+    maps = tuple(np.asarray(h, np.int32) for h in hmaps)
+
+    def run(prior, concs, closed, valid, steps):
+        if block:
+            return _exact_sum(prior, concs, closed, valid, steps, ks=ks, hmaps=hmaps, block=block)
+        return _exact_sum_log(prior, concs, tuple(c + (jnp.asarray(h),) for c, h in zip(closed, maps)), valid, ks)
+
+    if devices is None:
+        return run
+    from jax.sharding import PartitionSpec as P
+
+    from hbm import shard
+
+    grasp = P(None, "grasp")
+    specs = (P(None, None, "grasp"), P(), grasp, P("grasp"), P())
+    return jax.jit(jax.shard_map(run, mesh=shard.mesh(devices, "grasp"), in_specs=specs, out_specs=grasp,
+                                 check_vma=False))
 
 
 def _to_query(x: np.ndarray, hyp: Sequence[str], query: Sequence[str]) -> np.ndarray:

@@ -157,7 +157,7 @@ def loso(network: Network, items: Sequence, key: jax.Array, *, priors: Sequence[
          truth: Mapping | None = None,
          n_draws: int = 400, new_subject_draws: int = 4000, oracle_draws: int = 4000, method: str = "range",
          mcmc: Mapping | None = None, target_se: float | None = None, oracle_target_se: float | None = None,
-         progress: bool = True, say: Callable[[str], None] = _say):
+         progress: bool = True, say: Callable[[str], None] = _say, devices=None):
     """Leave-one-subject-out answers of every trial for each prior: the paper's study
     (:func:`paper_study`) through :func:`hbm.pipeline.run`, with the fits on all subjects, the
     belief bands of the study's example grasps and the references, as a
@@ -183,6 +183,7 @@ def loso(network: Network, items: Sequence, key: jax.Array, *, priors: Sequence[
             subjects only.
         mcmc: NUTS settings of the hierarchical prior (``num_warmup``, ``num_samples``,
             ``num_chains``).
+        devices: split the held-out queries' grasps over several devices (:func:`hbm.pipeline.run`).
     """
     from features.data import Dataset
     from features.rig import paper_rig
@@ -199,7 +200,8 @@ def loso(network: Network, items: Sequence, key: jax.Array, *, priors: Sequence[
         raise ValueError("loso: give the truth as truth= or as population=, subject_tables=, kappa=, not both")
     if truth is None and population is not None:
         truth = {"population": population, "subjects": subject_tables, "kappa": kappa}
-    r = pipeline.run(study, dataset, key, truth=truth, items=items, full_fit=True, progress=progress, say=say)
+    r = pipeline.run(study, dataset, key, truth=truth, items=items, full_fit=True, progress=progress, say=say,
+                     devices=devices)
     r.settings.update({"method": method,
                        "mcmc": {k: study.setting(k) for k in ("num_warmup", "num_samples", "num_chains")}})
     return r

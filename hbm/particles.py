@@ -84,7 +84,8 @@ FLOAT32_RANGE = (1e-30, 1e30)
 
 
 def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, query, key,
-               comps: np.ndarray, n_particles: int, batch=None, dtype: str | None = None) -> infer.Predictive:
+               comps: np.ndarray, n_particles: int, batch=None, dtype: str | None = None,
+               devices=None) -> infer.Predictive:
     """Answers along each grasp by the collapsed particle filter (see the module docstring).
 
     ``p``: the plan (:func:`hbm.collapsed.plan`), with open rows; ``ev``: ``{name: (grasps, T)}``
@@ -93,8 +94,12 @@ def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, quer
     (:data:`REPLICATES` of them, fewer below 16 particles but at least two; rounded up to a
     multiple of their number); ``batch``: the grasps' batch shape, for error messages. Grasp
     ``i``'s filter runs on ``split(key, grasps)[i]`` whatever the chunking. ``dtype``: the
-    filter's floating point (default :data:`DTYPE`)."""
+    filter's floating point (default :data:`DTYPE`). ``devices``: split the grasps over several
+    devices (:mod:`hbm.shard`): each device runs the same kernel on its share of every chunk of
+    grasps (a chunk holds :data:`PARTICLE_BUDGET` particles per device); grasp ``i`` still runs on
+    ``split(key, grasps)[i]``, so the answers are one device's up to float32 rounding."""
     from hbm import collapsed
+    from hbm import shard as _shard
 
     flat, t = valid.shape
     hyp = p.hyp
@@ -111,8 +116,9 @@ def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, quer
     n_l = len(lcfg)
     tp = collapsed._bucket(t)
     per_grasp = n_rep * n_per * n_h
-    gb = 1 << max(0, int(PARTICLE_BUDGET // per_grasp).bit_length() - 1)
-    gb = min(gb, 1 << max(0, flat - 1).bit_length())
+    n_dev = len(_shard.devices_of(devices)) if _shard.sharded(devices) else 1
+    gb = 1 << max(0, int(PARTICLE_BUDGET // per_grasp).bit_length() - 1)   # grasps a device runs at once
+    gb = min(gb, 1 << max(0, -(-flat // n_dev) - 1).bit_length()) * n_dev
     gp = -(-flat // gb) * gb
 
     def pad(x, fill=0):  # (grasps, T, ...) -> (gp, tp, ...); padded grasps copy grasp 0
@@ -184,7 +190,8 @@ def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, quer
     dtype, logs = _precision(network, p, conc, comps, t, DTYPE if dtype is None else dtype)
     shared, sizes, ref = _share(locs + row_locs, n_loc + n_row_loc)
     run = _kernel(tuple(network[n].card for n in p.open), tuple(sizes), tuple(ref[:len(locs)]), tuple(ref[len(locs):]),
-                  n_rep, n_per, n_h, n_l, tuple(ks), tuple(closed_maps), count, logs, dtype)
+                  n_rep, n_per, n_h, n_l, tuple(ks), tuple(closed_maps), count, logs, dtype,
+                  _shard.devices_of(devices) if n_dev > 1 else None)
     outs = []
     with jax.enable_x64(dtype == "float64"):
         def put(x):
@@ -291,13 +298,15 @@ def _systematic(w: jax.Array, u: jax.Array) -> jax.Array:
 
 @functools.lru_cache(maxsize=32)
 def _kernel(ks_open: tuple, sizes: tuple, cell_ref: tuple, row_ref: tuple, n_rep: int, n_per: int, n_h: int, n_l: int,
-            ks_closed: tuple, closed_maps: tuple, count: str, logs: bool = False, dtype: str = "float64"):
+            ks_closed: tuple, closed_maps: tuple, count: str, logs: bool = False, dtype: str = "float64",
+            devices: tuple | None = None):
     """The compiled filter of a chunk of grasps: per grasp and sample, each replicate's and
     hypothesis's log evidence estimate (less the grasp's largest at that sample: only their
     differences are answers) and its particles' effective number before resampling, ``(T, R, H)``
     each. The particles' counts are the distinct count arrays (``sizes`` local
     entries each); open table ``i`` reads its cells' counts from array ``cell_ref[i]`` and its
-    rows' from ``row_ref[i]``."""
+    rows' from ``row_ref[i]``. With ``devices``, the chunk's grasps are split over them and each
+    runs this same per-grasp program on its share (``shard_map``: no device reads another's)."""
 
     from hbm.collapsed import _closed_terms
 
@@ -387,4 +396,12 @@ def _kernel(ks_open: tuple, sizes: tuple, cell_ref: tuple, row_ref: tuple, n_rep
         return jax.vmap(one, in_axes=(None, None, 0, 0, 0, 0, 0, 0))(
             a_open, a_closed, prior, cells, locs, closed, ok, keys)
 
-    return jax.jit(run)
+    if devices is None:
+        return jax.jit(run)
+    from jax.sharding import PartitionSpec
+
+    from hbm import shard
+
+    whole, split = PartitionSpec(), PartitionSpec("grasp")
+    return jax.jit(jax.shard_map(run, mesh=shard.mesh(devices, "grasp"),
+                                 in_specs=(whole, whole) + (split,) * 6, out_specs=split, check_vma=False))

@@ -253,7 +253,7 @@ def _floored(t: np.ndarray) -> np.ndarray:
 
 def answers(network, tables, evidence, targets, semantics, mask, key: jax.Array, n_draws: int,
             want_draws: bool = False, temper: float | None = None,
-            target_se: float | None = None) -> tuple[dict, object]:
+            target_se: float | None = None, devices=None) -> tuple[dict, object]:
     """``({semantics: Predictive}, draws)``: the answers of one table distribution.
 
     :class:`hbm.collapsed.DirichletTables` answer the trial semantics with the collapsed
@@ -262,24 +262,25 @@ def answers(network, tables, evidence, targets, semantics, mask, key: jax.Array,
     also the rows read by observed lags, else ``n_draws`` weighted draws); the paper semantics,
     tempered trial answers (``temper`` < 1, ``n_draws`` Dirichlet draws) and table draws go
     through :func:`hbm.infer.predictive`. ``target_se``: the collapsed predictive's adaptive
-    budget (:func:`hbm.collapsed.predictive`). The draws used (or drawn for the caller with
-    ``want_draws``; else None) are returned too."""
+    budget (:func:`hbm.collapsed.predictive`). ``devices``: split the grasps over several
+    devices (:mod:`hbm.shard`; the answers do not depend on it beyond rounding). The draws used
+    (or drawn for the caller with ``want_draws``; else None) are returned too."""
     from hbm import collapsed
 
     k_c, k_d = jax.random.split(key)
     semantics = tuple(semantics)
     temper = _tempered(temper)
     if not isinstance(tables, collapsed.DirichletTables):
-        return _weighted(network, tables, evidence, targets, semantics, mask, temper), tables
+        return _weighted(network, tables, evidence, targets, semantics, mask, temper, devices=devices), tables
     out = {}
     collapse = "trial" in semantics and temper is None
     rest = tuple(s for s in semantics if not (collapse and s == "trial"))
     draws = tables.sample(k_d, n_draws) if rest or want_draws else None
     if collapse:
         out["trial"] = collapsed.predictive(tables, evidence, targets, key=k_c, n_draws=n_draws, mask=mask,
-                                            target_se=target_se)
+                                            target_se=target_se, devices=devices)
     if rest:
-        out.update(_weighted(network, draws, evidence, targets, rest, mask, temper))
+        out.update(_weighted(network, draws, evidence, targets, rest, mask, temper, devices=devices))
     return {s: out[s] for s in semantics}, draws
 
 
@@ -418,7 +419,7 @@ def _finite_kappa(kappa) -> bool:
 def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None = None,
         truth: Mapping | None = None, items: Sequence | None = None, full_fit: bool = False,
         on_fold: Callable | None = None, progress: bool = True,
-        say: Callable[[str], None] = _say) -> StudyResult:
+        say: Callable[[str], None] = _say, devices=None) -> StudyResult:
     """Held-out answers of ``study`` on ``dataset`` (see the module docstring).
 
     Args:
@@ -439,10 +440,17 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
             in the same NUTS run as the folds).
         on_fold: called as ``on_fold(fold, prior, draws, evidence, mask, test)`` after each
             prior's answers in each fold (for extra answers from the same draws).
+        devices: split every held-out query's grasps over several devices (a sequence of JAX
+            devices or their number; :mod:`hbm.shard`): the answers are one device's up to
+            floating-point rounding. NUTS's chains go on separate devices by themselves when
+            there are as many (:class:`hbm.fit.NutsSettings`).
     """
     from features import spec as fspec
-    from hbm import baselines, collapsed, fit, infer
+    from hbm import baselines, collapsed, fit, infer, shard
     from hbm import priors as _priors
+
+    if devices is not None:
+        devices = shard.devices_of(devices)   # checked before any work
 
     priors = tuple(priors or study.priors)
     for p in priors:
@@ -586,7 +594,7 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
                 warnings.simplefilter("always", UserWarning)
                 preds, draws = answers(net, dist, ev, targets, study.semantics, qmask, k_answer, n_ans,
                                        want_draws=on_fold is not None or bool(rows), temper=tau,
-                                       target_se=study.setting("target_se"))
+                                       target_se=study.setting("target_se"), devices=devices)
             _name_answer_warnings(w_ans, f"prior {p}, fold {name!r}", caught, say)
             for sem, pr in preds.items():
                 probs[(p, sem)][test] = pr.mean
@@ -614,19 +622,20 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
                 warnings.simplefilter("always", UserWarning)
                 o = collapsed.predictive(oracle, ev, targets, key=jax.random.fold_in(kf, 7919),
                                          n_draws=study.setting("oracle_draws"), mask=qmask,
-                                         target_se=study.setting("oracle_target_se"))
+                                         target_se=study.setting("oracle_target_se"), devices=devices)
             _name_answer_warnings(w_ans, f"oracle_new_subject, fold {name!r}", caught, say)
             refs["oracle_new_subject"][test], ref_se["oracle_new_subject"][test] = o.mean, o.se
             keep_marginal("oracle_new_subject", test, o)
             spent.append(f"oracle {time.perf_counter() - tr:.1f} s" + _rerun_note(o, study.setting("oracle_draws")))
         if truth is not None:
             refs["population_plugin"][test] = np.asarray(
-                infer.filter(tnet, truth["population"], ev, targets, semantics="trial", mask=qmask))
+                infer.filter(tnet, truth["population"], ev, targets, semantics="trial", mask=qmask, devices=devices))
             for s in sorted(set(subj[test].tolist())) if "own_tables" in refs else ():
                 rows = np.flatnonzero(subj[test] == s)
                 ev_s = {k: v[rows] for k, v in ev.items()}
                 refs["own_tables"][test[rows]] = np.asarray(
-                    infer.filter(tnet, truth["subjects"][s], ev_s, targets, semantics="trial", mask=qmask[rows]))
+                    infer.filter(tnet, truth["subjects"][s], ev_s, targets, semantics="trial", mask=qmask[rows],
+                                 devices=devices))
         say(f"  [fold {i + 1}/{len(per_fold)}] {name}: {len(test)} held out, {len(train)} training; "
             + ", ".join(spent))
     timings["classify_s"] = time.perf_counter() - t2
@@ -664,6 +673,7 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
                 **{k: study.setting(k) for k in ("n_draws", "new_subject_draws", "oracle_draws", "target_se",
                                                  "oracle_target_se", "num_warmup",
                                                  "num_samples", "num_chains", "temper", "temper_grid")}}
+    settings["devices"] = 1 if devices is None else len(devices)   # where the queries ran (not what they answer)
     if tempering:
         settings["tempering"] = tempering
     if base_notes:
@@ -1304,11 +1314,15 @@ def fit_stream(study: Study, store, prior: str = "uniform", *, subjects=None, ex
     return learn.DirichletPosterior(net, {n: alpha[n] + total[n] for n in net.names}, alpha, p.name), discretiser
 
 
-def classify(study: Study, posterior, fs, key: jax.Array, n_draws: int | None = None) -> StudyResult:
+def classify(study: Study, posterior, fs, key: jax.Array, n_draws: int | None = None,
+             devices=None) -> StudyResult:
     """Answers of one posterior for every trial of a FeatureSet (a hierarchical posterior answers
     with a new subject's tables), as a one-prior :class:`StudyResult` (truth -1 where a trial has
-    no label for a target)."""
-    from hbm import fit, learn
+    no label for a target). ``devices``: as :func:`run`."""
+    from hbm import fit, learn, shard
+
+    if devices is not None:
+        devices = shard.devices_of(devices)
 
     check_features(study, fs)
     if posterior.network != study.network:
@@ -1331,7 +1345,7 @@ def classify(study: Study, posterior, fs, key: jax.Array, n_draws: int | None = 
                         "only the posterior: set temper to a number in the study file (a run's metrics.json has the "
                         "exponents its folds chose under settings.tempering)")
     preds, _ = answers(study.network, dist, ev, study.targets, study.semantics, mask, key, n, temper=tau,
-                       target_se=study.setting("target_se"))
+                       target_se=study.setting("target_se"), devices=devices)
     probs = {(name, sem): np.asarray(p.mean) for sem, p in preds.items()}
     first = next(iter(preds.values()))
     import dataclasses

@@ -13,7 +13,7 @@ os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=4")
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from hbm import fit, infer, networks, shard, tables  # noqa: E402
+from hbm import collapsed, fit, infer, networks, particles, pipeline, shard, tables  # noqa: E402
 from hbm.learn import double_precision  # noqa: E402
 from hbm.networks import Network, Variable  # noqa: E402
 
@@ -68,6 +68,7 @@ def main() -> dict:
     p4 = infer.predictive(net, draws, ev, semantics=("trial", "paper"), mask=mask, chunk=16, devices=4)
     for sem in p1:
         out[f"predictive/{sem}"] = max(max_diff(p1[sem].mean, p4[sem].mean), max_diff(p1[sem].se, p4[sem].se))
+    out.update(collapsed_predictive(np.random.default_rng(1)))   # its own generator: the data below stay as they were
     # chains across devices: NumPyro's parallel method against the vectorised one, same key
     small = Network((Variable("Z", ("a", "b"), "trial"),
                      Variable("Y", ("u", "v", "w"), "sample", ("Z",))), "small")
@@ -91,6 +92,55 @@ def main() -> dict:
     out["chains/float32_sites"] = max((max_rel_diff(pa[v].values, ve[v].values) for v in pa.data_vars
                                        if v not in sites), default=0.0)
     out["chains/draws"] = int(pa.sizes["chain"] * pa.sizes["draw"])
+    return out
+
+
+def collapsed_predictive(rng) -> dict:
+    """The study pipeline's held-out path on 1 and 4 devices: the collapsed particle filter
+    (float64: bit for bit; float32: to its rounding), the exact sum, and a study run end to end.
+    On Eq. 1 and on a second study's network unlike it (a latent phase under a hidden user)."""
+    out = {}
+    other = Network((Variable("grip", ("pinch", "power", "lateral"), "trial"),
+                     Variable("user", ("novice", "expert"), "trial", ("grip",)),
+                     Variable("phase", ("reach", "hold"), "sample", ("grip",)),
+                     Variable("flex", ("lo", "hi"), "sample", ("phase",)),
+                     Variable("emg", ("off", "on", "max"), "sample", ("phase", "user")),
+                     Variable("speed", ("slow", "fast"), "sample", ("grip",))), "other")
+    grasps, samples = 7, 9    # 7: not a multiple of 4
+    for net, query, latent in ((networks.eq1(), ("B", "S"), "P"), (other, ("grip",), "phase")):
+        conc = {n: rng.gamma(1.0, 2.0, (3,) + net.table_shape(n)) + 0.5 for n in net.names}
+        dt = collapsed.DirichletTables(net, conc)
+        ev = {n: rng.integers(0, net[n].card, (grasps, samples) if net.plate(n) == "sample" else grasps)
+              for n in net.names if n not in query and n != "user" and n not in ("P", "phase")}
+        mask = rng.random((grasps, samples)) > 0.15
+        key = jax.random.key(4)
+        for dtype in ("float64", "float32"):
+            particles.DTYPE = dtype
+            a = collapsed.predictive(dt, ev, query, key=key, n_draws=48, mask=mask)
+            b = collapsed.predictive(dt, ev, query, key=key, n_draws=48, mask=mask, devices=4)
+            out[f"collapsed/{net.name}/particles/{dtype}"] = max(max_diff(a.mean, b.mean), max_diff(a.se, b.se),
+                                                                 *(max_diff(x, y) for x, y in
+                                                                   zip(a.marginal_se, b.marginal_se)))
+        particles.DTYPE = "float32"
+        ev[latent] = rng.integers(0, net[latent].card, (grasps, samples))   # nothing latent: the exact sum
+        a = collapsed.predictive(dt, ev, query, key=key, n_draws=48, mask=mask)
+        b = collapsed.predictive(dt, ev, query, key=key, n_draws=48, mask=mask, devices=4)
+        out[f"collapsed/{net.name}/exact"] = max_diff(a.mean, b.mean)
+    # a study end to end through pipeline.run (the flex glove: another rig, network and label)
+    from features.simulate import simulate_study
+    from hbm import study as hstudy
+
+    st = hstudy.load("flex_glove")
+    sim = simulate_study(st, jax.random.key(5), subjects=3, repetitions=1, n_samples=30)
+    runs = []
+    for devices in (None, 4):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            runs.append(pipeline.run(st, sim.dataset, jax.random.key(6), priors=("uniform",), progress=False,
+                                     say=lambda msg: None, devices=devices))
+    one, four = runs
+    out["study/probs"] = max(max_diff(one.probs[k], four.probs[k]) for k in one.probs)
+    out["study/devices"] = (one.settings["devices"], four.settings["devices"])
     return out
 
 

@@ -86,8 +86,10 @@ def test_particle_filter_benchmark_tiny():
 def test_scaling_benchmarks_tiny():
     from benchmarks import out_of_core, sharding
 
-    r = sharding.main(["--grasps", "16", "--draws", "4", "--samples", "5", "--repeats", "1", "--devices", "1", "2"])
+    r = sharding.main(["--grasps", "16", "--draws", "4", "--samples", "5", "--particle-grasps", "3", "--particles", "16",
+                       "--repeats", "1", "--devices", "1", "2"])
     assert [x["devices"] for x in r["results"]] == [1, 2]
+    assert {"filter, grasps split", "filter, draws split", "particles, grasps split"} == set(r["results"][1]["rows"])
     assert all(row["max_diff"] < 1e-5 for x in r["results"] for row in x["rows"].values())
     r = out_of_core.main(["--trials", "40", "--seconds", "1", "--chunk", "16"])
     assert r["write"]["trials"] == 40 and r["max_diff"] == 0.0

@@ -491,8 +491,8 @@ def test_particles_work_in_logs_where_a_product_of_factors_could_underflow(key, 
         pred = collapsed.predictive(collapsed.DirichletTables(net, conc), ev, ("B",), key=key, n_draws=4000)
     tiny = [w for w in caught if "open rows with concentrations below 1 in all: 'Z'" in str(w.message)]
     assert len(tiny) == (1 if scale < 1 else 0)
-    *_, logs, used = calls[-1]
-    assert (used, logs) == (dtype, scale < 1)
+    *_, logs, used, devices = calls[-1]
+    assert (used, logs, devices) == (dtype, scale < 1, None)
     if scale < 1:
         want = _reference(net, conc, ev, ("B",), 0)
     else:  # rows this concentrated are their means (the brute force's log-gamma differences cancel at 1e32)

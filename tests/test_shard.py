@@ -67,6 +67,20 @@ def test_chains_in_parallel_on_devices_are_the_vectorised_chains(four_devices):
     assert four_devices["chains/float32_sites"] < 1e-6
 
 
+def test_the_collapsed_predictive_and_a_study_give_one_devices_answers_on_four(four_devices):
+    """The study pipeline's held-out path (hbm.collapsed: the particle filter and the exact sum)
+    split over grasps, on Eq. 1 and on a network unlike it; and pipeline.run of the flex-glove
+    study. Each grasp keeps its own key and each device runs the one-device program on its
+    share: float64 is bit for bit (the particle filter's answers equal across chunkings),
+    float32 to its rounding, which XLA's vector width can change with the share (measured: 0)."""
+    for net in ("eq1", "other"):
+        assert four_devices[f"collapsed/{net}/particles/float64"] == 0.0, net
+        assert four_devices[f"collapsed/{net}/particles/float32"] < 1e-5, net
+        assert four_devices[f"collapsed/{net}/exact"] < 1e-12, net
+    assert four_devices["study/probs"] < 1e-6
+    assert four_devices["study/devices"] == [1, 4]
+
+
 def test_bad_devices_are_named():
     net = networks.eq1()
     t = tables.random(net, __import__("jax").random.key(0))
@@ -81,3 +95,9 @@ def test_bad_devices_are_named():
         import jax
 
         shard.devices_of([jax.devices()[0]] * 2)
+    from hbm import collapsed
+
+    dt = collapsed.DirichletTables(net, {n: np.ones((1,) + net.table_shape(n)) for n in net.names})
+    with pytest.raises(ValueError, match="importance sampling .* runs on one device"):
+        collapsed.predictive(dt, {"X": np.zeros((2, 3), np.int32)}, ("B",), key=jax.random.key(0), n_draws=4,
+                             method="importance", devices=2)
