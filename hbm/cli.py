@@ -508,6 +508,7 @@ def cmd_fit(a) -> int:
 def cmd_classify(a) -> int:
     out = Path(a.out)
     staging = _staged(out, a.force)
+    devices = _devices(a)                 # before any file is read
     fs_path = Path(a.features)
     study = _study_or_paper(a)
     fs = _load_features(fs_path, study if a.study else None)
@@ -520,8 +521,6 @@ def cmd_classify(a) -> int:
 
     from hbm import pipeline
     from hbm.fit import load_posterior
-
-    devices = _devices(a)
     from hbm.outputs import safe_name
 
     try:
@@ -547,6 +546,7 @@ def cmd_classify(a) -> int:
 
 def cmd_run(a) -> int:
     out = Path(a.out)
+    devices = _devices(a)                 # before the study or any data is read
     study = _load_study(a.study)
     priors = _check_priors(a.priors) if a.priors else study.priors
     over = {k: getattr(a, k) for k in ("num_warmup", "num_samples", "num_chains", "n_draws", "new_subject_draws",
@@ -572,8 +572,6 @@ def cmd_run(a) -> int:
     import numpy as np
 
     from hbm import pipeline, report
-
-    devices = _devices(a)
     from hbm.evaluation import load_truth, stationary_tables
 
     dataset = _load_data(data, study)

@@ -306,11 +306,11 @@ def _devices(devices, method: str):
 
     if devices is None:
         return None
-    many = int(devices) > 1 if isinstance(devices, (int, np.integer)) else len(tuple(devices)) > 1
-    if many and method == "importance":
+    devices = shard.devices_of(devices)
+    if len(devices) > 1 and method == "importance":
         raise ValueError("devices: importance sampling (method='importance') runs on one device; use the "
                          "particle filter (method='particles', the default) to split grasps over devices")
-    return shard.devices_of(devices) if shard.sharded(devices) else None
+    return devices if len(devices) > 1 else None
 
 
 #: The branch of ``key`` that an adaptive budget's reruns draw from (:func:`_adaptive`): a fold-in
@@ -864,8 +864,7 @@ def _exact_on(devices: tuple | None, ks: tuple, hmaps: tuple, block: int):
 
     grasp = P(None, "grasp")
     specs = (P(None, None, "grasp"), P(), grasp, P("grasp"), P())
-    return jax.jit(jax.shard_map(run, mesh=shard.mesh(devices, "grasp"), in_specs=specs, out_specs=grasp,
-                                 check_vma=False))
+    return jax.jit(shard.shard_map(run, devices, "grasp", specs, grasp))
 
 
 def _to_query(x: np.ndarray, hyp: Sequence[str], query: Sequence[str]) -> np.ndarray:

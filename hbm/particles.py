@@ -403,5 +403,4 @@ def _kernel(ks_open: tuple, sizes: tuple, cell_ref: tuple, row_ref: tuple, n_rep
     from hbm import shard
 
     whole, split = PartitionSpec(), PartitionSpec("grasp")
-    return jax.jit(jax.shard_map(run, mesh=shard.mesh(devices, "grasp"),
-                                 in_specs=(whole, whole) + (split,) * 6, out_specs=split, check_vma=False))
+    return jax.jit(shard.shard_map(run, devices, "grasp", (whole, whole) + (split,) * 6, split))

@@ -270,8 +270,10 @@ def answers(network, tables, evidence, targets, semantics, mask, key: jax.Array,
     k_c, k_d = jax.random.split(key)
     semantics = tuple(semantics)
     temper = _tempered(temper)
-    if not isinstance(tables, collapsed.DirichletTables):
-        return _weighted(network, tables, evidence, targets, semantics, mask, temper, devices=devices), tables
+    if not isinstance(tables, collapsed.DirichletTables):   # table draws (one: a point estimate)
+        few = devices is not None and next(iter(tables.values())).shape[0] < len(devices)
+        return _weighted(network, tables, evidence, targets, semantics, mask, temper,
+                         devices=None if few else devices), tables
     out = {}
     collapse = "trial" in semantics and temper is None
     rest = tuple(s for s in semantics if not (collapse and s == "trial"))
@@ -440,10 +442,11 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
             in the same NUTS run as the folds).
         on_fold: called as ``on_fold(fold, prior, draws, evidence, mask, test)`` after each
             prior's answers in each fold (for extra answers from the same draws).
-        devices: split every held-out query's grasps over several devices (a sequence of JAX
-            devices or their number; :mod:`hbm.shard`): the answers are one device's up to
-            floating-point rounding. NUTS's chains go on separate devices by themselves when
-            there are as many (:class:`hbm.fit.NutsSettings`).
+        devices: split the held-out answers' grasps over several devices -- every prior's and
+            the references' (a sequence of JAX devices or their number; :mod:`hbm.shard`): the
+            answers are one device's up to floating-point rounding. The baselines, the belief
+            bands and the tempering choice run on one device; NUTS's chains go on separate
+            devices by themselves when there are as many (:class:`hbm.fit.NutsSettings`).
     """
     from features import spec as fspec
     from hbm import baselines, collapsed, fit, infer, shard
@@ -1358,7 +1361,7 @@ def classify(study: Study, posterior, fs, key: jax.Array, n_draws: int | None = 
                        np.array(["classified"] * len(idx), dtype=object), codes_for(codes, study.targets),
                        np.asarray(fs["t"].values), mask, probs, {}, {name: first.ess[:, -1]}, {}, {}, [], {},
                        {"priors": [name], "n_draws": n, "folds": study.folds.to_dict(), "one_posterior": True,
-                        "temper": tau},
+                        "temper": tau, "devices": 1 if devices is None else len(devices)},
                        fits={name: posterior},
                        mc_se={(name, sem): np.asarray(p.se) for sem, p in preds.items()})
 

@@ -137,9 +137,23 @@ def cut(out, placed: Placed):
     return tuple(one(a) for a in out) if isinstance(out, tuple) else one(out)
 
 
+def shard_map(f, devices, axis: str, in_specs, out_specs):
+    """``f`` run on every device of a one-axis mesh on its share (``jax.shard_map``; older JAX:
+    ``jax.experimental.shard_map``), without the replication check: the package's kernels use
+    no collective, and their scan carries start replicated and end per device."""
+    import jax
+
+    m = mesh(devices, axis)
+    if hasattr(jax, "shard_map"):
+        return jax.shard_map(f, mesh=m, in_specs=in_specs, out_specs=out_specs, check_vma=False)
+    from jax.experimental.shard_map import shard_map as older
+
+    return older(f, mesh=m, in_specs=in_specs, out_specs=out_specs, check_rep=False)
+
+
 def sharded(devices: Sequence | int | None) -> bool:
     """Whether ``devices`` asks for a split (more than one device)."""
     return devices is not None and len(devices_of(devices)) > 1
 
 
-__all__ = ["devices_of", "mesh", "place", "cut", "sharded", "AXES"]
+__all__ = ["devices_of", "mesh", "place", "cut", "sharded", "shard_map", "AXES"]

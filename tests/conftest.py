@@ -27,8 +27,11 @@ TEST_XLA_FLAGS = {"xla_backend_optimization_level": "0", "xla_cpu_use_fusion_emi
 
 def _xla_accepts(flags: str) -> bool:
     env = {**os.environ, "XLA_FLAGS": flags}
-    r = subprocess.run([sys.executable, "-c", "import jax.numpy as jnp; jnp.zeros(1).block_until_ready()"],
-                       env=env, capture_output=True, timeout=300)
+    try:
+        r = subprocess.run([sys.executable, "-c", "import jax.numpy as jnp; jnp.zeros(1).block_until_ready()"],
+                           env=env, capture_output=True, timeout=300)
+    except subprocess.SubprocessError:   # a probe that hangs: the flags are left out, the suite goes on
+        return False
     return r.returncode == 0
 
 

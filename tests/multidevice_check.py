@@ -107,6 +107,22 @@ def collapsed_predictive(rng) -> dict:
                      Variable("emg", ("off", "on", "max"), "sample", ("phase", "user")),
                      Variable("speed", ("slow", "fast"), "sample", ("grip",))), "other")
     grasps, samples = 7, 9    # 7: not a multiple of 4
+    # the devices each kernel is built for (a dropped devices= would give one device's answers too)
+    seen = {"particles": [], "exact": []}
+    real_kernel, real_exact = particles._kernel, collapsed._exact_on
+
+    def kernel_spy(*args):
+        seen["particles"].append(0 if args[-1] is None else len(args[-1]))
+        return real_kernel(*args)
+
+    def exact_spy(devices, *args):
+        seen["exact"].append(0 if devices is None else len(devices))
+        return real_exact(devices, *args)
+
+    particles._kernel, collapsed._exact_on = kernel_spy, exact_spy
+    sizes = collapsed.EXACT_GRASPS, particles.PARTICLE_BUDGET
+    # several chunks per call (8 replicates x 6 particles x 8 hypotheses of Eq. 1 a grasp at 48 draws)
+    collapsed.EXACT_GRASPS, particles.PARTICLE_BUDGET = 1, 8 * 6 * 8     # one grasp a device and chunk
     for net, query, latent in ((networks.eq1(), ("B", "S"), "P"), (other, ("grip",), "phase")):
         conc = {n: rng.gamma(1.0, 2.0, (3,) + net.table_shape(n)) + 0.5 for n in net.names}
         dt = collapsed.DirichletTables(net, conc)
@@ -126,6 +142,26 @@ def collapsed_predictive(rng) -> dict:
         a = collapsed.predictive(dt, ev, query, key=key, n_draws=48, mask=mask)
         b = collapsed.predictive(dt, ev, query, key=key, n_draws=48, mask=mask, devices=4)
         out[f"collapsed/{net.name}/exact"] = max_diff(a.mean, b.mean)
+    # a dynamic network, a grasp with a gap in its mask: the exact path for the others, weighted
+    # table draws (infer.predictive, draws split) for it
+    dyn = networks.eq1_dynamic()
+    conc = {n: rng.gamma(1.0, 2.0, (3,) + dyn.table_shape(n)) + 0.5 for n in dyn.names}
+    dt = collapsed.DirichletTables(dyn, conc)
+    ev = {n: rng.integers(0, dyn[n].card, (grasps, samples) if dyn.plate(n) == "sample" else grasps)
+          for n in dyn.names if n not in ("B", "S")}
+    gap = np.ones((grasps, samples), bool)
+    gap[2, 4] = False
+    a = collapsed.predictive(dt, ev, ("B", "S"), key=jax.random.key(8), n_draws=40, mask=gap)
+    b = collapsed.predictive(dt, ev, ("B", "S"), key=jax.random.key(8), n_draws=40, mask=gap, devices=4)
+    out["collapsed/dynamic_gap"] = max(max_diff(a.mean, b.mean), max_diff(a.se, b.se))
+    out["kernels_built_for"] = {k: sorted(set(v)) for k, v in seen.items()}
+    particles._kernel, collapsed._exact_on = real_kernel, real_exact
+    collapsed.EXACT_GRASPS, particles.PARTICLE_BUDGET = sizes
+    try:
+        collapsed.predictive(dt, ev, ("B", "S"), key=jax.random.key(8), n_draws=40, method="importance", devices=4)
+        out["importance_refused"] = ""
+    except ValueError as e:
+        out["importance_refused"] = str(e)
     # a study end to end through pipeline.run (the flex glove: another rig, network and label)
     from features.simulate import simulate_study
     from hbm import study as hstudy

@@ -262,8 +262,7 @@ def test_numeric_options_are_validated(tmp_path, capsys, argv, needle):
     (["--oracle-target-se", "tiny"], "--oracle-target-se: expected a number in (0, 1) or 'none', got 'tiny'"),
     (["--oracle-draws", "0"], "--oracle-draws must be >= 1"),
     (["--devices", "0"], "--devices must be >= 1"),
-    (["--devices", "64"], "--devices 64: this process has 1 cpu device(s); on a CPU set "
-                          "XLA_FLAGS=--xla_force_host_platform_device_count=64"),
+    (["--devices", "64"], "--devices 64: this process has"),
 ])
 def test_demo_budget_options_are_validated(tmp_path, capsys, argv, needle):
     one_line_error(capsys, ["demo", "--out", tmp_path / "d", *argv], needle)

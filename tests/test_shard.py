@@ -79,6 +79,11 @@ def test_the_collapsed_predictive_and_a_study_give_one_devices_answers_on_four(f
         assert four_devices[f"collapsed/{net}/exact"] < 1e-12, net
     assert four_devices["study/probs"] < 1e-6
     assert four_devices["study/devices"] == [1, 4]
+    # each kernel was built for no split and for 4 devices, several chunks a call: the split ran
+    assert four_devices["kernels_built_for"] == {"particles": [0, 4], "exact": [0, 4]}
+    # a dynamic network's gap: table draws weighted through infer.predictive, draws split (float32)
+    assert four_devices["collapsed/dynamic_gap"] < 2e-5
+    assert "importance sampling (method='importance') runs on one device" in four_devices["importance_refused"]
 
 
 def test_bad_devices_are_named():
@@ -98,6 +103,6 @@ def test_bad_devices_are_named():
     from hbm import collapsed
 
     dt = collapsed.DirichletTables(net, {n: np.ones((1,) + net.table_shape(n)) for n in net.names})
-    with pytest.raises(ValueError, match="importance sampling .* runs on one device"):
+    with pytest.raises(ValueError, match="xla_force_host_platform_device_count=64"):   # before any work
         collapsed.predictive(dt, {"X": np.zeros((2, 3), np.int32)}, ("B",), key=jax.random.key(0), n_draws=4,
-                             method="importance", devices=2)
+                             devices=64)
