@@ -127,6 +127,12 @@ def _devices(a):
         _fail(f"--devices {n}: {str(e).split(': ', 1)[-1]}")
 
 
+def _devices_option(p) -> None:
+    p.add_argument("--devices", type=int, default=None,
+                   help="split the held-out queries' grasps over this many JAX devices (GPUs; on a CPU, "
+                        "XLA_FLAGS=--xla_force_host_platform_device_count=N); the answers do not change")
+
+
 def _target(text: str):
     """``--target-se``: a standard error in (0, 1), or ``none`` (a fixed budget)."""
     if text.strip().lower() == "none":
@@ -837,9 +843,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--oracle-target-se", default="0.005",
                    help="the same for the reference oracle_new_subject (default 0.005)")
     p.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for the intervals")
-    p.add_argument("--devices", type=int, default=None,
-                   help="split the held-out queries' grasps over this many JAX devices (GPUs; on a CPU, "
-                        "XLA_FLAGS=--xla_force_host_platform_device_count=N); the answers do not change")
+    _devices_option(p)
     p.add_argument("--no-progress", action="store_true", help="no MCMC progress bar")
     p.set_defaults(fn=cmd_demo)
 
@@ -869,9 +873,7 @@ def parser() -> argparse.ArgumentParser:
         p.add_argument(flag, type=int, dest=key, help=f"override the study's inference.{key}")
     p.add_argument("--seed", type=int, default=0, help="seed of everything random (default 0)")
     p.add_argument("--force", action="store_true", help="replace a non-empty --out as a whole")
-    p.add_argument("--devices", type=int, default=None,
-                   help="split the held-out queries' grasps over this many JAX devices (GPUs; on a CPU, "
-                        "XLA_FLAGS=--xla_force_host_platform_device_count=N); the answers do not change")
+    _devices_option(p)
     p.add_argument("--no-progress", action="store_true", help="no MCMC progress bar")
     p.set_defaults(fn=cmd_run)
 
@@ -923,9 +925,7 @@ def parser() -> argparse.ArgumentParser:
                                                            "new_subject_draws for a hierarchical posterior)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--force", action="store_true")
-    p.add_argument("--devices", type=int, default=None,
-                   help="split the held-out queries' grasps over this many JAX devices (GPUs; on a CPU, "
-                        "XLA_FLAGS=--xla_force_host_platform_device_count=N); the answers do not change")
+    _devices_option(p)
     p.set_defaults(fn=cmd_classify)
 
     p = sub.add_parser("evaluate", help="scores of a run -> RUN/metrics.json",

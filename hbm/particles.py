@@ -94,12 +94,11 @@ def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, quer
     (:data:`REPLICATES` of them, fewer below 16 particles but at least two; rounded up to a
     multiple of their number); ``batch``: the grasps' batch shape, for error messages. Grasp
     ``i``'s filter runs on ``split(key, grasps)[i]`` whatever the chunking. ``dtype``: the
-    filter's floating point (default :data:`DTYPE`). ``devices``: split the grasps over several
-    devices (:mod:`hbm.shard`): each device runs the same kernel on its share of every chunk of
+    filter's floating point (default :data:`DTYPE`). ``devices``: a tuple of several devices
+    (as :func:`hbm.collapsed.predictive` checks them) to split the grasps over: each device runs the same kernel on its share of every chunk of
     grasps (a chunk holds :data:`PARTICLE_BUDGET` particles per device); grasp ``i`` still runs on
     ``split(key, grasps)[i]``, so the answers are one device's up to float32 rounding."""
     from hbm import collapsed
-    from hbm import shard as _shard
 
     flat, t = valid.shape
     hyp = p.hyp
@@ -116,7 +115,7 @@ def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, quer
     n_l = len(lcfg)
     tp = collapsed._bucket(t)
     per_grasp = n_rep * n_per * n_h
-    n_dev = len(_shard.devices_of(devices)) if _shard.sharded(devices) else 1
+    n_dev = 1 if devices is None else len(devices)
     gb = 1 << max(0, int(PARTICLE_BUDGET // per_grasp).bit_length() - 1)   # grasps a device runs at once
     gb = min(gb, 1 << max(0, -(-flat // n_dev) - 1).bit_length()) * n_dev
     gp = -(-flat // gb) * gb
@@ -190,8 +189,7 @@ def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, quer
     dtype, logs = _precision(network, p, conc, comps, t, DTYPE if dtype is None else dtype)
     shared, sizes, ref = _share(locs + row_locs, n_loc + n_row_loc)
     run = _kernel(tuple(network[n].card for n in p.open), tuple(sizes), tuple(ref[:len(locs)]), tuple(ref[len(locs):]),
-                  n_rep, n_per, n_h, n_l, tuple(ks), tuple(closed_maps), count, logs, dtype,
-                  _shard.devices_of(devices) if n_dev > 1 else None)
+                  n_rep, n_per, n_h, n_l, tuple(ks), tuple(closed_maps), count, logs, dtype, devices)
     outs = []
     with jax.enable_x64(dtype == "float64"):
         def put(x):
