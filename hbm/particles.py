@@ -4,9 +4,10 @@ Dirichlet counts, for the rows that :mod:`hbm.collapsed` cannot integrate exactl
 Under a hypothesis h (a joint state of the unobserved trial-level variables) the open rows --
 the tables of a latent sample-level variable and of its children -- are coupled only through
 the latent sequence. Given that sequence every row is a Dirichlet-multinomial, so a particle
-need not carry table values at all: it carries the latent values it has drawn, as counts, and a
-component ``d`` of the table distribution (a posterior draw of a hierarchical prior). At sample
-t each particle
+need not carry table values at all: it carries a component ``d`` of the table distribution (a
+posterior draw of a hierarchical prior) and, at the cells and rows its hypothesis can reach, that
+component's concentrations plus the counts of the latent values it has drawn. At sample t each
+particle
 
 * weighs the sample by its exact predictive probability given its counts, the latent values
   summed out: ``sum_l prod_n (a_d[cell] + n[cell]) / (A_d[row] + n[row])`` over the open tables
@@ -14,11 +15,13 @@ t each particle
   rows' mean -- both as in :mod:`hbm.collapsed`);
 * draws its latent values from their posterior given its counts and the sample, and adds them.
 
-This is sequential importance sampling with the locally optimal proposal; when a hypothesis's
-particles' effective number falls below half, they are resampled (systematic resampling). The
-running product of the particles' mean weights is an unbiased estimate of ``P(h, data_1..t)``
-at every t, so one pass answers every sample of the grasp. Each hypothesis has its own particle
-system, so unlikely hypotheses keep their own particles.
+This is sequential importance sampling with the locally optimal proposal; the particles'
+mean weight is an unbiased estimate of ``P(h, data_1..t)`` at every t, so one pass answers every
+sample of the grasp. Each hypothesis has its own particle system, so unlikely hypotheses keep
+their own particles. Resampling (systematic, when a system's effective number falls below
+:data:`RESAMPLE_BELOW` of its particles) is off by default: a particle's component never
+changes, so resampling only culls components, and measured on the demo's held-out grasps it
+made the answers no better at three times the cost (docs/architecture.md).
 
 Compared with importance sampling of the open rows from a proposal fitted to the whole grasp
 (:func:`hbm.collapsed._open`), nothing here has to guess the rows' posterior in the joint space
@@ -57,6 +60,13 @@ from hbm.networks import Network
 
 #: Independent particle filters per hypothesis, whose spread gives the Monte Carlo error.
 REPLICATES = 8
+#: Resample a hypothesis's particles when their effective number falls below this share of them
+#: (systematic resampling); ``0``, the default: never. A particle's component is fixed at its
+#: start, so resampling cannot move particles to other components -- it only culls them, and
+#: with a hierarchical prior's thousands of components it made the answers no better and the
+#: filter ~3x slower (docs/architecture.md, "Resampling off"). A grasp whose weights
+#: degenerate shows it in its replicates' spread, its ``se``, and an adaptive budget reruns it.
+RESAMPLE_BELOW = 0.0
 #: A row whose concentrations sum below this is "tiny": :func:`predictive` warns that its answers
 #: can be off by more than their reported error (the module docstring's limitation).
 TINY_ROW = 1.0
@@ -68,8 +78,8 @@ class TinyRowWarning(UserWarning):
 
 
 #: Particles x hypotheses x grasps in one call of the compiled filter: bounds its memory (per
-#: particle, the counts of the cells and rows its hypothesis can reach, and the per-step
-#: arrays of its latent configurations' terms and count updates).
+#: particle, the concentrations plus counts of the cells and rows its hypothesis can reach, and
+#: the per-step arrays of its latent configurations' terms and count updates).
 PARTICLE_BUDGET = 1 << 18
 #: The particle filter's floating point: ``"float32"`` or ``"float64"``. float32 rounds relative
 #: to the numbers it adds, so the filter keeps them small (each system's log weights relative to
@@ -120,15 +130,18 @@ def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, quer
     gb = min(gb, 1 << max(0, -(-flat // n_dev) - 1).bit_length()) * n_dev
     gp = -(-flat // gb) * gb
 
-    def pad(x, fill=0):  # (grasps, T, ...) -> (gp, tp, ...); padded grasps copy grasp 0
-        x = np.concatenate([x, np.repeat(x[:1], gp - flat, axis=0)]) if gp > flat else x
-        return np.pad(x, [(0, 0), (0, tp - t)] + [(0, 0)] * (x.ndim - 2), constant_values=fill)
+    def grasps(x):  # (grasps, ...) -> (gp, ...); padded grasps copy grasp 0
+        return np.concatenate([x, np.repeat(x[:1], gp - flat, axis=0)]) if gp > flat else x
+
+    def pad(x, fill=0):  # (grasps, T, ...) -> (gp, tp, ...)
+        return np.pad(grasps(x), [(0, 0), (0, tp - t)] + [(0, 0)] * (x.ndim - 2), constant_values=fill)
 
     ok = pad(valid, False).astype(bool)
     # Every open table's cell and row under each hypothesis and latent configuration, (G, T, H, L):
-    # global (into the component's concentration) and local (into the particle's counts: only the
-    # cells a hypothesis's particles can reach are counted, numbered per grasp and hypothesis).
-    cells, locs, row_locs, n_loc, n_row_loc = [], [], [], [], []
+    # global (into the components' concentrations) and local (into a particle's state: only the
+    # cells and rows a hypothesis's particles can reach are kept, numbered per grasp and
+    # hypothesis; ``where`` / ``row_where`` give each local entry's global index).
+    cells, locs, row_locs, n_loc, n_row_loc, where, row_where = [], [], [], [], [], [], []
     for n in p.open:
         fam = network.parents(n) + (n,)
         k = network[n].card
@@ -146,23 +159,27 @@ def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, quer
         cell = np.where(valid[:, :, None, None], cell, cell[:, :1])      # padded samples reuse a real cell
         loc = np.zeros_like(cell)
         rloc = np.zeros_like(cell)
-        u, ur = 1, 1
+        cell_of, row_of = [], []   # per grasp and hypothesis: the global cell / row of each local entry
         for g in range(flat):
-            for h in range(n_h):  # a hypothesis's particles count only the cells it can reach
-                _, inv = np.unique(cell[g, :, h], return_inverse=True)
+            for h in range(n_h):  # a hypothesis's particles keep only the cells it can reach
+                u_cell, inv = np.unique(cell[g, :, h], return_inverse=True)
                 loc[g, :, h] = inv.reshape(t, n_l)
-                _, rinv = np.unique(cell[g, :, h] // k, return_inverse=True)
+                u_row, rinv = np.unique(cell[g, :, h] // k, return_inverse=True)
                 rloc[g, :, h] = rinv.reshape(t, n_l)
-            u, ur = max(u, int(loc[g].max()) + 1), max(ur, int(rloc[g].max()) + 1)
-        cells.append(pad(cell).astype(np.int32))
+                cell_of.append(u_cell)
+                row_of.append(u_row)
+        u, ur = collapsed._bucket(max(map(len, cell_of))), collapsed._bucket(max(map(len, row_of)))
+        cells.append(cell)
         locs.append(pad(loc).astype(np.int32))
         row_locs.append(pad(rloc).astype(np.int32))
-        n_loc.append(collapsed._bucket(u))
-        n_row_loc.append(collapsed._bucket(ur))
+        where.append(grasps(_entries(cell_of, flat, n_h, u)))        # (gp, H, u)
+        row_where.append(grasps(_entries(row_of, flat, n_h, ur)))
+        n_loc.append(u)
+        n_row_loc.append(ur)
     tiny = []
     for n, c in zip(p.open, cells):  # rows the grasps' particles can reach, smallest total over components
         k = network[n].card
-        rows = np.unique(c[:flat, :t][np.broadcast_to(valid[:, :, None, None], c[:flat, :t].shape)] // k)
+        rows = np.unique(c[np.broadcast_to(valid[:, :, None, None], c.shape)] // k)
         low = conc[n][comps].reshape(n_c, -1, k).sum(-1)[:, rows].min() if rows.size else np.inf
         if low < TINY_ROW:
             tiny.append(f"{n!r} (a row total of {low:.3g})")
@@ -185,11 +202,12 @@ def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, quer
     keys = jax.random.split(key, flat)
     keys = jnp.concatenate([keys, jnp.repeat(keys[:1], gp - flat, axis=0)]) if gp > flat else keys
 
-    count = "int8" if tp < 127 else ("int16" if tp < 32767 else "int32")   # a count never exceeds the samples
     dtype, logs = _precision(network, p, conc, comps, t, DTYPE if dtype is None else dtype)
-    shared, sizes, ref = _share(locs + row_locs, n_loc + n_row_loc)
-    run = _kernel(tuple(network[n].card for n in p.open), tuple(sizes), tuple(ref[:len(locs)]), tuple(ref[len(locs):]),
-                  n_rep, n_per, n_h, n_l, tuple(ks), tuple(closed_maps), count, logs, dtype, devices)
+    below = float(RESAMPLE_BELOW)
+    if not 0.0 <= below <= 1.0:
+        raise ValueError(f"hbm.particles.RESAMPLE_BELOW must be a share in [0, 1], got {RESAMPLE_BELOW!r}")
+    run = _kernel(tuple(network[n].card for n in p.open), tuple(n_loc), tuple(n_row_loc),
+                  n_rep, n_per, n_h, n_l, tuple(ks), tuple(closed_maps), logs, dtype, devices=devices, below=below)
     outs = []
     with jax.enable_x64(dtype == "float64"):
         def put(x):
@@ -200,8 +218,9 @@ def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, quer
         for s0 in range(0, gp, gb):
             sl = slice(s0, s0 + gb)
             outs.append([np.asarray(x, np.float64) for x in run(
-                a_open, a_closed, put(prior[sl]), tuple(jnp.asarray(c[sl]) for c in cells),
-                tuple(jnp.asarray(c[sl]) for c in shared),
+                a_open, a_closed, put(prior[sl]), tuple(jnp.asarray(c[sl]) for c in where),
+                tuple(jnp.asarray(c[sl]) for c in row_where), tuple(jnp.asarray(c[sl]) for c in locs),
+                tuple(jnp.asarray(c[sl]) for c in row_locs),
                 tuple(tuple(put(x[sl]) for x in c) for c in closed_in), jnp.asarray(ok[sl]), keys[sl])])
     log_z = np.concatenate([o[0] for o in outs])[:flat, :t]          # (G, T, R, H)
     ess = np.concatenate([o[1] for o in outs])[:flat, :t]            # (G, T, R, H)
@@ -225,21 +244,15 @@ def _precision(network: Network, p, conc: Mapping, comps: np.ndarray, t: int, dt
     return dtype, bool(low < np.log(1e-250 if dtype == "float64" else 1e-30))
 
 
-def _share(arrays, sizes) -> tuple[list, list, list]:
-    """Count arrays that read and add the same local index at every sample, hypothesis and
-    latent configuration (equal index arrays ``(G, T, H, L)``, all grasps at once) hold the same
-    counts whatever is drawn, so each is kept, read, added to and resampled once (Eq. 1: P's
-    cells and the rows of each of P's children, all numbered by P's value). Returns the
-    distinct arrays, their sizes and, for each input, the index of its distinct array."""
-    distinct, dsizes, ref = [], [], []
-    for arr, u in zip(arrays, sizes):
-        j = next((i for i, (b, v) in enumerate(zip(distinct, dsizes)) if v == u and np.array_equal(b, arr)), None)
-        if j is None:
-            distinct.append(arr)
-            dsizes.append(u)
-            j = len(distinct) - 1
-        ref.append(j)
-    return distinct, dsizes, ref
+def _entries(found: list, flat: int, n_h: int, size: int) -> np.ndarray:
+    """The global index of every local entry, ``(grasps, H, size)`` int32, from each grasp's and
+    hypothesis's sorted unique indices (``found[g * n_h + h]``); entries past a list's end repeat
+    its first (a particle never reads them)."""
+    out = np.empty((flat * n_h, size), np.int32)
+    for i, f in enumerate(found):
+        out[i] = f[0]
+        out[i, :len(f)] = f
+    return out.reshape(flat, n_h, size)
 
 
 def _answers(log_z: np.ndarray, ess: np.ndarray, cards, hyp, query, batch=None) -> infer.Predictive:
@@ -295,24 +308,28 @@ def _systematic(w: jax.Array, u: jax.Array) -> jax.Array:
 
 
 @functools.lru_cache(maxsize=32)
-def _kernel(ks_open: tuple, sizes: tuple, cell_ref: tuple, row_ref: tuple, n_rep: int, n_per: int, n_h: int, n_l: int,
-            ks_closed: tuple, closed_maps: tuple, count: str, logs: bool = False, dtype: str = "float64",
-            devices: tuple | None = None):
+def _kernel(ks_open: tuple, sizes: tuple, row_sizes: tuple, n_rep: int, n_per: int, n_h: int, n_l: int,
+            ks_closed: tuple, closed_maps: tuple, logs: bool = False, dtype: str = "float64",
+            devices: tuple | None = None, below: float = 0.0):
     """The compiled filter of a chunk of grasps: per grasp and sample, each replicate's and
     hypothesis's log evidence estimate (less the grasp's largest at that sample: only their
     differences are answers) and its particles' effective number before resampling, ``(T, R, H)``
-    each. The particles' counts are the distinct count arrays (``sizes`` local
-    entries each); open table ``i`` reads its cells' counts from array ``cell_ref[i]`` and its
-    rows' from ``row_ref[i]``. With ``devices``, the chunk's grasps are split over them and each
-    runs this same per-grasp program on its share (``shard_map``: no device reads another's)."""
+    each. A particle carries, for every open table, its component's concentrations plus its
+    counts at the cells (``sizes[i]`` local entries) and rows (``row_sizes[i]``) its hypothesis
+    can reach -- read at every sample without going back to the components' tables. With
+    ``devices``, the chunk's grasps are split over them and each runs this same per-grasp
+    program on its share (``shard_map``: no device reads another's)."""
 
     from hbm.collapsed import _closed_terms
 
-    def one(a_open, a_closed, prior, cells, locs, closed, ok, key):
+    h_idx = jnp.arange(n_h)[None, :, None]
+    n_open = len(ks_open)
+
+    def start(a_open, a_closed, prior, where, row_where, closed, ok, key):
+        """One grasp's particles before its first sample, and its closed rows' terms (T, C, H)."""
         n_c, t = prior.shape[0], ok.shape[0]
         inc_closed = _closed_terms(closed, a_closed, ok, t, n_c, n_h, ks_closed, closed_maps, dtype)   # (C, T, H)
         a_rows = tuple(a.reshape(n_c, -1, k).sum(-1) for a, k in zip(a_open, ks_open))
-        h_idx = jnp.arange(n_h)[None, :, None]
         k0, key = jax.random.split(key)
         # components spread evenly over each filter (systematic: unbiased for the equal mixture):
         # particle j takes (j n_c + k) // n_per with k uniform in 0..n_c-1 -- j n_c + k runs over
@@ -322,77 +339,98 @@ def _kernel(ks_open: tuple, sizes: tuple, cell_ref: tuple, row_ref: tuple, n_rep
         j = jnp.arange(n_per)
         d = j * (n_c // n_per) + (j * (n_c % n_per) + k) // n_per
         d = jnp.broadcast_to(d.astype(jnp.int32), (n_rep, n_h, n_per))               # (R, H, N)
-        lw = prior[d, h_idx]
-        cnt = tuple(jnp.zeros((n_rep, n_h, n_per, u), count) for u in sizes)
-        log_z = jnp.zeros((n_rep, n_h), dtype)
 
-        def pick(a, cells, d):  # each particle's component's entries at the (H, L) cells: (R, H, N, L)
-            if n_c == 1:     # one component (a conjugate posterior, the oracle): no gather per particle
-                return a[0][cells][None, :, None, :]
-            return a[d[..., None], cells[None, :, None, :]]
+        def entries(a, at):  # each particle's component's concentrations at its entries: (R, H, N, u)
+            if n_c == 1:     # one component (a conjugate posterior, the oracle): the same for all
+                return jnp.broadcast_to(a[0][at][None, :, None, :], (n_rep, n_h, n_per, at.shape[-1]))
+            return a[d[..., None], at[None, :, None, :]]
+
+        state = tuple(entries(a, e) for a, e in zip(a_open, where)) + \
+            tuple(entries(a, e) for a, e in zip(a_rows, row_where))
+        carry = (d, prior[d, h_idx], jnp.zeros((n_rep, n_h), dtype), state)
+        return carry, jnp.moveaxis(inc_closed, 1, 0), key
+
+    def weigh(carry, i, ok_t, loc_t, inc_t, key):
+        """One grasp's sample: each particle weighed by its predictive and its latent values drawn
+        and counted; the estimate after it, the particles' effective number and which systems
+        need resampling."""
+        d, lw, log_z, state = carry
+        kl, _ = jax.random.split(jax.random.fold_in(key, i))
+        # each entry read at this sample's (H, L) local indices: concentration plus count
+        seen = [jnp.take_along_axis(c, jnp.broadcast_to(lo[None, :, None, :], (n_rep, n_h, n_per, n_l)), axis=-1)
+                for c, lo in zip(state, loc_t)]
+        term = jnp.zeros if logs else jnp.ones
+        term = term((n_rep, n_h, n_per, n_l), dtype)
+        for num, den in zip(seen[:n_open], seen[n_open:]):
+            # each particle's predictive of this sample's cell under each latent configuration
+            term = term + (jnp.log(num) - jnp.log(den)) if logs else term * (num / den)
+        scale = 0.0
+        if logs:  # relative to the largest latent configuration's, so nothing underflows
+            scale = jnp.max(term, -1)
+            term = jnp.exp(term - jnp.where(jnp.isfinite(scale), scale, 0.0)[..., None])
+        tot = term.sum(-1)                                                   # (R, H, N)
+        one_c = inc_t.shape[0] == 1
+        lw_new = lw + jnp.log(tot) + scale + (inc_t[0][None, :, None] if one_c else inc_t[d, h_idx])
+        lw = jnp.where(ok_t, lw_new, lw)
+        # each particle's latent values given its counts and the sample
+        u = jax.random.uniform(kl, (n_rep, n_h, n_per, 1), dtype) * tot[..., None]
+        lat = jnp.minimum(jnp.sum(jnp.cumsum(term, -1)[..., :-1] < u, -1), n_l - 1)   # (R, H, N)
+        new = []
+        for c, lo in zip(state, loc_t):
+            which = lo[h_idx, lat]                                           # (R, H, N)
+            new.append(c + (ok_t & (which[..., None] == jnp.arange(c.shape[-1]))).astype(c.dtype))
+        # the estimate after this sample. The answers read only differences between a grasp's
+        # systems at one sample, so the sums are kept small (float32 rounds relative to them):
+        # each system's largest log weight moves into its log_z, and the grasp's largest estimate
+        # is taken off every log_z (at valid samples only: a masked sample leaves every number as
+        # it was, bit for bit)
+        top = jnp.max(lw, -1, keepdims=True)
+        safe = jnp.where(ok_t & jnp.isfinite(top), top, 0.0)
+        lw = lw - safe
+        log_z = log_z + safe[..., 0]
+        w = jnp.exp(lw)
+        sw = w.sum(-1, keepdims=True)
+        level = jnp.log(sw / n_per)[..., 0]                                    # log mean weight
+        alive = jnp.isfinite(top[..., 0])
+        best = jnp.max(jnp.where(alive, log_z + level, -jnp.inf))
+        log_z = log_z - jnp.where(ok_t & jnp.isfinite(best), best, 0.0)
+        est = jnp.where(alive, log_z + level, -jnp.inf)
+        wn = w / jnp.where(sw > 0, sw, 1.0)
+        ess = jnp.where(sw[..., 0] > 0, 1.0 / jnp.sum(wn * wn, -1), 0.0)
+        flag = ok_t & (ess < n_per * below) & alive                           # (R, H)
+        return (d, lw, log_z, tuple(new)), est, ess, flag, wn
+
+    def resample(carry, est, flag, wn, i, key):
+        """One grasp's systems that degenerated, resampled (systematic)."""
+        d, lw, log_z, state = carry
+        _, kr = jax.random.split(jax.random.fold_in(key, i))
+        idx = _systematic(wn, jax.random.uniform(kr, (n_rep, n_h, 1), dtype))
+        idx = jnp.where(flag[..., None], idx, jnp.arange(n_per))
+        d = jnp.take_along_axis(d, idx, -1)
+        state = tuple(jnp.take_along_axis(c, idx[..., None], 2) for c in state)
+        log_z = jnp.where(flag, est, log_z)
+        lw = jnp.where(flag[..., None], 0.0, jnp.take_along_axis(lw, idx, -1))
+        return d, lw, log_z, state
+
+    def run(a_open, a_closed, prior, where, row_where, locs, row_locs, closed, ok, keys):
+        # the samples run in one loop over the chunk's grasps, so a sample at which no system of
+        # any grasp needs resampling skips its work (a branch per grasp would run both sides)
+        carry, inc, keys = jax.vmap(start, in_axes=(None, None, 0, 0, 0, 0, 0, 0))(
+            a_open, a_closed, prior, where, row_where, closed, ok, keys)
+        t = ok.shape[1]
 
         def step(carry, x):
-            d, lw, log_z, cnt = carry
-            i, ok_t, cell_t, loc_t, inc_t = x
-            kl, kr = jax.random.split(jax.random.fold_in(key, i))
-            # each count array's counts at this sample's (H, L) local entries, read once
-            seen = [jnp.take_along_axis(c, jnp.broadcast_to(lo[None, :, None, :], (n_rep, n_h, n_per, n_l)), axis=-1)
-                    .astype(dtype) for c, lo in zip(cnt, loc_t)]
-            term = jnp.zeros if logs else jnp.ones
-            term = term((n_rep, n_h, n_per, n_l), dtype)
-            for a, ar, ce, ci, ri, k in zip(a_open, a_rows, cell_t, cell_ref, row_ref, ks_open):
-                # (H, L) cells of this sample -> each particle's predictive of its cell
-                num = pick(a, ce, d) + seen[ci]
-                den = pick(ar, ce // k, d) + seen[ri]
-                term = term + (jnp.log(num) - jnp.log(den)) if logs else term * (num / den)
-            scale = 0.0
-            if logs:  # relative to the largest latent configuration's, so nothing underflows
-                scale = jnp.max(term, -1)
-                term = jnp.exp(term - jnp.where(jnp.isfinite(scale), scale, 0.0)[..., None])
-            tot = term.sum(-1)                                                   # (R, H, N)
-            lw_new = lw + jnp.log(tot) + scale + (inc_t[0][None, :, None] if n_c == 1 else inc_t[d, h_idx])
-            lw = jnp.where(ok_t, lw_new, lw)
-            # each particle's latent values given its counts and the sample
-            u = jax.random.uniform(kl, (n_rep, n_h, n_per, 1), dtype) * tot[..., None]
-            lat = jnp.minimum(jnp.sum(jnp.cumsum(term, -1)[..., :-1] < u, -1), n_l - 1)   # (R, H, N)
-            new_c = []
-            for c, lo in zip(cnt, loc_t):
-                which = lo[h_idx, lat]                                           # (R, H, N)
-                new_c.append(c + (ok_t & (which[..., None] == jnp.arange(c.shape[-1]))).astype(c.dtype))
-            # the estimate after this sample, and resampling where the particles degenerate. The
-            # answers read only differences between a grasp's systems at one sample, so the sums
-            # are kept small (float32 rounds relative to them): each system's largest log weight
-            # moves into its log_z, and the grasp's largest estimate is taken off every log_z (at
-            # valid samples only: a masked sample leaves every number as it was, bit for bit)
-            top = jnp.max(lw, -1, keepdims=True)
-            safe = jnp.where(ok_t & jnp.isfinite(top), top, 0.0)
-            lw = lw - safe
-            log_z = log_z + safe[..., 0]
-            w = jnp.exp(lw)
-            sw = w.sum(-1, keepdims=True)
-            level = jnp.log(sw / n_per)[..., 0]                                    # log mean weight
-            alive = jnp.isfinite(top[..., 0])
-            best = jnp.max(jnp.where(alive, log_z + level, -jnp.inf))
-            log_z = log_z - jnp.where(ok_t & jnp.isfinite(best), best, 0.0)
-            est = jnp.where(alive, log_z + level, -jnp.inf)
-            wn = w / jnp.where(sw > 0, sw, 1.0)
-            ess = jnp.where(sw[..., 0] > 0, 1.0 / jnp.sum(wn * wn, -1), 0.0)
-            flag = ok_t & (ess < n_per / 2) & jnp.isfinite(top[..., 0])          # (R, H)
-            idx = _systematic(wn, jax.random.uniform(kr, (n_rep, n_h, 1), dtype))
-            idx = jnp.where(flag[..., None], idx, jnp.arange(n_per))
-            d = jnp.take_along_axis(d, idx, -1)
-            new_c = tuple(jnp.take_along_axis(c, idx[..., None], 2) for c in new_c)
-            log_z = jnp.where(flag, est, log_z)
-            lw = jnp.where(flag[..., None], 0.0, jnp.take_along_axis(lw, idx, -1))
-            return (d, lw, log_z, new_c), (est, ess)
+            i, ok_t, loc_t, inc_t = x
+            carry, est, ess, flag, wn = jax.vmap(weigh, in_axes=(0, None, 0, 0, 0, 0))(carry, i, ok_t, loc_t, inc_t, keys)
+            if below > 0:
+                carry = jax.lax.cond(flag.any(), lambda c: jax.vmap(resample, in_axes=(0, 0, 0, 0, None, 0))(
+                    c, est, flag, wn, i, keys), lambda c: c, carry)
+            return carry, (est, ess)
 
-        xs = (jnp.arange(t), ok, cells, locs, jnp.moveaxis(inc_closed, 1, 0))
-        _, (est, ess) = jax.lax.scan(step, (d, lw, log_z, cnt), xs)
-        return est, ess
-
-    def run(a_open, a_closed, prior, cells, locs, closed, ok, keys):
-        return jax.vmap(one, in_axes=(None, None, 0, 0, 0, 0, 0, 0))(
-            a_open, a_closed, prior, cells, locs, closed, ok, keys)
+        time_major = (jnp.arange(t), ok.T, tuple(jnp.moveaxis(x, 1, 0) for x in tuple(locs) + tuple(row_locs)),
+                      jnp.moveaxis(inc, 1, 0))
+        _, (est, ess) = jax.lax.scan(step, carry, time_major)
+        return jnp.moveaxis(est, 0, 1), jnp.moveaxis(ess, 0, 1)
 
     if devices is None:
         return jax.jit(run)
@@ -401,4 +439,4 @@ def _kernel(ks_open: tuple, sizes: tuple, cell_ref: tuple, row_ref: tuple, n_rep
     from hbm import shard
 
     whole, split = PartitionSpec(), PartitionSpec("grasp")
-    return jax.jit(shard.shard_map(run, devices, "grasp", (whole, whole) + (split,) * 6, split))
+    return jax.jit(shard.shard_map(run, devices, "grasp", (whole, whole) + (split,) * 8, split))

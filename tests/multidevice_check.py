@@ -111,9 +111,9 @@ def collapsed_predictive(rng) -> dict:
     seen = {"particles": [], "exact": []}
     real_kernel, real_exact = particles._kernel, collapsed._exact_on
 
-    def kernel_spy(*args):
-        seen["particles"].append(0 if args[-1] is None else len(args[-1]))
-        return real_kernel(*args)
+    def kernel_spy(*args, **kw):
+        seen["particles"].append(0 if kw["devices"] is None else len(kw["devices"]))
+        return real_kernel(*args, **kw)
 
     def exact_spy(devices, *args):
         seen["exact"].append(0 if devices is None else len(devices))

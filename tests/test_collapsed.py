@@ -76,6 +76,34 @@ def test_latent_power_converges_to_the_exact_answer(rng, key, n_comp, method):
         assert pred.se[i].max() < 0.01
 
 
+@pytest.mark.parametrize("n_comp", [1, 2])
+def test_resampling_when_asked_for_stays_exact_in_the_limit(rng, key, monkeypatch, n_comp):
+    """Resampling is off by default (hbm.particles.RESAMPLE_BELOW); asked for at every sample
+    whose effective number is below all the particles, it changes the answers (so it ran) and
+    they stay within a few standard errors of the exact ones, as without it. A share outside
+    [0, 1] is refused before any work."""
+    from hbm import particles
+
+    net = networks.eq1()
+    conc = _conc(net, rng, n_comp, shared=("X",))
+    ev = _eq1_evidence(net, rng, 2, 3)
+    tabs = collapsed.DirichletTables(net, conc)
+    calls = _spy_kernel(monkeypatch)
+    off = collapsed.predictive(tabs, ev, ("B", "S"), key=key, n_draws=20000)
+    monkeypatch.setattr(particles, "RESAMPLE_BELOW", 1.0)
+    on = collapsed.predictive(tabs, ev, ("B", "S"), key=key, n_draws=20000)
+    assert [kw["below"] for _, kw in calls] == [0.0, 1.0]
+    assert not np.array_equal(on.mean, off.mean)
+    for i in range(2):
+        want = _reference(net, conc, ev, ("B", "S"), i)
+        for pred in (on, off):
+            err = np.abs(pred.mean[i] - want)
+            assert np.all(err <= 4.5 * pred.se[i] + 2e-4), (err.max(), pred.se[i].max())
+    monkeypatch.setattr(particles, "RESAMPLE_BELOW", 1.5)
+    with pytest.raises(ValueError, match="RESAMPLE_BELOW"):
+        collapsed.predictive(tabs, ev, ("B", "S"), key=key, n_draws=16)
+
+
 @pytest.mark.parametrize("method,n_comp", [("particles", 1), ("particles", 3), ("importance", 1), ("importance", 3)])
 def test_monte_carlo_error_matches_replicates(rng, method, n_comp):
     """The reported standard error is the spread of independent runs (the particle filter's from
@@ -425,12 +453,16 @@ def test_systematic_resampling_matches_a_search_of_the_cumulative_weights(rng):
             np.testing.assert_array_equal(got, want)
 
 
-def test_particle_answers_do_not_depend_on_the_chunking(rng, key, monkeypatch):
+@pytest.mark.parametrize("below", [0.0, 1.0])
+def test_particle_answers_do_not_depend_on_the_chunking(rng, key, monkeypatch, below):
     """Grasp i's filter runs on its own key, so chunks of any size give the same answers (bit
     for bit in float64; in float32 to its rounding, which XLA's vector width changes with the
     chunk, and bit for bit for the same chunking); a gap in the mask leaves the estimate where
-    it was."""
+    it was. With resampling too: a sample at which no grasp of a chunk resamples skips the work
+    for the chunk, which must not change any grasp's answer."""
     from hbm import particles
+
+    monkeypatch.setattr(particles, "RESAMPLE_BELOW", below)
 
     net = networks.eq1()
     dt = collapsed.DirichletTables(net, _conc(net, rng, 3))
@@ -464,9 +496,9 @@ def _spy_kernel(monkeypatch):
 
     calls, real = [], particles._kernel
 
-    def spy(*args):
-        calls.append(args)
-        return real(*args)
+    def spy(*args, **kw):
+        calls.append((args, kw))
+        return real(*args, **kw)
 
     monkeypatch.setattr(particles, "_kernel", spy)
     return calls
@@ -491,8 +523,8 @@ def test_particles_work_in_logs_where_a_product_of_factors_could_underflow(key, 
         pred = collapsed.predictive(collapsed.DirichletTables(net, conc), ev, ("B",), key=key, n_draws=4000)
     tiny = [w for w in caught if "open rows with concentrations below 1 in all: 'Z'" in str(w.message)]
     assert len(tiny) == (1 if scale < 1 else 0)
-    *_, logs, used, devices = calls[-1]
-    assert (used, logs, devices) == (dtype, scale < 1, None)
+    (*_, logs, used), kw = calls[-1]
+    assert (used, logs, kw["devices"]) == (dtype, scale < 1, None)
     if scale < 1:
         want = _reference(net, conc, ev, ("B",), 0)
     else:  # rows this concentrated are their means (the brute force's log-gamma differences cancel at 1e32)
@@ -504,39 +536,39 @@ def test_particles_work_in_logs_where_a_product_of_factors_could_underflow(key, 
     assert np.all(np.abs(pred.mean[0] - want) <= 4.5 * pred.se[0] + 2e-4)
 
 
-def test_particle_count_arrays_are_shared_only_where_they_hold_the_same_counts(rng, key, monkeypatch):
-    """Eq. 1 with P latent: P's cells and the rows of F1..F3 (all numbered by P's value) are one
-    count array, so 8 arrays are 5. A child whose rows also follow an observed sample variable
-    (X | Z, W) must keep its own row counts; and the answers equal brute force either way."""
+def test_particles_carry_only_the_cells_and_rows_their_hypothesis_can_reach(rng, key, monkeypatch):
+    """A particle carries its component's concentrations plus its counts at the cells and rows of
+    the open tables that its hypothesis can reach in this grasp. Eq. 1 with P latent: under a
+    hypothesis P's row is one (B, S and the grasp's O, T), so 2 cells and 1 row; each force
+    table's rows are P's 2 values. A child whose rows also follow an observed sample variable
+    (X | Z, W) reaches one row per (Z, W) seen. The answers equal brute force either way."""
     from hbm import particles
 
     calls = _spy_kernel(monkeypatch)
     net = networks.eq1()
     dt = collapsed.DirichletTables(net, _conc(net, rng, 2))
-    collapsed.predictive(dt, _eq1_evidence(net, rng, 3, 5), ("B", "S"), key=key, n_draws=16)
-    ks_open, sizes, cell_ref, row_ref = calls[-1][:4]
-    assert len(ks_open) == 4 and len(sizes) == 5
-    assert row_ref[1:] == (cell_ref[0],) * 3                  # F1..F3's rows read P's cells
-    assert len(set(cell_ref + row_ref)) == 5
+    ev = _eq1_evidence(net, rng, 3, 5)
+    collapsed.predictive(dt, ev, ("B", "S"), key=key, n_draws=16)
+    ks_open, sizes, row_sizes = calls[-1][0][:3]
+    assert ks_open == (2, 3, 3, 3)                            # P, F1, F2, F3
+    assert row_sizes == (1, 2, 2, 2) and sizes[0] == 2
+    seen = [max(len(np.unique(ev[f][g])) for g in range(3)) for f in ("F1", "F2", "F3")]
+    assert list(sizes[1:]) == [collapsed._bucket(2 * k) for k in seen]
 
     net = Network((Variable("B", ("a", "b"), "trial"), Variable("Z", ("p", "q"), "sample", ("B",)),
                    Variable("W", ("u", "v"), "sample"), Variable("X", ("0", "1", "2"), "sample", ("Z", "W"))), "zw")
     conc = _conc(net, rng, 1)
     ev = {"W": np.array([[0, 1, 1, 0]]), "X": np.array([[2, 0, 1, 2]])}
     pred = collapsed.predictive(collapsed.DirichletTables(net, conc), ev, ("B",), key=key, n_draws=4000)
-    ks_open, sizes, cell_ref, row_ref = calls[-1][:4]
+    ks_open, sizes, row_sizes = calls[-1][0][:3]
     assert ks_open == (2, 3)                                  # Z's table and X's
-    assert row_ref[1] != cell_ref[0]                          # X's rows follow (Z, W), not Z alone
-    assert len(set(cell_ref + row_ref)) == 4
+    assert row_sizes == (1, 4)                                # X's rows follow (Z, W): 2 x 2 seen
+    assert sizes == (2, collapsed._bucket(6))                 # X's cells: (Z, W, X) of 2 x 3 seen
     want = _reference(net, conc, ev, ("B",), 0)
     assert np.all(np.abs(pred.mean[0] - want) <= 4.5 * pred.se[0] + 2e-4)
-    # the grouping itself: arrays equal on one grasp only are not shared
-    a = np.zeros((2, 3, 1, 2), np.int32)
-    b = a.copy()
-    b[1, 2, 0, 1] = 1
-    distinct, dsizes, ref = particles._share([a, a.copy(), b], [2, 2, 2])
-    assert ref == [0, 0, 1] and dsizes == [2, 2] and len(distinct) == 2
-    assert particles._share([a, a.copy()], [2, 4])[2] == [0, 1]   # equal indices, other sizes: apart
+    # the local entries' global indices, padded with the first (a particle never reads them)
+    np.testing.assert_array_equal(particles._entries([np.array([3, 7]), np.array([5])], 1, 2, 3),
+                                  [[[3, 7, 3], [5, 5, 5]]])
 
 
 @pytest.mark.parametrize("method,allocate", [("importance", True), ("importance", False), ("particles", True)])
