@@ -22,11 +22,14 @@ particle filter with ``--reference-factor`` times the draws, and its spread over
 
     python -m experiments.predictive_error --seeds 0 1 --out results/predictive_error.json
     python -m experiments.predictive_error --estimators particles adaptive --draws 8000   # the demo's
+    python -m experiments.predictive_error --estimators particles --draws 8000 --resample-below 0.5 0 \
+        --replicates 4 --reference-factor 8        # the filter with and without resampling
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import time
@@ -110,14 +113,17 @@ def one_seed(seed: int, args, say) -> dict:
         if name == "hierarchical":
             estimators["sampled"] = lambda k: infer.predictive(study.network, fit.table_draws(post, k, n), ev,
                                                                ("B", "S"), semantics="trial", mask=qmask)
-        for est, fn in estimators.items():
-            if est not in args.estimators:
-                continue
+        runs = [(est, fn, b) for est, fn in estimators.items() if est in args.estimators
+                for b in (args.resample_below if est in ("particles", "adaptive") else [None])]
+        for est, fn, below in runs:
+            if below is not None and len(args.resample_below) > 1:
+                est = f"{est}@{below:g}"     # the particle filter resampling below that share
             say(f"  seed {seed}: {name}: {est}, {args.replicates} replicates of {n} draws ...")
             reps, ses, secs, budgets = [], [], [], []
             for _ in range(args.replicates):
                 t0 = time.perf_counter()
-                pr = fn(next(keys))
+                with _resampling(below):
+                    pr = fn(next(keys))
                 secs.append(time.perf_counter() - t0)
                 if pr.budget is not None:
                     budgets.append(np.asarray(pr.budget))
@@ -138,12 +144,35 @@ def one_seed(seed: int, args, say) -> dict:
                         # the same with the reference's own error in: the rms of the z-scores, ~1 if calibrated
                         "rms_z_with_reference_error": float(np.sqrt(np.mean(err ** 2 / np.maximum(
                             ses ** 2 + se_ref[None] ** 2, 1e-24))))}
-            if est == "adaptive" and budgets:
+            if below is not None:
+                res[est]["resample_below"] = float(below)
+            if est.startswith("adaptive") and budgets:
                 res[est]["target_se"] = target
                 res[est]["grasps_rerun_share"] = float(np.mean([np.mean(b > n) for b in budgets]))
                 res[est]["largest_budget"] = int(max(b.max() for b in budgets))
         out[name] = res
     return out
+
+
+@contextlib.contextmanager
+def _resampling(below):
+    """The particle filter resampling below ``below`` of its particles (``None``: as it is)."""
+    from hbm import particles
+
+    before = particles.RESAMPLE_BELOW
+    if below is not None:
+        particles.RESAMPLE_BELOW = float(below)
+    try:
+        yield
+    finally:
+        particles.RESAMPLE_BELOW = before
+
+
+def _share(text: str) -> float:
+    x = float(text)
+    if not 0.0 <= x <= 1.0:
+        raise argparse.ArgumentTypeError(f"a share in [0, 1], got {text!r}")
+    return x
 
 
 def say(msg: str) -> None:
@@ -167,6 +196,10 @@ def main(argv=None) -> int:
     ap.add_argument("--grasps", type=int, default=0, help="only the first N held-out grasps (0: all)")
     ap.add_argument("--lasting", nargs="+", default=None, metavar="VAR=RHO",
                     help="simulated levels that last (default the paper study file's; 'none': independent samples)")
+    ap.add_argument("--resample-below", type=_share, nargs="+", default=[0.0], metavar="SHARE",
+                    help="the particle filter (particles, adaptive) resampling when its effective number falls below "
+                         "this share of its particles; several: each in turn (default 0: never, the package's default; "
+                         "the reference always runs at the package's default)")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args(argv)
     results = []
@@ -175,16 +208,15 @@ def main(argv=None) -> int:
         r = one_seed(seed, args, say)
         results.append(r)
         for name in ("hierarchical", "oracle_new_subject"):
-            for est in ("sampled", "importance", "particles", "adaptive"):
-                if est in r[name]:
-                    x = r[name][est]
-                    print(f"seed {seed} {name:18s} {est:9s} |error| of P(true B) vs {r[name]['reference_draws']} "
-                          f"draws: median {x['abs_error_vs_reference']['median']:.4f} 95% "
-                          f"{x['abs_error_vs_reference']['q95']:.4f}; reported se median {x['reported_se']['median']:.4f}"
-                          f" 95% {x['reported_se']['q95']:.4f}; se <= 0.01 in {x['share_of_grasps_se_at_most_0.01']:.0%}"
-                          f", <= 0.005 in {x['share_of_grasps_se_at_most_0.005']:.0%}"
-                          f"; rms z (reference's error in) {x['rms_z_with_reference_error']:.2f}"
-                          f"; {x['seconds_per_run']:.1f} s per run", flush=True)
+            for est in [k for k in r[name] if isinstance(r[name][k], dict) and "seconds_per_run" in r[name][k]]:
+                x = r[name][est]
+                print(f"seed {seed} {name:18s} {est:9s} |error| of P(true B) vs {r[name]['reference_draws']} "
+                      f"draws: median {x['abs_error_vs_reference']['median']:.4f} 95% "
+                      f"{x['abs_error_vs_reference']['q95']:.4f}, rms {x['rms_error_vs_reference']:.4f}; reported se median {x['reported_se']['median']:.4f}"
+                      f" 95% {x['reported_se']['q95']:.4f}; se <= 0.01 in {x['share_of_grasps_se_at_most_0.01']:.0%}"
+                      f", <= 0.005 in {x['share_of_grasps_se_at_most_0.005']:.0%}"
+                      f"; rms z (reference's error in) {x['rms_z_with_reference_error']:.2f}"
+                      f"; {x['seconds_per_run']:.1f} s per run", flush=True)
     if args.out:
         from hbm.outputs import write_file
 

@@ -91,6 +91,10 @@ DTYPE = "float32"
 #: Where every concentration of the open and closed rows must lie for the filter to run in float32
 #: (far inside float32's normal numbers, so none rounds to 0 or inf; the trial rows enter as logs).
 FLOAT32_RANGE = (1e-30, 1e30)
+#: A particle carries each entry as concentration plus count and adds 1 per latent value drawn;
+#: float32 adds 1 exactly below 2^24 and not at all above it, so an open row whose total plus the
+#: grasp's samples reaches this runs in float64.
+FLOAT32_COUNTS = float(1 << 24)
 
 
 def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, query, key,
@@ -110,6 +114,9 @@ def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, quer
     ``split(key, grasps)[i]``, so the answers are one device's up to float32 rounding."""
     from hbm import collapsed
 
+    below = float(RESAMPLE_BELOW)
+    if not 0.0 <= below <= 1.0:
+        raise ValueError(f"hbm.particles.RESAMPLE_BELOW must be a share in [0, 1], got {RESAMPLE_BELOW!r}")
     flat, t = valid.shape
     hyp = p.hyp
     cards, hcfg = collapsed._hypotheses(network, hyp)
@@ -203,9 +210,6 @@ def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, quer
     keys = jnp.concatenate([keys, jnp.repeat(keys[:1], gp - flat, axis=0)]) if gp > flat else keys
 
     dtype, logs = _precision(network, p, conc, comps, t, DTYPE if dtype is None else dtype)
-    below = float(RESAMPLE_BELOW)
-    if not 0.0 <= below <= 1.0:
-        raise ValueError(f"hbm.particles.RESAMPLE_BELOW must be a share in [0, 1], got {RESAMPLE_BELOW!r}")
     run = _kernel(tuple(network[n].card for n in p.open), tuple(n_loc), tuple(n_row_loc),
                   n_rep, n_per, n_h, n_l, tuple(ks), tuple(closed_maps), logs, dtype, devices=devices, below=below)
     outs = []
@@ -229,16 +233,20 @@ def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, quer
 
 def _precision(network: Network, p, conc: Mapping, comps: np.ndarray, t: int, dtype: str) -> tuple[str, bool]:
     """The floating point the filter runs in and whether it works in logs: ``dtype`` unless a
-    concentration of the open or closed rows lies outside :data:`FLOAT32_RANGE` (then float64);
-    logs where a sample's product of factors could underflow it -- each factor is at least
+    concentration of the open or closed rows lies outside :data:`FLOAT32_RANGE`, or an open row's
+    total plus the grasp's samples reaches :data:`FLOAT32_COUNTS` (then float64); logs where a
+    sample's product of factors could underflow it -- each factor is at least
     ``min(a) / (max row total + T)``, a bound over every component and row, so it is cautious."""
     if dtype not in ("float32", "float64"):
         raise ValueError(f"dtype must be 'float32' or 'float64', got {dtype!r}")
     lo, hi = FLOAT32_RANGE
+    n_c = len(comps)
     used = [conc[n][comps] for n in p.open + p.closed]
     if dtype == "float32" and any(x.min() < lo or x.max() > hi for x in used if x.size):
         dtype = "float64"    # concentrations float32 would round to 0 or inf
-    n_c = len(comps)
+    top = max((conc[n][comps].reshape(n_c, -1, network[n].card).sum(-1).max() for n in p.open), default=0.0)
+    if dtype == "float32" and top + t >= FLOAT32_COUNTS:
+        dtype = "float64"    # a particle's entry (concentration + count) where float32 would drop a count
     low = sum(np.log(conc[n][comps].min()) - np.log(conc[n][comps].reshape(n_c, -1, network[n].card).sum(-1).max() + t)
               for n in p.open)
     return dtype, bool(low < np.log(1e-250 if dtype == "float64" else 1e-30))
@@ -316,9 +324,10 @@ def _kernel(ks_open: tuple, sizes: tuple, row_sizes: tuple, n_rep: int, n_per: i
     differences are answers) and its particles' effective number before resampling, ``(T, R, H)``
     each. A particle carries, for every open table, its component's concentrations plus its
     counts at the cells (``sizes[i]`` local entries) and rows (``row_sizes[i]``) its hypothesis
-    can reach -- read at every sample without going back to the components' tables. With
-    ``devices``, the chunk's grasps are split over them and each runs this same per-grasp
-    program on its share (``shard_map``: no device reads another's)."""
+    can reach -- read at every sample without going back to the components' tables. The samples
+    run in one ``scan`` over the chunk, each step ``vmap``-ped over its grasps. With ``devices``,
+    the chunk's grasps are split over them and each runs this same program on its share
+    (``shard_map``: no device reads another's)."""
 
     from hbm.collapsed import _closed_terms
 

@@ -130,14 +130,15 @@ def collapsed_predictive(rng) -> dict:
               for n in net.names if n not in query and n != "user" and n not in ("P", "phase")}
         mask = rng.random((grasps, samples)) > 0.15
         key = jax.random.key(4)
-        for dtype in ("float64", "float32"):
-            particles.DTYPE = dtype
+        for dtype, below in (("float64", 0.0), ("float32", 0.0), ("float64", 0.5)):
+            particles.DTYPE, particles.RESAMPLE_BELOW = dtype, below
             a = collapsed.predictive(dt, ev, query, key=key, n_draws=48, mask=mask)
             b = collapsed.predictive(dt, ev, query, key=key, n_draws=48, mask=mask, devices=4)
-            out[f"collapsed/{net.name}/particles/{dtype}"] = max(max_diff(a.mean, b.mean), max_diff(a.se, b.se),
-                                                                 *(max_diff(x, y) for x, y in
-                                                                   zip(a.marginal_se, b.marginal_se)))
-        particles.DTYPE = "float32"
+            name = dtype + ("/resampled" if below else "")   # resampling behind a branch, inside shard_map
+            out[f"collapsed/{net.name}/particles/{name}"] = max(max_diff(a.mean, b.mean), max_diff(a.se, b.se),
+                                                                *(max_diff(x, y) for x, y in
+                                                                  zip(a.marginal_se, b.marginal_se)))
+        particles.DTYPE, particles.RESAMPLE_BELOW = "float32", 0.0
         ev[latent] = rng.integers(0, net[latent].card, (grasps, samples))   # nothing latent: the exact sum
         a = collapsed.predictive(dt, ev, query, key=key, n_draws=48, mask=mask)
         b = collapsed.predictive(dt, ev, query, key=key, n_draws=48, mask=mask, devices=4)

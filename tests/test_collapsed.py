@@ -89,11 +89,14 @@ def test_resampling_when_asked_for_stays_exact_in_the_limit(rng, key, monkeypatc
     ev = _eq1_evidence(net, rng, 2, 3)
     tabs = collapsed.DirichletTables(net, conc)
     calls = _spy_kernel(monkeypatch)
+    monkeypatch.setattr(particles, "DTYPE", "float64")   # no rounding to mistake for resampling
     off = collapsed.predictive(tabs, ev, ("B", "S"), key=key, n_draws=20000)
     monkeypatch.setattr(particles, "RESAMPLE_BELOW", 1.0)
     on = collapsed.predictive(tabs, ev, ("B", "S"), key=key, n_draws=20000)
     assert [kw["below"] for _, kw in calls] == [0.0, 1.0]
-    assert not np.array_equal(on.mean, off.mean)
+    # the same random numbers up to the first resampling: a later difference is the resampling's
+    np.testing.assert_array_equal(on.mean[:, 0], off.mean[:, 0])
+    assert np.abs(on.mean[:, -1] - off.mean[:, -1]).max() > 1e-6
     for i in range(2):
         want = _reference(net, conc, ev, ("B", "S"), i)
         for pred in (on, off):
@@ -504,13 +507,14 @@ def _spy_kernel(monkeypatch):
     return calls
 
 
-@pytest.mark.parametrize("scale,dtype", [(1e-110, "float64"), (1e-12, "float32"), (1e32, "float64")])
+@pytest.mark.parametrize("scale,dtype", [(1e-110, "float64"), (1e-12, "float32"), (1e32, "float64"), (1e8, "float64")])
 def test_particles_work_in_logs_where_a_product_of_factors_could_underflow(key, monkeypatch, scale, dtype):
     """Concentrations of 1e-110 (three open tables): the product of a sample's factors would
     underflow float64 and make a possible grasp 'impossible'; the filter switches to logs and
     stays within its error of the exact answer (found by review). float32 cannot hold 1e-110 (nor
     1e32 safely), so those run in float64; 1e-12 runs in float32 in logs (its products would
-    underflow float32's 1e-30 threshold)."""
+    underflow float32's 1e-30 threshold). Rows of ~1e8 fit float32, but a particle's entry
+    (concentration + count) would drop every count added to it there: float64 (found by review)."""
     net = Network((Variable("B", ("a", "b"), "trial"), Variable("Z", ("p", "q"), "sample", ("B",)),
                    Variable("X1", ("0", "1", "2"), "sample", ("Z", "B")), Variable("X2", ("0", "1", "2"), "sample", ("Z",)),
                    Variable("X3", ("0", "1", "2"), "sample", ("Z",))), "tiny")
@@ -557,7 +561,7 @@ def test_particles_carry_only_the_cells_and_rows_their_hypothesis_can_reach(rng,
 
     net = Network((Variable("B", ("a", "b"), "trial"), Variable("Z", ("p", "q"), "sample", ("B",)),
                    Variable("W", ("u", "v"), "sample"), Variable("X", ("0", "1", "2"), "sample", ("Z", "W"))), "zw")
-    conc = _conc(net, rng, 1)
+    conc = _conc(net, rng, 2)     # two components: each particle's entries gathered from its own
     ev = {"W": np.array([[0, 1, 1, 0]]), "X": np.array([[2, 0, 1, 2]])}
     pred = collapsed.predictive(collapsed.DirichletTables(net, conc), ev, ("B",), key=key, n_draws=4000)
     ks_open, sizes, row_sizes = calls[-1][0][:3]

@@ -75,6 +75,7 @@ def test_the_collapsed_predictive_and_a_study_give_one_devices_answers_on_four(f
     float32 to its rounding, which XLA's vector width can change with the share (measured: 0)."""
     for net in ("eq1", "other"):
         assert four_devices[f"collapsed/{net}/particles/float64"] == 0.0, net
+        assert four_devices[f"collapsed/{net}/particles/float64/resampled"] == 0.0, net
         assert four_devices[f"collapsed/{net}/particles/float32"] < 1e-5, net
         assert four_devices[f"collapsed/{net}/exact"] < 1e-12, net
     assert four_devices["study/probs"] < 1e-6
