@@ -115,3 +115,36 @@ def test_motion_experiment_tiny(tmp_path):
                 ["--velocity-persistence", "1.0"]):
         with pytest.raises(SystemExit):
             motion.main(tiny + bad)
+
+
+def test_predictive_error_experiment_tiny(tmp_path, capsys):
+    """experiments/predictive_error.py end to end on 3 held-out grasps: every estimator asked for,
+    the particle filter under each resampling share asked for (docs/results.md), the JSON it
+    writes, the package's resampling left as it was; a share outside [0, 1] refused."""
+    import math
+    import warnings
+
+    from experiments import predictive_error
+    from hbm import particles
+
+    out = tmp_path / "pe.json"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")    # a tiny budget: grasps above their targets (BudgetWarning)
+        predictive_error.main(["--seeds", "0", "--draws", "16", "--mcmc-draws", "10", "--estimators", "particles",
+                               "adaptive", "--resample-below", "0.5", "0", "--replicates", "2",
+                               "--reference-factor", "2", "--grasps", "3", "--out", str(out)])
+    assert particles.RESAMPLE_BELOW == 0.0
+    seed = json.loads(out.read_text())["seeds"][0]
+    assert seed["grasps"] == 3
+    printed = capsys.readouterr().out
+    for name in ("hierarchical", "oracle_new_subject"):
+        for est in ("particles", "adaptive"):
+            for share in (0.5, 0.0):
+                x = seed[name][f"{est}@{share:g}"]
+                assert x["resample_below"] == share
+                assert all(math.isfinite(v) for v in x["abs_error_vs_reference"].values())
+                assert math.isfinite(x["rms_z_with_reference_error"]) and x["seconds_per_run"] > 0
+                assert f"{name:18s} {est}@{share:g}" in printed
+    with pytest.raises(SystemExit) as e:
+        predictive_error.main(["--resample-below", "1.5"])
+    assert e.value.code == 2 and "a share in [0, 1]" in capsys.readouterr().err
