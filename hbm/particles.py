@@ -244,11 +244,10 @@ def _precision(network: Network, p, conc: Mapping, comps: np.ndarray, t: int, dt
     used = [conc[n][comps] for n in p.open + p.closed]
     if dtype == "float32" and any(x.min() < lo or x.max() > hi for x in used if x.size):
         dtype = "float64"    # concentrations float32 would round to 0 or inf
-    top = max((conc[n][comps].reshape(n_c, -1, network[n].card).sum(-1).max() for n in p.open), default=0.0)
-    if dtype == "float32" and top + t >= FLOAT32_COUNTS:
+    top = {n: conc[n][comps].reshape(n_c, -1, network[n].card).sum(-1).max() for n in p.open}   # largest row total
+    if dtype == "float32" and max(top.values(), default=0.0) + t >= FLOAT32_COUNTS:
         dtype = "float64"    # a particle's entry (concentration + count) where float32 would drop a count
-    low = sum(np.log(conc[n][comps].min()) - np.log(conc[n][comps].reshape(n_c, -1, network[n].card).sum(-1).max() + t)
-              for n in p.open)
+    low = sum(np.log(conc[n][comps].min()) - np.log(top[n] + t) for n in p.open)
     return dtype, bool(low < np.log(1e-250 if dtype == "float64" else 1e-30))
 
 
@@ -364,7 +363,7 @@ def _kernel(ks_open: tuple, sizes: tuple, row_sizes: tuple, n_rep: int, n_per: i
         and counted; the estimate after it, the particles' effective number and which systems
         need resampling."""
         d, lw, log_z, state = carry
-        kl, _ = jax.random.split(jax.random.fold_in(key, i))
+        kl, kr = jax.random.split(jax.random.fold_in(key, i))
         # each entry read at this sample's (H, L) local indices: concentration plus count
         seen = [jnp.take_along_axis(c, jnp.broadcast_to(lo[None, :, None, :], (n_rep, n_h, n_per, n_l)), axis=-1)
                 for c, lo in zip(state, loc_t)]
@@ -407,12 +406,11 @@ def _kernel(ks_open: tuple, sizes: tuple, row_sizes: tuple, n_rep: int, n_per: i
         wn = w / jnp.where(sw > 0, sw, 1.0)
         ess = jnp.where(sw[..., 0] > 0, 1.0 / jnp.sum(wn * wn, -1), 0.0)
         flag = ok_t & (ess < n_per * below) & alive                           # (R, H)
-        return (d, lw, log_z, tuple(new)), est, ess, flag, wn
+        return (d, lw, log_z, tuple(new)), est, ess, flag, wn, kr
 
-    def resample(carry, est, flag, wn, i, key):
-        """One grasp's systems that degenerated, resampled (systematic)."""
+    def resample(carry, est, flag, wn, kr):
+        """One grasp's systems that degenerated, resampled (systematic, on the sample's key ``kr``)."""
         d, lw, log_z, state = carry
-        _, kr = jax.random.split(jax.random.fold_in(key, i))
         idx = _systematic(wn, jax.random.uniform(kr, (n_rep, n_h, 1), dtype))
         idx = jnp.where(flag[..., None], idx, jnp.arange(n_per))
         d = jnp.take_along_axis(d, idx, -1)
@@ -430,10 +428,10 @@ def _kernel(ks_open: tuple, sizes: tuple, row_sizes: tuple, n_rep: int, n_per: i
 
         def step(carry, x):
             i, ok_t, loc_t, inc_t = x
-            carry, est, ess, flag, wn = jax.vmap(weigh, in_axes=(0, None, 0, 0, 0, 0))(carry, i, ok_t, loc_t, inc_t, keys)
+            carry, est, ess, flag, wn, kr = jax.vmap(weigh, in_axes=(0, None, 0, 0, 0, 0))(
+                carry, i, ok_t, loc_t, inc_t, keys)
             if below > 0:
-                carry = jax.lax.cond(flag.any(), lambda c: jax.vmap(resample, in_axes=(0, 0, 0, 0, None, 0))(
-                    c, est, flag, wn, i, keys), lambda c: c, carry)
+                carry = jax.lax.cond(flag.any(), lambda c: jax.vmap(resample)(c, est, flag, wn, kr), lambda c: c, carry)
             return carry, (est, ess)
 
         time_major = (jnp.arange(t), ok.T, tuple(jnp.moveaxis(x, 1, 0) for x in tuple(locs) + tuple(row_locs)),
