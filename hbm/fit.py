@@ -197,11 +197,12 @@ def rank_diagnostics(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     x = np.where(bad, 0.0, x)
     split = _split_chains(x)
     with np.errstate(divide="ignore", invalid="ignore"):
-        bulk = _rhat(_z_scale(split))
+        z = _z_scale(split)   # ranked once: the bulk R-hat and the bulk ESS read the same ranks
+        bulk = _rhat(z)
         tail = _rhat(_z_scale(np.abs(split - np.median(split.reshape(-1, k), axis=0))))
         rhat = np.where(np.isnan(tail), bulk, np.maximum(bulk, tail))  # Python's max(bulk, tail), as ArviZ
         rhat = np.where(bad | (n_chain < 2), np.nan, rhat)
-        ess_bulk = np.where(bad, np.nan, _ess(_z_scale(split)))
+        ess_bulk = np.where(bad, np.nan, _ess(z))
         flat = np.sort(x.reshape(-1, k), axis=0)
         tails = []
         for prob in (0.05, 0.95):
@@ -474,12 +475,14 @@ def mcmc_folds(network: Network, parts: Sequence, key: jax.Array, prior: _priors
     """Hierarchical NUTS on several data sets at once -- e.g. the training sets of the
     leave-one-subject-out folds -- in a single run of the sampler.
 
-    Every data set gets its own population tables and concentrations; the joint density is the
-    product of the sets' collapsed hierarchical densities
-    (:func:`hbm.model.collapsed_hierarchical_batch_model`), so each set's draws target exactly
-    what :func:`mcmc` with ``hierarchical=True`` targets on that set alone. One run pays the
-    compilation and the per-step overhead once instead of once per fold (measured on 2 cores:
-    six folds in 85 s, against about 90 s for a single fold with :func:`mcmc`).
+    Every data set gets its own population tables and concentrations, and its own chains on its
+    own collapsed hierarchical density (:func:`hbm.model.collapsed_hierarchical_batch_model` of
+    that set alone; :func:`_nuts_per_part`), so each set's draws target exactly what :func:`mcmc`
+    with ``hierarchical=True`` targets on that set alone. All sets' chains run in one compiled
+    program: the compilation and the per-step overhead are paid once, and each set's trajectories
+    are as long as its own posterior needs (a single NUTS run on the product of the densities
+    made every set take the steps of the hardest: 26.6 leapfrog steps a draw against 15.8 on the
+    demo's seven training sets).
 
     Args:
         parts: a sequence of ``(data, subjects)`` or ``(data, subjects, mask)``: fully labelled
@@ -492,7 +495,6 @@ def mcmc_folds(network: Network, parts: Sequence, key: jax.Array, prior: _priors
         :class:`ConvergenceWarning` names the part that misses them).
     """
     import arviz as az
-    from numpyro.infer import MCMC, NUTS
 
     s = (nuts or NutsSettings()).replace(**settings)
     prior, _ = _population_prior(prior, True)
@@ -516,15 +518,10 @@ def mcmc_folds(network: Network, parts: Sequence, key: jax.Array, prior: _priors
     alpha = packing.pack(prior.concentration(network))
     num_chains = s.num_chains
     chain_method = s.chain_method or ("parallel" if jax.local_device_count() >= num_chains else "vectorized")
-    run = MCMC(NUTS(_model.collapsed_hierarchical_batch_model, target_accept_prob=s.target_accept),
-               num_warmup=s.num_warmup, num_samples=s.num_samples, num_chains=num_chains,
-               chain_method=chain_method, progress_bar=progress)
     key, k_theta = jax.random.split(key)
     with _double_precision():
-        run.run(key, counts, alpha, packing.table_index, len(network), kappa_loc=s.kappa_loc,
-                kappa_scale=s.kappa_scale)
-        raw = {k: np.asarray(v) for k, v in run.get_samples(group_by_chain=True).items()}
-        diverging = np.asarray(run.get_extra_fields(group_by_chain=True)["diverging"])
+        raw, diverging = _nuts_per_part(counts, alpha, packing.table_index, len(network), key, s, chain_method,
+                                        progress)
         mus = packing.unpack({k: raw[f"mu_card{k}"] for k in packing.cards}, network)
         samples = {f"mu_{n}": mus[n] for n in network.names}
         samples.update({f"kappa_{n}": raw["kappa"][..., j] for j, n in enumerate(network.names)})
@@ -542,12 +539,118 @@ def mcmc_folds(network: Network, parts: Sequence, key: jax.Array, prior: _priors
             own = {name: v[:, :, i] for name, v in samples.items()}
             theta = {f"theta_{name}": t[:, :, i, :st.n_groups] for name, t in thetas.items()}
             dims, coords = _model.dims_and_coords(network, True, st.groups)
-            idata = az.from_dict(posterior={**own, **theta}, sample_stats={"diverging": diverging},
+            idata = az.from_dict(posterior={**own, **theta}, sample_stats={"diverging": diverging[:, :, i]},
                                  dims=dims, coords=coords)
             out.append(_posterior(network, idata, True, st.groups, prior.name, num_chains,
                                   label=f" (part {i})" if len(stats) > 1 else "", stacklevel=stacklevel + 1))
     return out
 
+
+
+def _nuts_per_part(counts, alpha, table_index, n_tables: int, key: jax.Array, s: NutsSettings, chain_method: str,
+                   progress: bool) -> tuple[dict, np.ndarray]:
+    """NUTS on every part of :func:`hbm.model.collapsed_hierarchical_batch_model` separately:
+    each part's chains run on that part's density alone, with their own step size, mass matrix
+    and trajectories, all parts and chains in one compiled program (``vmap``; with
+    ``chain_method="parallel"``, the chains split over that many devices, ``shard_map``).
+
+    Why not one NUTS run on the product density (as NumPyro's ``MCMC`` would run it): a
+    trajectory of the product must suit every part at once -- one step size for all, a tree as
+    deep as the part that needs the deepest -- so on the demo's seven training sets it took
+    26.6 leapfrog steps a draw where the parts alone take 15.8 (docs/architecture.md, "NUTS per
+    part"). The draws target each part's posterior exactly as before.
+
+    Returns ``({"kappa": (chain, draw, part, n_tables), "mu_card<k>": (chain, draw, part, rows,
+    k)}, diverging (chain, draw, part))`` as numpy arrays. Chain ``c`` of part ``p`` runs on
+    ``split(fold_in(key, p), chains)[c]``, started uniformly in (-2, 2) in the unconstrained
+    space (NumPyro's ``init_to_uniform``): a part's draws do not depend on the other parts."""
+    from numpyro import handlers
+    from numpyro.distributions.transforms import biject_to
+    from numpyro.infer.hmc import hmc
+    from numpyro.infer.util import potential_energy
+
+    from hbm import shard
+
+    if chain_method not in ("vectorized", "parallel", "sequential"):
+        raise ValueError(f"chain_method must be 'vectorized', 'parallel' or 'sequential', got {chain_method!r}")
+    model = _model.collapsed_hierarchical_batch_model
+    kw = {"kappa_loc": s.kappa_loc, "kappa_scale": s.kappa_scale}
+    n_parts = next(iter(counts.values())).shape[0]
+    n_chains, n_warm, n_keep = int(s.num_chains), int(s.num_warmup), int(s.num_samples)
+
+    def args(c):  # one part's counts {k: (groups, rows, k)} as the batch model's arguments
+        return ({k: v[None] for k, v in c.items()}, alpha, table_index, n_tables)
+
+    init_kernel, sample_kernel = hmc(potential_fn_gen=lambda c: (lambda z: potential_energy(model, args(c), kw, z)),
+                                     algo="NUTS")
+    one = {k: jnp.asarray(v[0]) for k, v in counts.items()}
+
+    supports = {}
+
+    def unconstrained():  # traced abstractly: the sites' supports and unconstrained shapes, nothing run
+        tr = handlers.trace(handlers.seed(model, 0)).get_trace(*args(one), **kw)
+        supports.update({n: site["fn"].support for n, site in tr.items()
+                         if site["type"] == "sample" and not site["is_observed"]})
+        return {n: biject_to(supports[n]).inv(tr[n]["value"]) for n in supports}
+
+    shapes = {n: v.shape for n, v in jax.eval_shape(unconstrained).items()}
+    sites = sorted(shapes)
+    every = max(1, (n_warm + n_keep) // 20)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=n_warm + n_keep, desc=f"NUTS, {n_parts} part{'s' if n_parts > 1 else ''} x "
+                                               f"{n_chains} chains", unit="it")
+
+    def tick(i):
+        if bar is not None:
+            bar.update(int(min(every, n_warm + n_keep - bar.n)))
+
+    def start(k, c):
+        k0, k1 = jax.random.split(k)
+        z0 = {n: jax.random.uniform(kk, shapes[n], minval=-2.0, maxval=2.0)
+              for n, kk in zip(sites, jax.random.split(k0, len(sites)))}
+        return init_kernel(z0, n_warm, target_accept_prob=s.target_accept, model_args=(c,), rng_key=k1)
+
+    def each(f):  # over (chains, parts): the chains share a part's counts
+        return jax.vmap(jax.vmap(f, in_axes=(0, 0)), in_axes=(0, None))
+
+    def run(keys, c):  # keys (chains, parts)
+        state = each(start)(keys, c)
+
+        def step(state, i):
+            state = each(lambda st, cc: sample_kernel(st, model_args=(cc,)))(state, c)
+            if bar is not None:
+                jax.lax.cond(i % every == every - 1, lambda: jax.debug.callback(tick, i), lambda: None)
+            return state, (state.z, state.diverging)
+
+        # one loop over warmup and draws (traced once: tracing NUTS takes seconds); the warmup's kept out
+        _, (z, div) = jax.lax.scan(step, state, jnp.arange(n_warm + n_keep))     # (iteration, chain, part, ...)
+        z = {n: biject_to(supports[n])(v[n_warm:]) for n, v in z.items()}              # (draw, chain, part, 1, ...)
+        div = div[n_warm:]
+        return {n: jnp.moveaxis(v[:, :, :, 0], 0, 1) for n, v in z.items()}, jnp.moveaxis(div, 0, 1)
+
+    cs = {k: jnp.asarray(v) for k, v in counts.items()}
+    keys = jnp.stack([jax.random.split(jax.random.fold_in(key, i), n_chains) for i in range(n_parts)], axis=1)
+    if chain_method == "parallel" and n_chains > 1:
+        from jax.sharding import PartitionSpec
+
+        devices = jax.local_devices()[:n_chains]
+        if len(devices) < n_chains:
+            raise ValueError(f"chain_method='parallel' needs {n_chains} devices, there are {len(devices)}")
+        split, whole = PartitionSpec("chain"), PartitionSpec()
+        program = jax.jit(shard.shard_map(run, devices, "chain", (split, whole), (split, split)))
+    else:
+        program = jax.jit(run)
+    try:
+        z, div = program(keys, cs)
+        out = {n: np.asarray(v) for n, v in z.items()}
+        div = np.asarray(div)
+    finally:
+        if bar is not None:
+            bar.close()
+    return out, div
 
 def load_posterior(path):
     """Read a posterior written by ``save`` of :class:`hbm.learn.DirichletPosterior` or of

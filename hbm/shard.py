@@ -142,8 +142,9 @@ def shard_map(f, devices, axis: str, in_specs, out_specs):
     ``jax.experimental.shard_map``), without the replication check: the package's kernels use
     no collective, and their scan carries start replicated and end per device."""
     import jax
+    from jax.sharding import Mesh
 
-    m = mesh(devices, axis)
+    m = Mesh(np.asarray(devices_of(devices), dtype=object), (axis,))   # any axis name: the filters' or NUTS's chains
     if hasattr(jax, "shard_map"):
         return jax.shard_map(f, mesh=m, in_specs=in_specs, out_specs=out_specs, check_vma=False)
     from jax.experimental.shard_map import shard_map as older

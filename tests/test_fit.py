@@ -318,3 +318,30 @@ def test_vectorised_diagnostics_are_arviz_rank_rhat_and_ess():
         for name, g, w in zip(("rhat", "bulk", "tail"), got, want):
             np.testing.assert_array_equal(np.isnan(g), np.isnan(w), err_msg=f"{name} {(c, n, k)}")
             np.testing.assert_allclose(g[~np.isnan(w)], w[~np.isnan(w)], rtol=1e-12, err_msg=f"{name} {(c, n, k)}")
+
+
+def test_mcmc_folds_runs_each_part_on_its_own_density():
+    # each part's chains run on that part's posterior alone (their own step size and trajectories),
+    # so a part's draws are the same whatever parts run beside it -- in a single NUTS run on the
+    # product density they were not -- and they match mcmc on that part alone
+    truth = {"Z": np.array([0.5, 0.5], np.float32), "Y": np.array([[0.2, 0.5, 0.3], [0.6, 0.3, 0.1]], np.float32)}
+    data = sample.ancestral(SMALL, truth, jax.random.key(1), 30, 4)
+    subjects = np.array(["s1", "s2", "s3"] * 10)
+    keep = subjects != "s3"
+    other = sample.ancestral(SMALL, truth, jax.random.key(5), 45, 4)
+    parts = [({n: v[keep] for n, v in data.items()}, subjects[keep]),
+             (other, np.array(["a", "b", "c", "d", "e"] * 9))]       # more subjects: the first part padded
+    nuts = fit.NutsSettings(num_warmup=60, num_samples=50, num_chains=2, chain_method="vectorized")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", fit.ConvergenceWarning)
+        both = fit.mcmc_folds(SMALL, parts, jax.random.key(2), nuts=nuts, progress=False)
+        alone = fit.mcmc_folds(SMALL, parts[:1], jax.random.key(2), nuts=nuts, progress=False)[0]
+        direct = fit.mcmc(SMALL, parts[0][0], jax.random.key(2), "hierarchical", subjects=parts[0][1], nuts=nuts,
+                          progress=False)
+    for site in ("mu_Y", "kappa_Y", "mu_Z"):
+        a = both[0].idata.posterior[site].values
+        np.testing.assert_allclose(a, alone.idata.posterior[site].values, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(a, direct.idata.posterior[site].values, rtol=1e-9, atol=1e-12)
+        assert not np.allclose(a, both[1].idata.posterior[site].values)
+    # the second part's chains differ from the first's draws and carry their own divergences
+    assert both[1].idata.sample_stats["diverging"].shape == (2, 50)
