@@ -133,8 +133,12 @@ def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, quer
     tp = collapsed._bucket(t)
     per_grasp = n_rep * n_per * n_h
     n_dev = 1 if devices is None else len(devices)
-    gb = 1 << max(0, int(PARTICLE_BUDGET // per_grasp).bit_length() - 1)   # grasps a device runs at once
-    gb = min(gb, 1 << max(0, -(-flat // n_dev) - 1).bit_length()) * n_dev
+    # grasps a device runs at once: at most the budget's power of two, spread evenly over the calls
+    # and rounded up to a collapsed._bucket size (48 grasps in one call of 48, not of 64: padded
+    # grasps cost as much as real ones; the sizes repeat, so the programs compiled are few)
+    most = 1 << max(0, int(PARTICLE_BUDGET // per_grasp).bit_length() - 1)
+    share = -(-flat // n_dev)
+    gb = min(most, collapsed._bucket(-(-share // -(-share // most)))) * n_dev
     gp = -(-flat // gb) * gb
 
     def grasps(x):  # (grasps, ...) -> (gp, ...); padded grasps copy grasp 0
