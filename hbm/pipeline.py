@@ -720,16 +720,14 @@ def marginal(joint: np.ndarray, targets: Sequence[str], target: str) -> np.ndarr
 
 
 def at_fraction(probs: np.ndarray, mask: np.ndarray, fraction: float) -> np.ndarray:
-    """The answer of each trial after ``fraction`` of its valid samples: ``(trials, k)``."""
-    out = np.empty((probs.shape[0], probs.shape[-1]))
-    for i in range(probs.shape[0]):
-        valid = np.flatnonzero(mask[i])
-        if valid.size == 0:
-            out[i] = probs[i, -1]
-            continue
-        j = valid[max(int(np.ceil(fraction * valid.size)) - 1, 0)]
-        out[i] = probs[i, j]
-    return out
+    """The answer of each trial after ``fraction`` of its valid samples: ``(trials, k)`` (a trial
+    without valid samples: its last answer)."""
+    mask = np.asarray(mask, bool)
+    n_valid = mask.sum(axis=1)
+    k = np.maximum(np.ceil(fraction * n_valid).astype(np.int64), 1)     # the k-th valid sample, counted from 1
+    j = np.argmax(np.cumsum(mask, axis=1) >= k[:, None], axis=1)        # its index
+    j = np.where(n_valid > 0, j, mask.shape[1] - 1)
+    return np.asarray(probs, np.float64)[np.arange(len(j)), j]
 
 
 def _target_scores(p: np.ndarray, truth: np.ndarray, times, mask, bins, threshold) -> dict:

@@ -77,6 +77,22 @@ def test_marginals_of_joint_answers(rng):
     np.testing.assert_allclose(at_fraction(p[..., 0, 0], mask, 0.5)[0], p[0, 1, :, 0, 0])
 
 
+
+def test_answer_at_a_fraction_of_the_valid_samples_by_brute_force(rng):
+    # masks with gaps, a grasp without valid samples (its last answer), every fraction of the scores
+    from hbm.pipeline import FRACTIONS, at_fraction
+
+    p = rng.random((40, 9, 3))
+    mask = rng.random((40, 9)) < 0.6
+    mask[3] = False
+    mask[4] = True
+    for f in list(FRACTIONS) + list(np.linspace(0.05, 1.0, 20)) + [1e-9]:
+        want = np.empty((40, 3))
+        for i in range(40):
+            valid = np.flatnonzero(mask[i])
+            want[i] = p[i, -1] if valid.size == 0 else p[i, valid[max(int(np.ceil(f * valid.size)) - 1, 0)]]
+        np.testing.assert_array_equal(at_fraction(p, mask, f), want)
+
 def test_bad_answers_are_named():
     with pytest.raises(ValueError, match="trial 1"):
         metrics.accuracy(np.array([[0.5, 0.5], [np.nan, 0.5]]), np.array([0, 1]))
