@@ -60,6 +60,12 @@ from hbm.networks import Network
 
 #: Independent particle filters per hypothesis, whose spread gives the Monte Carlo error.
 REPLICATES = 8
+#: Particles in one filter at most: a run with more runs several passes of :data:`REPLICATES`
+#: filters of at most this many particles each, every pass the same compiled program, their
+#: filters pooled as replicates (the particles are independent without resampling, so the answer
+#: is the same estimator; its error has more replicates behind it). An adaptive budget's reruns
+#: (4x, 16x, 64x the demo's 8,000) then compile nothing new.
+PER_REPLICATE = 1000
 #: Resample a hypothesis's particles when their effective number falls below this share of them
 #: (systematic resampling); ``0``, the default: never. A particle's component is fixed at its
 #: start, so resampling cannot move particles to other components -- it only culls them, and
@@ -106,7 +112,8 @@ def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, quer
     codes; ``valid``: ``(grasps, T)``; ``comps``: the components of ``tables`` the particles
     spread over; ``n_particles``: particles per hypothesis over all replicates
     (:data:`REPLICATES` of them, fewer below 16 particles but at least two; rounded up to a
-    multiple of their number); ``batch``: the grasps' batch shape, for error messages. Grasp
+    multiple of their number; above :data:`PER_REPLICATE` particles a replicate, several passes
+    of :data:`REPLICATES` replicates, pass ``i > 0`` of grasp ``g`` on ``fold_in(key_g, i)``); ``batch``: the grasps' batch shape, for error messages. Grasp
     ``i``'s filter runs on ``split(key, grasps)[i]`` whatever the chunking. ``dtype``: the
     filter's floating point (default :data:`DTYPE`). ``devices``: a tuple of several devices
     (as :func:`hbm.collapsed.predictive` checks them) to split the grasps over: each device runs the same kernel on its share of every chunk of
@@ -123,6 +130,10 @@ def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, quer
     n_h = len(hcfg)
     n_rep = int(np.clip(int(n_particles) // 2, 2, REPLICATES))    # at least two, for the error
     n_per = max(1, -(-int(n_particles) // n_rep))
+    # more than PER_REPLICATE particles a filter: that many more passes of REPLICATES filters each,
+    # the same compiled program (a rerun at 4x the particles compiles nothing new)
+    passes = -(-n_per // PER_REPLICATE)
+    n_per = -(-n_per // passes)
     conc, mean = tables.concentration, tables.mean()
     n_c = len(comps)
     latent = tuple(v for v in network.order if network.plate(v) == "sample" and v not in ev
@@ -216,23 +227,28 @@ def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, quer
     dtype, logs = _precision(network, p, conc, comps, t, DTYPE if dtype is None else dtype)
     run = _kernel(tuple(network[n].card for n in p.open), tuple(n_loc), tuple(n_row_loc),
                   n_rep, n_per, n_h, n_l, tuple(ks), tuple(closed_maps), logs, dtype, devices=devices, below=below)
-    outs = []
+    outs = [[] for _ in range(passes)]
     with jax.enable_x64(dtype == "float64"):
         def put(x):
             return jnp.asarray(x, dtype) if np.issubdtype(np.asarray(x).dtype, np.floating) else jnp.asarray(x)
 
         a_open = tuple(put(conc[n][comps].reshape(n_c, -1)) for n in p.open)
         a_closed = tuple(put(conc[n][comps].reshape(n_c, -1)) for n in p.closed)
-        for s0 in range(0, gp, gb):
-            sl = slice(s0, s0 + gb)
-            outs.append([np.asarray(x, np.float64) for x in run(
-                a_open, a_closed, put(prior[sl]), tuple(jnp.asarray(c[sl]) for c in where),
-                tuple(jnp.asarray(c[sl]) for c in row_where), tuple(jnp.asarray(c[sl]) for c in locs),
-                tuple(jnp.asarray(c[sl]) for c in row_locs),
-                tuple(tuple(put(x[sl]) for x in c) for c in closed_in), jnp.asarray(ok[sl]), keys[sl])])
-    log_z = np.concatenate([o[0] for o in outs])[:flat, :t]          # (G, T, R, H)
-    ess = np.concatenate([o[1] for o in outs])[:flat, :t]            # (G, T, R, H)
-    return _answers(log_z, ess, cards, hyp, query, batch)
+        for i, out in enumerate(outs):   # pass i > 0 of grasp g on fold_in(its key, i)
+            k_pass = keys if i == 0 else jax.vmap(lambda k, i=i: jax.random.fold_in(k, i))(keys)
+            for s0 in range(0, gp, gb):
+                sl = slice(s0, s0 + gb)
+                out.append([np.asarray(x, np.float64) for x in run(
+                    a_open, a_closed, put(prior[sl]), tuple(jnp.asarray(c[sl]) for c in where),
+                    tuple(jnp.asarray(c[sl]) for c in row_where), tuple(jnp.asarray(c[sl]) for c in locs),
+                    tuple(jnp.asarray(c[sl]) for c in row_locs),
+                    tuple(tuple(put(x[sl]) for x in c) for c in closed_in), jnp.asarray(ok[sl]), k_pass[sl])])
+    log_z = [np.concatenate([o[0] for o in out])[:flat, :t] for out in outs]     # (G, T, R, H) a pass
+    ess = np.concatenate([np.concatenate([o[1] for o in out])[:flat, :t] for out in outs], axis=2)
+    if passes > 1:  # each pass's estimates relative to its own running shift: back to one scale, in float64
+        log_z = [z + np.cumsum(np.concatenate([o[2] for o in out])[:flat, :t], axis=1)[..., None, None]
+                 for z, out in zip(log_z, outs)]
+    return _answers(np.concatenate(log_z, axis=2), ess, cards, hyp, query, batch)
 
 
 def _precision(network: Network, p, conc: Mapping, comps: np.ndarray, t: int, dtype: str) -> tuple[str, bool]:
@@ -323,9 +339,9 @@ def _kernel(ks_open: tuple, sizes: tuple, row_sizes: tuple, n_rep: int, n_per: i
             ks_closed: tuple, closed_maps: tuple, logs: bool = False, dtype: str = "float64",
             devices: tuple | None = None, below: float = 0.0):
     """The compiled filter of a chunk of grasps: per grasp and sample, each replicate's and
-    hypothesis's log evidence estimate (less the grasp's largest at that sample: only their
-    differences are answers) and its particles' effective number before resampling, ``(T, R, H)``
-    each. A particle carries, for every open table, its component's concentrations plus its
+    hypothesis's log evidence estimate (less the grasp's running shift: the sum of its largest
+    estimates so far, the sample's ``(T,)`` output, so that only differences are kept in float32)
+    and its particles' effective number before resampling, ``(T, R, H)`` each. A particle carries, for every open table, its component's concentrations plus its
     counts at the cells (``sizes[i]`` local entries) and rows (``row_sizes[i]``) its hypothesis
     can reach -- read at every sample without going back to the components' tables. The samples
     run in one ``scan`` over the chunk, each step ``vmap``-ped over its grasps. With ``devices``,
@@ -405,12 +421,13 @@ def _kernel(ks_open: tuple, sizes: tuple, row_sizes: tuple, n_rep: int, n_per: i
         level = jnp.log(sw / n_per)[..., 0]                                    # log mean weight
         alive = jnp.isfinite(top[..., 0])
         best = jnp.max(jnp.where(alive, log_z + level, -jnp.inf))
-        log_z = log_z - jnp.where(ok_t & jnp.isfinite(best), best, 0.0)
+        shift = jnp.where(ok_t & jnp.isfinite(best), best, 0.0)
+        log_z = log_z - shift
         est = jnp.where(alive, log_z + level, -jnp.inf)
         wn = w / jnp.where(sw > 0, sw, 1.0)
         ess = jnp.where(sw[..., 0] > 0, 1.0 / jnp.sum(wn * wn, -1), 0.0)
         flag = ok_t & (ess < n_per * below) & alive                           # (R, H)
-        return (d, lw, log_z, tuple(new)), est, ess, flag, wn, kr
+        return (d, lw, log_z, tuple(new)), est, ess, shift, flag, wn, kr
 
     def resample(carry, est, flag, wn, kr):
         """One grasp's systems that degenerated, resampled (systematic, on the sample's key ``kr``)."""
@@ -432,16 +449,16 @@ def _kernel(ks_open: tuple, sizes: tuple, row_sizes: tuple, n_rep: int, n_per: i
 
         def step(carry, x):
             i, ok_t, loc_t, inc_t = x
-            carry, est, ess, flag, wn, kr = jax.vmap(weigh, in_axes=(0, None, 0, 0, 0, 0))(
+            carry, est, ess, shift, flag, wn, kr = jax.vmap(weigh, in_axes=(0, None, 0, 0, 0, 0))(
                 carry, i, ok_t, loc_t, inc_t, keys)
             if below > 0:
                 carry = jax.lax.cond(flag.any(), lambda c: jax.vmap(resample)(c, est, flag, wn, kr), lambda c: c, carry)
-            return carry, (est, ess)
+            return carry, (est, ess, shift)
 
         time_major = (jnp.arange(t), ok.T, tuple(jnp.moveaxis(x, 1, 0) for x in tuple(locs) + tuple(row_locs)),
                       jnp.moveaxis(inc, 1, 0))
-        _, (est, ess) = jax.lax.scan(step, carry, time_major)
-        return jnp.moveaxis(est, 0, 1), jnp.moveaxis(ess, 0, 1)
+        _, (est, ess, shift) = jax.lax.scan(step, carry, time_major)
+        return jnp.moveaxis(est, 0, 1), jnp.moveaxis(ess, 0, 1), jnp.moveaxis(shift, 0, 1)
 
     if devices is None:
         return jax.jit(run)

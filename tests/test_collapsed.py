@@ -107,6 +107,30 @@ def test_resampling_when_asked_for_stays_exact_in_the_limit(rng, key, monkeypatc
         collapsed.predictive(tabs, ev, ("B", "S"), key=key, n_draws=16)
 
 
+def test_more_particles_than_a_filter_holds_run_as_passes_of_one_program(rng, key, monkeypatch):
+    """Above PER_REPLICATE particles a filter, a run is several passes of the same compiled
+    program, their filters pooled as replicates: 8x the particles call the program of the base
+    budget and answer within a few of their (smaller, by ~sqrt(8)) errors of the exact answers
+    (in float32: each pass's running shift is added back in float64)."""
+    from hbm import particles
+
+    net = networks.eq1()
+    conc = _conc(net, rng, 2, shared=("X",))
+    ev = _eq1_evidence(net, rng, 2, 3)
+    tabs = collapsed.DirichletTables(net, conc)
+    monkeypatch.setattr(particles, "PER_REPLICATE", 250)
+    calls = _spy_kernel(monkeypatch)
+    base = collapsed.predictive(tabs, ev, ("B", "S"), key=key, n_draws=2000)      # 8 filters of 250
+    more = collapsed.predictive(tabs, ev, ("B", "S"), key=key, n_draws=16000)     # 8 passes of them
+    assert len(calls) == 2 and calls[0] == calls[1]
+    for i in range(2):
+        want = _reference(net, conc, ev, ("B", "S"), i)
+        err = np.abs(more.mean[i] - want)
+        assert np.all(err <= 4.5 * more.se[i] + 2e-4), (err.max(), more.se[i].max())
+    ratio = np.median(base.se[:, -1] / more.se[:, -1])
+    assert 2.0 < ratio < 4.0, ratio
+    assert np.all(more.ess[:, -1] > base.ess[:, -1])
+
 @pytest.mark.parametrize("method,n_comp", [("particles", 1), ("particles", 3), ("importance", 1), ("importance", 3)])
 def test_monte_carlo_error_matches_replicates(rng, method, n_comp):
     """The reported standard error is the spread of independent runs (the particle filter's from
