@@ -555,8 +555,9 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
     diagnostics = {}
     hier = {}
     if pooled_over_folds:  # every hierarchical prior is the same model here: one NUTS run serves them all
-        say(f"  {', '.join(pooled_over_folds)}: NUTS on all {len(per_fold)} training sets in one run "
-            f"({study.setting('num_chains')} chains x {study.setting('num_warmup')} + {study.setting('num_samples')})")
+        say(f"  {', '.join(pooled_over_folds)}: NUTS on all {len(per_fold) + bool(full_fit)} training sets at once, "
+            f"each on its own {study.setting('num_chains')} chains x {study.setting('num_warmup')} + "
+            f"{study.setting('num_samples')}")
         t1 = time.perf_counter()
         with warnings.catch_warnings(record=True) as w:
             warnings.simplefilter("always", fit.ConvergenceWarning)
