@@ -131,7 +131,8 @@ def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, quer
     n_rep = int(np.clip(int(n_particles) // 2, 2, REPLICATES))    # at least two, for the error
     n_per = max(1, -(-int(n_particles) // n_rep))
     # more than PER_REPLICATE particles a filter: that many more passes of REPLICATES filters each,
-    # the same compiled program (a rerun at 4x the particles compiles nothing new)
+    # the same compiled program (a rerun at 4x the particles compiles nothing new); a grasp's
+    # passes run as copies of it side by side, so a few grasps' many passes still fill a call
     passes = -(-n_per // PER_REPLICATE)
     n_per = -(-n_per // passes)
     conc, mean = tables.concentration, tables.mean()
@@ -148,12 +149,14 @@ def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, quer
     # and rounded up to a collapsed._bucket size (48 grasps in one call of 48, not of 64: padded
     # grasps cost as much as real ones; the sizes repeat, so the programs compiled are few)
     most = 1 << max(0, int(PARTICLE_BUDGET // per_grasp).bit_length() - 1)
-    share = -(-flat // n_dev)
+    fe = flat * passes                       # grasp-passes: grasp g's pass i is row g * passes + i
+    share = -(-fe // n_dev)
     gb = min(most, collapsed._bucket(-(-share // -(-share // most)))) * n_dev
-    gp = -(-flat // gb) * gb
+    gp = -(-fe // gb) * gb
 
-    def grasps(x):  # (grasps, ...) -> (gp, ...); padded grasps copy grasp 0
-        return np.concatenate([x, np.repeat(x[:1], gp - flat, axis=0)]) if gp > flat else x
+    def grasps(x):  # (grasps, ...) -> (gp, ...): each grasp once a pass; padded rows copy row 0
+        x = np.repeat(x, passes, axis=0) if passes > 1 else x
+        return np.concatenate([x, np.repeat(x[:1], gp - fe, axis=0)]) if gp > fe else x
 
     def pad(x, fill=0):  # (grasps, T, ...) -> (gp, tp, ...)
         return np.pad(grasps(x), [(0, 0), (0, tp - t)] + [(0, 0)] * (x.ndim - 2), constant_values=fill)
@@ -220,35 +223,37 @@ def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, quer
         closed_maps.append(tuple(hmap.tolist()))
         ks.append(c.k)
     prior = collapsed._trial_prior(network, p, {n: m[comps] for n, m in mean.items()}, ev, hcfg, (flat,))
-    prior = collapsed._pad_rows(np.moveaxis(prior, 2, 0), gp)                    # (gp, C, H)
+    prior = grasps(np.moveaxis(prior, 2, 0))                                      # (gp, C, H)
     keys = jax.random.split(key, flat)
-    keys = jnp.concatenate([keys, jnp.repeat(keys[:1], gp - flat, axis=0)]) if gp > flat else keys
+    if passes > 1:  # pass i > 0 of grasp g on fold_in(its key, i)
+        keys = jnp.stack([keys] + [jax.vmap(lambda k, i=i: jax.random.fold_in(k, i))(keys) for i in range(1, passes)],
+                         axis=1).reshape(fe)
+    keys = jnp.concatenate([keys, jnp.repeat(keys[:1], gp - fe, axis=0)]) if gp > fe else keys
 
     dtype, logs = _precision(network, p, conc, comps, t, DTYPE if dtype is None else dtype)
     run = _kernel(tuple(network[n].card for n in p.open), tuple(n_loc), tuple(n_row_loc),
                   n_rep, n_per, n_h, n_l, tuple(ks), tuple(closed_maps), logs, dtype, devices=devices, below=below)
-    outs = [[] for _ in range(passes)]
+    outs = []
     with jax.enable_x64(dtype == "float64"):
         def put(x):
             return jnp.asarray(x, dtype) if np.issubdtype(np.asarray(x).dtype, np.floating) else jnp.asarray(x)
 
         a_open = tuple(put(conc[n][comps].reshape(n_c, -1)) for n in p.open)
         a_closed = tuple(put(conc[n][comps].reshape(n_c, -1)) for n in p.closed)
-        for i, out in enumerate(outs):   # pass i > 0 of grasp g on fold_in(its key, i)
-            k_pass = keys if i == 0 else jax.vmap(lambda k, i=i: jax.random.fold_in(k, i))(keys)
-            for s0 in range(0, gp, gb):
-                sl = slice(s0, s0 + gb)
-                out.append([np.asarray(x, np.float64) for x in run(
-                    a_open, a_closed, put(prior[sl]), tuple(jnp.asarray(c[sl]) for c in where),
-                    tuple(jnp.asarray(c[sl]) for c in row_where), tuple(jnp.asarray(c[sl]) for c in locs),
-                    tuple(jnp.asarray(c[sl]) for c in row_locs),
-                    tuple(tuple(put(x[sl]) for x in c) for c in closed_in), jnp.asarray(ok[sl]), k_pass[sl])])
-    log_z = [np.concatenate([o[0] for o in out])[:flat, :t] for out in outs]     # (G, T, R, H) a pass
-    ess = np.concatenate([np.concatenate([o[1] for o in out])[:flat, :t] for out in outs], axis=2)
+        for s0 in range(0, gp, gb):
+            sl = slice(s0, s0 + gb)
+            outs.append([np.asarray(x, np.float64) for x in run(
+                a_open, a_closed, put(prior[sl]), tuple(jnp.asarray(c[sl]) for c in where),
+                tuple(jnp.asarray(c[sl]) for c in row_where), tuple(jnp.asarray(c[sl]) for c in locs),
+                tuple(jnp.asarray(c[sl]) for c in row_locs),
+                tuple(tuple(put(x[sl]) for x in c) for c in closed_in), jnp.asarray(ok[sl]), keys[sl])])
+    log_z, ess, shift = (np.concatenate([o[j] for o in outs])[:fe, :t] for j in range(3))
     if passes > 1:  # each pass's estimates relative to its own running shift: back to one scale, in float64
-        log_z = [z + np.cumsum(np.concatenate([o[2] for o in out])[:flat, :t], axis=1)[..., None, None]
-                 for z, out in zip(log_z, outs)]
-    return _answers(np.concatenate(log_z, axis=2), ess, cards, hyp, query, batch)
+        log_z = log_z + np.cumsum(shift, axis=1)[..., None, None]
+
+    def pooled(x):  # (G * passes, T, R, H) -> (G, T, passes * R, H), pass-major within R
+        return np.moveaxis(x.reshape((flat, passes) + x.shape[1:]), 1, 2).reshape(flat, t, -1, n_h)
+    return _answers(pooled(log_z), pooled(ess), cards, hyp, query, batch)
 
 
 def _precision(network: Network, p, conc: Mapping, comps: np.ndarray, t: int, dtype: str) -> tuple[str, bool]:
