@@ -246,8 +246,8 @@ def predictive(tables: DirichletTables, evidence: Mapping[str, object], query=("
         evidence, query, mask: as :func:`hbm.infer.filter`; ``query`` names trial-level variables.
         key: PRNG key of the inner draws of the open rows.
         n_draws: the Monte Carlo budget per grasp. For the particle filter, particles per
-            hypothesis (rounded up to a multiple of its replicates); they spread over every
-            component. For importance sampling, evaluations (a component and a draw of the open
+            hypothesis (rounded up to a multiple of its replicates; above 8 x 1,000, passes of 8
+            filters, :data:`hbm.particles.PER_REPLICATE`); they spread over every component. For importance sampling, evaluations (a component and a draw of the open
             rows each; at least 2). Which components importance sampling averages over: with
             ``allocate``, all of them when ``D <= n_draws``, else ``n_draws`` evenly spaced ones;
             without, all of them when ``D <= n_draws / 2`` (each ``n_draws // D`` times), else

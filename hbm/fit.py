@@ -321,7 +321,8 @@ def mcmc(network: Network, data: Mapping[str, object], key: jax.Array, prior: _p
             family observed the subject tables are integrated out for NUTS and drawn exactly
             afterwards (:func:`hbm.model.collapsed_hierarchical_model`); with latent variables
             they are sampled explicitly.
-        progress: show NumPyro's progress bar.
+        progress: show a progress bar (NumPyro's, or the per-part sampler's for the collapsed
+            hierarchical model).
         init: ``"auto"`` starts every chain at the EM point estimate when there are latent
             variables (the posterior can have several modes; EM with the informative prior
             finds the one the prior names) and at NumPyro's default otherwise; ``None`` always
@@ -571,7 +572,7 @@ def _nuts_per_part(counts, alpha, table_index, n_tables: int, key: jax.Array, s:
 
     from hbm import shard
 
-    if chain_method not in ("vectorized", "parallel", "sequential"):
+    if chain_method not in ("vectorized", "parallel", "sequential"):   # sequential: run vectorised here
         raise ValueError(f"chain_method must be 'vectorized', 'parallel' or 'sequential', got {chain_method!r}")
     model = _model.collapsed_hierarchical_batch_model
     kw = {"kappa_loc": s.kappa_loc, "kappa_scale": s.kappa_scale}
@@ -595,17 +596,20 @@ def _nuts_per_part(counts, alpha, table_index, n_tables: int, key: jax.Array, s:
 
     shapes = {n: v.shape for n, v in jax.eval_shape(unconstrained).items()}
     sites = sorted(shapes)
-    every = max(1, (n_warm + n_keep) // 20)
+    total = n_warm + n_keep
+    every = max(1, total // 20)
     bar = None
-    if progress:
-        from tqdm.auto import tqdm
+    sharded = False
+    if chain_method == "parallel" and n_chains > 1:
+        if len(jax.local_devices()) >= n_chains:
+            sharded = True
+        else:   # as NumPyro's MCMC does, run them anyway (here vectorised), and say so
+            warnings.warn(f"chain_method='parallel' needs {n_chains} devices, there are {len(jax.local_devices())}; "
+                          f"the chains run vectorised on one", UserWarning, stacklevel=4)
 
-        bar = tqdm(total=n_warm + n_keep, desc=f"NUTS, {n_parts} part{'s' if n_parts > 1 else ''} x "
-                                               f"{n_chains} chains", unit="it")
-
-    def tick(i):
+    def tick(i):  # the bar shows the iterations done (callbacks can arrive out of order)
         if bar is not None:
-            bar.update(int(min(every, n_warm + n_keep - bar.n)))
+            bar.update(max(0, min(int(i) + 1, total) - bar.n))
 
     def start(k, c):
         k0, k1 = jax.random.split(k)
@@ -621,8 +625,9 @@ def _nuts_per_part(counts, alpha, table_index, n_tables: int, key: jax.Array, s:
 
         def step(state, i):
             state = each(lambda st, cc: sample_kernel(st, model_args=(cc,)))(state, c)
-            if bar is not None:
-                jax.lax.cond(i % every == every - 1, lambda: jax.debug.callback(tick, i), lambda: None)
+            if progress:   # one device reports (under shard_map every device would)
+                first = jax.lax.axis_index("chain") == 0 if sharded else True
+                jax.lax.cond((i % every == every - 1) & first, lambda: jax.debug.callback(tick, i), lambda: None)
             return state, (state.z, state.diverging)
 
         # one loop over warmup and draws (traced once: tracing NUTS takes seconds); the warmup's kept out
@@ -633,24 +638,30 @@ def _nuts_per_part(counts, alpha, table_index, n_tables: int, key: jax.Array, s:
 
     cs = {k: jnp.asarray(v) for k, v in counts.items()}
     keys = jnp.stack([jax.random.split(jax.random.fold_in(key, i), n_chains) for i in range(n_parts)], axis=1)
-    if chain_method == "parallel" and n_chains > 1:
+    if sharded:
         from jax.sharding import PartitionSpec
 
-        devices = jax.local_devices()[:n_chains]
-        if len(devices) < n_chains:
-            raise ValueError(f"chain_method='parallel' needs {n_chains} devices, there are {len(devices)}")
         split, whole = PartitionSpec("chain"), PartitionSpec()
-        program = jax.jit(shard.shard_map(run, devices, "chain", (split, whole), (split, split)))
+        program = jax.jit(shard.shard_map(run, jax.local_devices()[:n_chains], "chain", (split, whole),
+                                          (split, split)))
     else:
         program = jax.jit(run)
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=total, desc=f"NUTS, {n_parts} part{'s' if n_parts > 1 else ''} x {n_chains} chains",
+                   unit="it")
     try:
         z, div = program(keys, cs)
         out = {n: np.asarray(v) for n, v in z.items()}
         div = np.asarray(div)
+        if bar is not None:
+            bar.update(total - bar.n)
     finally:
         if bar is not None:
             bar.close()
     return out, div
+
 
 def load_posterior(path):
     """Read a posterior written by ``save`` of :class:`hbm.learn.DirichletPosterior` or of

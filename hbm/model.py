@@ -327,10 +327,12 @@ def collapsed_hierarchical_batch_model(counts: Mapping[int, np.ndarray], alpha: 
     member (e.g. a cross-validation fold) has its own population rows ``mu_card<k>``
     ``(n_batch, rows, k)`` and one concentration per table, ``kappa`` ``(n_batch, n_tables)``.
 
-    The density is the product of the members' :func:`collapsed_hierarchical_model` densities,
-    so NUTS on it samples each member's posterior exactly; one run pays the compilation and
-    per-step overhead once. A group without data contributes exactly nothing, so members with
-    fewer groups are padded with empty ones.
+    The density is the product of the members' :func:`collapsed_hierarchical_model` densities.
+    :func:`hbm.fit.mcmc_folds` runs it with one member at a time (``n_batch = 1``), each member's
+    own chains on its own density, all members in one compiled program; NUTS on the product of
+    several would also sample each member's posterior exactly, but with one trajectory for all
+    (docs/architecture.md, "NUTS per part"). A group without data contributes exactly nothing, so
+    members with fewer groups are padded with empty ones.
     """
     n_batch = next(iter(counts.values())).shape[0]
     kappa = numpyro.sample("kappa", dist.LogNormal(jnp.log(kappa_loc), kappa_scale).expand((n_batch, n_tables)))

@@ -29,7 +29,8 @@ of all the open rows (13 dimensions for Eq. 1), where an importance sampler's ef
 geometrically with every dimension it gets slightly wrong; each step's proposal is exact in one
 latent variable. Measured in docs/architecture.md ("The collapsed predictive").
 
-Monte Carlo error: the particles run as :data:`REPLICATES` independent filters; the answer uses
+Monte Carlo error: the particles run as :data:`REPLICATES` independent filters (more, in passes of
+that many, above :data:`PER_REPLICATE` particles a filter); the answer uses
 all of them (the mean of their evidence estimates), and its standard error is the
 delta-method error of the ratio over the replicates.
 

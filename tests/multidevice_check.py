@@ -69,7 +69,7 @@ def main() -> dict:
     for sem in p1:
         out[f"predictive/{sem}"] = max(max_diff(p1[sem].mean, p4[sem].mean), max_diff(p1[sem].se, p4[sem].se))
     out.update(collapsed_predictive(np.random.default_rng(1)))   # its own generator: the data below stay as they were
-    # chains across devices: NumPyro's parallel method against the vectorised one, same key
+    # chains across devices: the parallel chain method (shard_map) against the vectorised one, same key
     small = Network((Variable("Z", ("a", "b"), "trial"),
                      Variable("Y", ("u", "v", "w"), "sample", ("Z",))), "small")
     z = rng.integers(0, 2, 24)

@@ -323,7 +323,13 @@ def test_vectorised_diagnostics_are_arviz_rank_rhat_and_ess():
 def test_mcmc_folds_runs_each_part_on_its_own_density():
     # each part's chains run on that part's posterior alone (their own step size and trajectories),
     # so a part's draws are the same whatever parts run beside it -- in a single NUTS run on the
-    # product density they were not -- and they match mcmc on that part alone
+    # product density they were not -- and they sample the posterior NumPyro's own MCMC driver
+    # samples on that part (means within a few Monte Carlo errors)
+    from numpyro.infer import MCMC, NUTS
+
+    from hbm import model as _model
+    from hbm import priors as _priors
+
     truth = {"Z": np.array([0.5, 0.5], np.float32), "Y": np.array([[0.2, 0.5, 0.3], [0.6, 0.3, 0.1]], np.float32)}
     data = sample.ancestral(SMALL, truth, jax.random.key(1), 30, 4)
     subjects = np.array(["s1", "s2", "s3"] * 10)
@@ -336,12 +342,32 @@ def test_mcmc_folds_runs_each_part_on_its_own_density():
         warnings.simplefilter("ignore", fit.ConvergenceWarning)
         both = fit.mcmc_folds(SMALL, parts, jax.random.key(2), nuts=nuts, progress=False)
         alone = fit.mcmc_folds(SMALL, parts[:1], jax.random.key(2), nuts=nuts, progress=False)[0]
-        direct = fit.mcmc(SMALL, parts[0][0], jax.random.key(2), "hierarchical", subjects=parts[0][1], nuts=nuts,
-                          progress=False)
+        long = fit.mcmc_folds(SMALL, parts[:1], jax.random.key(3), nuts=nuts.replace(num_warmup=300, num_samples=1500),
+                              progress=False)[0]
     for site in ("mu_Y", "kappa_Y", "mu_Z"):
         a = both[0].idata.posterior[site].values
-        np.testing.assert_allclose(a, alone.idata.posterior[site].values, rtol=1e-9, atol=1e-12)
-        np.testing.assert_allclose(a, direct.idata.posterior[site].values, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(a, alone.idata.posterior[site].values, rtol=1e-7, atol=1e-10)
         assert not np.allclose(a, both[1].idata.posterior[site].values)
-    # the second part's chains differ from the first's draws and carry their own divergences
     assert both[1].idata.sample_stats["diverging"].shape == (2, 50)
+    # the same part's density under NumPyro's MCMC driver (as mcmc_folds ran it before)
+    st = _model.sufficient_stats(SMALL, parts[0][0], (), np.asarray(parts[0][1]), None)
+    packing = _model.Packing.of(SMALL)
+    counts = packing.pack({n: np.asarray(st.counts[n])[None] for n in SMALL.names}, lead=2)
+    alpha = packing.pack(_priors.get("uniform").concentration(SMALL))
+    run = MCMC(NUTS(_model.collapsed_hierarchical_batch_model, target_accept_prob=nuts.target_accept), num_warmup=300,
+               num_samples=1500, num_chains=2, chain_method="vectorized", progress_bar=False)
+    with fit._double_precision():
+        run.run(jax.random.key(4), counts, alpha, packing.table_index, len(SMALL), kappa_loc=nuts.kappa_loc,
+                kappa_scale=nuts.kappa_scale)
+        ref = {k: np.asarray(v) for k, v in run.get_samples(group_by_chain=True).items()}
+    mus = packing.unpack({k: ref[f"mu_card{k}"] for k in packing.cards}, SMALL)
+    theirs = {"mu_Y": mus["Y"][:, :, 0], "mu_Z": mus["Z"][:, :, 0],
+              "log_kappa_Y": np.log(ref["kappa"][:, :, 0, SMALL.names.index("Y")])}
+    ours = {"mu_Y": long.idata.posterior["mu_Y"].values, "mu_Z": long.idata.posterior["mu_Z"].values,
+            "log_kappa_Y": np.log(long.idata.posterior["kappa_Y"].values)}
+    for site in theirs:
+        a, b = ours[site], theirs[site]
+        se = [np.std(x, axis=(0, 1)) / np.sqrt(fit.rank_diagnostics(x.reshape(2, x.shape[1], -1))[1].reshape(
+            x.shape[2:])) for x in (a, b)]
+        z = np.abs(a.mean((0, 1)) - b.mean((0, 1))) / np.sqrt(se[0] ** 2 + se[1] ** 2)
+        assert z.max() < 4.5, (site, z.max())

@@ -55,7 +55,7 @@ def test_the_predictive_with_its_draws_on_four_devices(four_devices):
 
 
 def test_chains_in_parallel_on_devices_are_the_vectorised_chains(four_devices):
-    # NumPyro's parallel method (a chain per device) against vmapped chains, same key: the same
+    # the parallel chain method (a chain per device, shard_map) against vmapped chains, same key: the same
     # draws up to float64 rounding amplified by 120 iterations of the sampler, so certainly the
     # same distribution (a wrong key, order or model per chain differs at O(1)). Measured: 0
     # with XLA's lgamma in the likelihood, 1.6e-10 relative (1.7e-8 absolute) with
