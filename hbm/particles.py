@@ -64,8 +64,9 @@ REPLICATES = 8
 #: Particles in one filter at most: a run with more runs several passes of :data:`REPLICATES`
 #: filters of at most this many particles each, every pass the same compiled program, their
 #: filters pooled as replicates (the particles are independent without resampling, so the answer
-#: is the same estimator; its error has more replicates behind it). An adaptive budget's reruns
-#: (4x, 16x, 64x the demo's 8,000) then compile nothing new.
+#: is the same estimator; its error has more replicates behind it; with resampling each pass
+#: resamples within its own filters). An adaptive budget's reruns (4x, 16x, 64x the demo's
+#: 8,000) then compile nothing new.
 PER_REPLICATE = 1000
 #: Resample a hypothesis's particles when their effective number falls below this share of them
 #: (systematic resampling); ``0``, the default: never. A particle's component is fixed at its
