@@ -115,7 +115,8 @@ def predictive(network: Network, p, tables, ev: Mapping, valid: np.ndarray, quer
     spread over; ``n_particles``: particles per hypothesis over all replicates
     (:data:`REPLICATES` of them, fewer below 16 particles but at least two; rounded up to a
     multiple of their number; above :data:`PER_REPLICATE` particles a replicate, several passes
-    of :data:`REPLICATES` replicates, pass ``i > 0`` of grasp ``g`` on ``fold_in(key_g, i)``); ``batch``: the grasps' batch shape, for error messages. Grasp
+    of :data:`REPLICATES` replicates, pass ``i > 0`` of grasp ``g`` on ``fold_in(key_g, i)``);
+    ``batch``: the grasps' batch shape, for error messages. Grasp
     ``i``'s filter runs on ``split(key, grasps)[i]`` whatever the chunking. ``dtype``: the
     filter's floating point (default :data:`DTYPE`). ``devices``: a tuple of several devices
     (as :func:`hbm.collapsed.predictive` checks them) to split the grasps over: each device runs the same kernel on its share of every chunk of
@@ -348,9 +349,10 @@ def _kernel(ks_open: tuple, sizes: tuple, row_sizes: tuple, n_rep: int, n_per: i
     """The compiled filter of a chunk of grasps: per grasp and sample, each replicate's and
     hypothesis's log evidence estimate (less the grasp's running shift: the sum of its largest
     estimates so far, the sample's ``(T,)`` output, so that only differences are kept in float32)
-    and its particles' effective number before resampling, ``(T, R, H)`` each. A particle carries, for every open table, its component's concentrations plus its
-    counts at the cells (``sizes[i]`` local entries) and rows (``row_sizes[i]``) its hypothesis
-    can reach -- read at every sample without going back to the components' tables. The samples
+    and its particles' effective number before resampling, ``(T, R, H)`` each. A particle
+    carries, for every open table, its component's concentrations plus its counts at the cells
+    (``sizes[i]`` local entries) and rows (``row_sizes[i]``) its hypothesis can reach -- read at
+    every sample without going back to the components' tables. The samples
     run in one ``scan`` over the chunk, each step ``vmap``-ped over its grasps. With ``devices``,
     the chunk's grasps are split over them and each runs this same program on its share
     (``shard_map``: no device reads another's)."""

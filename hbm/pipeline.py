@@ -728,7 +728,7 @@ def at_fraction(probs: np.ndarray, mask: np.ndarray, fraction: float) -> np.ndar
     k = np.maximum(np.ceil(fraction * n_valid).astype(np.int64), 1)     # the k-th valid sample, counted from 1
     j = np.argmax(np.cumsum(mask, axis=1) >= k[:, None], axis=1)        # its index
     j = np.where(n_valid > 0, j, mask.shape[1] - 1)
-    return np.asarray(probs, np.float64)[np.arange(len(j)), j]
+    return np.asarray(np.asarray(probs)[np.arange(len(j)), j], np.float64)    # indexed, then widened
 
 
 def _target_scores(p: np.ndarray, truth: np.ndarray, times, mask, bins, threshold) -> dict:
