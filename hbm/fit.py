@@ -48,6 +48,11 @@ class NutsSettings:
     kappa_loc: float = _model.KAPPA_LOC
     kappa_scale: float = _model.KAPPA_SCALE
 
+    def chains_on(self, n_devices: int) -> str:
+        """The chain method used with ``n_devices`` devices: :attr:`chain_method`, or by default
+        parallel when there are at least as many devices as chains, else vectorised."""
+        return self.chain_method or ("parallel" if n_devices >= self.num_chains else "vectorized")
+
     def replace(self, **changes) -> "NutsSettings":
         """These settings with some changed; an unknown name is a ``TypeError`` naming it."""
         import dataclasses
@@ -356,7 +361,7 @@ def mcmc(network: Network, data: Mapping[str, object], key: jax.Array, prior: _p
         fn, kwargs = _model.pooled_model, {}
     key, k_theta = jax.random.split(key)
     num_chains = s.num_chains
-    chain_method = s.chain_method or ("parallel" if jax.local_device_count() >= num_chains else "vectorized")
+    chain_method = s.chains_on(jax.local_device_count())
     init_strategy = None
     if init == "auto" and stats.latent_tables and not hierarchical:
         init = em(network, data, key, prior, latent=latent, mask=mask, trial_axes=trial_axes).tables
@@ -403,7 +408,7 @@ def _mcmc_dynamic(network, data, key, prior, latent, s, mask, trial_axes, progre
     kwargs = {"target_accept_prob": s.target_accept}
     if isinstance(init, Mapping):
         kwargs["init_strategy"] = _start_at(network, init)
-    chain_method = s.chain_method or ("parallel" if jax.local_device_count() >= s.num_chains else "vectorized")
+    chain_method = s.chains_on(jax.local_device_count())
     run = MCMC(NUTS(_model.dynamic_pooled_model, **kwargs), num_warmup=s.num_warmup, num_samples=s.num_samples,
                num_chains=s.num_chains, chain_method=chain_method, progress_bar=progress)
     with _double_precision():
@@ -518,7 +523,7 @@ def mcmc_folds(network: Network, parts: Sequence, key: jax.Array, prior: _priors
     counts = packing.pack({n: np.stack([padded(st.counts[n]) for st in stats]) for n in network.names}, lead=2)
     alpha = packing.pack(prior.concentration(network))
     num_chains = s.num_chains
-    chain_method = s.chain_method or ("parallel" if jax.local_device_count() >= num_chains else "vectorized")
+    chain_method = s.chains_on(jax.local_device_count())
     key, k_theta = jax.random.split(key)
     with _double_precision():
         raw, diverging = _nuts_per_part(counts, alpha, packing.table_index, len(network), key, s, chain_method,
@@ -599,13 +604,11 @@ def _nuts_per_part(counts, alpha, table_index, n_tables: int, key: jax.Array, s:
     total = n_warm + n_keep
     every = max(1, total // 20)
     bar = None
-    sharded = False
-    if chain_method == "parallel" and n_chains > 1:
-        if len(jax.local_devices()) >= n_chains:
-            sharded = True
-        else:   # as NumPyro's MCMC does, run them anyway (here vectorised), and say so
-            warnings.warn(f"chain_method='parallel' needs {n_chains} devices, there are {len(jax.local_devices())}; "
-                          f"the chains run vectorised on one", UserWarning, stacklevel=4)
+    devices = jax.local_devices()
+    sharded = chain_method == "parallel" and n_chains > 1 and len(devices) >= n_chains
+    if chain_method == "parallel" and n_chains > 1 and not sharded:   # as NumPyro's MCMC: run anyway, say so
+        warnings.warn(f"chain_method='parallel' needs {n_chains} devices, there are {len(devices)}; "
+                      f"the chains run vectorised on one", UserWarning, stacklevel=4)
 
     def tick(i):  # the bar shows the iterations done (callbacks can arrive out of order)
         if bar is not None:
@@ -642,7 +645,7 @@ def _nuts_per_part(counts, alpha, table_index, n_tables: int, key: jax.Array, s:
         from jax.sharding import PartitionSpec
 
         split, whole = PartitionSpec("chain"), PartitionSpec()
-        program = jax.jit(shard.shard_map(run, jax.local_devices()[:n_chains], "chain", (split, whole),
+        program = jax.jit(shard.shard_map(run, devices[:n_chains], "chain", (split, whole),
                                           (split, split)))
     else:
         program = jax.jit(run)
