@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import functools
 import itertools
 import json
 import warnings
@@ -566,10 +567,56 @@ def _nuts_per_part(counts, alpha, table_index, n_tables: int, key: jax.Array, s:
     26.6 leapfrog steps a draw where the parts alone take 15.8 (docs/architecture.md, "NUTS per
     part"). The draws target each part's posterior exactly as before.
 
+    The program is built once per network structure and settings (:func:`_nuts_program`) and
+    kept, so a second fit of the same shapes in a process neither traces NUTS again (seconds)
+    nor looks up its compilation.
+
     Returns ``({"kappa": (chain, draw, part, n_tables), "mu_card<k>": (chain, draw, part, rows,
     k)}, diverging (chain, draw, part))`` as numpy arrays. Chain ``c`` of part ``p`` runs on
     ``split(fold_in(key, p), chains)[c]``, started uniformly in (-2, 2) in the unconstrained
     space (NumPyro's ``init_to_uniform``): a part's draws do not depend on the other parts."""
+    if chain_method not in ("vectorized", "parallel", "sequential"):   # sequential: run vectorised here
+        raise ValueError(f"chain_method must be 'vectorized', 'parallel' or 'sequential', got {chain_method!r}")
+    n_parts = next(iter(counts.values())).shape[0]
+    n_chains, total = int(s.num_chains), int(s.num_warmup) + int(s.num_samples)
+    devices = jax.local_devices()
+    sharded = chain_method == "parallel" and n_chains > 1 and len(devices) >= n_chains
+    if chain_method == "parallel" and n_chains > 1 and not sharded:   # as NumPyro's MCMC: run anyway, say so
+        warnings.warn(f"chain_method='parallel' needs {n_chains} devices, there are {len(devices)}; "
+                      f"the chains run vectorised on one", UserWarning, stacklevel=4)
+    index = tuple((int(k), tuple(int(i) for i in np.asarray(v))) for k, v in sorted(table_index.items()))
+    program, bar_of = _nuts_program(index, int(n_tables), int(s.num_warmup), int(s.num_samples), n_chains,
+                                    float(s.target_accept), float(s.kappa_loc), float(s.kappa_scale),
+                                    tuple(devices[:n_chains]) if sharded else None, bool(progress))
+    cs = {k: jnp.asarray(v) for k, v in counts.items()}
+    al = {k: jnp.asarray(v) for k, v in alpha.items()}
+    keys = jnp.stack([jax.random.split(jax.random.fold_in(key, i), n_chains) for i in range(n_parts)], axis=1)
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar_of["bar"] = tqdm(total=total, desc=f"NUTS, {n_parts} part{'s' if n_parts > 1 else ''} x {n_chains} "
+                             f"chains", unit="it")
+    try:
+        z, div = program(keys, cs, al)
+        out = {n: np.asarray(v) for n, v in z.items()}
+        div = np.asarray(div)
+        if bar_of.get("bar") is not None:
+            bar_of["bar"].update(total - bar_of["bar"].n)
+    finally:
+        if bar_of.get("bar") is not None:
+            bar_of["bar"].close()
+        bar_of["bar"] = None
+    return out, div
+
+
+@functools.lru_cache(maxsize=16)
+def _nuts_program(index: tuple, n_tables: int, n_warm: int, n_keep: int, n_chains: int, target_accept: float,
+                  kappa_loc: float, kappa_scale: float, devices: tuple | None, progress: bool):
+    """:func:`_nuts_per_part`'s compiled program ``(keys (chains, parts), counts, alpha) ->
+    (draws, diverging)`` for one network structure (``index``: the packed rows' tables, as
+    sorted ``(cardinality, table indices)`` pairs) and one set of settings, and the holder of
+    its progress bar (``{"bar": tqdm or None}``, set by the caller around each call). ``jit``
+    traces it again only for new shapes (another number of parts or subjects)."""
     from numpyro import handlers
     from numpyro.distributions.transforms import biject_to
     from numpyro.infer.hmc import hmc
@@ -577,57 +624,51 @@ def _nuts_per_part(counts, alpha, table_index, n_tables: int, key: jax.Array, s:
 
     from hbm import shard
 
-    if chain_method not in ("vectorized", "parallel", "sequential"):   # sequential: run vectorised here
-        raise ValueError(f"chain_method must be 'vectorized', 'parallel' or 'sequential', got {chain_method!r}")
     model = _model.collapsed_hierarchical_batch_model
-    kw = {"kappa_loc": s.kappa_loc, "kappa_scale": s.kappa_scale}
-    n_parts = next(iter(counts.values())).shape[0]
-    n_chains, n_warm, n_keep = int(s.num_chains), int(s.num_warmup), int(s.num_samples)
-
-    def args(c):  # one part's counts {k: (groups, rows, k)} as the batch model's arguments
-        return ({k: v[None] for k, v in c.items()}, alpha, table_index, n_tables)
-
-    init_kernel, sample_kernel = hmc(potential_fn_gen=lambda c: (lambda z: potential_energy(model, args(c), kw, z)),
-                                     algo="NUTS")
-    one = {k: jnp.asarray(v[0]) for k, v in counts.items()}
-
-    supports = {}
-
-    def unconstrained():  # traced abstractly: the sites' supports and unconstrained shapes, nothing run
-        tr = handlers.trace(handlers.seed(model, 0)).get_trace(*args(one), **kw)
-        supports.update({n: site["fn"].support for n, site in tr.items()
-                         if site["type"] == "sample" and not site["is_observed"]})
-        return {n: biject_to(supports[n]).inv(tr[n]["value"]) for n in supports}
-
-    shapes = {n: v.shape for n, v in jax.eval_shape(unconstrained).items()}
-    sites = sorted(shapes)
+    table_index = {k: np.asarray(v, np.int32) for k, v in index}
+    kw = {"kappa_loc": kappa_loc, "kappa_scale": kappa_scale}
     total = n_warm + n_keep
     every = max(1, total // 20)
-    bar = None
-    devices = jax.local_devices()
-    sharded = chain_method == "parallel" and n_chains > 1 and len(devices) >= n_chains
-    if chain_method == "parallel" and n_chains > 1 and not sharded:   # as NumPyro's MCMC: run anyway, say so
-        warnings.warn(f"chain_method='parallel' needs {n_chains} devices, there are {len(devices)}; "
-                      f"the chains run vectorised on one", UserWarning, stacklevel=4)
+    sharded = devices is not None
+    bar_of = {"bar": None}
+
+    def args(c, alpha):  # one part's counts {k: (groups, rows, k)} as the batch model's arguments
+        return ({k: v[None] for k, v in c.items()}, alpha, table_index, n_tables)
+
+    init_kernel, sample_kernel = hmc(
+        potential_fn_gen=lambda c, alpha: (lambda z: potential_energy(model, args(c, alpha), kw, z)), algo="NUTS")
 
     def tick(i):  # the bar shows the iterations done (callbacks can arrive out of order)
+        bar = bar_of["bar"]
         if bar is not None:
             bar.update(max(0, min(int(i) + 1, total) - bar.n))
 
-    def start(k, c):
-        k0, k1 = jax.random.split(k)
-        z0 = {n: jax.random.uniform(kk, shapes[n], minval=-2.0, maxval=2.0)
-              for n, kk in zip(sites, jax.random.split(k0, len(sites)))}
-        return init_kernel(z0, n_warm, target_accept_prob=s.target_accept, model_args=(c,), rng_key=k1)
+    def each(f):  # over (chains, parts): the chains share a part's counts and every part the prior
+        return jax.vmap(jax.vmap(f, in_axes=(0, 0, None)), in_axes=(0, None, None))
 
-    def each(f):  # over (chains, parts): the chains share a part's counts
-        return jax.vmap(jax.vmap(f, in_axes=(0, 0)), in_axes=(0, None))
+    def run(keys, c, alpha):  # keys (chains, parts)
+        supports = {}
 
-    def run(keys, c):  # keys (chains, parts)
-        state = each(start)(keys, c)
+        def unconstrained(one):  # traced abstractly: the sites' supports and unconstrained shapes
+            tr = handlers.trace(handlers.seed(model, 0)).get_trace(*args(one, alpha), **kw)
+            supports.update({n: site["fn"].support for n, site in tr.items()
+                             if site["type"] == "sample" and not site["is_observed"]})
+            return {n: biject_to(supports[n]).inv(tr[n]["value"]) for n in supports}
+
+        one = {k: jax.ShapeDtypeStruct(v.shape[1:], v.dtype) for k, v in c.items()}
+        shapes = {n: v.shape for n, v in jax.eval_shape(unconstrained, one).items()}
+        sites = sorted(shapes)
+
+        def start(k, cc, alpha):
+            k0, k1 = jax.random.split(k)
+            z0 = {n: jax.random.uniform(kk, shapes[n], minval=-2.0, maxval=2.0)
+                  for n, kk in zip(sites, jax.random.split(k0, len(sites)))}
+            return init_kernel(z0, n_warm, target_accept_prob=target_accept, model_args=(cc, alpha), rng_key=k1)
+
+        state = each(start)(keys, c, alpha)
 
         def step(state, i):
-            state = each(lambda st, cc: sample_kernel(st, model_args=(cc,)))(state, c)
+            state = each(lambda st, cc, a: sample_kernel(st, model_args=(cc, a)))(state, c, alpha)
             if progress:   # one device reports (under shard_map every device would)
                 first = jax.lax.axis_index("chain") == 0 if sharded else True
                 jax.lax.cond((i % every == every - 1) & first, lambda: jax.debug.callback(tick, i), lambda: None)
@@ -639,31 +680,12 @@ def _nuts_per_part(counts, alpha, table_index, n_tables: int, key: jax.Array, s:
         div = div[n_warm:]
         return {n: jnp.moveaxis(v[:, :, :, 0], 0, 1) for n, v in z.items()}, jnp.moveaxis(div, 0, 1)
 
-    cs = {k: jnp.asarray(v) for k, v in counts.items()}
-    keys = jnp.stack([jax.random.split(jax.random.fold_in(key, i), n_chains) for i in range(n_parts)], axis=1)
     if sharded:
         from jax.sharding import PartitionSpec
 
         split, whole = PartitionSpec("chain"), PartitionSpec()
-        program = jax.jit(shard.shard_map(run, devices[:n_chains], "chain", (split, whole),
-                                          (split, split)))
-    else:
-        program = jax.jit(run)
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=total, desc=f"NUTS, {n_parts} part{'s' if n_parts > 1 else ''} x {n_chains} chains",
-                   unit="it")
-    try:
-        z, div = program(keys, cs)
-        out = {n: np.asarray(v) for n, v in z.items()}
-        div = np.asarray(div)
-        if bar is not None:
-            bar.update(total - bar.n)
-    finally:
-        if bar is not None:
-            bar.close()
-    return out, div
+        return jax.jit(shard.shard_map(run, list(devices), "chain", (split, whole, whole), (split, split))), bar_of
+    return jax.jit(run), bar_of
 
 
 def load_posterior(path):

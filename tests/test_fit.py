@@ -325,6 +325,8 @@ def test_mcmc_folds_runs_each_part_on_its_own_density():
     # so a part's draws are the same whatever parts run beside it -- in a single NUTS run on the
     # product density they were not -- and they sample the posterior NumPyro's own MCMC driver
     # samples on that part (means within a few Monte Carlo errors)
+    from unittest import mock
+
     from numpyro.infer import MCMC, NUTS
 
     from hbm import model as _model
@@ -337,25 +339,34 @@ def test_mcmc_folds_runs_each_part_on_its_own_density():
     other = sample.ancestral(SMALL, truth, jax.random.key(5), 45, 4)
     parts = [({n: v[keep] for n, v in data.items()}, subjects[keep]),
              (other, np.array(["a", "b", "c", "d", "e"] * 9))]       # more subjects: the first part padded
-    nuts = fit.NutsSettings(num_warmup=60, num_samples=50, num_chains=2, chain_method="vectorized")
+    # long enough runs for the comparison with NumPyro below; the part alone is that comparison's
+    # run too (one program fewer to trace: tracing NUTS takes seconds, running these draws less)
+    nuts = fit.NutsSettings(num_warmup=300, num_samples=1500, num_chains=2, chain_method="vectorized")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", fit.ConvergenceWarning)
         both = fit.mcmc_folds(SMALL, parts, jax.random.key(2), nuts=nuts, progress=False)
-        alone = fit.mcmc_folds(SMALL, parts[:1], jax.random.key(2), nuts=nuts, progress=False)[0]
-        long = fit.mcmc_folds(SMALL, parts[:1], jax.random.key(3), nuts=nuts.replace(num_warmup=300, num_samples=1500),
-                              progress=False)[0]
+        long = alone = fit.mcmc_folds(SMALL, parts[:1], jax.random.key(2), nuts=nuts, progress=False)[0]
+        # the same shapes and settings again: the kept program (one for both calls above, traced
+        # once per shape), not traced again; the same draws
+        with mock.patch.object(fit, "_nuts_program", wraps=fit._nuts_program) as spy:
+            again = fit.mcmc_folds(SMALL, parts[:1], jax.random.key(2), nuts=nuts, progress=False)[0]
+    program = fit._nuts_program(*spy.call_args.args)[0]
+    assert program._cache_size() == 2      # 2 parts and 1 part
+    np.testing.assert_array_equal(again.idata.posterior["mu_Y"].values, alone.idata.posterior["mu_Y"].values)
+    np.testing.assert_array_equal(again.idata.posterior["mu_Y"].values, alone.idata.posterior["mu_Y"].values)
     for site in ("mu_Y", "kappa_Y", "mu_Z"):
         a = both[0].idata.posterior[site].values
         np.testing.assert_allclose(a, alone.idata.posterior[site].values, rtol=1e-7, atol=1e-10)
         assert not np.allclose(a, both[1].idata.posterior[site].values)
-    assert both[1].idata.sample_stats["diverging"].shape == (2, 50)
+    assert both[1].idata.sample_stats["diverging"].shape == (2, 1500)
     # the same part's density under NumPyro's MCMC driver (as mcmc_folds ran it before)
     st = _model.sufficient_stats(SMALL, parts[0][0], (), np.asarray(parts[0][1]), None)
     packing = _model.Packing.of(SMALL)
     counts = packing.pack({n: np.asarray(st.counts[n])[None] for n in SMALL.names}, lead=2)
     alpha = packing.pack(_priors.get("uniform").concentration(SMALL))
-    run = MCMC(NUTS(_model.collapsed_hierarchical_batch_model, target_accept_prob=nuts.target_accept), num_warmup=300,
-               num_samples=1500, num_chains=2, chain_method="vectorized", progress_bar=False)
+    run = MCMC(NUTS(_model.collapsed_hierarchical_batch_model, target_accept_prob=nuts.target_accept),
+               num_warmup=nuts.num_warmup, num_samples=nuts.num_samples, num_chains=2, chain_method="vectorized",
+               progress_bar=False)
     with fit._double_precision():
         run.run(jax.random.key(4), counts, alpha, packing.table_index, len(SMALL), kappa_loc=nuts.kappa_loc,
                 kappa_scale=nuts.kappa_scale)
