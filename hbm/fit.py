@@ -643,9 +643,6 @@ def _nuts_program(index: tuple, n_tables: int, n_warm: int, n_keep: int, n_chain
         if bar is not None:
             bar.update(max(0, min(int(i) + 1, total) - bar.n))
 
-    def each(f):  # over (chains, parts): the chains share a part's counts and every part the prior
-        return jax.vmap(jax.vmap(f, in_axes=(0, 0, None)), in_axes=(0, None, None))
-
     def run(keys, c, alpha):  # keys (chains, parts)
         supports = {}
 
@@ -658,27 +655,34 @@ def _nuts_program(index: tuple, n_tables: int, n_warm: int, n_keep: int, n_chain
         one = {k: jax.ShapeDtypeStruct(v.shape[1:], v.dtype) for k, v in c.items()}
         shapes = {n: v.shape for n, v in jax.eval_shape(unconstrained, one).items()}
         sites = sorted(shapes)
+        # chains x parts as one axis, chain-major, each entry with its part's counts: one vmap
+        # (under a vmap of a vmap, tracing NUTS took 6.2 s against 3.3 s on the demo's shapes)
+        n_c, n_p = keys.shape[:2]
+        keys = keys.reshape((n_c * n_p,) + keys.shape[2:])
+        c = {k: jnp.broadcast_to(v[None], (n_c,) + v.shape).reshape((n_c * n_p,) + v.shape[1:]) for k, v in c.items()}
 
-        def start(k, cc, alpha):
+        def start(k, cc):
             k0, k1 = jax.random.split(k)
             z0 = {n: jax.random.uniform(kk, shapes[n], minval=-2.0, maxval=2.0)
                   for n, kk in zip(sites, jax.random.split(k0, len(sites)))}
             return init_kernel(z0, n_warm, target_accept_prob=target_accept, model_args=(cc, alpha), rng_key=k1)
 
-        state = each(start)(keys, c, alpha)
+        state = jax.vmap(start)(keys, c)
 
         def step(state, i):
-            state = each(lambda st, cc, a: sample_kernel(st, model_args=(cc, a)))(state, c, alpha)
+            state = jax.vmap(lambda st, cc: sample_kernel(st, model_args=(cc, alpha)))(state, c)
             if progress:   # one device reports (under shard_map every device would)
                 first = jax.lax.axis_index("chain") == 0 if sharded else True
                 jax.lax.cond((i % every == every - 1) & first, lambda: jax.debug.callback(tick, i), lambda: None)
             return state, (state.z, state.diverging)
 
         # one loop over warmup and draws (traced once: tracing NUTS takes seconds); the warmup's kept out
-        _, (z, div) = jax.lax.scan(step, state, jnp.arange(n_warm + n_keep))     # (iteration, chain, part, ...)
-        z = {n: biject_to(supports[n])(v[n_warm:]) for n, v in z.items()}              # (draw, chain, part, 1, ...)
-        div = div[n_warm:]
-        return {n: jnp.moveaxis(v[:, :, :, 0], 0, 1) for n, v in z.items()}, jnp.moveaxis(div, 0, 1)
+        _, (z, div) = jax.lax.scan(step, state, jnp.arange(n_warm + n_keep))   # (iteration, chain x part, ...)
+
+        def back(v):  # (draw, chain x part, ...) -> (chain, draw, part, ...)
+            return jnp.moveaxis(v[n_warm:].reshape((n_keep, n_c, n_p) + v.shape[2:]), 0, 1)
+
+        return {n: biject_to(supports[n])(back(v))[:, :, :, 0] for n, v in z.items()}, back(div)
 
     if sharded:
         from jax.sharding import PartitionSpec
