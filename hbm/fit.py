@@ -591,21 +591,24 @@ def _nuts_per_part(counts, alpha, table_index, n_tables: int, key: jax.Array, s:
     cs = {k: jnp.asarray(v) for k, v in counts.items()}
     al = {k: jnp.asarray(v) for k, v in alpha.items()}
     keys = jnp.stack([jax.random.split(jax.random.fold_in(key, i), n_chains) for i in range(n_parts)], axis=1)
+    bar = None
     if progress:
         from tqdm.auto import tqdm
 
-        bar_of["bar"] = tqdm(total=total, desc=f"NUTS, {n_parts} part{'s' if n_parts > 1 else ''} x {n_chains} "
-                             f"chains", unit="it")
+        bar = tqdm(total=total, desc=f"NUTS, {n_parts} part{'s' if n_parts > 1 else ''} x {n_chains} chains",
+                   unit="it")
+    bar_of["bar"] = bar   # the program's callbacks feed whichever bar is here (display only)
     try:
         z, div = program(keys, cs, al)
         out = {n: np.asarray(v) for n, v in z.items()}
         div = np.asarray(div)
-        if bar_of.get("bar") is not None:
-            bar_of["bar"].update(total - bar_of["bar"].n)
+        if bar is not None:
+            bar.update(total - bar.n)
     finally:
-        if bar_of.get("bar") is not None:
-            bar_of["bar"].close()
-        bar_of["bar"] = None
+        if bar is not None:
+            bar.close()
+        if bar_of.get("bar") is bar:   # another call's bar, set meanwhile, is left to that call
+            bar_of["bar"] = None
     return out, div
 
 
@@ -635,15 +638,17 @@ def _nuts_program(index: tuple, n_tables: int, n_warm: int, n_keep: int, n_chain
     def args(c, alpha):  # one part's counts {k: (groups, rows, k)} as the batch model's arguments
         return ({k: v[None] for k, v in c.items()}, alpha, table_index, n_tables)
 
-    init_kernel, sample_kernel = hmc(
-        potential_fn_gen=lambda c, alpha: (lambda z: potential_energy(model, args(c, alpha), kw, z)), algo="NUTS")
-
     def tick(i):  # the bar shows the iterations done (callbacks can arrive out of order)
         bar = bar_of["bar"]
         if bar is not None:
             bar.update(max(0, min(int(i) + 1, total) - bar.n))
 
     def run(keys, c, alpha):  # keys (chains, parts)
+        # the kernels made per trace: NumPyro's keep a reference to the potential they last built,
+        # which would otherwise keep a trace's values alive with the kept program
+        init_kernel, sample_kernel = hmc(
+            potential_fn_gen=lambda c, alpha: (lambda z: potential_energy(model, args(c, alpha), kw, z)),
+            algo="NUTS")
         supports = {}
 
         def unconstrained(one):  # traced abstractly: the sites' supports and unconstrained shapes

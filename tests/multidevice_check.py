@@ -75,22 +75,26 @@ def main() -> dict:
     z = rng.integers(0, 2, 24)
     y = np.where(z[:, None] == 0, rng.choice(3, (24, 5), p=[0.2, 0.5, 0.3]), rng.choice(3, (24, 5), p=[0.6, 0.3, 0.1]))
     subjects = np.repeat(["s1", "s2", "s3"], 8)
+    # two parts (fit.mcmc_folds: each device runs one chain of every part), the same data on
+    # their own keys: a part's or a chain's draws landing in another's place differ at O(1), and
+    # the rounding is that of the one-part run whose differences the test bounds
+    parts = [({"Z": z, "Y": y}, subjects)] * 2
     runs = {}
     for method in ("parallel", "vectorized"):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", fit.ConvergenceWarning)
-            runs[method] = fit.mcmc(small, {"Z": z, "Y": y}, jax.random.key(3), "hierarchical", subjects=subjects,
-                                    num_warmup=60, num_samples=60, num_chains=4, chain_method=method,
-                                    progress=False)
-    pa, ve = runs["parallel"].idata.posterior, runs["vectorized"].idata.posterior
+            runs[method] = fit.mcmc_folds(small, parts, jax.random.key(3), "hierarchical", num_warmup=60,
+                                          num_samples=60, num_chains=4, chain_method=method, progress=False)
     # relative: the draws are kappa (~10-100) and table entries (~1e-3-1); the chains are the same
     # Markov chains, and each run's float64 rounding is amplified by the sampler's iterations.
-    # NUTS's own sites (mu, kappa) are float64; the subject tables drawn from them afterwards are
-    # stored in float32, where a last-digit difference can flip one rounding step (~6e-8)
-    sites = [v for v in pa.data_vars if pa[v].dtype == np.float64]
-    out["chains/parallel_vs_vectorized"] = max(max_rel_diff(pa[v].values, ve[v].values) for v in sites)
-    out["chains/float32_sites"] = max((max_rel_diff(pa[v].values, ve[v].values) for v in pa.data_vars
-                                       if v not in sites), default=0.0)
+    # NUTS's own sites (mu, kappa) are float64; the subject tables drawn from them afterwards
+    # (theta, by Gamma draws that amplify a last-digit difference) are compared apart
+    both = [(p.idata.posterior, v.idata.posterior) for p, v in zip(runs["parallel"], runs["vectorized"])]
+    out["chains/parallel_vs_vectorized"] = max(max_rel_diff(pa[s].values, ve[s].values) for pa, ve in both
+                                               for s in pa.data_vars if not s.startswith("theta_"))
+    out["chains/subject_tables"] = max((max_rel_diff(pa[s].values, ve[s].values) for pa, ve in both
+                                       for s in pa.data_vars if s.startswith("theta_")), default=0.0)
+    pa = both[0][0]
     out["chains/draws"] = int(pa.sizes["chain"] * pa.sizes["draw"])
     return out
 

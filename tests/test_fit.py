@@ -350,10 +350,13 @@ def test_mcmc_folds_runs_each_part_on_its_own_density():
         # once per shape), not traced again; the same draws
         with mock.patch.object(fit, "_nuts_program", wraps=fit._nuts_program) as spy:
             again = fit.mcmc_folds(SMALL, parts[:1], jax.random.key(2), nuts=nuts, progress=False)[0]
+            # the prior's pseudo-counts are the program's argument, not a constant traced into it
+            other_prior = fit.mcmc_folds(SMALL, parts[:1], jax.random.key(2), "jeffreys", nuts=nuts,
+                                         progress=False)[0]
     program = fit._nuts_program(*spy.call_args.args)[0]
-    assert program._cache_size() == 2      # 2 parts and 1 part
+    assert spy.call_count == 2 and program._cache_size() == 2      # 2 parts and 1 part
     np.testing.assert_array_equal(again.idata.posterior["mu_Y"].values, alone.idata.posterior["mu_Y"].values)
-    np.testing.assert_array_equal(again.idata.posterior["mu_Y"].values, alone.idata.posterior["mu_Y"].values)
+    assert not np.allclose(other_prior.idata.posterior["mu_Y"].values, alone.idata.posterior["mu_Y"].values)
     for site in ("mu_Y", "kappa_Y", "mu_Z"):
         a = both[0].idata.posterior[site].values
         np.testing.assert_allclose(a, alone.idata.posterior[site].values, rtol=1e-7, atol=1e-10)

@@ -60,11 +60,13 @@ def test_chains_in_parallel_on_devices_are_the_vectorised_chains(four_devices):
     # same distribution (a wrong key, order or model per chain differs at O(1)). Measured: 0
     # with XLA's lgamma in the likelihood, 1.6e-10 relative (1.7e-8 absolute) with
     # hbm.special.lgamma, whose fused arithmetic rounds differently in the vmapped program
-    # (review: with other data the float64 sites differed by up to 4e-9). The subject tables
-    # drawn from them afterwards are float32: within a few of its rounding steps
+    # (review: with other data the float64 sites differed by up to 4e-9). Two parts of
+    # fit.mcmc_folds on the same data and their own keys, each device running one chain of
+    # both: a part or chain out of place differs at O(1). The subject tables drawn from the
+    # draws afterwards go through Gamma draws that amplify a last-digit difference: apart
     assert four_devices["chains/draws"] == 4 * 60
     assert four_devices["chains/parallel_vs_vectorized"] < 1e-8
-    assert four_devices["chains/float32_sites"] < 1e-6
+    assert four_devices["chains/subject_tables"] < 1e-6
 
 
 def test_the_collapsed_predictive_and_a_study_give_one_devices_answers_on_four(four_devices):
