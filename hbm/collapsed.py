@@ -666,11 +666,14 @@ def _factored(tables: DirichletTables, ev: Mapping, query, mask, *, key, n_draws
     g, t = mask.shape
     n_h = int(np.prod(prior.shape[1:]))
     step = max(1, (1 << 23) // (int(n_draws) * t * n_h))     # grasps per chunk: the draws' answers kept
+    # draws per filter call: as many as those kept answers' bound allows (every call is checked and
+    # dispatched on the host; at the caller's 256 a grasp of the demo's oracle took 32 of them)
+    per_call = max(int(chunk), min(int(n_draws), (1 << 23) // (step * t * n_h)))
     mean_q = se_q = ess = None
     for s0 in range(0, g, step):
         sl = slice(s0, s0 + step)
         pc = infer.predictive(net_c, draws, {k: np.asarray(v)[sl] for k, v in ev_c.items()}, hidden,
-                              mask=mask[sl], chunk=chunk, keep_draws=True, devices=devices)
+                              mask=mask[sl], chunk=per_call, keep_draws=True, devices=devices)
         out = _combine(p_r[sl], se_r[sl], prior[sl], np.asarray(pc.draws, np.float64),
                        np.asarray(pc.weights, np.float64), hidden, query)
         if mean_q is None:
