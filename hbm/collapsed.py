@@ -247,8 +247,9 @@ def predictive(tables: DirichletTables, evidence: Mapping[str, object], query=("
         key: PRNG key of the inner draws of the open rows.
         n_draws: the Monte Carlo budget per grasp. For the particle filter, particles per
             hypothesis (rounded up to a multiple of its replicates; above 8 x 1,000, passes of 8
-            filters, :data:`hbm.particles.PER_REPLICATE`); they spread over every component. For importance sampling, evaluations (a component and a draw of the open
-            rows each; at least 2). Which components importance sampling averages over: with
+            filters, :data:`hbm.particles.PER_REPLICATE`); they spread over every component.
+            For importance sampling, evaluations (a component and a draw of the open rows
+            each; at least 2). Which components importance sampling averages over: with
             ``allocate``, all of them when ``D <= n_draws``, else ``n_draws`` evenly spaced ones;
             without, all of them when ``D <= n_draws / 2`` (each ``n_draws // D`` times), else
             ``n_draws / 2`` evenly spaced ones (twice each). A subset is a fixed choice: its
