@@ -553,7 +553,6 @@ def mcmc_folds(network: Network, parts: Sequence, key: jax.Array, prior: _priors
     return out
 
 
-
 def _nuts_per_part(counts, alpha, table_index, n_tables: int, key: jax.Array, s: NutsSettings, chain_method: str,
                    progress: bool) -> tuple[dict, np.ndarray]:
     """NUTS on every part of :func:`hbm.model.collapsed_hierarchical_batch_model` separately:

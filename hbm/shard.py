@@ -49,11 +49,10 @@ def devices_of(devices) -> tuple:
 
 
 def mesh(devices, axis: str):
-    """A one-axis mesh named ``axis`` over ``devices``."""
+    """A one-axis mesh named ``axis`` over ``devices`` (any name: the filters' ``AXES``, NUTS's
+    chains)."""
     from jax.sharding import Mesh
 
-    if axis not in AXES:
-        raise ValueError(f"split must be one of {AXES}, got {axis!r}")
     return Mesh(np.asarray(devices_of(devices), dtype=object), (axis,))
 
 
@@ -95,6 +94,8 @@ def place(devices, split: str, tables: dict, sample: dict, trial: dict, mask, fu
     ``(*batch, 1 or time)`` where ``trial_has_time``."""
     from jax.sharding import NamedSharding, PartitionSpec
 
+    if split not in AXES:
+        raise ValueError(f"split must be one of {AXES}, got {split!r}")
     m = mesh(devices, split)
     k = m.devices.size
     split_all = NamedSharding(m, PartitionSpec(split))
@@ -142,9 +143,8 @@ def shard_map(f, devices, axis: str, in_specs, out_specs):
     ``jax.experimental.shard_map``), without the replication check: the package's kernels use
     no collective, and their scan carries start replicated and end per device."""
     import jax
-    from jax.sharding import Mesh
 
-    m = Mesh(np.asarray(devices_of(devices), dtype=object), (axis,))   # any axis name: the filters' or NUTS's chains
+    m = mesh(devices, axis)
     if hasattr(jax, "shard_map"):
         return jax.shard_map(f, mesh=m, in_specs=in_specs, out_specs=out_specs, check_vma=False)
     from jax.experimental.shard_map import shard_map as older
