@@ -1044,6 +1044,45 @@ def _weighting_evidence(network: Network, evidence: Mapping, query) -> dict:
     return keep
 
 
+#: The key of the draws' log weights among the draws that :func:`_chunks` slices (not a name).
+_LOG_WEIGHTS = ("log_weights",)
+
+
+def _per_trial_shapes(network: Network, draws: Mapping, evidence: Mapping, keep_draws: bool) -> None:
+    """Raise unless per-trial draws ``(n_draws, trials, *shape)`` fit evidence ``(trials, time)``."""
+    if keep_draws:
+        raise ValueError("per_trial draws cannot be kept (keep_draws): each trial has its own")
+    sample = [np.shape(e) for n, e in evidence.items() if n in network and network.plate(n) == "sample"]
+    full = np.broadcast_shapes(*sample) if sample else ()
+    if len(full) != 2:
+        raise ValueError(f"per_trial draws take evidence of one batch axis, (trials, time); the sample-level "
+                         f"evidence broadcasts to {tuple(full)}")
+    for n in network.names:
+        if n not in draws:
+            continue
+        shape = np.shape(draws[n])
+        if len(shape) < 2 or shape[1] != full[0] or shape[2:] != network.table_shape(n):
+            raise ValueError(f"per_trial draws of table {n!r} have shape {shape}; the evidence's {full[0]} trials "
+                             f"need (n_draws, {full[0]}, *{network.table_shape(n)})")
+
+
+def _split64(x: np.ndarray, dtype) -> tuple[np.ndarray, np.ndarray]:
+    """A float64 array as the pair ``(hi, lo)`` of ``dtype`` whose sum it is (``lo`` NaN where
+    ``x`` is infinite: such a draw weighs zero)."""
+    hi = x.astype(dtype)
+    with np.errstate(invalid="ignore"):
+        return hi, (x - hi).astype(dtype)
+
+
+def _with_offset(hi, lo, off):
+    """The log weights' pair ``(hi, lo)`` ``(n, *batch, time)`` plus a draw's log density ratio,
+    the pair ``off`` ``(n, *batch')`` (``batch'`` empty or ``batch``), without rounding it into
+    ``hi`` (:func:`_two_sum`)."""
+    o_hi, o_lo = (x.reshape(x.shape + (1,) * (hi.ndim - x.ndim)) for x in off)
+    h, l_ = _two_sum(hi, lo, o_hi)
+    return h, l_ + o_lo
+
+
 def _draw_sum(w, a):
     """``sum_d w[d, ...] * a[d, ..., *q]``: one batched contraction over the draw axis. XLA's CPU
     reduction over a leading axis is slower than this ``dot_general``: 98 ms against 28 ms for a
@@ -1075,6 +1114,7 @@ def _predictive_by_host(network, draws, evidence, query, wanted, mask, chunk, ke
     kept_a = {sem: [] for sem in wanted}
     kept_w = {sem: [] for sem in wanted}
     for n_valid, sub in _chunks(draws, chunk):
+        off = sub.pop(_LOG_WEIGHTS, None)
         trial_ev = None
         for sem in sorted(wanted, reverse=True):  # "trial" first: its weights may serve "paper"
             # a draw under which the evidence is impossible gets weight zero (its answers are NaN)
@@ -1089,6 +1129,8 @@ def _predictive_by_host(network, draws, evidence, query, wanted, mask, chunk, ke
                                    on_impossible="nan", temper=temper if sem == "trial" else None, **split)
                 if sem == "trial" and temper is None:
                     trial_ev = log_ev
+            if off is not None:
+                log_ev = log_ev + off.reshape(off.shape + (1,) * (log_ev.ndim - off.ndim))
             if state[sem] is None:
                 state[sem] = _weighed_start(log_ev.shape[1:], a.shape[log_ev.ndim:], a.dtype)
             hi = log_ev.astype(a.dtype)
@@ -1101,14 +1143,16 @@ def _predictive_by_host(network, draws, evidence, query, wanted, mask, chunk, ke
     return {sem: tuple(np.asarray(x) for x in state[sem][1:]) + (kept_a[sem], kept_w[sem]) for sem in wanted}
 
 
-def _predictive_fused(network, draws, evidence, query, wanted, mask, chunk, temper, paper_weights) -> dict:
+def _predictive_fused(network, draws, evidence, query, wanted, mask, chunk, temper, paper_weights,
+                      per_trial: bool = False) -> dict:
     """:func:`predictive`'s sums with each chunk's filters, weights and sums in one compiled
     call (:func:`_weighed_fn`): nothing per draw leaves the device. The log weights are the
     filters' compensated pairs ``(hi, lo)`` against a float32 reference ``r`` (a draw's ``hi``):
     ``w = exp((hi - r) + lo)``: ``hi - r`` is exact where ``hi`` is within a factor 2 of ``r``
     (Sterbenz), else rounded, so a weight's relative error is about 6e-8 times its log gap to the
     reference (a review measured no loss against float64 down to log evidence of -3e7). Same
-    output as :func:`_predictive_by_host`, without kept draws."""
+    output as :func:`_predictive_by_host`, without kept draws. ``per_trial``: the draws have a
+    trial axis after the draw axis, and each trial's filters read its own."""
     # the filter calls one chunk needs, and per semantics (answers' call, it has evidence, weights' call)
     calls, plan = [], []   # calls: (semantics, with log evidence, temper)
 
@@ -1124,20 +1168,36 @@ def _predictive_fused(network, draws, evidence, query, wanted, mask, chunk, temp
             i = need(sem, True, temper if sem == "trial" else None)
             plan.append((i, True, i))
     states = None
+    with_offset = _LOG_WEIGHTS in draws
     for n_valid, sub in _chunks(draws, chunk):
+        off = sub.pop(_LOG_WEIGHTS, None)
         if states is None:  # the evidence is checked and laid out once (predictive checked the draws)
-            prepared = [_prepare(network, sub, evidence, query, sem, mask, None, None, ev_, "nan", tau)
+            first = {n: t[:, 0] for n, t in sub.items()} if per_trial else sub
+            prepared = [_prepare(network, first, evidence, query, sem, mask, None, None, ev_, "nan", tau)
                         for sem, ev_, tau in calls]
-            fn = _weighed_fn(tuple(c.fn for c in prepared), tuple(plan))
+            fn = _weighed_fn(tuple(c.fn for c in prepared), tuple(plan), with_offset, per_trial)
             args = tuple((c.sample, c.trial, c.mask, c.tau) for c in prepared)
-            tables = prepared[0].tables
-            dt = next(iter(tables.values())).dtype
+            if per_trial:   # every trial-indexed argument with its trials on the leading axis
+                args = tuple(_trial_major(c) for c in prepared)
+            dt = next(iter(prepared[0].tables.values())).dtype
             full = prepared[plan[0][2]].out_full
             states = tuple(_weighed_start(full, tuple(network[q].card for q in query), dt) for _ in plan)
-        else:
-            tables = {n: jnp.asarray(sub[n], dt) for n in network.names}
-        states = fn(states, tables, args, jnp.asarray(n_valid, jnp.int32))
+        tables = {n: jnp.asarray(sub[n], dt) for n in network.names}
+        extra = (tuple(jnp.asarray(x) for x in _split64(off, dt)),) if with_offset else ()
+        states = fn(states, tables, args, jnp.asarray(n_valid, jnp.int32), *extra)
     return {sem: tuple(np.asarray(x) for x in st[1:]) + ([], []) for sem, st in zip(wanted, states)}
+
+
+def _trial_major(c: _Call) -> tuple:
+    """A prepared call's evidence, mask and exponent with every array broadcast to its trials
+    on the leading axis (sample-level ``(trials, time)``, trial-level ``(trials, ...)``), for
+    :func:`_weighed_fn`'s map over trials."""
+    n, t = c.out_full
+    sev = {k: jnp.broadcast_to(v, (n, t)) for k, v in c.sample.items()}
+    tev = {k: jnp.broadcast_to(v, (n,) + v.shape[1:]) if v.ndim else jnp.broadcast_to(v, (n,))
+           for k, v in c.trial.items()}
+    mask = None if c.mask is None else jnp.broadcast_to(c.mask, (n, t))
+    return sev, tev, mask, c.tau
 
 
 def _weighed_start(full: tuple, q_cards: tuple, dtype) -> tuple:
@@ -1148,17 +1208,29 @@ def _weighed_start(full: tuple, q_cards: tuple, dtype) -> tuple:
 
 
 @functools.lru_cache(maxsize=64)
-def _weighed_fn(fns: tuple, plan: tuple):
+def _weighed_fn(fns: tuple, plan: tuple, with_offset: bool = False, per_trial: bool = False):
     """One chunk of draws into every semantics's running sums (:func:`_mix_device`): ``fns[i]``
     the filters, ``plan`` per semantics (the call of its answers, whether that call also returns
-    log evidence, the call of its weights)."""
+    log evidence, the call of its weights). ``with_offset``: the chunk's log density ratios (a
+    float32 pair) are added to every draw's log weights. ``per_trial``: the tables have a trial
+    axis after the draw axis, mapped with the evidence's trials."""
+    if per_trial:
+        def trial_mapped(fn):
+            def one(tables, sev, tev, mask, tau):
+                return jax.vmap(fn, in_axes=(1, 0, 0, None if mask is None else 0, None), out_axes=1)(
+                    tables, sev, tev, mask, tau)
+            return one
+        fns = tuple(trial_mapped(fn) for fn in fns)
 
-    def step(states, tables, args, n_valid):
+    def step(states, tables, args, n_valid, off=None):
         outs = [fn(tables, *a) for fn, a in zip(fns, args)]
         new = []
         for (ai, with_ev, wi), st in zip(plan, states):
             a = outs[ai][0] if with_ev else outs[ai]
-            new.append(_mix_device(st, a, outs[wi][1], outs[wi][2], n_valid))
+            hi, lo = outs[wi][1], outs[wi][2]
+            if off is not None:
+                hi, lo = _with_offset(hi, lo, off)
+            new.append(_mix_device(st, a, hi, lo, n_valid))
         return tuple(new)
 
     return jax.jit(step)
@@ -1205,7 +1277,7 @@ _mix_jit = jax.jit(_mix_device)
 def predictive(network: Network, draws, evidence: Mapping[str, object], query=("B", "S"),
                semantics: str | Sequence[str] = "trial", mask=None, chunk: int = 512,
                keep_draws: bool = False, temper: float | None = None, paper_weights: str = "trial",
-               devices=None):
+               devices=None, log_weights=None, per_trial: bool = False):
     """Answers along a grasp with the uncertainty of the tables integrated out.
 
     ``draws`` are table draws ``{name: (n_draws, ...)}`` -- from a posterior, or a new subject's
@@ -1247,13 +1319,32 @@ def predictive(network: Network, draws, evidence: Mapping[str, object], query=("
     ``devices``: split each chunk's draws over several devices (:func:`filter`'s
     ``split="draw"``; :mod:`hbm.shard`); the answers are the same.
 
+    ``log_weights``: the draws are from a proposal, not from the tables' distribution itself:
+    ``(n_draws,)`` or ``(n_draws, *batch)`` each draw's ``log p(tables) - log q(tables)``, added
+    to its log weight at every sample (importance sampling; :mod:`hbm.proposal` fits one to
+    each grasp). ``per_trial``: each trial its own draws, ``{name: (n_draws, trials, *shape)}``
+    against evidence of one batch axis ``(trials, time)``; they run on one device and cannot be
+    kept (``keep_draws``).
+
     Returns:
         a :class:`Predictive`; with a sequence of semantics, ``{semantics: Predictive}`` (each
         weighted as above; the plate model's weights computed once for both by default).
     """
-    _, n_draws = _check_tables(network, draws)
+    if per_trial:
+        _per_trial_shapes(network, draws, evidence, keep_draws)
+    _, n_draws = _check_tables(network, {n: np.asarray(t)[:, 0] for n, t in draws.items()} if per_trial else draws)
     if n_draws is None:
         raise ValueError("predictive needs table draws with a leading draw axis (n_draws, ...)")
+    if log_weights is not None:
+        log_weights = np.asarray(log_weights, np.float64)
+        lead = (n_draws,) + ((next(iter(draws.values())).shape[1],) if per_trial else ())
+        if log_weights.shape[:1] != (n_draws,) or (per_trial and log_weights.shape != lead):
+            raise ValueError(f"log_weights has shape {log_weights.shape}; it needs one per draw, {lead}"
+                             f"{'' if per_trial else ' or (n_draws, *batch)'}")
+        if np.isnan(log_weights).any() or np.isposinf(log_weights).any():
+            bad = tuple(int(i) for i in np.argwhere(np.isnan(log_weights) | np.isposinf(log_weights))[0])
+            raise ValueError(f"log_weights is {log_weights[bad]} at {bad}: a log density ratio must be finite "
+                             f"(or -inf for a draw of weight zero)")
     evidence = _weighting_evidence(network, evidence, query)
     several = not isinstance(semantics, str)
     wanted = tuple(semantics) if several else (semantics,)
@@ -1265,15 +1356,18 @@ def predictive(network: Network, draws, evidence: Mapping[str, object], query=("
     if temper is not None and "paper" in wanted:
         raise ValueError("temper applies to semantics='trial' (the paper's recursion has no likelihood to temper)")
     chunk = max(1, min(int(chunk), n_draws))
-    split = {"devices": devices, "split": "draw"} if _shard.sharded(devices) else {}
+    split = {"devices": devices, "split": "draw"} if _shard.sharded(devices) and not per_trial else {}
     # sliced on the host: indexing a device array by a host index is one dispatched, per-shape
     # compiled gather per table and chunk (79 s of a demo's 760 s when it was done so)
     draws = {n: np.asarray(t) for n, t in draws.items()}
+    if log_weights is not None:
+        draws[_LOG_WEIGHTS] = log_weights   # chunked with the draws (_chunks)
     if keep_draws or split:  # split: draws over several devices, through filter's sharded path
         state = _predictive_by_host(network, draws, evidence, query, wanted, mask, chunk, keep_draws, temper,
                                     paper_weights, split)
     else:
-        state = _predictive_fused(network, draws, evidence, query, wanted, mask, chunk, temper, paper_weights)
+        state = _predictive_fused(network, draws, evidence, query, wanted, mask, chunk, temper, paper_weights,
+                                  per_trial)
     kept_a = {sem: state[sem][-2] for sem in wanted}
     kept_w = {sem: state[sem][-1] for sem in wanted}
     state = {sem: state[sem][:-2] for sem in wanted}

@@ -1,0 +1,315 @@
+"""Table draws fitted to each grasp: the whole tables an answer needs, drawn from a mixture fitted
+to the grasp it answers instead of from their prior.
+
+The paper's recursion reads every table at every sample, so its posterior predictive
+``E[f_t(tables) | grasp so far]`` is a Monte Carlo average over table draws
+(:func:`hbm.infer.predictive`), each weighed by the grasp's likelihood ``L_t``. Drawn from a new
+subject's prior ``Dirichlet(kappa mu)``, the draws fit the grasp worse and worse as it goes on (a
+grasp of 90 samples informs ~15 free entries of Eq. 1: the power row under its hypothesis, the
+force rows under each power level, velocity), and the weights collapse onto a few draws.
+
+Here grasp ``g`` gets its own draws, from
+
+    ``q_g(tables | c) = DEFENSIVE Dir(a_c) + (1 - DEFENSIVE) / (J S) sum_j sum_s sum_h pi_gh(t_j) Dir(a_c + n_ghs(t_j))``
+
+for a draw of component ``c`` (its concentrations ``a_c``; one per posterior draw of a
+hierarchical prior's ``mu, kappa``): ``n_gh(t)`` are the grasp's expected counts of every table
+after its first ``t`` valid samples under hypothesis ``h`` (a joint state of the unobserved
+trial-level variables), the latent sample-level values filled in by their posterior under the
+components' mean tables, with the open rows' counts scaled by each of :data:`OPEN_COUNTS` (``s``);
+``pi_gh(t)`` is that posterior of the hypotheses. The checkpoints ``t_j`` are the fractions
+:data:`FRACTIONS` of the grasp's valid samples: the answer after sample ``t`` wants the posterior
+given samples ``1..t``, and the mixture has a component at most twice as wide as that posterior
+(in counts) for every ``t`` -- a proposal narrower than its target would give weights of infinite
+variance. The prior's share ``DEFENSIVE`` bounds every weight by ``1 / DEFENSIVE`` times the
+likelihood. Components of a negligible share are left out (:data:`PRUNE`).
+
+A draw's log weight against its prior is ``log p(tables | c) - log q_g(tables | c)`` (returned
+with the draws), exact up to float32 rounding: the component ``c`` is drawn as the prior draws
+it, so only the Dirichlet rows given ``c`` enter the ratio, and only the rows some component of
+the grasp counts. With that ratio, :func:`hbm.infer.predictive` (``log_weights``, ``per_trial``)
+estimates the same posterior predictive as the prior's draws -- the same target, with draws
+where the grasp's posterior is.
+
+Measured (docs/architecture.md, "The paper semantics of a new subject"): on the demo's
+hierarchical answers (seed 0) 1,000 fitted draws a grasp give a worst-cell standard error at
+the last sample of median 0.051 and 95% quantile 0.114, against 0.071 and 0.172 with 8,000 of
+the prior's draws shared by the grasps, at about the same time. Where a grasp barely moves its
+prior (a conjugate posterior of five training subjects) they gain little, and where the
+components are unlike each other, nothing: the answers are then limited by how unevenly the
+components explain the grasp, which these draws (spread over the components as the prior's)
+do not adapt to.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from typing import Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hbm import infer
+from hbm.collapsed import DirichletTables, _hypotheses, plan
+from hbm.tables import host_rng, log_dirichlet_draws
+
+#: The checkpoints of a grasp's counts, as fractions of its valid samples: consecutive ones differ
+#: by a factor 2, so every sample's posterior has a component no more than twice as wide.
+FRACTIONS = (1 / 4, 1 / 2, 1.0)
+#: The shares of their expected counts that the open rows (a latent variable's and its
+#: children's) get, one set of components each. The latent values are uncertain, so the rows'
+#: posterior is wider than their expected counts say (a mixture over the latent sequences), and a
+#: proposal narrower than its target has weights of infinite variance. Measured (one seed each,
+#: 1,000 draws a grasp): 0.75 kept the most effective draws on a hierarchical posterior of the
+#: demo (97 at the median grasp's last sample, against 83 with 1.0 and 82 with both 0.5 and 1.0)
+#: and as many as both on a rig whose latent phase is poorly identified; one scale costs half
+#: the components of two. The closed rows' counts are exact.
+OPEN_COUNTS = (0.75,)
+#: Share of a grasp's draws from the prior itself (defensive importance sampling).
+DEFENSIVE = 0.1
+#: Components of a grasp's mixture with less than this share of its largest are left out of it.
+PRUNE = 1e-3
+#: Draws x grasps x components x counted entries in one call of the log-ratio kernel (memory).
+RATIO_BUDGET = 1 << 23
+
+
+@dataclass(frozen=True)
+class Mixture:
+    """Each grasp's fitted mixture (:func:`fit`): ``counts[table]`` ``(grasps, K, *shape)`` the
+    pseudo-counts component ``k`` adds to every draw's concentrations (component 0 the prior
+    itself: none; only the tables some component counts are listed), ``log_share`` ``(grasps,
+    K)`` the components' log shares (``-inf`` for padding)."""
+
+    tables: DirichletTables
+    counts: dict
+    log_share: np.ndarray
+
+    def sample(self, key: jax.Array, n: int, dtype=np.float32, with_components: bool = False):
+        """``n`` draws for every grasp: ``({name: (n, grasps, *shape)}, (n, grasps))``, the
+        draws and their log weights ``log p(tables | c) - log q_g(tables | c)``; with
+        ``with_components`` also ``(n, grasps)`` each draw's component ``c`` of :attr:`tables`,
+        between the two. Draw ``i`` is of component ``i * D // n`` (every component alike when
+        ``n >= D``: ``i mod D``) for every grasp, as the prior's own draws spread over them."""
+        n = int(n)
+        if n < 1:
+            raise ValueError(f"n_draws must be >= 1, got {n}")
+        network, tables = self.tables.network, self.tables
+        n_g = self.log_share.shape[0]
+        rng = host_rng(key)
+        d = tables.n_components
+        comps = np.broadcast_to(((np.arange(n) * d) // n if n < d else np.arange(n) % d)[:, None], (n, n_g))
+        cum = np.cumsum(np.exp(self.log_share), axis=1)
+        pick = (rng.random((n, n_g, 1)) * cum[None, :, -1:] > cum[None]).sum(-1)   # (n, grasps): q_g's component
+        pick = np.minimum(pick, cum.shape[1] - 1)
+        out, logs = {}, {}
+        for name in network.names:
+            a = tables.concentration[name][comps]                                  # (n, grasps, *shape)
+            c = self.counts.get(name)
+            conc = a + c[np.arange(n_g)[None], pick] if c is not None else a
+            lt = log_dirichlet_draws(rng, conc)
+            out[name] = np.maximum(np.exp(lt).astype(dtype), np.finfo(dtype).tiny)
+            if c is not None:
+                logs[name] = lt
+        ratio = _log_ratio(network, tables, comps, self.counts, logs, self.log_share, n, n_g)
+        return (out, comps, ratio) if with_components else (out, ratio)
+
+
+def fit(tables: DirichletTables, evidence: Mapping[str, object], query: Sequence[str], mask=None) -> Mixture:
+    """The mixture fitted to each grasp (see the module's docstring).
+
+    Args:
+        tables: the table distribution the draws stand for (its components and concentrations).
+        evidence: ``{name: codes}``, sample-level ``(grasps, time)``, trial-level ``(grasps,)``.
+        query: the trial-level variables the answers are about (with the unobserved trial-level
+            variables, the hypotheses).
+        mask: optional boolean ``(grasps, time)``: the valid samples.
+
+    Raises:
+        ValueError: evidence not of one batch axis of grasps, or no sample-level evidence.
+    """
+    network = tables.network
+    query = infer._check_names(network, evidence, query)
+    ev = {k: np.asarray(infer._check_codes(network, k, e)) for k, e in evidence.items()}
+    p = plan(network, ev, query)
+    sample_ev = [k for k in p.evidence if network.plate(k) == "sample"]
+    if not sample_ev:
+        raise ValueError("fitted table draws need sample-level evidence (the time axis)")
+    full = tuple(np.broadcast_shapes(*(ev[k].shape for k in sample_ev)))
+    if len(full) != 2:
+        raise ValueError(f"fitted table draws take evidence of shape (grasps, time); the sample-level evidence "
+                         f"broadcasts to {full}")
+    valid = np.ones(full, bool) if mask is None else np.broadcast_to(np.asarray(mask, bool), full)
+    flat = {}
+    for k in p.evidence:
+        e = ev[k]
+        if network.plate(k) == "trial" and e.ndim == 1:
+            e = e[:, None]
+        flat[k] = np.broadcast_to(e, full)
+    return Mixture(tables, *_prune(*_components(network, p, tables, flat, valid)))
+
+
+def draws(tables: DirichletTables, evidence: Mapping[str, object], query: Sequence[str], *, key: jax.Array,
+          n_draws: int, mask=None, dtype=np.float32) -> tuple[dict, np.ndarray]:
+    """``n_draws`` table draws for each grasp from the mixture fitted to it (:func:`fit`), and
+    their log weights against ``tables``: ``({name: (n_draws, grasps, *shape)}, (n_draws,
+    grasps) float64)`` -- :func:`hbm.infer.predictive`'s ``per_trial`` draws and ``log_weights``.
+
+    Raises:
+        ValueError: as :func:`fit`, or ``n_draws`` < 1.
+    """
+    if int(n_draws) < 1:
+        raise ValueError(f"n_draws must be >= 1, got {n_draws}")
+    return fit(tables, evidence, query, mask).sample(key, n_draws, dtype)
+
+
+def _components(network, p, tables: DirichletTables, ev: Mapping, valid: np.ndarray) -> tuple[dict, np.ndarray]:
+    """The mixture's counts ``{table: (grasps, K, *shape)}`` for the tables some component counts
+    (component 0 the prior: none) and the components' log shares ``(grasps, K)``."""
+    n_g, t = valid.shape
+    hyp = p.hyp
+    _, hcfg = _hypotheses(network, hyp)
+    n_h = len(hcfg)
+    mean = {k: np.asarray(m.mean(0), np.float32) for k, m in tables.mean().items()}
+    nv = valid.sum(1)
+    # the checkpoints: the index of the ceil(f * valid)-th valid sample of each grasp
+    order = np.cumsum(valid, axis=1)                                                # valid samples so far
+    at = np.zeros((len(FRACTIONS), n_g), np.int64)
+    for j, f in enumerate(FRACTIONS):
+        want = np.maximum(1, np.ceil(f * nv)).astype(np.int64)
+        at[j] = np.argmax(order >= want[:, None], axis=1)
+    if hyp:
+        post = infer.filter(network, mean, {k: ev[k] for k in p.evidence}, hyp, semantics="trial", mask=valid,
+                            on_impossible="nan")
+        post = np.asarray(post, np.float64).reshape(n_g, t, n_h)
+        post = np.where(np.isfinite(post), post, 1.0 / n_h)
+    else:
+        post = np.ones((n_g, t, 1))
+    pi = post[np.arange(n_g)[None], at]                                            # (J, grasps, H)
+    pi = pi / pi.sum(-1, keepdims=True)
+    n_j, n_s = len(FRACTIONS), len(OPEN_COUNTS)
+    per_scale = pi.transpose(1, 0, 2)[:, :, None]                                   # (grasps, J, 1, H)
+    share = np.concatenate([np.full((n_g, 1), DEFENSIVE), (1 - DEFENSIVE) / (n_j * n_s) * np.broadcast_to(
+        per_scale, (n_g, n_j, n_s, n_h)).reshape(n_g, -1)], axis=1)
+    counts = {}
+    none = nv == 0
+    for name in p.trial:
+        c = np.zeros((n_g, n_h) + network.table_shape(name))
+        idx = []
+        for v in network.parents(name) + (name,):
+            if v in hyp:
+                idx.append(np.broadcast_to(hcfg[:, hyp.index(v)][None], (n_g, n_h)))
+            else:
+                idx.append(np.broadcast_to(ev[v][:, :1], (n_g, n_h)))
+        c[(np.arange(n_g)[:, None], np.arange(n_h)[None]) + tuple(idx)] = 1.0
+        counts[name] = np.broadcast_to(c[:, None], (n_g, n_j) + c.shape[1:])
+    rows = {k: e.reshape(-1) for k, e in ev.items()}
+    g_idx = np.broadcast_to(np.arange(n_g)[:, None], (n_g, t))
+    for name in p.closed + p.open:
+        fam = network.parents(name) + (name,)
+        latent = tuple(v for v in fam if v not in ev and network.plate(v) == "sample")
+        joint = np.asarray(infer.posterior(network, mean, rows, hyp + latent), np.float64)
+        joint = joint.reshape((n_g, t, n_h) + joint.shape[1 + len(hyp):])
+        lat_axes = tuple(range(3, joint.ndim))
+        cond = joint / np.maximum(joint.sum(axis=lat_axes, keepdims=True), 1e-300)   # P(latent | h, sample)
+        cond = cond * valid.reshape((n_g, t) + (1,) * (cond.ndim - 2))
+        per = np.zeros((n_g, t, n_h) + network.table_shape(name))
+        for h in range(n_h):
+            val = dict(zip(hyp, hcfg[h]))
+            for cfg in itertools.product(*(range(network[v].card) for v in latent)):
+                val.update(zip(latent, cfg))
+                idx = tuple(np.full((n_g, t), val[v]) if v in val else ev[v] for v in fam)
+                np.add.at(per, (g_idx, np.broadcast_to(np.arange(t), (n_g, t)), np.full((n_g, t), h)) + idx,
+                          cond[(slice(None), slice(None), h) + cfg])
+        cum = np.cumsum(per, axis=1)
+        c = cum[np.arange(n_g)[:, None], at.T]                                     # (grasps, J, H, *shape)
+        c[none] = 0.0
+        counts[name] = c
+    k_tot = 1 + n_j * n_s * n_h
+    out = {}
+    for name, c in counts.items():
+        scale = np.asarray(OPEN_COUNTS if name in p.open else (1.0,) * n_s).reshape(1, 1, n_s, 1, *(1,) * (c.ndim - 3))
+        full = np.zeros((n_g, k_tot) + network.table_shape(name))
+        full[:, 1:] = (c[:, :, None] * scale).reshape((n_g, n_j * n_s * n_h) + network.table_shape(name))
+        out[name] = full
+    with np.errstate(divide="ignore"):   # a hypothesis the mean tables rule out: no share
+        return out, np.log(share)
+
+
+def _prune(counts: dict, log_share: np.ndarray) -> tuple[dict, np.ndarray]:
+    """The components of each grasp's mixture whose share is at least :data:`PRUNE` (the prior's
+    always is), first in order of share; the mixture is then of those alone (its shares
+    renormalised), padded to one number of components with share zero."""
+    share = np.exp(log_share)
+    share = np.where(share >= PRUNE * share.max(1, keepdims=True), share, 0.0)
+    order = np.argsort(-share, axis=1, kind="stable")
+    k = int((share > 0).sum(1).max())
+    order = order[:, :k]
+    share = np.take_along_axis(share, order, axis=1)
+    g = np.arange(share.shape[0])[:, None]
+    with np.errstate(divide="ignore"):
+        return {n: c[g, order] for n, c in counts.items()}, np.log(share / share.sum(1, keepdims=True))
+
+
+def _log_ratio(network, tables: DirichletTables, comps: np.ndarray, counts: Mapping, logs: Mapping,
+               log_share: np.ndarray, n: int, n_g: int) -> np.ndarray:
+    """``log p(tables | c) - log q_g(tables | c)`` of every draw ``(n, grasps)``: minus the
+    log-sum over the components of their share times ``Dir(a_c + n_k) / Dir(a_c)`` at the draw,
+    evaluated on the entries and rows some component counts (every other one cancels)."""
+    names = [k for k in network.names if k in counts]
+    if not names:
+        return np.zeros((n, n_g))
+    k_tot = log_share.shape[1]
+    # flat entries and rows of the counted tables
+    cnt = np.concatenate([counts[k].reshape(n_g, k_tot, -1) for k in names], axis=2)           # (G, K, E)
+    lt = np.concatenate([logs[k].reshape(n, n_g, -1) for k in names], axis=2)                # (n, G, E)
+    al = np.concatenate([tables.concentration[k][comps].reshape(n, n_g, -1) for k in names], axis=2)  # (n, G, E)
+    row_of, off = [], 0
+    for k in names:
+        shape = network.table_shape(k)
+        r = int(np.prod(shape[:-1], dtype=int))
+        row_of.append(off + np.repeat(np.arange(r), shape[-1]))
+        off += r
+    row_of = np.concatenate(row_of)
+    n_row = np.zeros((n_g, k_tot, off))
+    np.add.at(n_row, (slice(None), slice(None), row_of), cnt)
+    a_row = np.zeros((n, n_g, off))
+    np.add.at(a_row, (slice(None), slice(None), row_of), al)
+    ent, n_ent = _sparse(cnt)
+    row, n_rw = _sparse(n_row)
+    per = max(1, RATIO_BUDGET // max(1, n_g * k_tot * max(ent.shape[-1], row.shape[-1])))
+    out = np.empty((n, n_g))
+    fixed = tuple(jnp.asarray(x, jnp.float32 if x.dtype.kind == "f" else jnp.int32)
+                  for x in (ent, n_ent, row, n_rw, log_share))
+    for s in range(0, n, per):
+        e = min(n, s + per)
+        out[s:e] = np.asarray(_ratio_kernel(jnp.asarray(lt[s:e], jnp.float32), jnp.asarray(al[s:e], jnp.float32),
+                                            jnp.asarray(a_row[s:e], jnp.float32), *fixed))
+    return out
+
+
+def _sparse(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The positive entries of ``x`` ``(G, K, E)`` along its last axis: their indices and values
+    ``(G, K, M)``, padded with index 0 and value 0 (whose terms are exactly zero)."""
+    pos = x > 0
+    m = max(1, int(pos.sum(-1).max()))
+    order = np.argsort(~pos, axis=-1, kind="stable")[..., :m]
+    vals = np.take_along_axis(x, order, axis=-1)
+    keep = np.take_along_axis(pos, order, axis=-1)
+    return np.where(keep, order, 0), np.where(keep, vals, 0.0)
+
+
+@jax.jit
+def _ratio_kernel(lt, alpha, a_row, ent, n_ent, row, n_row, log_share):
+    """Float32 (an entry's term, ``lgamma(a + n) - lgamma(a)`` for up to ~100 counts, is a few
+    hundred, so it is rounded by ~3e-5; a log weight by ~1e-4, which changes a weight by that
+    fraction -- far below the Monte Carlo error it serves). float64 was 3.5 times slower."""
+    from jax.scipy.special import gammaln, logsumexp
+
+    g = jnp.arange(lt.shape[1])[:, None, None]
+    lg_a, lg_r = gammaln(alpha), gammaln(a_row)        # once per draw, not per component
+    a = alpha[:, g, ent]
+    d = jnp.where(n_ent > 0, n_ent * lt[:, g, ent] - gammaln(a + n_ent) + lg_a[:, g, ent], 0.0).sum(-1)
+    d = d + jnp.where(n_row > 0, gammaln(a_row[:, g, row] + n_row) - lg_r[:, g, row], 0.0).sum(-1)
+    return -logsumexp(log_share[None] + d, axis=-1)
