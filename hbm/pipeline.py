@@ -253,7 +253,7 @@ def _floored(t: np.ndarray) -> np.ndarray:
 
 def answers(network, tables, evidence, targets, semantics, mask, key: jax.Array, n_draws: int,
             want_draws: bool = False, temper: float | None = None,
-            target_se: float | None = None, devices=None) -> tuple[dict, object]:
+            target_se: float | None = None, devices=None, fitted_draws: int | None = None) -> tuple[dict, object]:
     """``({semantics: Predictive}, draws)``: the answers of one table distribution.
 
     :class:`hbm.collapsed.DirichletTables` answer the trial semantics with the collapsed
@@ -262,9 +262,12 @@ def answers(network, tables, evidence, targets, semantics, mask, key: jax.Array,
     also the rows read by observed lags, else ``n_draws`` weighted draws); the paper semantics,
     tempered trial answers (``temper`` < 1, ``n_draws`` Dirichlet draws) and table draws go
     through :func:`hbm.infer.predictive`. ``target_se``: the collapsed predictive's adaptive
-    budget (:func:`hbm.collapsed.predictive`). ``devices``: split the grasps over several
-    devices (:mod:`hbm.shard`; the answers do not depend on it beyond rounding). The draws used
-    (or drawn for the caller with ``want_draws``; else None) are returned too."""
+    budget (:func:`hbm.collapsed.predictive`). ``fitted_draws``: the paper semantics instead
+    from that many draws per grasp of a mixture fitted to it (:mod:`hbm.proposal`), weighed
+    against ``tables`` -- for a new subject, whose prior draws the grasp soon outgrows.
+    ``devices``: split the grasps over several devices (:mod:`hbm.shard`; the answers do not
+    depend on it beyond rounding). The draws used (or drawn for the caller with ``want_draws``;
+    else None) are returned too: ``n_draws`` from ``tables``, not the fitted ones."""
     from hbm import collapsed
 
     k_c, k_d = jax.random.split(key)
@@ -276,14 +279,34 @@ def answers(network, tables, evidence, targets, semantics, mask, key: jax.Array,
                          devices=None if few else devices), tables
     out = {}
     collapse = "trial" in semantics and temper is None
-    rest = tuple(s for s in semantics if not (collapse and s == "trial"))
+    fitted = fitted_draws is not None and "paper" in semantics
+    rest = tuple(s for s in semantics if not (collapse and s == "trial") and not (fitted and s == "paper"))
     draws = tables.sample(k_d, n_draws) if rest or want_draws else None
     if collapse:
         out["trial"] = collapsed.predictive(tables, evidence, targets, key=k_c, n_draws=n_draws, mask=mask,
                                             target_se=target_se, devices=devices)
+    if fitted:
+        from hbm import infer, proposal
+
+        fd, log_w = proposal.draws(tables, evidence, targets, key=jax.random.fold_in(k_d, 1),
+                                   n_draws=int(fitted_draws), mask=mask)
+        out["paper"] = infer.predictive(network, fd, evidence, targets, semantics="paper", mask=mask,
+                                        log_weights=log_w, per_trial=True)
     if rest:
         out.update(_weighted(network, draws, evidence, targets, rest, mask, temper, devices=devices))
     return {s: out[s] for s in semantics}, draws
+
+
+def _fitted(study: Study, hierarchical: bool, dist) -> int | None:
+    """The paper answers' draws per grasp from a mixture fitted to it (:mod:`hbm.proposal`):
+    ``new_subject_paper_draws`` for a hierarchical prior's new subject (Dirichlet rows), else
+    None (shared draws of the posterior, which a grasp changes little: on a conjugate posterior
+    of five training subjects 400 shared draws kept an effective 299, docs/architecture.md)."""
+    from hbm import collapsed
+
+    if not hierarchical or not isinstance(dist, collapsed.DirichletTables):
+        return None
+    return study.setting("new_subject_paper_draws")
 
 
 def _rerun_note(pred, base: int) -> str:
@@ -598,7 +621,8 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
                 warnings.simplefilter("always", UserWarning)
                 preds, draws = answers(net, dist, ev, targets, study.semantics, qmask, k_answer, n_ans,
                                        want_draws=on_fold is not None or bool(rows), temper=tau,
-                                       target_se=study.setting("target_se"), devices=devices)
+                                       target_se=study.setting("target_se"), devices=devices,
+                                       fitted_draws=_fitted(study, prior_of[p].hierarchical, dist))
             _name_answer_warnings(w_ans, f"prior {p}, fold {name!r}", caught, say)
             for sem, pr in preds.items():
                 probs[(p, sem)][test] = pr.mean
@@ -674,7 +698,8 @@ def run(study: Study, dataset, key: jax.Array, *, priors: Sequence[str] | None =
         if not np.all(np.isfinite(a[mask_all.any(axis=1)])):
             raise FloatingPointError(f"answers of {k} are not finite; this is a bug, please report it")
     settings = {"priors": list(priors), "folds": study.folds.to_dict(),
-                **{k: study.setting(k) for k in ("n_draws", "new_subject_draws", "oracle_draws", "target_se",
+                **{k: study.setting(k) for k in ("n_draws", "new_subject_draws", "new_subject_paper_draws",
+                                                 "oracle_draws", "target_se",
                                                  "oracle_target_se", "num_warmup",
                                                  "num_samples", "num_chains", "temper", "temper_grid")}}
     settings["devices"] = 1 if devices is None else len(devices)   # where the queries ran (not what they answer)
@@ -1347,7 +1372,8 @@ def classify(study: Study, posterior, fs, key: jax.Array, n_draws: int | None = 
                         "only the posterior: set temper to a number in the study file (a run's metrics.json has the "
                         "exponents its folds chose under settings.tempering)")
     preds, _ = answers(study.network, dist, ev, study.targets, study.semantics, mask, key, n, temper=tau,
-                       target_se=study.setting("target_se"), devices=devices)
+                       target_se=study.setting("target_se"), devices=devices,
+                       fitted_draws=_fitted(study, hier, dist))
     probs = {(name, sem): np.asarray(p.mean) for sem, p in preds.items()}
     first = next(iter(preds.values()))
     import dataclasses

@@ -25,7 +25,9 @@ has these parts; ``docs/studies.md`` has complete examples and :func:`paper` /
                [...]}``
 ``priors``     names from :data:`hbm.fit.PRIORS`
 ``semantics``  ``["trial"]`` and/or ``"paper"`` (:func:`hbm.infer.filter`)
-``inference``  ``n_draws``, ``new_subject_draws``, ``num_warmup``, ``num_samples``, ``num_chains``,
+``inference``  ``n_draws``, ``new_subject_draws``, ``new_subject_paper_draws`` (the paper
+               semantics' draws per grasp for a new subject, from a mixture fitted to the grasp,
+               :mod:`hbm.proposal`), ``num_warmup``, ``num_samples``, ``num_chains``,
                ``bootstrap``, ``bins``, ``threshold``, ``temper`` (a likelihood exponent per sample
                in (0, 1] for the trial semantics, or ``"auto"``: chosen in each fold from
                ``temper_grid`` by leaving one training subject out), ``target_se`` and
@@ -67,7 +69,7 @@ SHIPPED_NETWORKS = {"eq1": eq1, "eq1_dynamic": eq1_dynamic, "force_velocity": fo
                     "five_fingers": five_fingers}
 FOLD_KINDS = ("loso", "leave_label_out", "kfold", "given")
 SEMANTICS = ("trial", "paper")
-INFERENCE_DEFAULTS = {"n_draws": 400, "new_subject_draws": 4000, "oracle_draws": 4000, "num_warmup": 300, "num_samples": 250,
+INFERENCE_DEFAULTS = {"n_draws": 400, "new_subject_draws": 4000, "new_subject_paper_draws": 1000, "oracle_draws": 4000, "num_warmup": 300, "num_samples": 250,
                       "num_chains": 4, "bootstrap": 1000, "bins": 10, "threshold": 0.9, "em_iterations": 300,
                       "latent_method": "em", "temper": 1.0, "target_se": None, "oracle_target_se": None,
                       "temper_grid": [1.0, 0.5, 0.3, 0.2, 0.1, 0.05, 0.03, 0.02, 0.01]}
@@ -287,7 +289,7 @@ class Study:
         if unknown:
             self._fail("inference", f"unknown setting(s) {unknown}; known: {sorted(INFERENCE_DEFAULTS)}")
         for k, v in self.inference.items():
-            if k in ("bins", "n_draws", "new_subject_draws", "oracle_draws", "num_samples", "num_chains", "bootstrap",
+            if k in ("bins", "n_draws", "new_subject_draws", "new_subject_paper_draws", "oracle_draws", "num_samples", "num_chains", "bootstrap",
                      "em_iterations"):
                 if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                     self._fail("inference", f"{k} must be an integer >= 1, got {v!r}")

@@ -277,6 +277,8 @@ def _flex_dict():
     (lambda d: d["features"]["thumb"].update(source="glove"), "\\[features\\] feature 'thumb': source stream 'glove' is not in the rig"),
     (lambda d: d.update(folds={"kind": "leave_label_out"}), "\\[folds\\] kind 'leave_label_out' needs label"),
     (lambda d: d.update(inference={"n_draws": 0}), "\\[inference\\] n_draws must be an integer >= 1"),
+    (lambda d: d.update(inference={"new_subject_paper_draws": 2.5}),
+     "\\[inference\\] new_subject_paper_draws must be an integer >= 1"),
     (lambda d: d.update(inference={"temper": 0}), "\\[inference\\] temper must be a number in \\(0, 1\\]"),
     (lambda d: d.update(inference={"target_se": 0}), "\\[inference\\] target_se must be a number in \\(0, 1\\)"),
     (lambda d: d.update(inference={"oracle_target_se": "small"}),
