@@ -93,3 +93,16 @@ def test_scaling_benchmarks_tiny():
     assert all(row["max_diff"] < 1e-5 for x in r["results"] for row in x["rows"].values())
     r = out_of_core.main(["--trials", "40", "--seconds", "1", "--chunk", "16"])
     assert r["write"]["trials"] == 40 and r["max_diff"] == 0.0
+
+
+def test_paper_new_subject_benchmark_tiny():
+    from benchmarks import paper_new_subject
+
+    r = paper_new_subject.main(["--shared", "64", "--fitted", "16", "--components", "4", "--repeats", "1",
+                                "--grasps", "4"])
+    assert r["grasps"] == 4 and set(r["rows"]) == {"oracle", "mixture"}
+    for res in r["rows"].values():
+        for way in ("shared", "fitted"):
+            x = res[way]
+            assert x["warm_s"] > 0 and 0 < x["se_last_median"] < 1 and x["ess_last_median"] >= 1
+        assert np.isfinite(res["agreement"]["z_q99"])
