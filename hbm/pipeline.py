@@ -286,12 +286,10 @@ def answers(network, tables, evidence, targets, semantics, mask, key: jax.Array,
         out["trial"] = collapsed.predictive(tables, evidence, targets, key=k_c, n_draws=n_draws, mask=mask,
                                             target_se=target_se, devices=devices)
     if fitted:
-        from hbm import infer, proposal
+        from hbm import proposal
 
-        fd, log_w = proposal.draws(tables, evidence, targets, key=jax.random.fold_in(k_d, 1),
-                                   n_draws=int(fitted_draws), mask=mask)
-        out["paper"] = infer.predictive(network, fd, evidence, targets, semantics="paper", mask=mask,
-                                        log_weights=log_w, per_trial=True)
+        out["paper"] = proposal.predictive(tables, evidence, targets, key=jax.random.fold_in(k_d, 1),
+                                           n_draws=int(fitted_draws), mask=mask)
     if rest:
         out.update(_weighted(network, draws, evidence, targets, rest, mask, temper, devices=devices))
     return {s: out[s] for s in semantics}, draws

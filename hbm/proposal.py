@@ -71,6 +71,8 @@ OPEN_COUNTS = (0.75,)
 DEFENSIVE = 0.1
 #: Components of a grasp's mixture with less than this share of its largest are left out of it.
 PRUNE = 1e-3
+#: Grasps answered at once by :func:`predictive` (its draws' memory: draws x grasps x table entries).
+GRASP_BLOCK = 64
 #: Draws x grasps x components x counted entries in one call of the log-ratio kernel (memory).
 RATIO_BUDGET = 1 << 23
 
@@ -162,6 +164,46 @@ def draws(tables: DirichletTables, evidence: Mapping[str, object], query: Sequen
     if int(n_draws) < 1:
         raise ValueError(f"n_draws must be >= 1, got {n_draws}")
     return fit(tables, evidence, query, mask).sample(key, n_draws, dtype)
+
+
+def predictive(tables: DirichletTables, evidence: Mapping[str, object], query: Sequence[str], *,
+               key: jax.Array, n_draws: int, mask=None, block: int | None = None) -> infer.Predictive:
+    """The paper semantics' posterior predictive of every grasp from ``n_draws`` draws fitted to
+    it (:func:`draws`, :func:`hbm.infer.predictive` with ``log_weights`` and ``per_trial``),
+    ``block`` grasps at a time (default :data:`GRASP_BLOCK`), so that memory does not grow with
+    the number of grasps. The first block's draws are those of ``key``, block ``b``'s of
+    ``fold_in(key, b)``.
+
+    Raises:
+        ValueError: as :func:`fit`, or ``n_draws`` < 1.
+    """
+    network = tables.network
+    if int(n_draws) < 1:
+        raise ValueError(f"n_draws must be >= 1, got {n_draws}")
+    query = infer._check_names(network, evidence, query)
+    sample = [np.shape(e) for k, e in evidence.items() if k in network and network.plate(k) == "sample"]
+    full = tuple(np.broadcast_shapes(*sample)) if sample else ()
+    if len(full) != 2:
+        raise ValueError(f"fitted table draws take evidence of shape (grasps, time); the sample-level evidence "
+                         f"broadcasts to {full}")
+    n_g = full[0]
+    ev = {k: np.broadcast_to(np.asarray(e), full if np.ndim(e) == 2 or network.plate(k) == "sample" else (n_g,))
+          for k, e in evidence.items()}
+    valid = None if mask is None else np.broadcast_to(np.asarray(mask), full)
+    step = max(1, int(block or GRASP_BLOCK))
+    parts = []
+    for b, s in enumerate(range(0, n_g, step)):
+        rows = slice(s, min(n_g, s + step))
+        ev_b = {k: e[rows] for k, e in ev.items()}
+        m_b = None if valid is None else valid[rows]
+        d, log_w = draws(tables, ev_b, query, key=key if b == 0 else jax.random.fold_in(key, b), n_draws=n_draws,
+                         mask=m_b)
+        parts.append(infer.predictive(network, d, ev_b, query, semantics="paper", mask=m_b, log_weights=log_w,
+                                      per_trial=True))
+    if len(parts) == 1:
+        return parts[0]
+    return infer.Predictive(*(np.concatenate([np.asarray(getattr(x, f)) for x in parts]) for f in ("mean", "ess")),
+                            se=np.concatenate([np.asarray(x.se) for x in parts]))
 
 
 def _components(network, p, tables: DirichletTables, ev: Mapping, valid: np.ndarray) -> tuple[dict, np.ndarray]:

@@ -200,3 +200,22 @@ def test_the_pipeline_answers_a_new_subject_paper_semantics_from_fitted_draws(rn
     assert not np.allclose(fitted["paper"].mean, plain["paper"].mean)
     se = np.sqrt(np.asarray(fitted["paper"].se, np.float64) ** 2 + np.asarray(plain["paper"].se, np.float64) ** 2)
     assert np.max(np.abs(np.asarray(fitted["paper"].mean) - np.asarray(plain["paper"].mean)) / np.maximum(se, 1e-6)) < 5
+
+
+def test_fitted_answers_go_block_by_block_of_grasps(rng, key):
+    """proposal.predictive answers the grasps ``block`` at a time (memory bounded whatever
+    their number): block b's answers are those of its grasps alone on ``fold_in(key, b)``."""
+    net = _rig()
+    dist = _new_subject(net, rng, components=3, kappa=20.0, spread=300.0)
+    ev = _grasps(net, dist, key, 5, 12)
+    mask = np.ones((5, 12), bool)
+    mask[4, 7:] = False
+    k = jax.random.fold_in(key, 9)
+    whole = proposal.predictive(dist, ev, QUERY, key=k, n_draws=200, mask=mask, block=2)
+    assert whole.mean.shape == (5, 12, 3, 2) and whole.se.shape == whole.mean.shape and whole.ess.shape == (5, 12)
+    first = proposal.predictive(dist, {n: e[:2] for n, e in ev.items()}, QUERY, key=k, n_draws=200, mask=mask[:2])
+    last = proposal.predictive(dist, {n: e[4:] for n, e in ev.items()}, QUERY, key=jax.random.fold_in(k, 2),
+                               n_draws=200, mask=mask[4:])
+    np.testing.assert_array_equal(whole.mean[:2], first.mean)
+    np.testing.assert_array_equal(whole.mean[4:], last.mean)
+    np.testing.assert_array_equal(whole.se[4:], last.se)
