@@ -1048,15 +1048,33 @@ def _weighting_evidence(network: Network, evidence: Mapping, query) -> dict:
 _LOG_WEIGHTS = ("log_weights",)
 
 
-def _per_trial_shapes(network: Network, draws: Mapping, evidence: Mapping, keep_draws: bool) -> None:
+def _batch_time(network: Network, evidence: Mapping, mask) -> tuple:
+    """``(*batch, time)`` of evidence and mask together, as :func:`filter` lays them out (a
+    trial-level array one axis short of the sample-level ones is ``(*batch,)``); ``()`` where
+    they do not broadcast (the filter names that)."""
+    sample = [np.shape(e) for n, e in evidence.items() if n in network and network.plate(n) == "sample"]
+    try:
+        full = np.broadcast_shapes(*sample) if sample else ()
+        shapes = [full]
+        for n, e in evidence.items():
+            if n in network and network.plate(n) == "trial":
+                sh = np.shape(e)
+                shapes.append(sh + (1,) if len(sh) == len(full) - 1 else sh)
+        if mask is not None:
+            shapes.append(np.shape(mask))
+        return tuple(np.broadcast_shapes(*shapes))
+    except ValueError:
+        return ()
+
+
+def _per_trial_shapes(network: Network, draws: Mapping, evidence: Mapping, keep_draws: bool, mask=None) -> None:
     """Raise unless per-trial draws ``(n_draws, trials, *shape)`` fit evidence ``(trials, time)``."""
     if keep_draws:
         raise ValueError("per_trial draws cannot be kept (keep_draws): each trial has its own")
-    sample = [np.shape(e) for n, e in evidence.items() if n in network and network.plate(n) == "sample"]
-    full = np.broadcast_shapes(*sample) if sample else ()
+    full = _batch_time(network, evidence, mask)
     if len(full) != 2:
-        raise ValueError(f"per_trial draws take evidence of one batch axis, (trials, time); the sample-level "
-                         f"evidence broadcasts to {tuple(full)}")
+        raise ValueError(f"per_trial draws take evidence of one batch axis, (trials, time); evidence and mask "
+                         f"broadcast to {tuple(full)}")
     for n in network.names:
         if n not in draws:
             continue
@@ -1331,14 +1349,19 @@ def predictive(network: Network, draws, evidence: Mapping[str, object], query=("
         weighted as above; the plate model's weights computed once for both by default).
     """
     if per_trial:
-        _per_trial_shapes(network, draws, evidence, keep_draws)
+        _per_trial_shapes(network, draws, evidence, keep_draws, mask)
     _, n_draws = _check_tables(network, {n: np.asarray(t)[:, 0] for n, t in draws.items()} if per_trial else draws)
     if n_draws is None:
         raise ValueError("predictive needs table draws with a leading draw axis (n_draws, ...)")
     if log_weights is not None:
         log_weights = np.asarray(log_weights, np.float64)
         lead = (n_draws,) + ((next(iter(draws.values())).shape[1],) if per_trial else ())
-        if log_weights.shape[:1] != (n_draws,) or (per_trial and log_weights.shape != lead):
+        batch = _batch_time(network, evidence, mask)[:-1]
+        try:
+            fits = log_weights.ndim == 1 or np.broadcast_shapes(log_weights.shape[1:], batch) == tuple(batch)
+        except ValueError:
+            fits = False
+        if log_weights.shape[:1] != (n_draws,) or not fits or (per_trial and log_weights.shape != lead):
             raise ValueError(f"log_weights has shape {log_weights.shape}; it needs one per draw, {lead}"
                              f"{'' if per_trial else ' or (n_draws, *batch)'}")
         if np.isnan(log_weights).any() or np.isposinf(log_weights).any():

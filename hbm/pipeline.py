@@ -264,7 +264,8 @@ def answers(network, tables, evidence, targets, semantics, mask, key: jax.Array,
     through :func:`hbm.infer.predictive`. ``target_se``: the collapsed predictive's adaptive
     budget (:func:`hbm.collapsed.predictive`). ``fitted_draws``: the paper semantics instead
     from that many draws per grasp of a mixture fitted to it (:mod:`hbm.proposal`), weighed
-    against ``tables`` -- for a new subject, whose prior draws the grasp soon outgrows.
+    against ``tables`` -- for a new subject, whose prior draws the grasp soon outgrows; they run
+    on one device.
     ``devices``: split the grasps over several devices (:mod:`hbm.shard`; the answers do not
     depend on it beyond rounding). The draws used (or drawn for the caller with ``want_draws``;
     else None) are returned too: ``n_draws`` from ``tables``, not the fitted ones."""

@@ -19,9 +19,10 @@ trial-level variables), the latent sample-level values filled in by their poster
 components' mean tables, with the open rows' counts scaled by each of :data:`OPEN_COUNTS` (``s``);
 ``pi_gh(t)`` is that posterior of the hypotheses. The checkpoints ``t_j`` are the fractions
 :data:`FRACTIONS` of the grasp's valid samples: the answer after sample ``t`` wants the posterior
-given samples ``1..t``, and the mixture has a component at most twice as wide as that posterior
-(in counts) for every ``t`` -- a proposal narrower than its target would give weights of infinite
-variance. The prior's share ``DEFENSIVE`` bounds every weight by ``1 / DEFENSIVE`` times the
+given samples ``1..t``, and from the first checkpoint on the mixture has a component at most
+twice as wide as that posterior (in counts), before it the prior -- a proposal narrower than its
+target would give weights of infinite variance. (The proposal reads the whole grasp, so an
+answer's draws depend on later samples too; each answer's estimate is still of its own target.) The prior's share ``DEFENSIVE`` bounds every weight by ``1 / DEFENSIVE`` times the
 likelihood. Components of a negligible share are left out (:data:`PRUNE`).
 
 A draw's log weight against its prior is ``log p(tables | c) - log q_g(tables | c)`` (returned
@@ -33,8 +34,8 @@ where the grasp's posterior is.
 
 Measured (docs/architecture.md, "The paper semantics of a new subject"): on the demo's
 hierarchical answers (seed 0) 1,000 fitted draws a grasp give a worst-cell standard error at
-the last sample of median 0.051 and 95% quantile 0.114, against 0.071 and 0.172 with 8,000 of
-the prior's draws shared by the grasps, at about the same time. Where a grasp barely moves its
+the last sample of median 0.052 and 95% quantile 0.118, against 0.071 and 0.172 with 8,000 of
+the prior's draws shared by the grasps, in less time (2.4-2.6 s against 3.6 s a fold). Where a grasp barely moves its
 prior (a conjugate posterior of five training subjects) they gain little, and where the
 components are unlike each other, nothing: the answers are then limited by how unevenly the
 components explain the grasp, which these draws (spread over the components as the prior's)
@@ -56,7 +57,7 @@ from hbm.collapsed import DirichletTables, _hypotheses, plan
 from hbm.tables import host_rng, log_dirichlet_draws
 
 #: The checkpoints of a grasp's counts, as fractions of its valid samples: consecutive ones differ
-#: by a factor 2, so every sample's posterior has a component no more than twice as wide.
+#: by a factor 2, so every later sample's posterior has a component no more than twice as wide.
 FRACTIONS = (1 / 4, 1 / 2, 1.0)
 #: The shares of their expected counts that the open rows (a latent variable's and its
 #: children's) get, one set of components each. The latent values are uncertain, so the rows'
@@ -80,8 +81,8 @@ RATIO_BUDGET = 1 << 23
 @dataclass(frozen=True)
 class Mixture:
     """Each grasp's fitted mixture (:func:`fit`): ``counts[table]`` ``(grasps, K, *shape)`` the
-    pseudo-counts component ``k`` adds to every draw's concentrations (component 0 the prior
-    itself: none; only the tables some component counts are listed), ``log_share`` ``(grasps,
+    pseudo-counts component ``k`` adds to every draw's concentrations (the prior itself, one of
+    them: none; only the tables some component counts are listed), ``log_share`` ``(grasps,
     K)`` the components' log shares (``-inf`` for padding)."""
 
     tables: DirichletTables
@@ -92,8 +93,10 @@ class Mixture:
         """``n`` draws for every grasp: ``({name: (n, grasps, *shape)}, (n, grasps))``, the
         draws and their log weights ``log p(tables | c) - log q_g(tables | c)``; with
         ``with_components`` also ``(n, grasps)`` each draw's component ``c`` of :attr:`tables`,
-        between the two. Draw ``i`` is of component ``i * D // n`` (every component alike when
-        ``n >= D``: ``i mod D``) for every grasp, as the prior's own draws spread over them."""
+        between the two. Draw ``i`` is of component ``i mod D`` for every grasp when ``n >= D``
+        (a component with one draw more than another weighs correspondingly less, so the
+        components count alike), else ``i * D // n``: ``n`` components evenly spaced, each once
+        (the mixture of those, as a posterior's ``n`` draws stand for it)."""
         n = int(n)
         if n < 1:
             raise ValueError(f"n_draws must be >= 1, got {n}")
@@ -115,6 +118,9 @@ class Mixture:
             if c is not None:
                 logs[name] = lt
         ratio = _log_ratio(network, tables, comps, self.counts, logs, self.log_share, n, n_g)
+        if n >= d and n % d:   # some components have one draw more: each draw weighs 1 / (D share_c)
+            per_comp = np.bincount(comps[:, 0], minlength=d)
+            ratio = ratio + np.log(n / (d * per_comp[comps[:, 0]]))[:, None]
         return (out, comps, ratio) if with_components else (out, ratio)
 
 
@@ -134,14 +140,10 @@ def fit(tables: DirichletTables, evidence: Mapping[str, object], query: Sequence
     network = tables.network
     query = infer._check_names(network, evidence, query)
     ev = {k: np.asarray(infer._check_codes(network, k, e)) for k, e in evidence.items()}
+    full = _grasps_time(network, ev, mask)
     p = plan(network, ev, query)
-    sample_ev = [k for k in p.evidence if network.plate(k) == "sample"]
-    if not sample_ev:
-        raise ValueError("fitted table draws need sample-level evidence (the time axis)")
-    full = tuple(np.broadcast_shapes(*(ev[k].shape for k in sample_ev)))
-    if len(full) != 2:
-        raise ValueError(f"fitted table draws take evidence of shape (grasps, time); the sample-level evidence "
-                         f"broadcasts to {full}")
+    if not any(network.plate(k) == "sample" for k in p.evidence):
+        raise ValueError("fitted table draws need sample-level evidence that can inform the query (the time axis)")
     valid = np.ones(full, bool) if mask is None else np.broadcast_to(np.asarray(mask, bool), full)
     flat = {}
     for k in p.evidence:
@@ -166,6 +168,25 @@ def draws(tables: DirichletTables, evidence: Mapping[str, object], query: Sequen
     return fit(tables, evidence, query, mask).sample(key, n_draws, dtype)
 
 
+def _grasps_time(network, evidence: Mapping, mask) -> tuple:
+    """``(grasps, time)`` of evidence and mask together (:func:`hbm.infer._batch_time`).
+
+    Raises:
+        ValueError: no sample-level evidence, shapes that do not broadcast, or not one batch axis.
+    """
+    if not any(k in network and network.plate(k) == "sample" for k in evidence):
+        raise ValueError("fitted table draws need sample-level evidence (the time axis)")
+    full = infer._batch_time(network, evidence, mask)
+    if not full:
+        raise ValueError("evidence and mask shapes do not broadcast to (grasps, time): "
+                         + ", ".join(f"{k}{tuple(np.shape(e))}" for k, e in evidence.items())
+                         + ("" if mask is None else f", mask{tuple(np.shape(mask))}"))
+    if len(full) != 2:
+        raise ValueError(f"fitted table draws take evidence of shape (grasps, time); evidence and mask "
+                         f"broadcast to {full}")
+    return full
+
+
 def predictive(tables: DirichletTables, evidence: Mapping[str, object], query: Sequence[str], *,
                key: jax.Array, n_draws: int, mask=None, block: int | None = None) -> infer.Predictive:
     """The paper semantics' posterior predictive of every grasp from ``n_draws`` draws fitted to
@@ -180,17 +201,17 @@ def predictive(tables: DirichletTables, evidence: Mapping[str, object], query: S
     network = tables.network
     if int(n_draws) < 1:
         raise ValueError(f"n_draws must be >= 1, got {n_draws}")
+    if block is not None and int(block) < 1:
+        raise ValueError(f"block must be >= 1 grasp, got {block}")
     query = infer._check_names(network, evidence, query)
-    sample = [np.shape(e) for k, e in evidence.items() if k in network and network.plate(k) == "sample"]
-    full = tuple(np.broadcast_shapes(*sample)) if sample else ()
-    if len(full) != 2:
-        raise ValueError(f"fitted table draws take evidence of shape (grasps, time); the sample-level evidence "
-                         f"broadcasts to {full}")
+    full = _grasps_time(network, evidence, mask)
     n_g = full[0]
+    if n_g == 0:
+        raise ValueError("no grasps to answer: the evidence's batch axis has length 0")
     ev = {k: np.broadcast_to(np.asarray(e), full if np.ndim(e) == 2 or network.plate(k) == "sample" else (n_g,))
           for k, e in evidence.items()}
     valid = None if mask is None else np.broadcast_to(np.asarray(mask), full)
-    step = max(1, int(block or GRASP_BLOCK))
+    step = int(block or GRASP_BLOCK)
     parts = []
     for b, s in enumerate(range(0, n_g, step)):
         rows = slice(s, min(n_g, s + step))
@@ -208,7 +229,8 @@ def predictive(tables: DirichletTables, evidence: Mapping[str, object], query: S
 
 def _components(network, p, tables: DirichletTables, ev: Mapping, valid: np.ndarray) -> tuple[dict, np.ndarray]:
     """The mixture's counts ``{table: (grasps, K, *shape)}`` for the tables some component counts
-    (component 0 the prior: none) and the components' log shares ``(grasps, K)``."""
+    (component 0 the prior: none; :func:`_prune` reorders them) and the components' log shares
+    ``(grasps, K)``."""
     n_g, t = valid.shape
     hyp = p.hyp
     _, hcfg = _hypotheses(network, hyp)
@@ -256,16 +278,18 @@ def _components(network, p, tables: DirichletTables, ev: Mapping, valid: np.ndar
         lat_axes = tuple(range(3, joint.ndim))
         cond = joint / np.maximum(joint.sum(axis=lat_axes, keepdims=True), 1e-300)   # P(latent | h, sample)
         cond = cond * valid.reshape((n_g, t) + (1,) * (cond.ndim - 2))
-        per = np.zeros((n_g, t, n_h) + network.table_shape(name))
+        # straight into the checkpoints' counts (grasps, J, H, *shape): a sample counts at every
+        # checkpoint at or after it (memory independent of the grasps' length)
+        c = np.zeros((n_g, n_j, n_h) + network.table_shape(name))
+        upto = np.arange(t)[None, None] <= at.T[:, :, None]                        # (grasps, J, time)
         for h in range(n_h):
             val = dict(zip(hyp, hcfg[h]))
             for cfg in itertools.product(*(range(network[v].card) for v in latent)):
                 val.update(zip(latent, cfg))
+                w = cond[(slice(None), slice(None), h) + cfg]                           # (grasps, time)
                 idx = tuple(np.full((n_g, t), val[v]) if v in val else ev[v] for v in fam)
-                np.add.at(per, (g_idx, np.broadcast_to(np.arange(t), (n_g, t)), np.full((n_g, t), h)) + idx,
-                          cond[(slice(None), slice(None), h) + cfg])
-        cum = np.cumsum(per, axis=1)
-        c = cum[np.arange(n_g)[:, None], at.T]                                     # (grasps, J, H, *shape)
+                for j in range(n_j):
+                    np.add.at(c, (g_idx, np.full((n_g, t), j), np.full((n_g, t), h)) + idx, w * upto[:, j])
         c[none] = 0.0
         counts[name] = c
     k_tot = 1 + n_j * n_s * n_h

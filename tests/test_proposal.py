@@ -121,7 +121,7 @@ def test_the_log_ratio_is_the_mixture_density_ratio(rng, key):
                                          _log_dir(np.log(np.asarray(draws[k][d, g], np.float64)),
                                                   dist.concentration[k][c]).sum() for k in net.names))
             want[d, g] = lp - logsumexp(lq)
-    np.testing.assert_allclose(log_ratio, want, rtol=0, atol=2e-3)
+    np.testing.assert_allclose(log_ratio, want, rtol=0, atol=2e-4)
     # the mixture is fitted: some component gives the grasp's counts to its rows
     assert all(np.abs(mix.counts["emg"][g]).sum() > 0 for g in range(4))
     assert np.allclose(np.exp(mix.log_share).sum(1), 1.0)
@@ -219,3 +219,60 @@ def test_fitted_answers_go_block_by_block_of_grasps(rng, key):
     np.testing.assert_array_equal(whole.mean[:2], first.mean)
     np.testing.assert_array_equal(whole.mean[4:], last.mean)
     np.testing.assert_array_equal(whole.se[4:], last.se)
+
+
+def test_the_draws_and_their_ratio_agree_and_components_count_alike(rng, key):
+    """The sampler and its log ratio belong together: the mean of ``p / q`` over a grasp's draws
+    is 1 within its standard error (a draw from one mixture weighed as if from another would
+    not be), a grasp with no valid sample included; and when the draws do not split evenly over
+    the components, each draw of a component with one draw more weighs that much less, so the
+    components count alike (here ``q = p``: the ratio is that correction alone)."""
+    net = _rig()
+    dist = _new_subject(net, rng, components=4, kappa=20.0, spread=300.0)
+    ev = _grasps(net, dist, key, 3, 25)
+    mask = np.ones((3, 25), bool)
+    mask[1] = False                                       # no valid sample
+    mix = proposal.fit(dist, ev, QUERY, mask=mask)
+    _, log_ratio = mix.sample(jax.random.fold_in(key, 6), 20_000)
+    r = np.exp(log_ratio)
+    assert np.all(np.abs(r.mean(0) - 1.0) < 5 * r.std(0) / np.sqrt(len(r)) + 1e-9), r.mean(0)
+    prior_only = proposal.Mixture(dist, {}, np.zeros((3, 1)))
+    _, comps, ratio = prior_only.sample(key, 6, with_components=True)   # 6 draws over 4 components
+    np.testing.assert_array_equal(comps[:, 0], [0, 1, 2, 3, 0, 1])
+    np.testing.assert_allclose(ratio[:, 0], np.log(6 / (4 * np.array([2, 2, 1, 1, 2, 2]))), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(prior_only.sample(key, 8)[1], 0.0, atol=0)
+
+
+def test_distinct_per_trial_draws_are_each_trials_own(rng, key):
+    """Per-trial draws that differ from trial to trial: every trial's answers are those of its
+    own draws alone (one call per trial), fused and mixed with their log weights."""
+    net = _rig()
+    dist = _new_subject(net, rng, components=2, kappa=20.0, spread=300.0)
+    ev = _grasps(net, dist, key, 4, 10)
+    mask = np.ones((4, 10), bool)
+    mask[2, 6:] = False
+    d, log_w = proposal.draws(dist, ev, QUERY, key=jax.random.fold_in(key, 7), n_draws=150, mask=mask)
+    together = infer.predictive(net, d, ev, QUERY, semantics=("paper", "trial"), mask=mask, log_weights=log_w,
+                                per_trial=True, chunk=64)
+    for g in range(4):
+        one = infer.predictive(net, {n: t[:, g] for n, t in d.items()}, {n: e[g:g + 1] for n, e in ev.items()},
+                               QUERY, semantics=("paper", "trial"), mask=mask[g:g + 1], log_weights=log_w[:, g],
+                               chunk=64)
+        for s in ("paper", "trial"):
+            np.testing.assert_allclose(together[s].mean[g], one[s].mean[0], rtol=0, atol=1e-6)
+            np.testing.assert_allclose(together[s].se[g], one[s].se[0], rtol=0, atol=1e-6)
+            np.testing.assert_allclose(together[s].ess[g], one[s].ess[0], rtol=1e-5)
+
+
+def test_bad_blocks_and_shapes_of_fitted_answers_are_named(rng, key):
+    net = _rig()
+    dist = _new_subject(net, rng)
+    ev = _grasps(net, dist, key, 3, 5)
+    with pytest.raises(ValueError, match="block must be >= 1"):
+        proposal.predictive(dist, ev, QUERY, key=key, n_draws=4, block=0)
+    with pytest.raises(ValueError, match="no grasps"):
+        proposal.predictive(dist, {n: e[:0] for n, e in ev.items()}, QUERY, key=key, n_draws=4)
+    with pytest.raises(ValueError, match="do not broadcast"):
+        proposal.predictive(dist, ev, QUERY, key=key, n_draws=4, mask=np.ones((2, 5), bool))
+    with pytest.raises(ValueError, match="log_weights has shape"):
+        infer.predictive(net, dist.sample(key, 10), ev, QUERY, semantics="paper", log_weights=np.zeros((10, 4)))
