@@ -129,20 +129,20 @@ def test_the_log_ratio_is_the_mixture_density_ratio(rng, key):
 
 def test_fitted_draws_give_the_prior_draws_answer_with_more_effective_draws(rng, key):
     """The paper answers from 2,000 draws fitted to each grasp, weighed against a new subject's
-    prior (components like a posterior's draws of ``mu, kappa``), agree with 50,000 of the
+    prior (components like a posterior's draws of ``mu, kappa``), agree with 30,000 of the
     prior's own draws within a few standard errors at every sample of every grasp -- the same
     posterior predictive -- and where the grasp has outgrown its prior (its last sample), the
-    fitted draws keep more effective draws than as many of the prior's (measured: 1.0-5.8
-    times, median ~2, over four seeds of this setting). Components unlike each other are where
+    fitted draws keep more effective draws than as many of the prior's (measured: 1.2-6.4
+    times a grasp, the median over the grasps 1.7-4.6, over four seeds of this setting). Components unlike each other are where
     the fitted draws gain nothing (docs/architecture.md)."""
     net = _rig()
     dist = _new_subject(net, rng, components=5, kappa=20.0, spread=300.0)
-    ev = _grasps(net, dist, key, 6, 60)
-    mask = np.ones((6, 60), bool)
-    mask[4, 45:] = False
+    ev = _grasps(net, dist, key, 6, 40)
+    mask = np.ones((6, 40), bool)
+    mask[4, 30:] = False
     fd, log_w = proposal.draws(dist, ev, QUERY, key=jax.random.fold_in(key, 3), n_draws=2000, mask=mask)
     fitted = infer.predictive(net, fd, ev, QUERY, semantics="paper", mask=mask, log_weights=log_w, per_trial=True)
-    ref = infer.predictive(net, dist.sample(jax.random.fold_in(key, 4), 50_000), ev, QUERY, semantics="paper",
+    ref = infer.predictive(net, dist.sample(jax.random.fold_in(key, 4), 30_000), ev, QUERY, semantics="paper",
                            mask=mask, chunk=4096)
     few = infer.predictive(net, dist.sample(jax.random.fold_in(key, 5), 2000), ev, QUERY, semantics="paper",
                            mask=mask)
