@@ -56,6 +56,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--components", type=int, default=4000)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--subjects", type=int, default=6, help="simulated subjects (the demo's 6)")
+    ap.add_argument("--reps", type=int, default=3, help="repetitions of each condition (the demo's 3)")
+    ap.add_argument("--samples", type=int, default=90, help="samples a grasp (the demo's 90)")
     ap.add_argument("--keys", type=int, default=1,
                     help="also run each floating point on this many keys and print the answers' sd over them")
     ap.add_argument("--json", help="also write the figures to this file")
@@ -67,7 +70,9 @@ def main(argv=None) -> dict:
     from features import spec as fspec
     from hbm import collapsed, evaluation, particles, pipeline
 
-    sim = evaluation.simulate(jax.random.key(a.seed))
+    if a.subjects < 2 or a.reps < 1 or a.samples < 1:
+        ap.error("--subjects must be >= 2 (one is held out), --reps and --samples >= 1")
+    sim = evaluation.simulate(jax.random.key(a.seed), a.subjects, a.reps, a.samples)
     items = evaluation.continuous_features(sim.dataset)
     study = evaluation.paper_study(sim.network, ("hierarchical",))
     trials = list(sim.dataset)

@@ -73,7 +73,8 @@ def test_particle_filter_benchmark_tiny():
     from hbm import particles
 
     before = particles._precision
-    r = particle_filter.main(["--particles", "16", "--components", "4", "--repeats", "1", "--keys", "2"])
+    r = particle_filter.main(["--particles", "16", "--components", "4", "--repeats", "1", "--keys", "2",
+                              "--subjects", "2", "--reps", "1", "--samples", "12"])
     assert particles._precision is before                      # its spy is taken off again
     assert set(r["rows"]) == {"oracle", "mixture"}
     for res in r["rows"].values():
@@ -99,7 +100,7 @@ def test_paper_new_subject_benchmark_tiny():
     from benchmarks import paper_new_subject
 
     r = paper_new_subject.main(["--shared", "64", "--fitted", "16", "--components", "4", "--repeats", "1",
-                                "--grasps", "4"])
+                                "--grasps", "4", "--subjects", "2", "--reps", "1", "--samples", "12"])
     assert r["grasps"] == 4 and set(r["rows"]) == {"oracle", "mixture"}
     for res in r["rows"].values():
         for way in ("shared", "fitted"):

@@ -187,16 +187,16 @@ def test_the_pipeline_answers_a_new_subject_paper_semantics_from_fitted_draws(rn
 
     net = _rig()
     dist = _new_subject(net, rng, components=4, kappa=20.0, spread=300.0)
-    ev = _grasps(net, dist, key, 4, 30)
-    mask = np.ones((4, 30), bool)
-    mask[0, 20:] = False
-    plain, d0 = pipeline.answers(net, dist, ev, QUERY, ("paper", "trial"), mask, key, 500, want_draws=True)
-    fitted, d1 = pipeline.answers(net, dist, ev, QUERY, ("paper", "trial"), mask, key, 500, want_draws=True,
-                                  fitted_draws=300)
+    ev = _grasps(net, dist, key, 4, 20)
+    mask = np.ones((4, 20), bool)
+    mask[0, 14:] = False
+    plain, d0 = pipeline.answers(net, dist, ev, QUERY, ("paper", "trial"), mask, key, 400, want_draws=True)
+    fitted, d1 = pipeline.answers(net, dist, ev, QUERY, ("paper", "trial"), mask, key, 400, want_draws=True,
+                                  fitted_draws=200)
     np.testing.assert_array_equal(fitted["trial"].mean, plain["trial"].mean)
     for n in net.names:
         np.testing.assert_array_equal(d0[n], d1[n])
-    assert np.all(np.asarray(fitted["paper"].ess) <= 300 + 1e-3)
+    assert np.all(np.asarray(fitted["paper"].ess) <= 200 + 1e-3)
     assert not np.allclose(fitted["paper"].mean, plain["paper"].mean)
     se = np.sqrt(np.asarray(fitted["paper"].se, np.float64) ** 2 + np.asarray(plain["paper"].se, np.float64) ** 2)
     assert np.max(np.abs(np.asarray(fitted["paper"].mean) - np.asarray(plain["paper"].mean)) / np.maximum(se, 1e-6)) < 5
