@@ -40,6 +40,13 @@ prior (a conjugate posterior of five training subjects) they gain little, and wh
 components are unlike each other, nothing: the answers are then limited by how unevenly the
 components explain the grasp, which these draws (spread over the components as the prior's)
 do not adapt to.
+
+Example -- a hierarchical posterior ``post`` (:func:`hbm.fit.mcmc`), a held-out subject's
+evidence ``ev`` (sample-level ``(grasps, time)``, trial-level ``(grasps,)``) and mask ``m``::
+
+    dist = hbm.collapsed.from_posterior(post)          # the new subject's tables
+    pred = hbm.proposal.predictive(dist, ev, ("B", "S"), key=jax.random.key(0), n_draws=1000, mask=m)
+    pred.mean, pred.se, pred.ess   # (grasps, time, 4, 2) answers, their Monte Carlo error, effective draws
 """
 
 from __future__ import annotations
