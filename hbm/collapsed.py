@@ -118,10 +118,14 @@ class DirichletTables:
         return {n: a / a.sum(-1, keepdims=True) for n, a in self.concentration.items()}
 
     def sample(self, key: jax.Array, n: int, dtype=jnp.float32) -> dict:
-        """``n`` table draws ``{name: (n, *shape)}``; draw ``i`` is from component ``i mod D``."""
+        """``n`` table draws ``{name: (n, *shape)}``; draw ``i`` is from component ``i mod D``
+        when ``n >= D``, else from component ``i * D // n`` -- ``n`` components evenly spaced, not
+        the first ``n`` (a hierarchical posterior's components are its draws chain by chain, so
+        the first ``n`` can be one chain's)."""
         if int(n) < 1:
             raise ValueError(f"number of draws must be >= 1, got {n}")
-        comp = np.arange(int(n)) % self.n_components
+        d = self.n_components
+        comp = np.arange(int(n)) % d if int(n) >= d else (np.arange(int(n)) * d) // int(n)
         return _draw(self.concentration, list(self.network.names), comp, key, dtype)
 
 

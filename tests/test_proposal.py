@@ -276,3 +276,20 @@ def test_bad_blocks_and_shapes_of_fitted_answers_are_named(rng, key):
         proposal.predictive(dist, ev, QUERY, key=key, n_draws=4, mask=np.ones((2, 5), bool))
     with pytest.raises(ValueError, match="log_weights has shape"):
         infer.predictive(net, dist.sample(key, 10), ev, QUERY, semantics="paper", log_weights=np.zeros((10, 4)))
+
+
+def test_fewer_draws_than_components_spread_over_all_of_them(rng):
+    """A hierarchical posterior's components are its draws chain by chain: fewer draws than
+    components take evenly spaced ones (every chain), not the first (one chain's); as many or
+    more take each in turn."""
+    net = _rig()
+    dist = _new_subject(net, rng, components=8)
+    key = jax.random.key(0)
+    mark = {n: a.copy() for n, a in dist.concentration.items()}
+    mark["grip"] = np.tile(np.array([[1e-3, 1e-3, 1e3]]), (8, 1))
+    mark["grip"][4:] = [1e3, 1e-3, 1e-3]          # components 4..7 (the "second chain") favour pinch
+    d = collapsed.DirichletTables(net, mark)
+    few = np.asarray(d.sample(key, 4)["grip"])
+    assert (few.argmax(-1) == 0).sum() == 2 and (few.argmax(-1) == 2).sum() == 2
+    many = np.asarray(d.sample(key, 16)["grip"])
+    np.testing.assert_array_equal(many.argmax(-1), np.tile([2, 2, 2, 2, 0, 0, 0, 0], 2))
