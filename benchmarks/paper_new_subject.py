@@ -33,6 +33,8 @@ import time
 import jax
 import numpy as np
 
+from benchmarks import _held_out
+
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -40,10 +42,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--fitted", type=int, default=1000, help="fitted draws a grasp (new_subject_paper_draws)")
     ap.add_argument("--components", type=int, default=4000)
     ap.add_argument("--repeats", type=int, default=2)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--subjects", type=int, default=6, help="simulated subjects (the demo's 6)")
-    ap.add_argument("--reps", type=int, default=3, help="repetitions of each condition (the demo's 3)")
-    ap.add_argument("--samples", type=int, default=90, help="samples a grasp (the demo's 90)")
+    _held_out.add_data_options(ap)
     ap.add_argument("--grasps", type=int, default=None, help="only the first this many held-out grasps")
     ap.add_argument("--json", help="also write the figures to this file")
     a = ap.parse_args(argv)
@@ -53,34 +52,11 @@ def main(argv=None) -> dict:
     if a.grasps is not None and a.grasps < 1:
         ap.error("--grasps must be >= 1")
 
-    from features import spec as fspec
-    from hbm import collapsed, evaluation, infer, pipeline, proposal
+    from hbm import infer, pipeline, proposal
 
-    if a.subjects < 2 or a.reps < 1 or a.samples < 1:
-        ap.error("--subjects must be >= 2 (one is held out), --reps and --samples >= 1")
-    sim = evaluation.simulate(jax.random.key(a.seed), a.subjects, a.reps, a.samples)
-    items = evaluation.continuous_features(sim.dataset)
-    study = evaluation.paper_study(sim.network, ("hierarchical",))
-    trials = list(sim.dataset)
-    codes = pipeline.trial_codes(study, trials)
-    subj = np.array([t.subject for t in trials])
-    test = np.flatnonzero(subj == sorted(set(subj.tolist()))[0])[:a.grasps]
-    train = np.setdiff1d(np.arange(len(trials)), test)
-    disc = fspec.fit([items[j] for j in train], study.features, sim.dataset.rig)
-    fs = fspec.feature_set(items, disc, study.features)
-    ev, qmask = pipeline.query_evidence(study, fs, test, codes)
-    net, kappa, query = study.network, float(sim.settings["kappa"]), tuple(study.targets)
-
-    rng = np.random.default_rng(a.seed)
-    conc = {}
-    for n, mu in sim.population.items():
-        mu = np.asarray(mu, np.float64)
-        g = rng.gamma(200.0 * mu, size=(a.components,) + mu.shape)
-        mu_d = np.maximum(g / g.sum(-1, keepdims=True), 1e-12)
-        kap = kappa * np.exp(rng.normal(0.0, 0.3, (a.components,) + (1,) * mu.ndim))
-        conc[n] = kap * mu_d
-    sources = {"oracle": collapsed.known(net, sim.population, kappa),
-               "mixture": collapsed.DirichletTables(net, conc)}
+    c = _held_out.case(ap, a, a.components, a.grasps)
+    study, test, ev, qmask, sources = c.study, c.test, c.ev, c.mask, c.sources
+    net, query = study.network, tuple(study.targets)
     last = pipeline.last_valid(qmask)
     rows_at = np.arange(len(test))
 
