@@ -124,9 +124,14 @@ class DirichletTables:
         the first ``n`` can be one chain's)."""
         if int(n) < 1:
             raise ValueError(f"number of draws must be >= 1, got {n}")
-        d = self.n_components
-        comp = np.arange(int(n)) % d if int(n) >= d else (np.arange(int(n)) * d) // int(n)
-        return _draw(self.concentration, list(self.network.names), comp, key, dtype)
+        return _draw(self.concentration, list(self.network.names), draw_components(int(n), self.n_components), key,
+                     dtype)
+
+
+def draw_components(n: int, d: int) -> np.ndarray:
+    """The component of each of ``n`` draws of a ``d``-component mixture: ``i mod d`` when
+    ``n >= d``, else ``i * d // n`` (``n`` evenly spaced components, each once)."""
+    return np.arange(n) % d if n >= d else (np.arange(n) * d) // n
 
 
 def _draw(conc: Mapping, names, comp: np.ndarray, key, dtype=jnp.float32) -> dict:

@@ -1067,11 +1067,11 @@ def _batch_time(network: Network, evidence: Mapping, mask) -> tuple:
         return ()
 
 
-def _per_trial_shapes(network: Network, draws: Mapping, evidence: Mapping, keep_draws: bool, mask=None) -> None:
-    """Raise unless per-trial draws ``(n_draws, trials, *shape)`` fit evidence ``(trials, time)``."""
+def _per_trial_shapes(network: Network, draws: Mapping, full: tuple, keep_draws: bool) -> None:
+    """Raise unless per-trial draws ``(n_draws, trials, *shape)`` fit evidence and mask of
+    ``full = (trials, time)`` (:func:`_batch_time`)."""
     if keep_draws:
         raise ValueError("per_trial draws cannot be kept (keep_draws): each trial has its own")
-    full = _batch_time(network, evidence, mask)
     if len(full) != 2:
         raise ValueError(f"per_trial draws take evidence of one batch axis, (trials, time); evidence and mask "
                          f"broadcast to {tuple(full)}")
@@ -1348,15 +1348,16 @@ def predictive(network: Network, draws, evidence: Mapping[str, object], query=("
         a :class:`Predictive`; with a sequence of semantics, ``{semantics: Predictive}`` (each
         weighted as above; the plate model's weights computed once for both by default).
     """
+    batch_time = _batch_time(network, evidence, mask)
     if per_trial:
-        _per_trial_shapes(network, draws, evidence, keep_draws, mask)
+        _per_trial_shapes(network, draws, batch_time, keep_draws)
     _, n_draws = _check_tables(network, {n: np.asarray(t)[:, 0] for n, t in draws.items()} if per_trial else draws)
     if n_draws is None:
         raise ValueError("predictive needs table draws with a leading draw axis (n_draws, ...)")
     if log_weights is not None:
         log_weights = np.asarray(log_weights, np.float64)
         lead = (n_draws,) + ((next(iter(draws.values())).shape[1],) if per_trial else ())
-        batch = _batch_time(network, evidence, mask)[:-1]
+        batch = batch_time[:-1]
         try:
             fits = log_weights.ndim == 1 or np.broadcast_shapes(log_weights.shape[1:], batch) == tuple(batch)
         except ValueError:

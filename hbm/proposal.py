@@ -60,7 +60,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hbm import infer
-from hbm.collapsed import DirichletTables, _hypotheses, plan
+from hbm.collapsed import DirichletTables, _hypotheses, draw_components, plan
 from hbm.tables import host_rng, log_dirichlet_draws
 
 #: The checkpoints of a grasp's counts, as fractions of its valid samples: consecutive ones differ
@@ -111,7 +111,7 @@ class Mixture:
         n_g = self.log_share.shape[0]
         rng = host_rng(key)
         d = tables.n_components
-        comps = np.broadcast_to(((np.arange(n) * d) // n if n < d else np.arange(n) % d)[:, None], (n, n_g))
+        comps = np.broadcast_to(draw_components(n, d)[:, None], (n, n_g))
         cum = np.cumsum(np.exp(self.log_share), axis=1)
         pick = (rng.random((n, n_g, 1)) * cum[None, :, -1:] > cum[None]).sum(-1)   # (n, grasps): q_g's component
         pick = np.minimum(pick, cum.shape[1] - 1)
@@ -277,14 +277,17 @@ def _components(network, p, tables: DirichletTables, ev: Mapping, valid: np.ndar
         counts[name] = np.broadcast_to(c[:, None], (n_g, n_j) + c.shape[1:])
     rows = {k: e.reshape(-1) for k, e in ev.items()}
     g_idx = np.broadcast_to(np.arange(n_g)[:, None], (n_g, t))
+    given = {}   # latent variables -> P(latent | h, sample): the force tables of Eq. 1 share P's
     for name in p.closed + p.open:
         fam = network.parents(name) + (name,)
         latent = tuple(v for v in fam if v not in ev and network.plate(v) == "sample")
-        joint = np.asarray(infer.posterior(network, mean, rows, hyp + latent), np.float64)
-        joint = joint.reshape((n_g, t, n_h) + joint.shape[1 + len(hyp):])
-        lat_axes = tuple(range(3, joint.ndim))
-        cond = joint / np.maximum(joint.sum(axis=lat_axes, keepdims=True), 1e-300)   # P(latent | h, sample)
-        cond = cond * valid.reshape((n_g, t) + (1,) * (cond.ndim - 2))
+        if latent not in given:
+            joint = np.asarray(infer.posterior(network, mean, rows, hyp + latent), np.float64)
+            joint = joint.reshape((n_g, t, n_h) + joint.shape[1 + len(hyp):])
+            lat_axes = tuple(range(3, joint.ndim))
+            cond = joint / np.maximum(joint.sum(axis=lat_axes, keepdims=True), 1e-300)
+            given[latent] = cond * valid.reshape((n_g, t) + (1,) * (cond.ndim - 2))
+        cond = given[latent]
         # straight into the checkpoints' counts (grasps, J, H, *shape): a sample counts at every
         # checkpoint at or after it (memory independent of the grasps' length)
         c = np.zeros((n_g, n_j, n_h) + network.table_shape(name))
