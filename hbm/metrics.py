@@ -170,6 +170,57 @@ def cluster_bootstrap(subjects: Sequence, rng: np.random.Generator, n_boot: int 
         yield np.concatenate([groups[g] for g in pick])
 
 
+def cluster_counts(subjects: Sequence, rng: np.random.Generator, n_boot: int = 1000) -> np.ndarray:
+    """The resamples of :func:`cluster_bootstrap` -- the same draws of ``rng``, so the same
+    resamples -- as how often each subject (sorted) is drawn: ``(n_boot, subjects)`` int64.
+    Every score of :func:`bootstrap_scores` is a ratio of sums over trials, so a resample's score
+    is its counts times the subjects' sums: no trial array is built per resample."""
+    subjects = np.asarray(subjects)
+    g = len(set(subjects.tolist()))
+    return np.stack([np.bincount(rng.integers(0, g, g), minlength=g) for _ in range(n_boot)]) if n_boot else \
+        np.zeros((0, g), np.int64)
+
+
+def bootstrap_scores(probs, truth, subjects, counts: np.ndarray, bins: int = 10) -> dict:
+    """:func:`accuracy`, :func:`log_loss`, :func:`ece` and :func:`ece_debiased` of every
+    resample ``counts`` (:func:`cluster_counts`), ``(n_boot,)`` each: equal to each function on
+    the resample's trials (:func:`cluster_bootstrap`) up to the order of float64 sums
+    (``tests/test_metrics.py``), ~100x faster."""
+    p, t = _check(final(probs), truth)
+    subjects = np.asarray(subjects)
+    if subjects.shape != t.shape:
+        raise ValueError(f"subjects {subjects.shape} do not match the answers' trials {t.shape}")
+    names = sorted(set(subjects.tolist()))
+    counts = np.asarray(counts, np.float64)
+    if counts.ndim != 2 or counts.shape[1] != len(names):
+        raise ValueError(f"counts must be (resamples, {len(names)} subjects), got {counts.shape}")
+    g = np.searchsorted(np.array(names, dtype=subjects.dtype), subjects)   # each trial's subject
+    conf = p.max(-1)
+    hit = (p.argmax(-1) == t).astype(np.float64)
+    loss = -np.log(np.clip(p[np.arange(len(t)), t], EPS, 1.0))
+    edges = np.linspace(0.0, 1.0, bins + 1)
+    b = np.clip(np.digitize(conf, edges[1:-1], right=True), 0, bins - 1)
+    per = np.zeros((len(names), 3 + 3 * bins))          # per subject: trials, hits, loss; per bin n, conf, hits
+    np.add.at(per, (g, 0), 1.0)
+    np.add.at(per, (g, 1), hit)
+    np.add.at(per, (g, 2), loss)
+    np.add.at(per, (g, 3 + b), 1.0)
+    np.add.at(per, (g, 3 + bins + b), conf)
+    np.add.at(per, (g, 3 + 2 * bins + b), hit)
+    s = counts @ per                                                        # (n_boot, ...)
+    n = s[:, 0]
+    cnt, sum_c, sum_h = s[:, 3:3 + bins], s[:, 3 + bins:3 + 2 * bins], s[:, 3 + 2 * bins:]
+    nz = cnt > 0
+    centre = (edges[:-1] + edges[1:]) / 2
+    acc_b = np.where(nz, sum_h / np.maximum(cnt, 1), 0.0)
+    conf_b = np.where(nz, sum_c / np.maximum(cnt, 1), centre)
+    share = cnt / n[:, None]
+    var = np.where(cnt > 1, acc_b * (1 - acc_b) / np.maximum(cnt - 1, 1), 0.0)
+    sq = np.sum(share * ((acc_b - conf_b) ** 2 - var), axis=1)
+    return {"accuracy": s[:, 1] / n, "log_loss": s[:, 2] / n + 0.0,
+            "ece": np.sum(share * np.abs(acc_b - conf_b), axis=1), "ece_debiased": np.sqrt(np.maximum(sq, 0.0))}
+
+
 def interval(stat: Callable[[np.ndarray], float], subjects, rng: np.random.Generator, n_boot: int = 1000,
              prob: float = 0.9) -> list:
     """Central ``prob`` bootstrap interval of ``stat(indices)`` (see :func:`cluster_bootstrap`)."""
@@ -179,4 +230,4 @@ def interval(stat: Callable[[np.ndarray], float], subjects, rng: np.random.Gener
 
 
 __all__ = ["accuracy", "log_loss", "brier", "ece", "ece_debiased", "reliability", "decisions", "decision_times", "time_to_decision",
-           "cluster_bootstrap", "interval", "final", "EPS"]
+           "cluster_bootstrap", "cluster_counts", "bootstrap_scores", "interval", "final", "EPS"]

@@ -813,7 +813,7 @@ def scores(result: StudyResult, rng: np.random.Generator, n_boot: int | None = N
     targets = list(st.targets)
     bins, threshold = st.setting("bins"), st.setting("threshold")
     n_boot = n_boot or st.setting("bootstrap")
-    boot = list(M.cluster_bootstrap(r.subjects, rng, n_boot))
+    boot = M.cluster_counts(r.subjects, rng, n_boot)   # the resamples, as each subject's multiplicity
     subjects = sorted(set(r.subjects.tolist()))
 
     mc_rng = np.random.default_rng(rng.integers(2**63))  # after the bootstrap: its draws are unchanged
@@ -826,11 +826,8 @@ def scores(result: StudyResult, rng: np.random.Generator, n_boot: int | None = N
             sc = _target_scores(p, truth, r.times, r.mask, bins, threshold)
             final = at_fraction(p, r.mask, 1.0)
             if with_intervals:
-                sc["intervals"] = {
-                    "accuracy": _interval(lambda i: M.accuracy(final[i], truth[i]), boot),
-                    "log_loss": _interval(lambda i: M.log_loss(final[i], truth[i]), boot),
-                    "ece": _interval(lambda i: M.ece(final[i], truth[i], bins), boot),
-                    "ece_debiased": _interval(lambda i: M.ece_debiased(final[i], truth[i], bins), boot)}
+                sc["intervals"] = {k: _interval(v) for k, v in
+                                   M.bootstrap_scores(final, truth, r.subjects, boot, bins).items()}
             if se is not None:
                 # the marginal's own se where the estimator gave it, else the sum of its joint
                 # entries' (a bound, exact for a single target)
@@ -916,17 +913,15 @@ def _versus_best(r: StudyResult, ranking, ll, sem, target, boot) -> dict:
     targets = list(r.study.targets)
     truth = r.truth[target]
     finals = {p: at_fraction(marginal(r.probs[(p, sem)], targets, target), r.mask, 1.0) for p in ranking}
+    # every resample's scores of each prior (the same resamples for all: paired differences)
+    bs = {p: M.bootstrap_scores(finals[p], truth, r.subjects, boot) for p in ranking}
     best = ranking[0]
     out = {}
     for p in ranking[1:]:
-        def d_ll(i, p=p):
-            return M.log_loss(finals[p][i], truth[i]) - M.log_loss(finals[best][i], truth[i])
-
-        def d_acc(i, p=p):
-            return M.accuracy(finals[best][i], truth[i]) - M.accuracy(finals[p][i], truth[i])
-
-        out[p] = {"log_loss_excess": ll[p] - ll[best], "log_loss_excess_interval": _interval(d_ll, boot),
-                  "accuracy_deficit": d_acc(np.arange(len(truth))), "accuracy_deficit_interval": _interval(d_acc, boot)}
+        out[p] = {"log_loss_excess": ll[p] - ll[best],
+                  "log_loss_excess_interval": _interval(bs[p]["log_loss"] - bs[best]["log_loss"]),
+                  "accuracy_deficit": M.accuracy(finals[best], truth) - M.accuracy(finals[p], truth),
+                  "accuracy_deficit_interval": _interval(bs[best]["accuracy"] - bs[p]["accuracy"])}
     return out
 
 
@@ -962,8 +957,8 @@ def _goals(out: dict, st: Study, ref_name: str | None) -> dict:
     return goals
 
 
-def _interval(stat, boot):
-    vals = [stat(i) for i in boot]
+def _interval(vals):
+    """The central 90% interval of a score over the bootstrap resamples."""
     lo, hi = np.quantile(vals, [0.05, 0.95])
     return [float(lo), float(hi)]
 

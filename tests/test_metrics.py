@@ -116,6 +116,39 @@ def test_cluster_bootstrap_is_reproducible_and_resamples_subjects():
     assert 0 <= lo <= hi <= 8
 
 
+def test_bootstrap_scores_equal_each_score_on_its_resample():
+    """The vectorised resamples are :func:`cluster_bootstrap`'s (same draws, rng left where it
+    leaves it) and their scores those of the functions on the resampled trials: subjects of
+    unequal sizes, unsorted and interleaved, empty and one-trial bins, a confidently wrong answer."""
+    rng = np.random.default_rng(7)
+    subjects = rng.choice(np.array(["s3", "s1", "s10", "s2"]), 37, p=[0.1, 0.4, 0.3, 0.2])
+    p = rng.dirichlet(np.full(3, 0.4), 37)
+    p[0] = [1.0, 0.0, 0.0]
+    truth = rng.integers(0, 3, 37)
+    truth[0] = 2
+    r1, r2 = np.random.default_rng(3), np.random.default_rng(3)
+    boot = list(metrics.cluster_bootstrap(subjects, r1, 60))
+    counts = metrics.cluster_counts(subjects, r2, 60)
+    assert r1.integers(2**62) == r2.integers(2**62)
+    names = sorted(set(subjects.tolist()))
+    for ix, c in zip(boot, counts):
+        assert np.array_equal(c, [np.sum(subjects[ix] == n) // np.sum(subjects == n) for n in names])
+    for bins in (10, 4):
+        got = metrics.bootstrap_scores(p, truth, subjects, counts, bins)
+        for name, f in (("accuracy", metrics.accuracy), ("log_loss", metrics.log_loss)):
+            np.testing.assert_allclose(got[name], [f(p[ix], truth[ix]) for ix in boot], rtol=1e-12, atol=0)
+        for name, f in (("ece", metrics.ece), ("ece_debiased", metrics.ece_debiased)):
+            np.testing.assert_allclose(got[name], [f(p[ix], truth[ix], bins) for ix in boot], rtol=1e-10, atol=1e-13)
+    with pytest.raises(ValueError, match="subjects"):
+        metrics.bootstrap_scores(p, truth, subjects[1:], counts)
+    with pytest.raises(ValueError, match="counts must be"):
+        metrics.bootstrap_scores(p, truth, subjects, counts[:, 1:])
+    with pytest.raises(ValueError, match="trial 2"):
+        q = p.copy()
+        q[2, 0] = np.nan
+        metrics.bootstrap_scores(q, truth, subjects, counts)
+
+
 def _calibrated(rng, n, k=4, shift=0.0):
     """Answers whose top class is right with probability (confidence - shift)."""
     p = rng.dirichlet(np.full(k, 0.7), n)
