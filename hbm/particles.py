@@ -87,8 +87,12 @@ class TinyRowWarning(UserWarning):
 
 #: Particles x hypotheses x grasps in one call of the compiled filter: bounds its memory (per
 #: particle, the concentrations plus counts of the cells and rows its hypothesis can reach, and
-#: the per-step arrays of its latent configurations' terms and count updates).
-PARTICLE_BUDGET = 1 << 18
+#: the per-step arrays of its latent configurations' terms and count updates). Every step reads
+#: and writes all of a chunk's particles, so a chunk small enough to stay in the processor's
+#: cache runs faster: 2^15 (the demo's 64,000 particles a grasp then run one grasp a call) took
+#: ~20% less time and CPU than 2^18 (four grasps a call) on the development machine's 32 MiB L3
+#: (``benchmarks/particle_chunks.py``, docs/benchmarks.md). The answers do not depend on it.
+PARTICLE_BUDGET = 1 << 15
 #: The particle filter's floating point: ``"float32"`` or ``"float64"``. float32 rounds relative
 #: to the numbers it adds, so the filter keeps them small (each system's log weights relative to
 #: its largest, each grasp's log evidence relative to its best system): the answers' rounding is

@@ -84,6 +84,22 @@ def test_particle_filter_benchmark_tiny():
         assert all(0 < x["replicate_sd"] < 1 for x in res.values())
 
 
+def test_particle_chunks_benchmark_tiny():
+    """benchmarks/particle_chunks.py: every budget's answers equal the first's (a grasp runs on its
+    own key whatever the chunking), the package's settings left as they were."""
+    from benchmarks import particle_chunks
+    from hbm import particles
+
+    before = particles.PARTICLE_BUDGET, particles.DTYPE, particles._kernel
+    r = particle_chunks.main(["--particles", "16", "--components", "4", "--budgets", "18", "0", "--rounds", "1",
+                              "--subjects", "2", "--reps", "1", "--samples", "12"])
+    assert (particles.PARTICLE_BUDGET, particles.DTYPE, particles._kernel) == before
+    assert set(r["rows"]) == {"oracle", "mixture"}
+    for res in r["rows"].values():
+        assert res["0"]["grasps_per_call"] == 1 < res["18"]["grasps_per_call"]
+        assert all(x["max_diff"] == 0.0 and x["warm_best_s"] > 0 for x in res.values())
+
+
 def test_scaling_benchmarks_tiny():
     from benchmarks import out_of_core, sharding
 
