@@ -28,12 +28,17 @@ import argparse
 import json
 import os
 import platform
+import sys
 import time
+from pathlib import Path
 
 import jax
 import numpy as np
 
-from benchmarks import _held_out
+if __package__ in (None, ""):  # run as a script (python benchmarks/...): the repository root on the path
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks import _held_out  # noqa: E402
 
 
 def main(argv=None) -> dict:

@@ -41,6 +41,22 @@ def test_study_benchmarks_tiny():
     assert r["trials"] == 15 and r["total_s"] > 0
 
 
+def test_the_benchmarks_that_share_a_module_run_as_scripts(tmp_path):
+    """``python benchmarks/X.py``, as their docstrings say, from another folder: the scripts that
+    import ``benchmarks._held_out`` put the repository on the path themselves."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    for name in ("particle_filter", "particle_chunks", "paper_new_subject"):
+        r = subprocess.run([sys.executable, str(root / "benchmarks" / f"{name}.py"), "--help"], cwd=tmp_path,
+                           capture_output=True, text=True, timeout=300,
+                           env={k: v for k, v in os.environ.items() if k != "PYTHONPATH"})
+        assert r.returncode == 0 and f"usage: {name}.py" in r.stdout, r.stderr[-500:]
+
+
 def test_cli_startup_benchmark(tmp_path):
     from benchmarks import cli_startup
 
