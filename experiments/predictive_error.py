@@ -1,8 +1,9 @@
 """Monte Carlo error of the new-subject predictive on the demo's data, measured.
 
 For each seed: simulate the demo's data (``grasp-hbm demo`` defaults, its velocity lasting unless
-``--lasting none``), hold out one subject, fit
-the hierarchical prior on the others (the demo's NUTS settings), and answer the held-out grasps
+``--lasting none``; ``--subjects``, ``--reps`` and ``--samples`` change its size), hold out one
+subject, fit the hierarchical prior on the others (the demo's NUTS settings unless
+``--mcmc-warmup`` / ``--mcmc-draws`` say otherwise), and answer the held-out grasps
 with a new subject's tables two ways at the same budget:
 
 * ``sampled`` -- every table drawn from ``Dirichlet(kappa mu)`` and weighted by the grasp's
@@ -68,8 +69,8 @@ def one_seed(seed: int, args, say) -> dict:
     from hbm.cli import _lasting
 
     k_sim, k_fit, k_ans = jax.random.split(jax.random.key(seed), 3)
-    sim = evaluation.simulate(k_sim, lasting=evaluation.paper_lasting() if args.lasting is None
-                              else _lasting(args.lasting))
+    sim = evaluation.simulate(k_sim, subjects=args.subjects, repetitions=args.reps, n_samples=args.samples,
+                              lasting=evaluation.paper_lasting() if args.lasting is None else _lasting(args.lasting))
     items = evaluation.continuous_features(sim.dataset)
     study = evaluation.paper_study(sim.network, ("hierarchical",))
     trials = list(sim.dataset)
@@ -82,7 +83,7 @@ def one_seed(seed: int, args, say) -> dict:
     data, mask = pipeline.training_data(study, fs, train, codes)
     say(f"  seed {seed}: NUTS on {len(train)} training grasps (held out {held}) ...")
     t0 = time.perf_counter()
-    post = fit.mcmc_folds(study.network, [(data, subj[train], mask)], k_fit, "uniform", num_warmup=300,
+    post = fit.mcmc_folds(study.network, [(data, subj[train], mask)], k_fit, "uniform", num_warmup=args.mcmc_warmup,
                           num_samples=args.mcmc_draws, num_chains=4, progress=False)[0]
     t_fit = time.perf_counter() - t0
     ev, qmask = pipeline.query_evidence(study, fs, test, codes)
@@ -187,6 +188,10 @@ def main(argv=None) -> int:
     ap.add_argument("--draws", type=int, default=4000, help="the budget compared (the demo's new_subject_draws: "
                                                              "8000)")
     ap.add_argument("--mcmc-draws", type=int, default=1000, help="NUTS draws per chain (4 chains; the demo's)")
+    ap.add_argument("--mcmc-warmup", type=int, default=300, help="NUTS warmup iterations per chain (the demo's)")
+    ap.add_argument("--subjects", type=int, default=6, help="simulated subjects (the demo's)")
+    ap.add_argument("--reps", type=int, default=3, help="repetitions of every object x task x behaviour (the demo's)")
+    ap.add_argument("--samples", type=int, default=90, help="samples per grasp (the demo's)")
     ap.add_argument("--estimators", nargs="+", default=["sampled", "importance", "particles", "adaptive"],
                     choices=["sampled", "importance", "particles", "adaptive"])
     ap.add_argument("--target-se", type=_target, default=0.01, help="the adaptive estimator's (the demo's)")
@@ -202,6 +207,11 @@ def main(argv=None) -> int:
                          "the reference always runs at the package's default)")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args(argv)
+    for flag, value, least in (("--subjects", args.subjects, 2), ("--reps", args.reps, 1),
+                               ("--samples", args.samples, 1), ("--mcmc-warmup", args.mcmc_warmup, 1),
+                               ("--mcmc-draws", args.mcmc_draws, 1)):
+        if value < least:   # one subject is held out, the rest are the training data
+            ap.error(f"{flag} must be at least {least}, got {value}")
     results = []
     for i, seed in enumerate(args.seeds):
         say(f"[seed {seed}: {i + 1}/{len(args.seeds)}]")

@@ -130,8 +130,10 @@ def test_predictive_error_experiment_tiny(tmp_path, capsys):
     out = tmp_path / "pe.json"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")    # a tiny budget: grasps above their targets (BudgetWarning)
-        predictive_error.main(["--seeds", "0", "--draws", "16", "--mcmc-draws", "10", "--estimators", "particles",
-                               "adaptive", "--resample-below", "0.5", "0", "--replicates", "2",
+        predictive_error.main(["--seeds", "0", "--subjects", "3", "--reps", "1", "--samples", "20",
+                               "--draws", "16", "--mcmc-warmup", "40", "--mcmc-draws", "10",
+                               "--estimators", "particles", "adaptive", "--resample-below", "0.5", "0",
+                               "--target-se", "0.05", "--oracle-target-se", "0.02", "--replicates", "2",
                                "--reference-factor", "2", "--grasps", "3", "--out", str(out)])
     assert particles.RESAMPLE_BELOW == 0.0
     seed = json.loads(out.read_text())["seeds"][0]
@@ -145,6 +147,11 @@ def test_predictive_error_experiment_tiny(tmp_path, capsys):
                 assert all(math.isfinite(v) for v in x["abs_error_vs_reference"].values())
                 assert math.isfinite(x["rms_z_with_reference_error"]) and x["seconds_per_run"] > 0
                 assert f"{name:18s} {est}@{share:g}" in printed
+    settings = json.loads(out.read_text())["settings"]
+    assert (settings["subjects"], settings["samples"], settings["mcmc_warmup"]) == (3, 20, 40)
     with pytest.raises(SystemExit) as e:
         predictive_error.main(["--resample-below", "1.5"])
     assert e.value.code == 2 and "a share in [0, 1]" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:    # one subject: nothing left to train on once it is held out
+        predictive_error.main(["--subjects", "1"])
+    assert e.value.code == 2 and "--subjects must be at least 2, got 1" in capsys.readouterr().err
