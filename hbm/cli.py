@@ -553,10 +553,18 @@ def cmd_classify(a) -> int:
 def cmd_run(a) -> int:
     out = Path(a.out)
     devices = _devices(a)                 # before the study or any data is read
+    over = {}
+    for k in ("target_se", "oracle_target_se"):   # given as text: 'none' (a fixed budget) is a value too
+        text = getattr(a, f"{k}_text")
+        if text is not None:
+            try:
+                over[k] = _target(text)
+            except argparse.ArgumentTypeError as e:
+                _fail(f"--{k.replace('_', '-')}: {e}")
     study = _load_study(a.study)
     priors = _check_priors(a.priors) if a.priors else study.priors
-    over = {k: getattr(a, k) for k in ("num_warmup", "num_samples", "num_chains", "n_draws", "new_subject_draws",
-                                       "bootstrap") if getattr(a, k) is not None}
+    over.update({k: getattr(a, k) for k in ("num_warmup", "num_samples", "num_chains", "n_draws", "new_subject_draws",
+                                            "bootstrap") if getattr(a, k) is not None})
     if over or a.priors:  # the study's own checks see the options too
         import dataclasses
 
@@ -871,6 +879,12 @@ def parser() -> argparse.ArgumentParser:
     for flag, key in (("--warmup", "num_warmup"), ("--draws", "num_samples"), ("--chains", "num_chains"),
                       ("--table-draws", "n_draws"), ("--new-subject-draws", "new_subject_draws")):
         p.add_argument(flag, type=int, dest=key, help=f"override the study's inference.{key}")
+    for flag, key, what in (("--target-se", "target_se", "the answers with table uncertainty"),
+                            ("--oracle-target-se", "oracle_target_se", "the oracle's reference answers")):
+        p.add_argument(flag, dest=f"{key}_text", metavar="SE",
+                       help=f"override the study's inference.{key}: grasps of {what} whose Monte Carlo error "
+                            f"at their last sample is above SE rerun with 4x, 16x, ... the draws; 'none': a "
+                            f"fixed budget")
     p.add_argument("--seed", type=int, default=0, help="seed of everything random (default 0)")
     p.add_argument("--force", action="store_true", help="replace a non-empty --out as a whole")
     _devices_option(p)
