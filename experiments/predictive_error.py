@@ -209,8 +209,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     for flag, value, least in (("--subjects", args.subjects, 2), ("--reps", args.reps, 1),
                                ("--samples", args.samples, 1), ("--mcmc-warmup", args.mcmc_warmup, 1),
-                               ("--mcmc-draws", args.mcmc_draws, 1)):
-        if value < least:   # one subject is held out, the rest are the training data
+                               ("--mcmc-draws", args.mcmc_draws, 1), ("--draws", args.draws, 1),
+                               ("--reference-factor", args.reference_factor, 1),
+                               ("--replicates", args.replicates, 1), ("--grasps", args.grasps, 0)):
+        if value < least:   # before the simulation and NUTS (one subject is held out, the rest train)
             ap.error(f"{flag} must be at least {least}, got {value}")
     results = []
     for i, seed in enumerate(args.seeds):

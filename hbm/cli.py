@@ -879,12 +879,12 @@ def parser() -> argparse.ArgumentParser:
     for flag, key in (("--warmup", "num_warmup"), ("--draws", "num_samples"), ("--chains", "num_chains"),
                       ("--table-draws", "n_draws"), ("--new-subject-draws", "new_subject_draws")):
         p.add_argument(flag, type=int, dest=key, help=f"override the study's inference.{key}")
-    for flag, key, what in (("--target-se", "target_se", "the answers with table uncertainty"),
+    for flag, key, what in (("--target-se", "target_se", "the priors' trial-semantics answers"),
                             ("--oracle-target-se", "oracle_target_se", "the oracle's reference answers")):
         p.add_argument(flag, dest=f"{key}_text", metavar="SE",
                        help=f"override the study's inference.{key}: grasps of {what} whose Monte Carlo error "
-                            f"at their last sample is above SE rerun with 4x, 16x, ... the draws; 'none': a "
-                            f"fixed budget")
+                            f"at their last sample is above SE rerun with 4x the draws, up to 64x (the paper "
+                            f"semantics and tempered answers keep fixed budgets); 'none': a fixed budget")
     p.add_argument("--seed", type=int, default=0, help="seed of everything random (default 0)")
     p.add_argument("--force", action="store_true", help="replace a non-empty --out as a whole")
     _devices_option(p)

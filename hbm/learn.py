@@ -257,10 +257,7 @@ def dynamic_log_likelihood(key: tuple):
 
 def double_precision():
     """A context in which JAX computes in float64 (restored on exit)."""
-    enable = getattr(jax, "enable_x64", None)
-    if enable is None:  # jax < 0.5
-        from jax.experimental import enable_x64 as enable
-    return enable(True)
+    return jax.enable_x64(True)   # a context manager from jax 0.8 (pyproject's floor)
 
 
 @functools.lru_cache(maxsize=64)

@@ -103,8 +103,5 @@ def key():
 @contextlib.contextmanager
 def x64():
     """Double precision for the duration of a block (JAX_ENABLE_X64 for one test)."""
-    enable = getattr(jax, "enable_x64", None)
-    if enable is None:  # older jax
-        from jax.experimental import enable_x64 as enable
-    with enable(True):
+    with jax.enable_x64(True):   # a context manager from jax 0.8 (pyproject's floor)
         yield

@@ -152,6 +152,9 @@ def test_predictive_error_experiment_tiny(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         predictive_error.main(["--resample-below", "1.5"])
     assert e.value.code == 2 and "a share in [0, 1]" in capsys.readouterr().err
-    with pytest.raises(SystemExit) as e:    # one subject: nothing left to train on once it is held out
-        predictive_error.main(["--subjects", "1"])
-    assert e.value.code == 2 and "--subjects must be at least 2, got 1" in capsys.readouterr().err
+    for bad, said in ((["--subjects", "1"], "--subjects must be at least 2, got 1"),   # nothing left to train on
+                      (["--grasps", "-1"], "--grasps must be at least 0, got -1"),
+                      (["--replicates", "0"], "--replicates must be at least 1, got 0")):
+        with pytest.raises(SystemExit) as e:
+            predictive_error.main(bad)
+        assert e.value.code == 2 and said in capsys.readouterr().err

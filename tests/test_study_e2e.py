@@ -75,16 +75,22 @@ def test_run_refuses_to_overwrite_and_force_replaces_whole(flex_csv, flex_run, t
     assert "is not empty" in err and len(err.strip().splitlines()) == 1
     assert (out / "mine.txt").read_text() == "keep"
     capsys.readouterr()
-    # a target outside (0, 1) is refused by name before anything is read or written
+    # a target outside (0, 1): refused by name, the user's folder untouched
     assert cli.main(["run", "flex_glove", "--data", str(flex_csv), "--out", str(out), "--priors", "uniform",
                      "--target-se", "2", "--force"]) == 2
     assert "--target-se: expected a number in (0, 1) or 'none', got '2'" in capsys.readouterr().err
     assert (out / "mine.txt").read_text() == "keep"
-    assert cli.main(["run", "flex_glove", "--data", str(flex_csv), "--out", str(out), "--priors", "uniform",
+    # the options win over a study file that sets both targets ('none': a fixed budget)
+    from hbm.study import STUDY_DIR
+
+    targets = tmp_path / "targets.toml"
+    targets.write_text((STUDY_DIR / "flex_glove.toml").read_text().replace(
+        "[inference]\n", "[inference]\ntarget_se = 0.2\noracle_target_se = 0.01\n", 1))
+    assert cli.main(["run", str(targets), "--data", str(flex_csv), "--out", str(out), "--priors", "uniform",
                      "--bootstrap", "20", "--target-se", "0.3", "--oracle-target-se", "none", "--force"]) == 0
     assert not (out / "mine.txt").exists()  # replaced as a whole: no mix of old and new files
     settings = json.loads((out / "metrics.json").read_text())["settings"]
-    assert (settings["target_se"], settings["oracle_target_se"]) == (0.3, None)   # the options, not the study's
+    assert (settings["target_se"], settings["oracle_target_se"]) == (0.3, None)
     import os
 
     umask = os.umask(0)
