@@ -146,6 +146,14 @@ def _target(text: str):
     return v
 
 
+def _target_option(name: str, text: str):
+    """A ``--target-se`` / ``--oracle-target-se`` value (``name`` its attribute), or the named error."""
+    try:
+        return _target(text)
+    except argparse.ArgumentTypeError as e:
+        _fail(f"--{name.replace('_', '-')}: {e}")
+
+
 def _check_options(a) -> None:
     """Every numeric option in its range, before anything is read or written."""
     for n in _COUNTS:
@@ -164,10 +172,7 @@ def _check_options(a) -> None:
         a.lasting = resolve_lasting(a.lasting, getattr(a, "persistence", 0), bool(getattr(a, "study", None)))
     for n in ("target_se", "oracle_target_se"):
         if isinstance(getattr(a, n, None), str):
-            try:
-                setattr(a, n, _target(getattr(a, n)))
-            except argparse.ArgumentTypeError as e:
-                _fail(f"--{n.replace('_', '-')}: {e}")
+            setattr(a, n, _target_option(n, getattr(a, n)))
     seed = getattr(a, "seed", None)
     if seed is not None and not 0 <= seed < 2**63:
         _fail(f"--seed must be a non-negative integer below 2**63, got {seed}")
@@ -553,14 +558,9 @@ def cmd_classify(a) -> int:
 def cmd_run(a) -> int:
     out = Path(a.out)
     devices = _devices(a)                 # before the study or any data is read
-    over = {}
-    for k in ("target_se", "oracle_target_se"):   # given as text: 'none' (a fixed budget) is a value too
-        text = getattr(a, f"{k}_text")
-        if text is not None:
-            try:
-                over[k] = _target(text)
-            except argparse.ArgumentTypeError as e:
-                _fail(f"--{k.replace('_', '-')}: {e}")
+    # given as text, so that 'none' (a fixed budget) overrides too
+    over = {k: _target_option(k, getattr(a, f"{k}_text")) for k in ("target_se", "oracle_target_se")
+            if getattr(a, f"{k}_text") is not None}
     study = _load_study(a.study)
     priors = _check_priors(a.priors) if a.priors else study.priors
     over.update({k: getattr(a, k) for k in ("num_warmup", "num_samples", "num_chains", "n_draws", "new_subject_draws",

@@ -1,4 +1,3 @@
-import contextlib
 import gc
 import os
 import subprocess
@@ -52,6 +51,8 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, settings
 
+from hbm.learn import double_precision  # noqa: E402
+
 # Hypothesis: tests compile a fresh XLA program per generated network, so examples are slow-ish
 # and few; derandomised so CI is reproducible.
 settings.register_profile(
@@ -100,8 +101,5 @@ def key():
     return jax.random.key(20261212)
 
 
-@contextlib.contextmanager
-def x64():
-    """Double precision for the duration of a block (JAX_ENABLE_X64 for one test)."""
-    with jax.enable_x64(True):   # a context manager from jax 0.8 (pyproject's floor)
-        yield
+#: Double precision for the duration of a block (JAX_ENABLE_X64 for one test): the package's own.
+x64 = double_precision
